@@ -1,0 +1,1 @@
+"""Benchmarks behind ``flappy-dist bench``: figures measured side by side in one run."""
