@@ -39,14 +39,24 @@ def build_parser() -> argparse.ArgumentParser:
         "flappy-bird-gymnasium 0.4.0, measured side by side in one process pinned to one core, "
         "all driven by the scripted policy that survives for hundreds of pipes.",
     )
-    env.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
     env.add_argument(
-        "--steps", type=positive_int, default=3000, help="env steps for the reference and the single env (default 3000)"
+        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
     )
     env.add_argument(
-        "--vector-steps", type=positive_int, default=200, help="vector env steps, each stepping every env (default 200)"
+        "--steps",
+        type=positive_int,
+        default=3000,
+        help="env steps for the reference and the single env (default 3000)",
     )
-    env.add_argument("--num-envs", type=positive_int, default=256, help="envs in the vector env (default 256)")
+    env.add_argument(
+        "--vector-steps",
+        type=positive_int,
+        default=200,
+        help="vector env steps, each stepping every env (default 200)",
+    )
+    env.add_argument(
+        "--num-envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
+    )
     env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     env.set_defaults(run=bench_env)
     return parser

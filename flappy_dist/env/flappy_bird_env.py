@@ -1,4 +1,4 @@
-"""``FlappyBirdEnv``: one bird that sees only its 180-ray LIDAR (gymnasium id flappy_dist/FlappyBird-v0)."""
+"""``FlappyBirdEnv``: one bird that sees only its 180-ray LIDAR (id flappy_dist/FlappyBird-v0)."""
 
 import operator
 
@@ -31,9 +31,13 @@ def _is_action(action) -> bool:
 
 def check_score_limit(score_limit) -> int | None:
     if score_limit is not None and (
-        isinstance(score_limit, bool) or not isinstance(score_limit, (int, np.integer)) or score_limit < 1
+        isinstance(score_limit, bool)
+        or not isinstance(score_limit, (int, np.integer))
+        or score_limit < 1
     ):
-        raise ValueError(f"score_limit={score_limit!r} is not valid: use None (no limit) or an int >= 1")
+        raise ValueError(
+            f"score_limit={score_limit!r} is not valid: use None (no limit) or an int >= 1"
+        )
     return score_limit
 
 
@@ -97,7 +101,8 @@ class FlappyBirdEnv(gymnasium.Env):
             raise ValueError(f"invalid action {action!r}: expected 0 (idle) or 1 (flap)")
         if self._episode_over:
             raise RuntimeError(
-                "step() called after the episode ended (or before the first reset()): call reset() first"
+                "step() called after the episode ended (or before the first reset()): "
+                "call reset() first"
             )
         reward, terminated, truncated, crash = self.game.step(np.array([action]), self._rngs)
         terminated, truncated = bool(terminated[0]), bool(truncated[0])

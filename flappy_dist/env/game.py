@@ -127,7 +127,9 @@ class FlappyBirdGame:
         if gone.any():
             if active is not None:
                 gone &= active[:, None]
-            for i, j in zip(*np.nonzero(gone)):  # row-major: the reference's list order
+            for i, j in zip(
+                *np.nonzero(gone), strict=True
+            ):  # row-major: the reference's list order
                 pipe_x[i, j] = PIPE_SPAWN_X
                 self._new_gap(i, j, rngs[i])
         return passed
@@ -147,7 +149,7 @@ class FlappyBirdGame:
         )
 
     def crashes(self) -> np.ndarray:
-        """Crash code per game: the ground, else a pipe (only one pipe can touch the bird at a time)."""
+        """Crash code per game: the ground, else a pipe (only one pipe can touch the bird)."""
         ground = self.player_y + PLAYER_HEIGHT >= GROUND_Y - 1
         # pygame.Rect truncates; colliderect is a strict overlap test.
         bird_top = np.trunc(self.player_y)[:, None]

@@ -58,7 +58,7 @@ def _rect_sizes(pipes: int) -> tuple[np.ndarray, np.ndarray]:
 def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
     """Cast every bird's rays.
 
-    player_y, player_rot: shape (N,); pipe_x, upper_y, lower_y: shape (N, P), the pipes in any order.
+    player_y, player_rot: shape (N,); pipe_x, upper_y, lower_y: shape (N, P), pipes in any order.
     Returns ``(distances, end_x, end_y)``, each (N, 180) float64: distances in pixels, and where
     each ray stopped (for drawing).
     """

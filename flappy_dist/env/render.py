@@ -51,7 +51,7 @@ def render_frame(game, i: int, show_lidar: bool = False) -> np.ndarray:
     """
     frame = np.empty((SCREEN_HEIGHT, SCREEN_WIDTH, 3), dtype=np.uint8)
     frame[:] = SKY
-    for x, upper, lower in zip(game.pipe_x[i], game.upper_y[i], game.lower_y[i]):
+    for x, upper, lower in zip(game.pipe_x[i], game.upper_y[i], game.lower_y[i], strict=True):
         for top in (upper, lower):
             _fill(frame, top, x, PIPE_HEIGHT, PIPE_WIDTH, PIPE_EDGE)
             _fill(frame, top + 2, x + 2, PIPE_HEIGHT - 4, PIPE_WIDTH - 4, PIPE)

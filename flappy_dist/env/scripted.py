@@ -1,4 +1,4 @@
-"""A hand-written policy that reads the game state (not the LIDAR) and survives for hundreds of pipes.
+"""A hand-written policy that reads the game state (not the LIDAR) and survives hundreds of pipes.
 
 Tests and benchmarks use it to drive long episodes through every code path (pipes passed,
 respawns, the private zone): random play always crashes into the first pipe at step 50.
@@ -22,12 +22,12 @@ from flappy_dist.env.constants import (
 from flappy_dist.env.game import FlappyBirdGame
 
 MARGIN = 8  # pixels the rule keeps between the bird and the top of the next lower pipe
-ROLLOUT_MARGINS = (0, 8, 16, 24, 32, 40)  # continuations tried after each first action
+ROLLOUT_MARGINS = (0, 16, 32)  # continuations tried after each first action
 HORIZON = 40  # rollout length in frames: past the exit of one pipe and the entry of the next
 
 
 def rule_actions(player_y, vel_y, pipe_x, lower_y, margin=MARGIN) -> np.ndarray:
-    """Flap when, without a flap, the bird's bottom would sink to ``margin`` px above the next gap's floor."""
+    """Flap when, without a flap, the bird would sink to ``margin`` px above the next floor."""
     # Pipes the bird has not cleared once they have moved this frame (the crash test comes after).
     ahead = np.where(np.trunc(pipe_x + PIPE_VEL_X) + PIPE_WIDTH > PLAYER_X, pipe_x, np.inf)
     floor = np.take_along_axis(lower_y, np.argmin(ahead, axis=1)[:, None], axis=1)[:, 0]

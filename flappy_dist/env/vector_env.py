@@ -68,7 +68,9 @@ class FlappyBirdVectorEnv(VectorEnv):
         else:
             seeds = list(seed)
             if len(seeds) != self.num_envs:
-                raise ValueError(f"got {len(seeds)} seeds for {self.num_envs} envs: give one per env")
+                raise ValueError(
+                    f"got {len(seeds)} seeds for {self.num_envs} envs: give one per env"
+                )
         for i, s in enumerate(seeds):
             if s is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(s)
@@ -82,10 +84,13 @@ class FlappyBirdVectorEnv(VectorEnv):
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,) or not np.isin(actions, (0, 1)).all():
             raise ValueError(
-                f"invalid actions {actions!r}: expected {self.num_envs} values, each 0 (idle) or 1 (flap)"
+                f"invalid actions {actions!r}: expected {self.num_envs} values, "
+                "each 0 (idle) or 1 (flap)"
             )
         resetting = self._needs_reset
-        reward, terminated, truncated, crash = self.game.step(actions, self._rngs, active=~resetting)
+        reward, terminated, truncated, crash = self.game.step(
+            actions, self._rngs, active=~resetting
+        )
         if resetting.any():
             self.game.reset(np.flatnonzero(resetting), self._rngs)
             reward[resetting] = 0.0
@@ -104,5 +109,7 @@ class FlappyBirdVectorEnv(VectorEnv):
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return tuple(render_frame(self.game, i, self.render_lidar) for i in range(self.num_envs))
+            return tuple(
+                render_frame(self.game, i, self.render_lidar) for i in range(self.num_envs)
+            )
         return None

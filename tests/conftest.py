@@ -1,0 +1,36 @@
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+@pytest.fixture
+def reference_env():
+    """The authors' env, flappy-bird-gymnasium 0.4.0 (it hard-codes private zone 30)."""
+    import flappy_bird_gymnasium  # noqa: F401  (registers FlappyBird-v0)
+    import gymnasium
+
+    env = gymnasium.make("FlappyBird-v0").unwrapped
+    yield env
+    env.close()
+
+
+def assert_same_game(ref, game, step):
+    """Every piece of state the reference keeps equals ours, exactly."""
+    where = f"at step {step}"
+    assert ref._player_y == game.player_y[0], where
+    assert ref._player_vel_y == game.vel_y[0], where
+    assert ref._player_rot == game.rot[0], where
+    assert ref._score == game.score[0], where
+    assert [p["x"] for p in ref._upper_pipes] == game.pipe_x[0].tolist(), where
+    assert [p["x"] for p in ref._lower_pipes] == game.pipe_x[0].tolist(), where
+    assert [p["y"] for p in ref._upper_pipes] == game.upper_y[0].tolist(), where
+    assert [p["y"] for p in ref._lower_pipes] == game.lower_y[0].tolist(), where
+
+
+def expected_observation(ref_obs):
+    """Our observation for a reference observation: float32, clipped to the Box's [0, 1]."""
+    return np.minimum(ref_obs, 1.0).astype(np.float32)
