@@ -19,16 +19,22 @@ def reference_env():
 
 
 def assert_same_game(ref, game, step):
-    """Every piece of state the reference keeps equals ours, exactly."""
+    """Every piece of state the reference keeps equals ours, exactly.
+
+    The reference keeps its pipes in a fixed list order; we keep them in ascending x.
+    """
     where = f"at step {step}"
     assert ref._player_y == game.player_y[0], where
     assert ref._player_vel_y == game.vel_y[0], where
     assert ref._player_rot == game.rot[0], where
     assert ref._score == game.score[0], where
-    assert [p["x"] for p in ref._upper_pipes] == game.pipe_x[0].tolist(), where
-    assert [p["x"] for p in ref._lower_pipes] == game.pipe_x[0].tolist(), where
-    assert [p["y"] for p in ref._upper_pipes] == game.upper_y[0].tolist(), where
-    assert [p["y"] for p in ref._lower_pipes] == game.lower_y[0].tolist(), where
+    order = sorted(range(len(ref._upper_pipes)), key=lambda i: ref._upper_pipes[i]["x"])
+    upper = [ref._upper_pipes[i] for i in order]
+    lower = [ref._lower_pipes[i] for i in order]
+    assert [p["x"] for p in upper] == game.pipe_x[0].tolist(), where
+    assert [p["x"] for p in lower] == game.pipe_x[0].tolist(), where
+    assert [p["y"] for p in upper] == game.upper_y[0].tolist(), where
+    assert [p["y"] for p in lower] == game.lower_y[0].tolist(), where
 
 
 def expected_observation(ref_obs):

@@ -15,6 +15,19 @@ Inputs hold integer values in float64 arrays: every product and quotient here st
 import numpy as np
 
 
+def misses_bounds(x1, y1, x2, y2, left, top, right, bottom):
+    """SDL's trivial reject: True where both ends lie beyond the same edge (bounds inclusive).
+
+    ``clip_first_point`` makes this test itself; callers use it to skip pairs cheaply.
+    """
+    return (
+        ((x1 < left) & (x2 < left))
+        | ((x1 > right) & (x2 > right))
+        | ((y1 < top) & (y2 < top))
+        | ((y1 > bottom) & (y2 > bottom))
+    )
+
+
 def clip_first_point(x1, y1, x2, y2, left, top, right, bottom):
     """Clip the lines (x1, y1)-(x2, y2) against the rectangles [left, right] x [top, bottom].
 
@@ -25,23 +38,24 @@ def clip_first_point(x1, y1, x2, y2, left, top, right, bottom):
     far_top, far_bottom, far_left, far_right = y2 < top, y2 > bottom, x2 < left, x2 > right
     rejected = np.zeros(x1.shape, dtype=bool)
     cx, cy = x1, y1
-    with np.errstate(divide="ignore", invalid="ignore"):  # settled lines divide by zero
+    with np.errstate(divide="ignore", invalid="ignore"):  # lines that stay put divide by zero
         while True:
+            # A line misses where both ends are beyond the same edge.
             above, below, before, after = cy < top, cy > bottom, cx < left, cx > right
-            # Both ends beyond the same edge: the line misses.
             rejected |= (
                 (above & far_top) | (below & far_bottom) | (before & far_left) | (after & far_right)
             )
-            moving = (above | below | before | after) & ~rejected
-            if not moving.any():
+            # SDL clips to the top or bottom edge before the left or right one.
+            to_row = (above | below) & ~rejected
+            if to_row.any():
+                row = np.where(above, top, bottom)
+                cx = np.where(to_row, cx + np.trunc((x2 - cx) * (row - cy) / (y2 - cy)), cx)
+                cy = np.where(to_row, row, cy)
+                before, after = cx < left, cx > right
+                rejected |= (before & far_left) | (after & far_right)
+            to_column = (before | after) & ~rejected
+            if not to_column.any():  # nothing is left outside: rows were clipped above
                 return ~rejected, cx, cy
-            # SDL tests TOP, BOTTOM, LEFT, RIGHT in that order.
-            to_row = above | below
-            edge_y = np.where(above, top, bottom)
-            edge_x = np.where(before, left, right)
-            x_at_row = cx + np.trunc((x2 - cx) * (edge_y - cy) / (y2 - cy))
-            y_at_col = cy + np.trunc((y2 - cy) * (edge_x - cx) / (x2 - cx))
-            cx, cy = (
-                np.where(moving, np.where(to_row, x_at_row, edge_x), cx),
-                np.where(moving, np.where(to_row, edge_y, y_at_col), cy),
-            )
+            column = np.where(before, left, right)
+            cy = np.where(to_column, cy + np.trunc((y2 - cy) * (column - cx) / (x2 - cx)), cy)
+            cx = np.where(to_column, column, cx)

@@ -47,7 +47,7 @@ class FlappyBirdGame:
     """State of ``num_games`` independent games, stepped together in NumPy.
 
     Arrays (one row per game): ``player_y`` (float: the bird lands on a fractional ground line),
-    ``vel_y``, ``rot``, ``score``; pipes in the reference's list order (not sorted): ``pipe_x``
+    ``vel_y``, ``rot``, ``score``; pipes in ascending x: ``pipe_x``
     (float), ``upper_y``, ``lower_y`` (top of the upper and lower pipe), shape (num_games, 3);
     and the last LIDAR scan: ``distances``, ``ray_end_x``, ``ray_end_y``, shape (num_games, 180).
     """
@@ -123,15 +123,17 @@ class FlappyBirdGame:
         y += np.minimum(self.vel_y, GROUND_Y - y - PLAYER_HEIGHT)
 
         pipe_x += PIPE_VEL_X
-        gone = pipe_x < -PIPE_WIDTH
+        # Only the first pipe (lowest x) can leave the screen: it comes back last, so x stays
+        # ascending. The reference keeps a fixed list order instead, which is the same game.
+        gone = pipe_x[:, 0] < -PIPE_WIDTH
         if gone.any():
             if active is not None:
-                gone &= active[:, None]
-            for i, j in zip(
-                *np.nonzero(gone), strict=True
-            ):  # row-major: the reference's list order
-                pipe_x[i, j] = PIPE_SPAWN_X
-                self._new_gap(i, j, rngs[i])
+                gone &= active
+            for i in np.flatnonzero(gone):
+                for pipes in (pipe_x, self.upper_y, self.lower_y):
+                    pipes[i] = np.roll(pipes[i], -1)
+                pipe_x[i, -1] = PIPE_SPAWN_X
+                self._new_gap(i, NUM_PIPES - 1, rngs[i])
         return passed
 
     def _new_gap(self, i, j, rng) -> None:
