@@ -27,7 +27,7 @@ from flappy_dist.env.constants import (
 )
 
 _ROTATIONS = np.arange(PLAYER_MIN_ROT, PLAYER_ROT_THR + 1)  # every visible rotation
-WINDOW_SLACK = 4.0  # px: see _ray_windows
+WINDOW_SLACK = 5.0  # px: see _ray_windows
 PAIRS_IN_BOUNDS_MAX_BIRDS = 16  # up to this many birds, _pairs_in_bounds is the faster search
 
 
@@ -168,9 +168,10 @@ def _pairs_in_view(origin_y, rot, bounds):
 def _ray_windows(origin_y, rot, left, top, right, bottom):
     """For each (bird, rectangle): the first ray index and the number of rays that may hit it.
 
-    A superset, found with float geometry: pygame's integer line stays within 1.5 px of the true
-    ray, so a ray can only hit a rectangle if its direction points into the rectangle grown by
-    WINDOW_SLACK px and the grown rectangle is within reach. Rays are 1 degree apart, so those
+    A superset, found with float geometry. pygame's integer line is within 1.5 px of the true
+    ray (its ends are truncated) and SDL's clipped point within 2 px of that line (each clip
+    truncates once), so a ray can only hit a rectangle if its direction points into the
+    rectangle grown by WINDOW_SLACK px and the grown rectangle is within reach. Rays are 1 degree apart, so those
     directions form one run of consecutive rays. Where the grown rectangle holds the nose, or
     crosses the half-line pointing straight back (where angles wrap), every ray is a candidate.
     """
