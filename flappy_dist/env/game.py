@@ -41,6 +41,7 @@ from flappy_dist.env.constants import (
 
 CRASH_CAUSES = ("", "upper_pipe", "lower_pipe", "ground")  # indexed by the crash code of step()
 _PLAYER_MID_X = PLAYER_X + PLAYER_WIDTH / 2
+_GAP_YS = np.array(PIPE_GAP_YS, dtype=np.int64)
 
 
 class FlappyBirdGame:
@@ -71,14 +72,13 @@ class FlappyBirdGame:
     def reset(self, games, rngs) -> None:
         """Start new games at the indices ``games``; ``rngs[i]`` draws the pipes of game i."""
         games = np.asarray(games, dtype=np.int64)
-        for i in games.tolist():
-            self.player_y[i] = PLAYER_RESET_Y
-            self.vel_y[i] = PLAYER_FLAP_VEL
-            self.rot[i] = PLAYER_RESET_ROT
-            self.score[i] = 0
-            self.pipe_x[i] = PIPE_RESET_XS
-            for j in range(NUM_PIPES):
-                self._new_gap(i, j, rngs[i])
+        self.player_y[games] = PLAYER_RESET_Y
+        self.vel_y[games] = PLAYER_FLAP_VEL
+        self.rot[games] = PLAYER_RESET_ROT
+        self.score[games] = 0
+        self.pipe_x[games] = PIPE_RESET_XS
+        for column in range(NUM_PIPES):
+            self._new_gaps(games, column, rngs)
         self._scan(games)
 
     def step(self, actions, rngs, active=None):
@@ -129,17 +129,23 @@ class FlappyBirdGame:
         if gone.any():
             if active is not None:
                 gone &= active
-            for i in np.flatnonzero(gone):
-                for pipes in (pipe_x, self.upper_y, self.lower_y):
-                    pipes[i] = np.roll(pipes[i], -1)
-                pipe_x[i, -1] = PIPE_SPAWN_X
-                self._new_gap(i, NUM_PIPES - 1, rngs[i])
+            gone = np.flatnonzero(gone)
+            for pipes in (pipe_x, self.upper_y, self.lower_y):
+                pipes[gone] = np.roll(pipes[gone], -1, axis=1)
+            pipe_x[gone, -1] = PIPE_SPAWN_X
+            self._new_gaps(gone, NUM_PIPES - 1, rngs)
         return passed
 
-    def _new_gap(self, i, j, rng) -> None:
-        gap_y = PIPE_GAP_YS[rng.integers(0, len(PIPE_GAP_YS))] + PIPE_GAP_OFFSET
-        self.upper_y[i, j] = gap_y - PIPE_HEIGHT
-        self.lower_y[i, j] = gap_y + PIPE_GAP
+    def _new_gaps(self, games, column, rngs) -> None:
+        """New gaps for pipe ``column`` of ``games``, one draw from each game's own generator.
+
+        Per-game generators are what makes game i of N equal to a FlappyBirdEnv seeded alike;
+        the draws are the one part of a step that loops over games (those whose pipe respawns).
+        """
+        draws = [rngs[i].integers(0, len(PIPE_GAP_YS)) for i in games.tolist()]
+        gap_y = _GAP_YS[np.array(draws, dtype=np.int64)] + PIPE_GAP_OFFSET
+        self.upper_y[games, column] = gap_y - PIPE_HEIGHT
+        self.lower_y[games, column] = gap_y + PIPE_GAP
 
     def _scan(self, games) -> None:
         self.distances[games], self.ray_end_x[games], self.ray_end_y[games] = lidar.scan(

@@ -171,9 +171,10 @@ def _ray_windows(origin_y, rot, left, top, right, bottom):
     A superset, found with float geometry. pygame's integer line is within 1.5 px of the true
     ray (its ends are truncated) and SDL's clipped point within 2 px of that line (each clip
     truncates once), so a ray can only hit a rectangle if its direction points into the
-    rectangle grown by WINDOW_SLACK px and the grown rectangle is within reach. Rays are 1 degree apart, so those
-    directions form one run of consecutive rays. Where the grown rectangle holds the nose, or
-    crosses the half-line pointing straight back (where angles wrap), every ray is a candidate.
+    rectangle grown by WINDOW_SLACK px and the grown rectangle is within reach. Rays are
+    1 degree apart, so those directions form one run of consecutive rays. Where the grown
+    rectangle holds the nose, or crosses the half-line pointing straight back (where angles
+    wrap), every ray is a candidate.
     """
     reach = LIDAR_MAX_DISTANCE + WINDOW_SLACK
     oy = origin_y[:, None]
