@@ -15,19 +15,6 @@ Inputs hold integer values in float64 arrays: every product and quotient here st
 import numpy as np
 
 
-def misses_bounds(x1, y1, x2, y2, left, top, right, bottom):
-    """SDL's trivial reject: True where both ends lie beyond the same edge (bounds inclusive).
-
-    ``clip_first_point`` makes this test itself; callers use it to skip pairs cheaply.
-    """
-    return (
-        ((x1 < left) & (x2 < left))
-        | ((x1 > right) & (x2 > right))
-        | ((y1 < top) & (y2 < top))
-        | ((y1 > bottom) & (y2 > bottom))
-    )
-
-
 def clip_first_point(x1, y1, x2, y2, left, top, right, bottom):
     """Clip the lines (x1, y1)-(x2, y2) against the rectangles [left, right] x [top, bottom].
 

@@ -90,9 +90,9 @@ class FlappyBirdGame:
         """
         passed = self.move(actions, rngs, active)
         self._scan(slice(None))
-        reward = np.where(passed > 0, REWARD_PIPE, REWARD_ALIVE)
+        reward = np.where(passed, REWARD_PIPE, REWARD_ALIVE)
         if self.zone_radius is not None:
-            in_zone = (self.distances < self.zone_radius).any(axis=1) & (passed == 0)
+            in_zone = (self.distances < self.zone_radius).any(axis=1) & ~passed
             reward[in_zone] = REWARD_PRIVATE_ZONE
         reward[self.player_y < 0] = REWARD_ABOVE_SCREEN
 
@@ -107,14 +107,15 @@ class FlappyBirdGame:
         return reward, terminated, truncated, crash
 
     def move(self, actions, rngs, active=None) -> np.ndarray:
-        """The physics of one frame: flap, score, fall, pipes. Returns the pipes passed per game."""
+        """The physics of one frame: flap, score, fall, pipes. Returns where a pipe was passed."""
         y, pipe_x = self.player_y, self.pipe_x
         flap = (np.asarray(actions) == 1) & (y > FLAP_CEILING)
         self.vel_y[flap] = PLAYER_FLAP_VEL
 
-        # Score with the positions before the move.
-        pipe_mid = pipe_x + PIPE_WIDTH / 2
-        passed = ((pipe_mid <= _PLAYER_MID_X) & (_PLAYER_MID_X < pipe_mid + 4)).sum(axis=1)
+        # Score with the positions before the move. The reference tests every pipe; only the
+        # first (lowest x) can be in the 4 px window, as pipes are over 100 px apart.
+        pipe_mid = pipe_x[:, 0] + PIPE_WIDTH / 2
+        passed = (pipe_mid <= _PLAYER_MID_X) & (_PLAYER_MID_X < pipe_mid + 4)
         self.score += passed
 
         self.rot[self.rot > PLAYER_MIN_ROT] -= PLAYER_VEL_ROT
@@ -159,18 +160,11 @@ class FlappyBirdGame:
     def crashes(self) -> np.ndarray:
         """Crash code per game: the ground, else a pipe (only one pipe can touch the bird)."""
         ground = self.player_y + PLAYER_HEIGHT >= GROUND_Y - 1
-        # pygame.Rect truncates; colliderect is a strict overlap test.
+        # pygame.Rect truncates and colliderect is a strict overlap test. The bird never gets
+        # above an upper pipe's top nor below a lower pipe's bottom, so one edge decides each.
         bird_top = np.trunc(self.player_y)[:, None]
         pipe_left = np.trunc(self.pipe_x)
         in_columns = (PLAYER_X < pipe_left + PIPE_WIDTH) & (PLAYER_X + PLAYER_WIDTH > pipe_left)
-
-        def overlaps(pipe_top):
-            return (
-                in_columns
-                & (bird_top < pipe_top + PIPE_HEIGHT)
-                & (bird_top + PLAYER_HEIGHT > pipe_top)
-            )
-
-        upper, lower = overlaps(self.upper_y), overlaps(self.lower_y)
-        crash = np.where(upper.any(axis=1), 1, np.where(lower.any(axis=1), 2, 0))
-        return np.where(ground, 3, crash)
+        upper = (in_columns & (bird_top < self.upper_y + PIPE_HEIGHT)).any(axis=1)
+        lower = (in_columns & (bird_top + PLAYER_HEIGHT > self.lower_y)).any(axis=1)
+        return np.where(ground, 3, np.where(upper, 1, np.where(lower, 2, 0)))

@@ -12,7 +12,7 @@ from functools import cache
 
 import numpy as np
 
-from flappy_dist.env.clipline import clip_first_point, misses_bounds
+from flappy_dist.env.clipline import clip_first_point
 from flappy_dist.env.constants import (
     GROUND_RECT,
     GROUND_Y,
@@ -128,23 +128,19 @@ def _pairs_in_bounds(y1, x2, y2, bounds):
     """(flat ray, bird, flat rectangle) of the pairs that SDL's trivial reject lets through.
 
     Tests every ray against every rectangle: the faster search for a few birds. A ray's pairs
-    come in order of precedence.
+    come in order of precedence. SDL rejects a line when both ends lie beyond the same edge;
+    every ray starts at the nose, so an edge can only reject rays if the nose is beyond it.
     """
     rects = bounds.shape[2]
-    left, top, right, bottom = bounds[:, :, None, :]
-    pair = np.flatnonzero(
-        ~misses_bounds(
-            LIDAR_ORIGIN_X,
-            y1[:, None, None],
-            x2[:, :, None],
-            y2[:, :, None],
-            left,
-            top,
-            right,
-            bottom,
-        )
-    )
-    ray, rect = np.divmod(pair, rects)
+    left, top, right, bottom = bounds
+    nose_y = y1[:, None]
+    below_left = np.where(LIDAR_ORIGIN_X < left, left, -np.inf)[:, None, :]
+    above_right = np.where(LIDAR_ORIGIN_X > right, right, np.inf)[:, None, :]
+    below_top = np.where(nose_y < top, top, -np.inf)[:, None, :]
+    above_bottom = np.where(nose_y > bottom, bottom, np.inf)[:, None, :]
+    x2, y2 = x2[:, :, None], y2[:, :, None]
+    meets = (x2 >= below_left) & (x2 <= above_right) & (y2 >= below_top) & (y2 <= above_bottom)
+    ray, rect = np.divmod(np.flatnonzero(meets), rects)
     bird = ray // LIDAR_RAYS
     return ray, bird, bird * rects + rect
 
