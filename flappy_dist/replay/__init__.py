@@ -1,0 +1,1 @@
+"""The Reverb-style replay service: rate limiter and chunk codec so far."""

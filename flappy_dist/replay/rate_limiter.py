@@ -1,0 +1,192 @@
+"""Reverb's rate limiter: how far sampling may run ahead of, or behind, inserting.
+
+Semantics of DeepMind Reverb 0.14 (SPEC section 3), on lifetime counters ``inserts``,
+``samples`` (one per sampled item: a batch of 256 counts 256) and ``deletes``:
+
+- an insert of n items may go ahead if ``inserts + n - deletes <= min_size_to_sample``, or
+  ``(inserts + n) * samples_per_insert - samples <= max_diff``;
+- a sample of n items may go ahead if ``inserts - deletes >= min_size_to_sample`` and
+  ``inserts * samples_per_insert - samples - n >= min_diff``.
+
+The limiter does not lock: its owner (a table) calls it under its own ``threading.Condition``
+and the waits below release that condition while they sleep. Waits never spin, honour their
+timeout, wake when the other side moves (the owner notifies), and end with ``Cancelled`` when
+the limiter is closed.
+"""
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+
+class DeadlineExceeded(TimeoutError):
+    """A blocked insert or sample waited its whole timeout."""
+
+
+class Cancelled(RuntimeError):
+    """The table was closed (server shutdown or reset) while a call waited."""
+
+
+@dataclass(frozen=True)
+class RateLimiterConfig:
+    samples_per_insert: float
+    min_size_to_sample: int
+    min_diff: float
+    max_diff: float
+
+    def __post_init__(self):
+        if not self.samples_per_insert > 0:
+            raise ValueError(f"samples_per_insert must be > 0, got {self.samples_per_insert}")
+        if isinstance(self.min_size_to_sample, bool) or not isinstance(
+            self.min_size_to_sample, int
+        ):
+            raise ValueError(f"min_size_to_sample must be an int, got {self.min_size_to_sample!r}")
+        if self.min_size_to_sample < 1:
+            raise ValueError(f"min_size_to_sample must be >= 1, got {self.min_size_to_sample}")
+        if not self.min_diff <= self.max_diff:
+            raise ValueError(
+                f"min_diff ({self.min_diff}) must not exceed max_diff ({self.max_diff})"
+            )
+
+    @classmethod
+    def sample_to_insert_ratio(
+        cls, samples_per_insert: float, min_size_to_sample: int, error_buffer: float
+    ) -> "RateLimiterConfig":
+        """Keep samples / inserts near ``samples_per_insert``, within ``error_buffer`` samples.
+
+        The paper's "32 with 10% tolerance" is (32, 1000, 3200): inserts block once the table
+        holds 1,100 items that nobody samples.
+        """
+        min_diff = samples_per_insert * min_size_to_sample - error_buffer
+        max_diff = samples_per_insert * min_size_to_sample + error_buffer
+        smallest = 2 * max(1.0, samples_per_insert)
+        if max_diff - min_diff < smallest:
+            raise ValueError(
+                f"error_buffer={error_buffer} is too small for samples_per_insert="
+                f"{samples_per_insert}: use at least max(1, samples_per_insert) = "
+                f"{smallest / 2:g}, or inserts and samples could block each other for ever"
+            )
+        return cls(float(samples_per_insert), min_size_to_sample, min_diff, max_diff)
+
+    @classmethod
+    def min_size(cls, min_size_to_sample: int) -> "RateLimiterConfig":
+        """Block sampling until the table holds ``min_size_to_sample`` items; nothing else."""
+        return cls(1.0, min_size_to_sample, -math.inf, math.inf)
+
+
+class RateLimiter:
+    """Counters and admission of one table; callers hold ``condition`` around every method."""
+
+    def __init__(self, config: RateLimiterConfig, condition: threading.Condition):
+        self.config = config
+        self._condition = condition
+        self.inserts = 0
+        self.samples = 0
+        self.deletes = 0
+        self.closed = False
+        self.blocked_insert_seconds = 0.0
+        self.blocked_sample_seconds = 0.0
+        self.waiting_inserts = 0  # calls blocked right now
+        self.waiting_samples = 0
+
+    @property
+    def size(self) -> int:
+        return self.inserts - self.deletes
+
+    def insertable(self) -> int:
+        """The most items that may be inserted now, in one go (sys.maxsize: no bound)."""
+        c = self.config
+        if math.isinf(c.max_diff):
+            return sys.maxsize
+        guess = max(
+            0,
+            c.min_size_to_sample - self.size,
+            math.floor((c.max_diff + self.samples) / c.samples_per_insert) - self.inserts,
+        )
+        return _largest(guess, self.can_insert)
+
+    def sampleable(self) -> int:
+        """The most items that may be sampled now, in one go (sys.maxsize: no bound)."""
+        c = self.config
+        if self.size < c.min_size_to_sample:
+            return 0
+        if math.isinf(c.min_diff):
+            return sys.maxsize
+        guess = max(0, math.floor(self.inserts * c.samples_per_insert - self.samples - c.min_diff))
+        return _largest(guess, self.can_sample)
+
+    def can_insert(self, n: int = 1) -> bool:
+        c = self.config
+        if self.inserts + n - self.deletes <= c.min_size_to_sample:
+            return True
+        return (self.inserts + n) * c.samples_per_insert - self.samples <= c.max_diff
+
+    def can_sample(self, n: int = 1) -> bool:
+        c = self.config
+        if self.size < c.min_size_to_sample:
+            return False
+        return self.inserts * c.samples_per_insert - self.samples - n >= c.min_diff
+
+    def wait_to_insert(self, timeout: float) -> int:
+        """Block until at least one item may be inserted; return how many may."""
+        self._wait(lambda: self.insertable() > 0, timeout, inserting=True)
+        return self.insertable()
+
+    def wait_to_sample(self, n: int, timeout: float) -> None:
+        """Block until ``n`` items may be sampled at once."""
+        self._wait(lambda: self.can_sample(n), timeout, inserting=False)
+
+    def record(self, inserts: int = 0, samples: int = 0, deletes: int = 0) -> None:
+        """Count what the table did and wake the waiters of the other side."""
+        self.inserts += inserts
+        self.samples += samples
+        self.deletes += deletes
+        self._condition.notify_all()
+
+    def close(self) -> None:
+        """Cancel every waiting call, and every call after this one."""
+        self.closed = True
+        self._condition.notify_all()
+
+    def _wait(self, ready, timeout: float, inserting: bool) -> None:
+        what = "insert" if inserting else "sample"
+        if self.closed:
+            raise Cancelled(f"{what} cancelled: the table is closed")
+        if ready():
+            return
+        start = time.monotonic()
+        deadline = start + timeout
+        if inserting:
+            self.waiting_inserts += 1
+        else:
+            self.waiting_samples += 1
+        try:
+            while not ready():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeadlineExceeded(
+                        f"{what} waited {timeout:g} s for the rate limiter "
+                        f"(size {self.size}, inserts {self.inserts}, samples {self.samples})"
+                    )
+                self._condition.wait(remaining)
+                if self.closed:
+                    raise Cancelled(f"{what} cancelled: the table was closed while it waited")
+        finally:
+            blocked = time.monotonic() - start
+            if inserting:
+                self.waiting_inserts -= 1
+                self.blocked_insert_seconds += blocked
+            else:
+                self.waiting_samples -= 1
+                self.blocked_sample_seconds += blocked
+
+
+def _largest(guess: int, allowed) -> int:
+    """The largest n >= 0 with allowed(n), starting from a float-computed guess."""
+    while guess > 0 and not allowed(guess):
+        guess -= 1
+    while allowed(guess + 1):
+        guess += 1
+    return guess
