@@ -1,8 +1,11 @@
-"""Columns of steps to compressed bytes and back: lz4 frames with a content checksum.
+"""Columns of steps to compressed bytes and back.
 
-One column holds one field (say, the LIDAR frames) of consecutive steps. LIDAR frames compress
-about 2.2x with plain lz4 (runs of rays that hit nothing read exactly 1.0); byte shuffling or
-XOR deltas between frames made them larger, so neither is used.
+On the wire, one column holds one field (say, the LIDAR frames) of consecutive steps as an lz4
+frame with a content checksum. LIDAR frames compress about 2.2x with plain lz4 (runs of rays
+that hit nothing read exactly 1.0); byte shuffling or XOR deltas between frames made them
+larger, so neither is used. The server, once it has checked a column, keeps it as a bare lz4
+block (``pack``/``unpack``): checking the frame's checksum costs more than decompressing it,
+and a chunk is decompressed every time an item on it is sampled.
 
 Decoding never trusts the sender: the frame must declare its decompressed size, that size must
 be what the field's dtype, shape and step count call for (checked before decompressing, so a
@@ -11,6 +14,7 @@ small message cannot expand into a huge one), and the checksum must match.
 
 from dataclasses import dataclass
 
+import lz4.block
 import lz4.frame
 import numpy as np
 
@@ -30,9 +34,11 @@ class Field:
     def __post_init__(self):
         object.__setattr__(self, "dtype", np.dtype(self.dtype))
         object.__setattr__(self, "shape", tuple(int(d) for d in self.shape))
+        size = self.dtype.itemsize * int(np.prod(self.shape, dtype=np.int64))
+        object.__setattr__(self, "step_bytes", size)
 
     def nbytes(self, steps: int) -> int:
-        return steps * int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize
+        return steps * self.step_bytes
 
 
 def encode_column(field: Field, values: np.ndarray) -> bytes:
@@ -70,4 +76,15 @@ def decode_column(field: Field, data: bytes, steps: int) -> np.ndarray:
         raise ChunkError(
             f"field {field.name!r}: decompressed to {len(raw)} bytes, expected {expected}"
         )
+    return np.frombuffer(raw, dtype=field.dtype).reshape((steps, *field.shape))
+
+
+def pack(values: np.ndarray) -> bytes:
+    """Checked values to a bare lz4 block, for the server's own storage."""
+    return lz4.block.compress(np.ascontiguousarray(values).tobytes(), store_size=False)
+
+
+def unpack(field: Field, data: bytes, steps: int) -> np.ndarray:
+    """The (steps, *field.shape) array of a block made by ``pack``."""
+    raw = lz4.block.decompress(data, uncompressed_size=field.nbytes(steps))
     return np.frombuffer(raw, dtype=field.dtype).reshape((steps, *field.shape))

@@ -1,0 +1,377 @@
+"""A replay table: FIFO items over compressed, reference-counted chunks of episode steps.
+
+Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the
+signature (``Signature``). Step k holds the observation at k and the action, reward and terminal
+flag that followed it. An item is transition t of an episode: the ``stack`` observations ending at
+step t, the ``stack`` ending at t + 1, and the other fields of step t. Windows that reach before
+the episode's first step repeat step 0, as the actor's frame memory does, so no transition is
+skipped. Each step's observation is stored once, however many items see it.
+
+A chunk counts the items that reference it and is freed once none do and no later item of its
+episode can (items of an episode are created in step order). The table uses one
+``threading.Condition``: the rate limiter waits on it, and every insert, sample and delete
+notifies it.
+"""
+
+import bisect
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flappy_dist.replay.chunk_codec import Field, decode_column, pack, unpack
+from flappy_dist.replay.rate_limiter import RateLimiter, RateLimiterConfig
+
+
+class InvalidInsert(ValueError):
+    """An insert that does not fit the table: wrong fields, steps out of order, unknown items."""
+
+
+@dataclass(frozen=True)
+class Signature:
+    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of."""
+
+    fields: tuple[Field, ...]
+    stacked: str = "obs"
+    stack: int = 16
+
+    def __post_init__(self):
+        names = [f.name for f in self.fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f"signature fields must have distinct names, got {names}")
+        if self.stacked not in names:
+            raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
+        if self.stack < 1:
+            raise ValueError(f"stack must be >= 1, got {self.stack}")
+
+    def field(self, name: str) -> Field:
+        return next(f for f in self.fields if f.name == name)
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    name: str
+    max_size: int
+    rate_limiter: RateLimiterConfig
+    signature: Signature
+    sampler: str = "uniform"
+    remover: str = "fifo"
+
+    def __post_init__(self):
+        if self.max_size < 1:
+            raise ValueError(f"table {self.name!r}: max_size must be >= 1, got {self.max_size}")
+        if self.sampler != "uniform":
+            raise ValueError(
+                f"table {self.name!r}: sampler {self.sampler!r} unknown: use 'uniform'"
+            )
+        if self.remover != "fifo":
+            raise ValueError(f"table {self.name!r}: remover {self.remover!r} unknown: use 'fifo'")
+
+
+@dataclass(eq=False)
+class _Chunk:
+    """Steps first_step.. of one episode: the stacked field as an lz4 block, the small per-step
+    fields decoded (a few bytes a step), so that sampling decompresses once a chunk."""
+
+    first_step: int
+    steps: int
+    stacked: bytes
+    values: dict[str, np.ndarray]
+    refs: int = 0  # items that read this chunk
+
+    @property
+    def end(self) -> int:  # one past the last step
+        return self.first_step + self.steps
+
+    @property
+    def nbytes(self) -> int:
+        return len(self.stacked) + sum(v.nbytes for v in self.values.values())
+
+
+@dataclass(eq=False)
+class _Episode:
+    id: int
+    chunks: list[_Chunk] = field(default_factory=list)
+    firsts: list[int] = field(default_factory=list)  # first step of each chunk, for bisect
+    next_step: int = 0  # steps stored so far
+    next_item: int = 0  # items (transitions) must come in step order, from here on
+    ended: bool = False
+
+    def chunk_range(self, lo: int, hi: int) -> range:
+        """Indices of the chunks that hold steps lo..hi (inclusive)."""
+        return range(bisect.bisect_right(self.firsts, lo) - 1, bisect.bisect_right(self.firsts, hi))
+
+
+class Table:
+    """One table of the replay server. Every public method is thread-safe."""
+
+    def __init__(self, config: TableConfig, seed: int | None = None):
+        self.config = config
+        self.signature = config.signature
+        self._cond = threading.Condition()
+        self.limiter = RateLimiter(config.rate_limiter, self._cond)
+        self._rng = np.random.default_rng(seed)
+        capacity = config.max_size
+        self._item_episode = np.empty(capacity, dtype=object)
+        self._item_step = np.zeros(capacity, dtype=np.int64)
+        self._head = 0  # ring position of the oldest item
+        self._size = 0
+        self._episodes: dict[int, _Episode] = {}
+        self.episodes_started = 0
+        self.chunks_stored = 0
+        self.stored_bytes = 0  # compressed bytes of the chunks held now
+        self.raw_bytes = 0  # what those chunks hold once decompressed
+
+    # --- inserting ---------------------------------------------------------------------------
+
+    def insert(
+        self,
+        episode_id: int,
+        first_step: int,
+        steps: int,
+        columns: dict[str, bytes],
+        items: list[int],
+        end_of_episode: bool = False,
+        timeout: float = 10.0,
+    ) -> int:
+        """Store ``steps`` steps of an episode, then create ``items`` (transition steps).
+
+        Raises ChunkError or InvalidInsert, leaving the table untouched, if the data do not fit
+        the signature or the episode. Items wait for the rate limiter up to ``timeout`` s in
+        total; on DeadlineExceeded or Cancelled, ``error.inserted`` tells how many were created.
+        Returns the number of items created (all of them).
+        """
+        chunk = self._check_chunk(columns, steps) if steps else None
+        with self._cond:
+            episode = self._episodes.get(episode_id)
+            expected_first = episode.next_step if episode else 0
+            if episode is not None and episode.ended:
+                raise InvalidInsert(f"episode {episode_id} has ended: start a new episode id")
+            if steps and first_step != expected_first:
+                raise InvalidInsert(
+                    f"episode {episode_id}: chunk starts at step {first_step}, "
+                    f"expected step {expected_first}"
+                )
+            stored = expected_first + steps
+            self._check_items(episode_id, episode, items, stored)
+            if episode is None:
+                episode = self._open_episode(episode_id)
+            if chunk is not None:
+                chunk.first_step = first_step
+                self._store(episode, chunk)
+            created = 0
+            try:
+                deadline = time.monotonic() + timeout
+                while created < len(items):
+                    allowed = self.limiter.wait_to_insert(max(0.0, deadline - time.monotonic()))
+                    batch = items[created : created + min(allowed, len(items) - created)]
+                    deleted = sum(self._add_item(episode, t) for t in batch)
+                    created += len(batch)
+                    self.limiter.record(inserts=len(batch), deletes=deleted)
+            except (TimeoutError, RuntimeError) as error:
+                error.inserted = created
+                raise
+            finally:
+                if end_of_episode:
+                    episode.ended = True
+                self._release(episode)
+        return created
+
+    def end_episode(self, episode_id: int) -> None:
+        """No more steps or items for this episode (its writer finished or went away)."""
+        with self._cond:
+            episode = self._episodes.get(episode_id)
+            if episode is not None:
+                self._end(episode)
+
+    def _check_chunk(self, columns: dict[str, bytes], steps: int) -> _Chunk:
+        names = {f.name for f in self.signature.fields}
+        if set(columns) != names:
+            raise InvalidInsert(
+                f"table {self.config.name!r}: chunk has fields {sorted(columns)}, "
+                f"the signature has {sorted(names)}"
+            )
+        # Decoding checks every column (ChunkError names the field), the stacked one included.
+        values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
+        stacked = pack(values.pop(self.signature.stacked))
+        return _Chunk(-1, steps, stacked, values)
+
+    def _check_items(self, episode_id, episode, items, stored) -> None:
+        next_item = episode.next_item if episode else 0
+        for t in items:
+            if t < next_item:
+                raise InvalidInsert(
+                    f"episode {episode_id}: item {t} comes after item {next_item - 1}: "
+                    "create items in step order, each once"
+                )
+            if t + 1 >= stored:
+                raise InvalidInsert(
+                    f"episode {episode_id}: item {t} needs steps {t} and {t + 1}, "
+                    f"only steps 0..{stored - 1} are stored"
+                )
+            next_item = t + 1
+
+    def _open_episode(self, episode_id: int) -> _Episode:
+        episode = _Episode(episode_id)
+        self._episodes[episode_id] = episode
+        self.episodes_started += 1
+        return episode
+
+    def _store(self, episode: _Episode, chunk: _Chunk) -> None:
+        episode.chunks.append(chunk)
+        episode.firsts.append(chunk.first_step)
+        episode.next_step = chunk.end
+        self.chunks_stored += 1
+        self.stored_bytes += chunk.nbytes
+        self.raw_bytes += sum(f.nbytes(chunk.steps) for f in self.signature.fields)
+
+    def _window(self, t: int) -> tuple[int, int]:
+        """First and last step that item t reads."""
+        return max(0, t - self.signature.stack + 1), t + 1
+
+    def _add_item(self, episode: _Episode, t: int) -> int:
+        """Append item t; a full table first deletes its oldest item (FIFO). Returns deletes."""
+        deleted = 0
+        if self._size == self.config.max_size:
+            self._delete_oldest()
+            deleted = 1
+        for i in episode.chunk_range(*self._window(t)):
+            episode.chunks[i].refs += 1
+        episode.next_item = t + 1
+        position = (self._head + self._size) % self.config.max_size
+        self._item_episode[position] = episode
+        self._item_step[position] = t
+        self._size += 1
+        return deleted
+
+    # --- removing ----------------------------------------------------------------------------
+
+    def _delete_oldest(self) -> None:
+        episode = self._item_episode[self._head]
+        t = int(self._item_step[self._head])
+        self._item_episode[self._head] = None
+        self._head = (self._head + 1) % self.config.max_size
+        self._size -= 1
+        for i in episode.chunk_range(*self._window(t)):
+            episode.chunks[i].refs -= 1
+        self._release(episode)
+
+    def _end(self, episode: _Episode) -> None:
+        episode.ended = True
+        self._release(episode)
+
+    def _release(self, episode: _Episode) -> None:
+        """Free the leading chunks that no item references and no future item can."""
+        # A future item t' >= next_item reads steps from max(0, t' - stack + 1) on.
+        still_needed = max(0, episode.next_item - self.signature.stack + 1)
+        while episode.chunks:
+            chunk = episode.chunks[0]
+            if chunk.refs or (not episode.ended and chunk.end > still_needed):
+                break
+            episode.chunks.pop(0)
+            episode.firsts.pop(0)
+            self.stored_bytes -= chunk.nbytes
+            self.raw_bytes -= sum(f.nbytes(chunk.steps) for f in self.signature.fields)
+            self.chunks_stored -= 1
+        if episode.ended and not episode.chunks:
+            del self._episodes[episode.id]
+
+    # --- sampling ----------------------------------------------------------------------------
+
+    def sample(self, batch_size: int, timeout: float = 10.0) -> dict[str, np.ndarray]:
+        """``batch_size`` items drawn uniformly, with replacement, as arrays.
+
+        The stacked field comes as ``name`` and ``next_name``, (B, stack, *shape); the others as
+        (B, *shape) at step t. Waits for the rate limiter up to ``timeout`` s.
+        """
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        with self._cond:
+            self.limiter.wait_to_sample(batch_size, timeout)
+            positions = (self._head + self._rng.integers(0, self._size, batch_size)) % len(
+                self._item_step
+            )
+            plans = [
+                self._read_plan(self._item_episode[p], int(self._item_step[p])) for p in positions
+            ]
+            self.limiter.record(samples=batch_size)
+        # Chunks are immutable: decode outside the lock, so that inserts go on meanwhile.
+        return self._assemble(plans)
+
+    def _read_plan(self, episode: _Episode, t: int) -> tuple[int, list[_Chunk]]:
+        lo, hi = self._window(t)
+        return t, [episode.chunks[i] for i in episode.chunk_range(lo, hi)]
+
+    def _assemble(self, plans) -> dict[str, np.ndarray]:
+        sig = self.signature
+        decoded: dict[int, tuple[int, _Chunk]] = {}  # id(chunk) -> (row offset, chunk)
+        rows = 0
+        for _, chunks in plans:
+            for chunk in chunks:
+                if id(chunk) not in decoded:
+                    decoded[id(chunk)] = (rows, chunk)
+                    rows += chunk.steps
+        chunks = [c for _, c in decoded.values()]
+        stacked_field = sig.field(sig.stacked)
+        columns = {
+            sig.stacked: np.concatenate([unpack(stacked_field, c.stacked, c.steps) for c in chunks])
+        }
+        for name in chunks[0].values:
+            columns[name] = np.concatenate([c.values[name] for c in chunks])
+        window = np.empty((len(plans), sig.stack + 1), dtype=np.int64)
+        at_t = np.empty(len(plans), dtype=np.int64)
+        for i, (t, chunks) in enumerate(plans):
+            lo, hi = self._window(t)
+            picked = []
+            for chunk in chunks:
+                base = decoded[id(chunk)][0] - chunk.first_step
+                picked.extend(
+                    range(base + max(lo, chunk.first_step), base + min(hi + 1, chunk.end))
+                )
+            pad = sig.stack + 1 - len(picked)  # before step 0: repeat step 0
+            window[i] = [picked[0]] * pad + picked
+            at_t[i] = picked[-2]
+        stacked = columns[sig.stacked][window]
+        batch = {sig.stacked: stacked[:, :-1], f"next_{sig.stacked}": stacked[:, 1:]}
+        for f in sig.fields:
+            if f.name != sig.stacked:
+                batch[f.name] = columns[f.name][at_t]
+        return batch
+
+    # --- the rest ----------------------------------------------------------------------------
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def stats(self) -> dict:
+        """Counters that explain the table's behaviour, as plain numbers."""
+        with self._cond:
+            rl, c = self.limiter, self.limiter.config
+            return {
+                "name": self.config.name,
+                "size": self._size,
+                "max_size": self.config.max_size,
+                "inserts": rl.inserts,
+                "samples": rl.samples,
+                "deletes": rl.deletes,
+                "samples_per_insert": c.samples_per_insert,
+                "min_size_to_sample": c.min_size_to_sample,
+                "min_diff": c.min_diff,
+                "max_diff": c.max_diff,
+                "blocked_insert_seconds": rl.blocked_insert_seconds,
+                "blocked_sample_seconds": rl.blocked_sample_seconds,
+                "waiting_inserts": rl.waiting_inserts,
+                "waiting_samples": rl.waiting_samples,
+                "stored_bytes": self.stored_bytes,
+                "raw_bytes": self.raw_bytes,
+                "chunks": self.chunks_stored,
+                "episodes": len(self._episodes),
+                "episodes_started": self.episodes_started,
+            }
+
+    def close(self) -> None:
+        """Cancel every waiting insert and sample; later calls raise Cancelled."""
+        with self._cond:
+            self.limiter.close()

@@ -1,0 +1,196 @@
+"""The table: windows of steps, padding, FIFO eviction, chunk lifetimes, checks, the limiter."""
+
+import numpy as np
+import pytest
+
+from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
+from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
+from flappy_dist.replay.table import InvalidInsert, Signature, Table, TableConfig
+
+STACK = 4
+SIGNATURE = Signature(
+    (
+        Field("obs", np.float32, (180,)),
+        Field("action", np.int64),
+        Field("reward", np.float32),
+        Field("terminal", bool),
+    ),
+    stacked="obs",
+    stack=STACK,
+)
+
+
+def make_table(max_size=1000, limiter=None, seed=0):
+    return Table(
+        TableConfig("experience", max_size, limiter or RateLimiterConfig.min_size(1), SIGNATURE),
+        seed=seed,
+    )
+
+
+def steps_of(episode, first, n, length):
+    """Steps whose contents say which episode and step they are."""
+    k = np.arange(first, first + n)
+    return {
+        "obs": np.repeat((episode * 1000 + k).astype(np.float32)[:, None], 180, axis=1),
+        "action": k.astype(np.int64),
+        "reward": (k * 0.5).astype(np.float32),
+        "terminal": k == length - 1,
+    }
+
+
+def columns(values):
+    return {f.name: encode_column(f, values[f.name]) for f in SIGNATURE.fields}
+
+
+def insert_episode(table, episode, length, chunk, end=True):
+    """An episode of ``length`` transitions (length + 1 observations) in chunks of ``chunk``."""
+    for first in range(0, length + 1, chunk):
+        n = min(chunk, length + 1 - first)
+        items = [t for t in range(first - 1, first + n - 1) if t >= 0]
+        table.insert(
+            episode,
+            first,
+            n,
+            columns(steps_of(episode, first, n, length)),
+            items,
+            end_of_episode=end and first + n == length + 1,
+            timeout=1,
+        )
+
+
+def check_batch(batch, lengths):
+    """Every sampled item is the transition its action names, with windows padded by step 0."""
+    for i in range(len(batch["action"])):
+        episode = int(batch["obs"][i, -1, 0]) // 1000
+        t = int(batch["action"][i])
+        window = np.maximum(np.arange(t - STACK + 1, t + 2), 0)
+        np.testing.assert_array_equal(batch["obs"][i, :, 0], episode * 1000 + window[:-1])
+        np.testing.assert_array_equal(batch["next_obs"][i, :, 0], episode * 1000 + window[1:])
+        assert batch["reward"][i] == t * 0.5
+        assert batch["terminal"][i] == (t == lengths[episode] - 1)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 5, 64])
+def test_items_are_the_transitions_with_padded_windows(chunk):
+    table = make_table()
+    lengths = {1: 9, 2: 30, 3: 2}
+    for episode, length in lengths.items():
+        insert_episode(table, episode, length, chunk)
+    assert table.size == sum(lengths.values())  # every transition, the first ones included
+    batch = table.sample(500, timeout=1)
+    assert batch["obs"].shape == (500, STACK, 180) and batch["obs"].dtype == np.float32
+    assert batch["next_obs"].shape == (500, STACK, 180)
+    assert batch["action"].shape == (500,) and batch["terminal"].dtype == bool
+    check_batch(batch, lengths)
+    seen = {
+        (int(o[-1, 0]) // 1000, int(a)) for o, a in zip(batch["obs"], batch["action"], strict=True)
+    }
+    assert len(seen) == sum(lengths.values())  # uniform over all 41 items: 500 draws see each
+
+
+def test_fifo_eviction_keeps_the_newest_items_and_frees_their_chunks():
+    table = make_table(max_size=10)
+    insert_episode(table, 1, 40, chunk=4)
+    stats = table.stats()
+    assert (stats["size"], stats["inserts"], stats["deletes"]) == (10, 40, 30)
+    batch = table.sample(200, timeout=1)
+    assert set(batch["action"].tolist()) == set(range(30, 40))
+    check_batch(batch, {1: 40})
+    # Items 30..39 read steps 27..40: chunks [24..27] to [40]; the older ones are freed.
+    assert stats["chunks"] == 5 and stats["episodes"] == 1
+
+
+def test_an_episode_is_freed_when_its_last_item_goes():
+    table = make_table(max_size=5)
+    insert_episode(table, 1, 12, chunk=4)
+    insert_episode(table, 2, 20, chunk=4)
+    stats = table.stats()
+    assert stats["episodes"] == 1 and stats["episodes_started"] == 2
+    assert stats["stored_bytes"] > 0 and stats["raw_bytes"] > stats["stored_bytes"]
+
+
+def test_chunks_of_an_open_episode_wait_for_its_future_items():
+    table = make_table(max_size=2)
+    table.insert(1, 0, 6, columns(steps_of(1, 0, 6, 100)), items=[0, 1, 2, 3, 4], timeout=1)
+    table.insert(1, 6, 1, columns(steps_of(1, 6, 1, 100)), items=[5], timeout=1)
+    check_batch(table.sample(50, timeout=1), {1: 100})  # item 5 reads steps 2..6 of chunk 1
+
+
+def stats_without_time(table):
+    stats = table.stats()
+    return {k: v for k, v in stats.items() if not k.endswith("seconds")}
+
+
+@pytest.mark.parametrize(
+    "change, error, message",
+    [
+        (lambda c: c.pop("reward"), InvalidInsert, "fields .'action', 'obs', 'terminal'."),
+        (lambda c: c.update(extra=c["reward"]), InvalidInsert, "the signature has"),
+        (lambda c: c.update(obs=c["obs"][:-8]), ChunkError, "'obs'"),
+        (
+            lambda c: c.update(
+                action=encode_column(Field("action", np.int64), np.zeros(2, np.int64))
+            ),
+            ChunkError,
+            "'action': the frame declares 16 bytes",
+        ),
+    ],
+)
+def test_a_bad_chunk_leaves_the_table_untouched(change, error, message):
+    table = make_table()
+    insert_episode(table, 1, 5, chunk=3, end=False)
+    before = stats_without_time(table)
+    cols = columns(steps_of(1, 6, 3, 20))
+    change(cols)
+    with pytest.raises(error, match=message):
+        table.insert(1, 6, 3, cols, items=[5, 6, 7], timeout=1)
+    assert stats_without_time(table) == before
+
+
+@pytest.mark.parametrize(
+    "first, items, message",
+    [
+        (7, [6], "chunk starts at step 7, expected step 6"),
+        (6, [3], "item 3 comes after item 4"),
+        (6, [5, 5], "item 5 comes after item 5"),
+        (6, [8], r"item 8 needs steps 8 and 9, only steps 0..8 are stored"),
+    ],
+)
+def test_items_and_steps_must_follow_the_episode(first, items, message):
+    table = make_table()
+    insert_episode(table, 1, 5, chunk=3, end=False)
+    before = stats_without_time(table)
+    with pytest.raises(InvalidInsert, match=message):
+        table.insert(1, first, 3, columns(steps_of(1, first, 3, 20)), items=items, timeout=1)
+    assert stats_without_time(table) == before
+
+
+def test_an_ended_episode_takes_nothing_more():
+    table = make_table()
+    insert_episode(table, 1, 5, chunk=3)
+    with pytest.raises(InvalidInsert, match="episode 1 has ended"):
+        table.insert(1, 6, 1, columns(steps_of(1, 6, 1, 20)), items=[5], timeout=1)
+
+
+def test_the_paper_limiter_stops_an_unsampled_table_at_1100_items():
+    table = make_table(
+        max_size=5000, limiter=RateLimiterConfig.sample_to_insert_ratio(32, 1000, 3200)
+    )
+    cols = columns(steps_of(1, 0, 1201, 5000))
+    with pytest.raises(DeadlineExceeded) as caught:
+        table.insert(1, 0, 1201, cols, items=list(range(1200)), timeout=0.2)
+    assert caught.value.inserted == 1100 and table.size == 1100
+    assert table.stats()["blocked_insert_seconds"] > 0.15  # most of the 0.2 s timeout
+    table.sample(6400, timeout=1)  # the most the error buffer allows now
+    with pytest.raises(DeadlineExceeded, match="sample waited 0.1 s"):
+        table.sample(1, timeout=0.1)
+
+
+def test_sampling_waits_for_min_size_and_close_cancels():
+    table = make_table(limiter=RateLimiterConfig.min_size(10))
+    insert_episode(table, 1, 9, chunk=5)
+    with pytest.raises(DeadlineExceeded):
+        table.sample(1, timeout=0.05)
+    table.close()
+    with pytest.raises(Cancelled):
+        table.sample(1, timeout=1)
