@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: install test test-fast lint bench-env clean
+.PHONY: install test test-fast lint proto bench-env clean
 
 install: $(VENV)/.installed
 
@@ -22,8 +22,11 @@ test-fast: install     ## skip the tests marked slow
 	$(PY) -m pytest -q -m "not slow"
 
 lint: install
-	$(VENV)/bin/ruff check flappy_dist tests
-	$(VENV)/bin/ruff format --check flappy_dist tests
+	$(VENV)/bin/ruff check flappy_dist tests protos
+	$(VENV)/bin/ruff format --check flappy_dist tests protos
+
+proto: install         ## regenerate flappy_dist/proto/ from protos/
+	$(PY) protos/generate.py
 
 bench-env: install     ## env speed against the reference, on one core
 	$(VENV)/bin/flappy-dist bench env

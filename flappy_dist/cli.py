@@ -23,12 +23,114 @@ def bench_env(args) -> int:
     return 0
 
 
+def address(text: str) -> str:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, like 127.0.0.1:8000, got {text!r}")
+    return text
+
+
+def serve(args) -> int:
+    import signal
+    import threading
+
+    from flappy_dist.config import ConfigError, replay_tables
+    from flappy_dist.replay.server import ReplayServer
+
+    try:
+        tables = replay_tables(args.config)
+        server = ReplayServer(
+            tables, args.host, args.port, max_message_bytes=args.max_message_mb << 20
+        )
+    except (ConfigError, OSError) as error:
+        print(f"flappy-dist server: {error}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    server.start()
+    names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in tables)
+    print(f"replay server listening on {server.address}; tables: {names}", flush=True)
+    stop.wait()
+    print("shutting down: cancelling waiting calls", flush=True)
+    server.stop(grace=args.grace)
+    return 0
+
+
+def stats(args) -> int:
+    from flappy_dist.replay import stats as table_stats
+    from flappy_dist.replay.client import ReplayClient, ReplayError
+
+    try:
+        with ReplayClient(args.server, timeout=args.timeout) as client:
+            return table_stats.show(client, args.json, args.watch)
+    except ReplayError as error:
+        print(f"flappy-dist stats: {error}", file=sys.stderr)
+        return 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flappy-dist",
         description="Distributed actor-learner DQN that plays Flappy Bird from a 180-ray LIDAR.",
     )
     roles = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    server = roles.add_parser(
+        "server",
+        help="run the replay server (tables from a config, a parameter table)",
+        description="Run the replay server until SIGTERM or SIGINT.",
+    )
+    server.add_argument(
+        "--config",
+        default="configs/paper.yaml",
+        help="YAML with a replay section (default configs/paper.yaml)",
+    )
+    server.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)",
+    )
+    server.add_argument("--port", type=int, default=8000, help="port to listen on (default 8000)")
+    server.add_argument(
+        "--max-message-mb",
+        type=positive_int,
+        default=64,
+        help="largest gRPC message, in MiB (default 64)",
+    )
+    server.add_argument(
+        "--grace",
+        type=float,
+        default=5.0,
+        help="seconds calls may finish in at shutdown (default 5)",
+    )
+    server.set_defaults(run=serve)
+
+    show = roles.add_parser(
+        "stats",
+        help="show a replay server's tables, rate limiters and parameters",
+        description="Per table: size, inserts, samples, the limiter and its blocked time, "
+        "stored against raw bytes; the parameter version; writers, samplers, uptime.",
+    )
+    show.add_argument(
+        "--server",
+        type=address,
+        default="127.0.0.1:8000",
+        help="HOST:PORT of the server (default 127.0.0.1:8000)",
+    )
+    show.add_argument(
+        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
+    )
+    show.add_argument(
+        "--watch",
+        type=float,
+        metavar="SECONDS",
+        help="refresh every SECONDS with rates per second, until Ctrl-C",
+    )
+    show.add_argument(
+        "--timeout", type=float, default=5.0, help="seconds to wait for the server (default 5)"
+    )
+    show.set_defaults(run=stats)
 
     bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
     targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)

@@ -280,64 +280,55 @@ class Table:
     # --- sampling ----------------------------------------------------------------------------
 
     def sample(self, batch_size: int, timeout: float = 10.0) -> dict[str, np.ndarray]:
-        """``batch_size`` items drawn uniformly, with replacement, as arrays.
+        """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``)."""
+        return stack(self.sample_rows(batch_size, timeout), self.signature.stacked)
 
-        The stacked field comes as ``name`` and ``next_name``, (B, stack, *shape); the others as
-        (B, *shape) at step t. Waits for the rate limiter up to ``timeout`` s.
-        """
+    def sample_rows(self, batch_size: int, timeout: float = 10.0) -> "SampledRows":
+        """A batch as the rows of the stacked field it reads, each row once (what the server
+        sends): waits for the rate limiter up to ``timeout`` s."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
             self.limiter.wait_to_sample(batch_size, timeout)
-            positions = (self._head + self._rng.integers(0, self._size, batch_size)) % len(
-                self._item_step
-            )
-            plans = [
-                self._read_plan(self._item_episode[p], int(self._item_step[p])) for p in positions
-            ]
+            positions = self._head + self._rng.integers(0, self._size, batch_size)
+            positions %= len(self._item_step)
+            plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
             self.limiter.record(samples=batch_size)
-        # Chunks are immutable: decode outside the lock, so that inserts go on meanwhile.
+        # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
         return self._assemble(plans)
 
-    def _read_plan(self, episode: _Episode, t: int) -> tuple[int, list[_Chunk]]:
-        lo, hi = self._window(t)
-        return t, [episode.chunks[i] for i in episode.chunk_range(lo, hi)]
+    def _read_plan(self, episode: _Episode, t) -> tuple[int, list[_Chunk]]:
+        t = int(t)
+        return t, [episode.chunks[i] for i in episode.chunk_range(*self._window(t))]
 
-    def _assemble(self, plans) -> dict[str, np.ndarray]:
+    def _assemble(self, plans) -> "SampledRows":
         sig = self.signature
-        decoded: dict[int, tuple[int, _Chunk]] = {}  # id(chunk) -> (row offset, chunk)
-        rows = 0
-        for _, chunks in plans:
-            for chunk in chunks:
-                if id(chunk) not in decoded:
-                    decoded[id(chunk)] = (rows, chunk)
-                    rows += chunk.steps
-        chunks = [c for _, c in decoded.values()]
-        stacked_field = sig.field(sig.stacked)
-        columns = {
-            sig.stacked: np.concatenate([unpack(stacked_field, c.stacked, c.steps) for c in chunks])
-        }
-        for name in chunks[0].values:
-            columns[name] = np.concatenate([c.values[name] for c in chunks])
+        offsets: dict[int, int] = {}  # id(chunk) -> its first row in the concatenation
+        chunks = []
+        for _, read in plans:
+            for chunk in read:
+                if id(chunk) not in offsets:
+                    offsets[id(chunk)] = sum(c.steps for c in chunks[-1:]) + (
+                        offsets[id(chunks[-1])] if chunks else 0
+                    )
+                    chunks.append(chunk)
         window = np.empty((len(plans), sig.stack + 1), dtype=np.int64)
-        at_t = np.empty(len(plans), dtype=np.int64)
-        for i, (t, chunks) in enumerate(plans):
+        for i, (t, read) in enumerate(plans):
             lo, hi = self._window(t)
-            picked = []
-            for chunk in chunks:
-                base = decoded[id(chunk)][0] - chunk.first_step
-                picked.extend(
-                    range(base + max(lo, chunk.first_step), base + min(hi + 1, chunk.end))
-                )
-            pad = sig.stack + 1 - len(picked)  # before step 0: repeat step 0
-            window[i] = [picked[0]] * pad + picked
-            at_t[i] = picked[-2]
-        stacked = columns[sig.stacked][window]
-        batch = {sig.stacked: stacked[:, :-1], f"next_{sig.stacked}": stacked[:, 1:]}
-        for f in sig.fields:
-            if f.name != sig.stacked:
-                batch[f.name] = columns[f.name][at_t]
-        return batch
+            rows = []
+            for chunk in read:
+                base = offsets[id(chunk)] - chunk.first_step
+                rows.extend(range(base + max(lo, chunk.first_step), base + min(hi + 1, chunk.end)))
+            window[i] = [rows[0]] * (sig.stack + 1 - len(rows)) + rows  # before step 0: step 0
+        stacked_field = sig.field(sig.stacked)
+        frames = np.concatenate([unpack(stacked_field, c.stacked, c.steps) for c in chunks])
+        used, window = np.unique(window, return_inverse=True)
+        at_t = used[window[:, -2]]
+        fields = {
+            name: np.concatenate([c.values[name] for c in chunks])[at_t]
+            for name in chunks[0].values
+        }
+        return SampledRows(frames[used], window.reshape(len(plans), -1).astype(np.int32), fields)
 
     # --- the rest ----------------------------------------------------------------------------
 
@@ -371,7 +362,35 @@ class Table:
                 "episodes_started": self.episodes_started,
             }
 
+    def reset(self) -> None:
+        """Drop every item, chunk and episode and zero the limiter's counters."""
+        with self._cond:
+            self._item_episode[:] = None
+            self._head = self._size = 0
+            self._episodes.clear()
+            self.stored_bytes = self.raw_bytes = self.chunks_stored = 0
+            rl = self.limiter
+            rl.inserts = rl.samples = rl.deletes = 0
+            self._cond.notify_all()
+
     def close(self) -> None:
         """Cancel every waiting insert and sample; later calls raise Cancelled."""
         with self._cond:
             self.limiter.close()
+
+
+@dataclass
+class SampledRows:
+    """A batch as sent: ``rows`` of the stacked field, each once; ``window`` (batch, stack + 1)
+    indexes ``rows``; ``fields`` are the other fields at each item's step t."""
+
+    rows: np.ndarray
+    window: np.ndarray
+    fields: dict[str, np.ndarray]
+
+
+def stack(batch: SampledRows, stacked: str) -> dict[str, np.ndarray]:
+    """Arrays of a batch: ``stacked`` and ``next_<stacked>`` (batch, stack, *shape), the other
+    fields (batch, *shape)."""
+    frames = batch.rows[batch.window]
+    return {stacked: frames[:, :-1], f"next_{stacked}": frames[:, 1:], **batch.fields}

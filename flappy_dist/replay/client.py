@@ -1,0 +1,293 @@
+"""Client side of the replay service: connect, write episodes, sample batches, get/set params.
+
+Every call has a timeout. A server that is not there is reported with the address tried; the
+server's own status codes come back as ``ReplayError`` with its message.
+"""
+
+import itertools
+import queue
+import threading
+
+import grpc
+import numpy as np
+
+from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.chunk_codec import Field, encode_column
+from flappy_dist.replay.server import MAX_MESSAGE_BYTES, PARAMS_PIECE_BYTES
+from flappy_dist.replay.table import SampledRows, stack
+
+
+class ReplayError(RuntimeError):
+    """The server refused a call, or could not be reached; ``code`` is the gRPC status."""
+
+    def __init__(self, message: str, code: grpc.StatusCode | None = None):
+        super().__init__(message)
+        self.code = code
+
+
+def _error(address: str, error: grpc.RpcError) -> ReplayError:
+    code = error.code()
+    if code == grpc.StatusCode.UNAVAILABLE:
+        return ReplayError(f"replay server {address} is unavailable: {error.details()}", code)
+    return ReplayError(f"replay server {address}: {code.name}: {error.details()}", code)
+
+
+def from_tensor(tensor: replay_pb2.Tensor) -> np.ndarray:
+    return np.frombuffer(tensor.data, dtype=np.dtype(tensor.dtype)).reshape(tuple(tensor.shape))
+
+
+class ReplayClient:
+    """A channel to one replay server."""
+
+    def __init__(self, address: str, timeout: float = 10.0):
+        self.address = address
+        self.timeout = timeout
+        options = [
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ]
+        self.channel = grpc.insecure_channel(address, options=options)
+        try:
+            grpc.channel_ready_future(self.channel).result(timeout=timeout)
+        except grpc.FutureTimeoutError:
+            self.channel.close()
+            raise ReplayError(
+                f"no replay server answered at {address} within {timeout:g} s: "
+                "is `flappy-dist server` running there, on that port?"
+            ) from None
+        self.stub = replay_pb2_grpc.ReplayStub(self.channel)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _call(self, method, request):
+        try:
+            return method(request, timeout=self.timeout)
+        except grpc.RpcError as error:
+            raise _error(self.address, error) from None
+
+    def server_info(self) -> replay_pb2.ServerInfoResponse:
+        return self._call(self.stub.ServerInfo, replay_pb2.ServerInfoRequest())
+
+    def reset(self, table: str) -> None:
+        self._call(self.stub.Reset, replay_pb2.ResetRequest(table=table))
+
+    def set_params(self, blob: bytes, version: int, metadata: dict[str, str] | None = None) -> None:
+        """Publish a blob of any size (sent in pieces)."""
+
+        def pieces():
+            for start in range(0, max(len(blob), 1), PARAMS_PIECE_BYTES):
+                yield replay_pb2.ParamsPiece(
+                    version=version if start == 0 else 0,
+                    total_bytes=len(blob) if start == 0 else 0,
+                    metadata=(metadata or {}) if start == 0 else {},
+                    data=blob[start : start + PARAMS_PIECE_BYTES],
+                )
+
+        self._call(self.stub.SetParams, pieces())
+
+    def get_params(self, newer_than: int = 0) -> tuple[int, bytes, dict[str, str]] | None:
+        """The blob if the server holds one newer than ``newer_than``, else None (cheap)."""
+        try:
+            pieces = list(
+                self.stub.GetParams(
+                    replay_pb2.GetParamsRequest(newer_than=newer_than), timeout=self.timeout
+                )
+            )
+        except grpc.RpcError as error:
+            raise _error(self.address, error) from None
+        if not pieces:
+            return None
+        return (
+            pieces[0].version,
+            b"".join(p.data for p in pieces),
+            dict(pieces[0].metadata),
+        )
+
+    def sampler(self, table: str, batch_size: int, prefetch: int = 4, timeout: float | None = None):
+        return Sampler(self, table, batch_size, prefetch, timeout or self.timeout)
+
+    def writer(self, table: str, chunk_length: int = 64, max_in_flight: int = 8):
+        return Writer(self, table, chunk_length, max_in_flight)
+
+
+class Sampler:
+    """Batches of a table as arrays, fetched by a background thread ahead of use.
+
+    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``.
+    """
+
+    def __init__(self, client: ReplayClient, table: str, batch_size: int, prefetch: int, timeout):
+        self.client, self.timeout = client, timeout
+        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
+        request = replay_pb2.SampleRequest(table=table, batch_size=batch_size, timeout_s=timeout)
+        self._call = client.stub.SampleStream(request)
+        self._closing = False
+        self._thread = threading.Thread(target=self._fetch, daemon=True, name="sampler")
+        self._thread.start()
+
+    def _fetch(self) -> None:
+        try:
+            for response in self._call:
+                rows = SampledRows(
+                    from_tensor(response.rows),
+                    from_tensor(response.window),
+                    {name: from_tensor(t) for name, t in response.fields.items()},
+                )
+                self._queue.put(stack(rows, "obs"))
+        except grpc.RpcError as error:
+            if not self._closing:
+                self._queue.put(_error(self.client.address, error))
+
+    def next(self) -> dict[str, np.ndarray]:
+        try:
+            item = self._queue.get(timeout=self.timeout + 1.0)
+        except queue.Empty:
+            raise ReplayError(
+                f"no batch from {self.client.address} within {self.timeout + 1:g} s", None
+            ) from None
+        if isinstance(item, ReplayError):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._closing = True
+        self._call.cancel()
+        self._thread.join(timeout=5)
+
+
+class Writer:
+    """Writes episodes step by step; sends a chunk of ``chunk_length`` steps at a time.
+
+    ``begin_episode(obs)``, then ``step(action, reward, terminal, next_obs)`` for each
+    transition, then ``end_episode()``. Each step makes one item. At most ``max_in_flight``
+    chunks wait for the server's confirmation: the rate limiter's backpressure reaches the
+    caller as a wait (up to the client's timeout) in ``step``.
+    """
+
+    def __init__(self, client: ReplayClient, table: str, chunk_length: int, max_in_flight: int):
+        if chunk_length < 1:
+            raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
+        self.client, self.table, self.chunk_length = client, table, chunk_length
+        self._requests: queue.Queue = queue.Queue()
+        self._in_flight = threading.Semaphore(max_in_flight)
+        self._max_in_flight = max_in_flight
+        self._error: ReplayError | None = None
+        self._ids = itertools.count(1)
+        self._episode_ids = itertools.count(np.random.default_rng().integers(1 << 62))
+        self.items_confirmed = 0
+        self._steps: list[dict] = []  # steps not sent yet; the last one may await its action
+        self._episode = None
+        self._next_step = 0  # first step not sent yet
+        self._next_item = 0  # first transition not created yet
+        self._call = client.stub.InsertStream(iter(self._requests.get, None))
+        self._thread = threading.Thread(target=self._confirmations, daemon=True, name="writer")
+        self._thread.start()
+
+    def _confirmations(self) -> None:
+        try:
+            for response in self._call:
+                self.items_confirmed += response.items_inserted
+                self._in_flight.release()
+        except grpc.RpcError as error:
+            if error.code() != grpc.StatusCode.CANCELLED:
+                self._error = _error(self.client.address, error)
+            for _ in range(self._max_in_flight):
+                self._in_flight.release()  # wake a blocked sender to see the error
+
+    def begin_episode(self, obs) -> None:
+        if self._episode is not None:
+            self.end_episode()
+        self._episode = next(self._episode_ids)
+        self._next_step = self._next_item = 0
+        self._steps = [{"obs": np.asarray(obs)}]
+
+    def step(self, action, reward, terminal, next_obs) -> None:
+        if self._episode is None:
+            raise RuntimeError("step() before begin_episode(): start an episode first")
+        last = self._steps[-1]
+        last["action"], last["reward"], last["terminal"] = action, reward, terminal
+        self._steps.append({"obs": np.asarray(next_obs)})
+        if len(self._steps) > self.chunk_length:
+            self._send(self._steps[: self.chunk_length], end=False)
+            self._steps = self._steps[self.chunk_length :]
+
+    def end_episode(self) -> None:
+        """Send what is left of the episode, its last observation included."""
+        if self._episode is None:
+            return
+        last = self._steps[-1]
+        last.setdefault("action", 0)
+        last.setdefault("reward", 0.0)
+        last.setdefault("terminal", False)
+        self._send(self._steps, end=True)
+        self._steps, self._episode = [], None
+
+    def _send(self, steps: list[dict], end: bool) -> None:
+        first = self._next_step
+        self._next_step += len(steps)
+        # Transitions whose next step is now sent become items.
+        items = list(range(self._next_item, self._next_step - 1))
+        self._next_item = self._next_step - 1
+        columns = []
+        for name, dtype in (
+            ("obs", np.float32),
+            ("action", np.int64),
+            ("reward", np.float32),
+            ("terminal", bool),
+        ):
+            values = np.asarray([s[name] for s in steps], dtype=dtype)
+            columns.append(
+                replay_pb2.Column(
+                    name=name, data=encode_column(Field(name, dtype, values.shape[1:]), values)
+                )
+            )
+        request = replay_pb2.InsertRequest(
+            table=self.table,
+            episode_id=self._episode,
+            first_step=first,
+            steps=len(steps),
+            columns=columns,
+            items=items,
+            end_of_episode=end,
+            request_id=next(self._ids),
+            timeout_s=self.client.timeout,
+        )
+        if not self._in_flight.acquire(timeout=self.client.timeout):
+            raise ReplayError(
+                f"replay server {self.client.address} confirmed nothing for "
+                f"{self.client.timeout:g} s: the table's rate limiter is holding inserts back"
+            )
+        if self._error is not None:
+            raise self._error
+        self._requests.put(request)
+
+    def flush(self, timeout: float | None = None) -> None:
+        """Wait until every chunk sent so far is confirmed."""
+        timeout = self.client.timeout if timeout is None else timeout
+        taken = 0
+        try:
+            for _ in range(self._max_in_flight):
+                if not self._in_flight.acquire(timeout=timeout):
+                    raise ReplayError(f"chunks unconfirmed after {timeout:g} s")
+                taken += 1
+                if self._error is not None:
+                    raise self._error
+        finally:
+            for _ in range(taken):
+                self._in_flight.release()
+
+    def close(self) -> None:
+        """End the episode, wait for confirmations, close the stream."""
+        try:
+            self.end_episode()
+            self.flush()
+        finally:
+            self._requests.put(None)
+            self._thread.join(timeout=self.client.timeout)

@@ -1,0 +1,224 @@
+"""The replay server: tables and the parameter store behind the gRPC service of replay.proto.
+
+Every handler turns the table's errors into gRPC status codes and leaves the server running:
+NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
+untouched), DEADLINE_EXCEEDED when the rate limiter held a call past its timeout, CANCELLED
+when the server shuts down. A writer that goes away ends its open episodes: items are created
+whole, so nothing half-written stays, and what was confirmed stays.
+"""
+
+import threading
+import time
+from concurrent import futures
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.chunk_codec import ChunkError
+from flappy_dist.replay.params import ParamStore
+from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
+from flappy_dist.replay.table import InvalidInsert, Table, TableConfig
+
+SERVICE = "flappy_dist.v1.Replay"
+MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
+PARAMS_PIECE_BYTES = 1 << 20
+DEFAULT_TIMEOUT_S = 10.0
+
+
+def to_tensor(array: np.ndarray) -> replay_pb2.Tensor:
+    array = np.ascontiguousarray(array)
+    return replay_pb2.Tensor(dtype=array.dtype.str, shape=array.shape, data=array.tobytes())
+
+
+class ReplayService(replay_pb2_grpc.ReplayServicer):
+    def __init__(self, tables: dict[str, Table], params: ParamStore):
+        self.tables = tables
+        self.params = params
+        self.started = time.monotonic()
+        self._lock = threading.Lock()
+        self.writers = 0
+        self.samplers = 0
+
+    def _table(self, name: str, context) -> Table:
+        table = self.tables.get(name)
+        if table is None:
+            context.abort(
+                grpc.StatusCode.NOT_FOUND,
+                f"no table {name!r} on this server; its tables: {sorted(self.tables)}",
+            )
+        return table
+
+    def _count(self, attribute: str, delta: int) -> None:
+        with self._lock:
+            setattr(self, attribute, getattr(self, attribute) + delta)
+
+    def InsertStream(self, requests, context):
+        self._count("writers", 1)
+        open_episodes: set[tuple[str, int]] = set()
+        try:
+            for request in requests:
+                table = self._table(request.table, context)
+                key = (request.table, request.episode_id)
+                open_episodes.add(key)
+                try:
+                    inserted = table.insert(
+                        request.episode_id,
+                        request.first_step,
+                        request.steps,
+                        {column.name: column.data for column in request.columns},
+                        list(request.items),
+                        end_of_episode=request.end_of_episode,
+                        timeout=request.timeout_s or DEFAULT_TIMEOUT_S,
+                    )
+                except (ChunkError, InvalidInsert) as error:
+                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+                except DeadlineExceeded as error:
+                    context.abort(
+                        grpc.StatusCode.DEADLINE_EXCEEDED,
+                        f"{error}; {error.inserted} of {len(request.items)} items inserted",
+                    )
+                except Cancelled as error:
+                    context.abort(grpc.StatusCode.CANCELLED, str(error))
+                if request.end_of_episode:
+                    open_episodes.discard(key)
+                yield replay_pb2.InsertResponse(
+                    request_id=request.request_id, items_inserted=inserted
+                )
+        finally:
+            for name, episode_id in open_episodes:
+                self.tables[name].end_episode(episode_id)
+            self._count("writers", -1)
+
+    def SampleStream(self, request, context):
+        table = self._table(request.table, context)
+        if request.batch_size < 1:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
+        self._count("samplers", 1)
+        try:
+            sent = 0
+            while context.is_active() and (request.batches == 0 or sent < request.batches):
+                try:
+                    batch = table.sample_rows(
+                        request.batch_size, request.timeout_s or DEFAULT_TIMEOUT_S
+                    )
+                except DeadlineExceeded as error:
+                    context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
+                except Cancelled as error:
+                    context.abort(grpc.StatusCode.CANCELLED, str(error))
+                yield replay_pb2.SampleResponse(
+                    rows=to_tensor(batch.rows),
+                    window=to_tensor(batch.window),
+                    fields={name: to_tensor(values) for name, values in batch.fields.items()},
+                )
+                sent += 1
+        finally:
+            self._count("samplers", -1)
+
+    def ServerInfo(self, request, context):
+        version, size, age = self.params.info()
+        with self._lock:
+            writers, samplers = self.writers, self.samplers
+        return replay_pb2.ServerInfoResponse(
+            tables=[replay_pb2.TableInfo(**t.stats()) for t in self.tables.values()],
+            params=replay_pb2.ParamsInfo(version=version, size_bytes=size, age_seconds=age),
+            writers=writers,
+            samplers=samplers,
+            uptime_seconds=time.monotonic() - self.started,
+        )
+
+    def Reset(self, request, context):
+        self._table(request.table, context).reset()
+        return replay_pb2.ResetResponse()
+
+    def SetParams(self, pieces, context):
+        first, data = None, bytearray()
+        for piece in pieces:
+            if first is None:
+                first = piece
+                if piece.total_bytes > self.params.max_bytes:
+                    context.abort(
+                        grpc.StatusCode.RESOURCE_EXHAUSTED,
+                        f"a parameter blob of {piece.total_bytes} bytes is over this server's "
+                        f"limit of {self.params.max_bytes}",
+                    )
+            data += piece.data
+            if len(data) > first.total_bytes:
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"the pieces hold more than the {first.total_bytes} bytes announced",
+                )
+        if first is None or len(data) != first.total_bytes:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"incomplete parameter blob: {len(data)} of "
+                f"{first.total_bytes if first else '?'} bytes arrived",
+            )
+        self.params.set(first.version, bytes(data), dict(first.metadata))
+        return replay_pb2.SetParamsResponse(version=first.version)
+
+    def GetParams(self, request, context):
+        newer = self.params.newer_than(request.newer_than)
+        if newer is None:
+            return
+        version, blob, metadata = newer
+        for start in range(0, max(len(blob), 1), PARAMS_PIECE_BYTES):
+            yield replay_pb2.ParamsPiece(
+                version=version if start == 0 else 0,
+                total_bytes=len(blob) if start == 0 else 0,
+                metadata=metadata if start == 0 else {},
+                data=blob[start : start + PARAMS_PIECE_BYTES],
+            )
+
+
+class ReplayServer:
+    """The gRPC server with its tables, health service and graceful stop."""
+
+    def __init__(
+        self,
+        tables: list[TableConfig],
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        max_workers: int = 64,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+        max_params_bytes: int = 1 << 30,
+    ):
+        self.tables = {config.name: Table(config) for config in tables}
+        self.service = ReplayService(self.tables, ParamStore(max_params_bytes))
+        options = [
+            ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.so_reuseport", 0),
+        ]
+        self.grpc_server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers, thread_name_prefix="replay"), options=options
+        )
+        replay_pb2_grpc.add_ReplayServicer_to_server(self.service, self.grpc_server)
+        self.health = health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
+        try:
+            self.port = self.grpc_server.add_insecure_port(f"{host}:{port}")
+        except RuntimeError:
+            self.port = 0
+        if self.port == 0:
+            raise OSError(
+                f"cannot listen on {host}:{port}: the port is taken, "
+                "or the address is not one of this machine's"
+            )
+        self.address = f"{host}:{self.port}"
+
+    def start(self) -> None:
+        self.grpc_server.start()
+        for name in ("", SERVICE):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+    def stop(self, grace: float = 5.0) -> None:
+        """Stop taking calls, cancel the waiting ones, let the rest finish for ``grace`` s."""
+        self.health.enter_graceful_shutdown()
+        for table in self.tables.values():
+            table.close()
+        self.grpc_server.stop(grace).wait()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.grpc_server.wait_for_termination(timeout)

@@ -1,0 +1,80 @@
+"""``flappy-dist stats``: a replay server's ServerInfo, as a table a person reads or as JSON."""
+
+import json
+import math
+import time
+
+
+def info_dict(message) -> dict:
+    """A message as plain Python values, every field present."""
+    out = {}
+    for field in message.DESCRIPTOR.fields:
+        value = getattr(message, field.name)
+        if field.message_type is not None:
+            value = [info_dict(v) for v in value] if field.is_repeated else info_dict(value)
+        out[field.name] = value
+    return out
+
+
+def _json_safe(value):
+    """JSON has no infinities (MinSize limiters have infinite bounds): those become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def format_info(info: dict, rates: dict | None = None) -> str:
+    lines = [
+        f"uptime {info['uptime_seconds']:.0f} s   writers {info['writers']}   "
+        f"samplers {info['samplers']}"
+    ]
+    params = info["params"]
+    age = params["age_seconds"]
+    lines.append(
+        f"params: version {params['version']}, {params['size_bytes']:,} bytes, "
+        + ("never set" if age < 0 else f"set {age:.1f} s ago")
+    )
+    for t in info["tables"]:
+        size, stored, raw = t["size"], t["stored_bytes"], t["raw_bytes"]
+        observed = t["samples"] / max(1, t["inserts"])
+        lines += [
+            f"table {t['name']}: {size:,} / {t['max_size']:,} items, "
+            f"{t['episodes']:,} episodes, {t['chunks']:,} chunks",
+            f"  inserts {t['inserts']:,}  samples {t['samples']:,}  "
+            f"deletes {t['deletes']:,}  samples/insert {observed:.2f}",
+            f"  limiter: spi {t['samples_per_insert']:g}, min_size {t['min_size_to_sample']}, "
+            f"min_diff {t['min_diff']:g}, max_diff {t['max_diff']:g}",
+            f"  blocked: inserting {t['blocked_insert_seconds']:.1f} s "
+            f"({t['waiting_inserts']} now), sampling {t['blocked_sample_seconds']:.1f} s "
+            f"({t['waiting_samples']} now)",
+            f"  stored {stored:,} bytes ({stored / max(1, size):.0f} per item), "
+            f"raw {raw:,} ({raw / max(1, stored):.2f}x)",
+        ]
+        if rates and t["name"] in rates:
+            r = rates[t["name"]]
+            lines.append(f"  rates: {r['inserts']:,.0f} inserts/s, {r['samples']:,.0f} samples/s")
+    return "\n".join(lines)
+
+
+def show(client, as_json: bool, watch: float | None) -> int:
+    info = info_dict(client.server_info())
+    if as_json or not watch:
+        print(json.dumps(_json_safe(info)) if as_json else format_info(info))
+        return 0
+    try:
+        while True:
+            before, start = info, time.monotonic()
+            time.sleep(watch)
+            info = info_dict(client.server_info())
+            elapsed = time.monotonic() - start
+            rates = {
+                t["name"]: {key: (t[key] - b[key]) / elapsed for key in ("inserts", "samples")}
+                for t, b in zip(info["tables"], before["tables"], strict=True)
+            }
+            print("\033[2J\033[H" + format_info(info, rates), flush=True)
+    except KeyboardInterrupt:
+        return 0
