@@ -1,0 +1,85 @@
+"""A real replay server process for tests, and steps that say which step they are."""
+
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+SMALL_CONFIG = """
+replay:
+  tables:
+    - name: experience
+      max_size: {max_size}
+      rate_limiter: {rate_limiter}
+      signature:
+        stack: 4
+        fields:
+          obs: {{dtype: float32, shape: [180]}}
+          action: {{dtype: int64}}
+          reward: {{dtype: float32}}
+          terminal: {{dtype: bool}}
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """``flappy-dist server`` in its own process, on a free port of 127.0.0.1."""
+
+    def __init__(self, tmp_path, max_size=10_000, rate_limiter="{min_size_to_sample: 1}", *args):
+        config = tmp_path / "replay.yaml"
+        config.write_text(SMALL_CONFIG.format(max_size=max_size, rate_limiter=rate_limiter))
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flappy_dist",
+                "server",
+                "--config",
+                str(config),
+                "--port",
+                str(self.port),
+                "--grace",
+                "1",
+                *args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        line = self.process.stdout.readline()
+        assert "listening on" in line, line + self.process.stdout.read()
+
+    def stop(self, timeout=15) -> int:
+        if self.process.poll() is None:
+            self.process.terminate()
+        return self.process.wait(timeout)
+
+
+def step_obs(k: int) -> np.ndarray:
+    return np.full(180, k, dtype=np.float32)
+
+
+def write_episode(writer, length: int, start: int = 0) -> None:
+    """length transitions whose observations hold their step number (plus ``start``)."""
+    writer.begin_episode(step_obs(start))
+    for k in range(length):
+        writer.step(k % 2, float(k), k == length - 1, step_obs(start + k + 1))
+    writer.end_episode()
+
+
+def wait_until(predicate, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False

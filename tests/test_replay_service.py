@@ -1,0 +1,277 @@
+"""The replay server as a separate process, over real gRPC, with well- and ill-behaved clients."""
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from replay_helpers import ServerProcess, free_port, step_obs, wait_until, write_episode
+
+from flappy_dist.proto import replay_pb2
+from flappy_dist.replay.chunk_codec import Field, encode_column
+from flappy_dist.replay.client import ReplayClient, ReplayError
+
+
+@pytest.fixture
+def server(tmp_path):
+    process = ServerProcess(tmp_path)
+    yield process
+    assert process.stop() == 0
+
+
+def table_info(client):
+    (info,) = client.server_info().tables
+    return info
+
+
+def test_items_come_back_as_the_windows_that_were_written(server):
+    with ReplayClient(server.address) as client:
+        writer = client.writer("experience", chunk_length=5)
+        write_episode(writer, 30)
+        write_episode(writer, 7, start=1000)
+        writer.close()
+        assert writer.items_confirmed == 37
+        sampler = client.sampler("experience", batch_size=64)
+        batch = sampler.next()
+        sampler.close()
+    assert batch["obs"].shape == (64, 4, 180) and batch["next_obs"].shape == (64, 4, 180)
+    for i in range(64):
+        t = int(batch["reward"][i])  # reward k was written with transition k
+        start = 1000 if batch["obs"][i, -1, 0] >= 1000 else 0
+        window = np.maximum(np.arange(t - 3, t + 2), 0) + start
+        np.testing.assert_array_equal(batch["obs"][i, :, 0], window[:-1])
+        np.testing.assert_array_equal(batch["next_obs"][i, :, 0], window[1:])
+        assert batch["action"][i] == t % 2
+        assert batch["terminal"][i] == (t == (29 if start == 0 else 6))
+
+
+def test_unknown_table_is_not_found_and_names_the_tables(server):
+    with ReplayClient(server.address) as client:
+        writer = client.writer("nope", chunk_length=2)
+        writer.begin_episode(step_obs(0))
+        with pytest.raises(ReplayError) as caught:
+            for k in range(10):
+                writer.step(0, 0.0, False, step_obs(k + 1))
+            writer.flush()
+        assert caught.value.code == grpc.StatusCode.NOT_FOUND
+        assert "no table 'nope'" in str(caught.value) and "experience" in str(caught.value)
+
+
+def raw_insert(client, **fields):
+    request = replay_pb2.InsertRequest(table="experience", episode_id=1, steps=2, **fields)
+    return list(client.stub.InsertStream(iter([request]), timeout=5))
+
+
+def good_columns(obs_shape=(180,), obs_dtype=np.float32):
+    values = {
+        "obs": np.zeros((2, *obs_shape), obs_dtype),
+        "action": np.zeros(2, np.int64),
+        "reward": np.zeros(2, np.float32),
+        "terminal": np.zeros(2, bool),
+    }
+    return [
+        replay_pb2.Column(name=n, data=encode_column(Field(n, v.dtype, v.shape[1:]), v))
+        for n, v in values.items()
+    ]
+
+
+@pytest.mark.parametrize(
+    "columns, message",
+    [
+        (good_columns(obs_shape=(90,)), "'obs'"),
+        (good_columns(obs_dtype=np.float64), "'obs'"),
+        (good_columns()[1:], r"fields \['action', 'reward', 'terminal'\]"),
+    ],
+)
+def test_an_insert_that_does_not_fit_the_signature_is_refused(server, columns, message):
+    with ReplayClient(server.address) as client:
+        before = table_info(client)
+        with pytest.raises(grpc.RpcError) as caught:
+            raw_insert(client, columns=columns, items=[0])
+        assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert re.search(message, caught.value.details())
+        assert table_info(client) == before
+
+
+def test_a_corrupt_chunk_is_refused_and_nothing_is_stored(server):
+    columns = good_columns()
+    corrupt = bytearray(columns[0].data)
+    corrupt[len(corrupt) // 2] ^= 0xFF
+    columns[0] = replay_pb2.Column(name="obs", data=bytes(corrupt))
+    with ReplayClient(server.address) as client:
+        with pytest.raises(grpc.RpcError) as caught:
+            raw_insert(client, columns=columns, items=[0])
+        assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "checksum" in caught.value.details()
+        info = table_info(client)
+        assert (info.size, info.chunks, info.episodes) == (0, 0, 0)
+
+
+def test_an_oversized_message_is_resource_exhausted(tmp_path):
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--max-message-mb", "1")
+    try:
+        with ReplayClient(server.address) as client:
+            big = [replay_pb2.Column(name="obs", data=bytes(2 << 20))]
+            with pytest.raises(grpc.RpcError) as caught:
+                raw_insert(client, columns=big)
+            assert caught.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert table_info(client).size == 0  # and the server goes on
+    finally:
+        assert server.stop() == 0
+
+
+def test_parameters_larger_than_grpc_messages_round_trip(server):
+    blob = np.random.default_rng(0).bytes(5_000_000)  # over gRPC's 4 MiB default
+    with ReplayClient(server.address) as client:
+        assert client.get_params(0) is None
+        client.set_params(blob, version=7, metadata={"train_step": "700", "stop": "0"})
+        version, got, metadata = client.get_params(newer_than=3)
+        assert (version, got, metadata) == (7, blob, {"train_step": "700", "stop": "0"})
+        assert client.get_params(newer_than=7) is None  # nothing newer: an empty answer
+        params = client.server_info().params
+        assert (params.version, params.size_bytes) == (7, 5_000_000) and params.age_seconds >= 0
+
+
+KILLED_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, "tests")
+    from replay_helpers import step_obs
+    from flappy_dist.replay.client import ReplayClient
+    client = ReplayClient(sys.argv[1])
+    writer = client.writer("experience", chunk_length=4)
+    writer.begin_episode(step_obs(0))
+    for k in range(20):
+        writer.step(0, float(k), False, step_obs(k + 1))
+    writer.flush()
+    print("confirmed", writer.items_confirmed, flush=True)
+    time.sleep(60)  # killed here, mid-episode, stream open
+    """
+)
+
+
+def test_the_server_survives_a_killed_writer_and_keeps_what_it_confirmed(server):
+    writer = subprocess.Popen(
+        [sys.executable, "-c", KILLED_WRITER, server.address], stdout=subprocess.PIPE, text=True
+    )
+    assert writer.stdout.readline().strip() == "confirmed 19"
+    with ReplayClient(server.address) as client:
+        assert client.server_info().writers == 1
+        writer.send_signal(signal.SIGKILL)
+        writer.wait(10)
+        assert wait_until(lambda: client.server_info().writers == 0)
+        info = table_info(client)
+        assert info.size == 19 and info.episodes == 1  # nothing lost, nothing half-written
+        writer = client.writer("experience")
+        write_episode(writer, 10, start=500)
+        writer.close()
+        assert table_info(client).size == 29
+
+
+def test_a_server_that_is_not_there_is_named_after_the_timeout():
+    address = f"127.0.0.1:{free_port()}"
+    start = time.monotonic()
+    with pytest.raises(ReplayError, match=f"no replay server answered at {address} within 0.5 s"):
+        ReplayClient(address, timeout=0.5)
+    assert 0.5 <= time.monotonic() - start < 3
+
+
+def test_health_check_serves(server):
+    with grpc.insecure_channel(server.address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for service in ("", "flappy_dist.v1.Replay"):
+            response = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5)
+            assert response.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_sigterm_cancels_a_waiting_sampler_and_exits_cleanly(tmp_path):
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 100}")
+    client = ReplayClient(server.address)
+    sampler = client.sampler("experience", batch_size=8, timeout=30)
+    assert wait_until(lambda: table_info(client).waiting_samples == 1)
+    start = time.monotonic()
+    assert server.stop() == 0
+    assert time.monotonic() - start < 10
+    with pytest.raises(ReplayError) as caught:
+        sampler.next()
+    assert caught.value.code in (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNAVAILABLE)
+    client.close()
+
+
+def test_stats_command(server):
+    with ReplayClient(server.address) as client:
+        writer = client.writer("experience")
+        write_episode(writer, 12)
+        writer.close()
+    run = [sys.executable, "-m", "flappy_dist", "stats", "--server", server.address]
+    shown = subprocess.run(run + ["--json"], capture_output=True, text=True, timeout=30)
+    assert shown.returncode == 0, shown.stderr
+    info = json.loads(shown.stdout)
+    (table,) = info["tables"]
+    assert (table["name"], table["size"], table["inserts"]) == ("experience", 12, 12)
+    assert table["min_diff"] is None  # a MinSize limiter's bound is -inf: null in JSON
+    assert table["stored_bytes"] > 0 and table["raw_bytes"] > table["stored_bytes"]
+    text = subprocess.run(run, capture_output=True, text=True, timeout=30).stdout
+    assert "table experience: 12 / 10,000 items" in text and "samples/insert" in text
+
+
+def test_stats_of_a_server_that_is_not_there(tmp_path):
+    address = f"127.0.0.1:{free_port()}"
+    run = [sys.executable, "-m", "flappy_dist", "stats", "--server", address, "--timeout", "0.5"]
+    shown = subprocess.run(run, capture_output=True, text=True, timeout=30)
+    assert shown.returncode == 1 and "Traceback" not in shown.stderr
+    assert f"no replay server answered at {address}" in shown.stderr
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ("replay: {tables: []}", "replay.tables: expected a list of tables"),
+        ("replay:\n  tables:\n    - {name: x, max_size: 0}", "missing key"),
+        (
+            "replay:\n  tables:\n    - name: x\n      max_size: -1\n      rate_limiter: "
+            "{min_size_to_sample: 1}\n      signature: {fields: {obs: {dtype: float32}}}",
+            "max_size: expected a whole number >= 1, got -1",
+        ),
+        ("[1, 2", "not valid YAML"),
+    ],
+)
+def test_a_bad_config_is_a_message_not_a_traceback(tmp_path, config, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(config)
+    run = [sys.executable, "-m", "flappy_dist", "server", "--config", str(path), "--port", "0"]
+    result = subprocess.run(run, capture_output=True, text=True, timeout=30)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert message in result.stderr
+
+
+def test_a_taken_port_is_a_message_not_a_traceback(server, tmp_path):
+    path = tmp_path / "replay.yaml"
+    run = [
+        sys.executable,
+        "-m",
+        "flappy_dist",
+        "server",
+        "--config",
+        str(path),
+        "--port",
+        str(server.port),
+    ]
+    result = subprocess.run(run, capture_output=True, text=True, timeout=30)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert f"cannot listen on 127.0.0.1:{server.port}" in result.stderr
+
+
+def test_committed_stubs_match_the_proto(tmp_path):
+    subprocess.run([sys.executable, "protos/generate.py", "--out", str(tmp_path)], check=True)
+    for name in ("replay_pb2.py", "replay_pb2.pyi", "replay_pb2_grpc.py"):
+        generated = (tmp_path / "flappy_dist/proto" / name).read_text()
+        committed = open(f"flappy_dist/proto/{name}").read()
+        assert generated == committed, f"{name} is stale: run `make proto` and commit"
