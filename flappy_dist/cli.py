@@ -69,6 +69,14 @@ def stats(args) -> int:
         return 1
 
 
+def bench_replay(args) -> int:
+    from flappy_dist.bench import replay
+
+    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
+    print(json.dumps(result) if args.json else replay.format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flappy-dist",
@@ -161,6 +169,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     env.set_defaults(run=bench_env)
+    replay = targets.add_parser(
+        "replay",
+        help="replay server speed and memory: server, writer and sampler in three processes",
+        description="Fill a replay server with items of real LIDAR frames, sample batches of 256, "
+        "then both at once; server memory and CPU per item from /proc; 4.3 MB parameter push/pull.",
+    )
+    replay.add_argument(
+        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
+    )
+    replay.add_argument(
+        "--envs",
+        type=positive_int,
+        default=64,
+        help="recorded games, one episode each (default 64)",
+    )
+    replay.add_argument(
+        "--steps",
+        type=positive_int,
+        default=1600,
+        help="transitions per game (default 1600: 102,400 items)",
+    )
+    replay.add_argument(
+        "--sample-seconds",
+        type=float,
+        default=10.0,
+        help="how long to sample, alone and mixed (default 10)",
+    )
+    replay.add_argument(
+        "--chunk-length",
+        type=positive_int,
+        default=64,
+        help="steps per chunk the writer sends (default 64)",
+    )
+    replay.set_defaults(run=bench_replay)
     return parser
 
 

@@ -53,3 +53,25 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
     result = flappy_dist(*args)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "expected a" in result.stderr
+
+
+def test_bench_replay_json_prints_the_figures_of_three_processes():
+    result = flappy_dist(
+        "bench", "replay", "--json", "--envs", "2", "--steps", "300", "--sample-seconds", "0.5"
+    )
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in (
+        "inserts_per_s",
+        "samples_per_s",
+        "bytes_per_item",
+        "server_cpu_us_per_insert",
+        "server_cpu_us_per_sample",
+        "mixed_inserts_per_s",
+        "mixed_samples_per_s",
+        "flush_p50_us",
+        "param_push_ms",
+        "param_pull_ms",
+    ):
+        assert figures[key] > 0, key
+    assert figures["items"] == 2 * 300 + 200 * 64  # the fill, then 200 chunks timed one by one

@@ -304,31 +304,34 @@ class Table:
     def _assemble(self, plans) -> "SampledRows":
         sig = self.signature
         offsets: dict[int, int] = {}  # id(chunk) -> its first row in the concatenation
-        chunks = []
-        for _, read in plans:
-            for chunk in read:
-                if id(chunk) not in offsets:
-                    offsets[id(chunk)] = sum(c.steps for c in chunks[-1:]) + (
-                        offsets[id(chunks[-1])] if chunks else 0
-                    )
-                    chunks.append(chunk)
-        window = np.empty((len(plans), sig.stack + 1), dtype=np.int64)
+        chunks: list[_Chunk] = []
+        rows_so_far = 0
+        width = max(len(read) for _, read in plans)
+        firsts = np.full((len(plans), width), np.iinfo(np.int64).max)  # per item, its chunks
+        bases = np.zeros((len(plans), width), dtype=np.int64)  # row of step s: bases + s
+        steps = np.empty(len(plans), dtype=np.int64)
         for i, (t, read) in enumerate(plans):
-            lo, hi = self._window(t)
-            rows = []
-            for chunk in read:
-                base = offsets[id(chunk)] - chunk.first_step
-                rows.extend(range(base + max(lo, chunk.first_step), base + min(hi + 1, chunk.end)))
-            window[i] = [rows[0]] * (sig.stack + 1 - len(rows)) + rows  # before step 0: step 0
+            steps[i] = t
+            for k, chunk in enumerate(read):
+                row = offsets.get(id(chunk))
+                if row is None:
+                    row = offsets[id(chunk)] = rows_so_far
+                    rows_so_far += chunk.steps
+                    chunks.append(chunk)
+                firsts[i, k] = chunk.first_step
+                bases[i, k] = row - chunk.first_step
+        # Steps t - stack + 1 .. t + 1; before step 0 the episode's step 0 repeats.
+        window = np.maximum(steps[:, None] + np.arange(2 - sig.stack - 1, 2), 0)
+        holder = (window[:, :, None] >= firsts[:, None, :]).sum(axis=2) - 1
+        rows = np.take_along_axis(bases, holder, axis=1) + window
         stacked_field = sig.field(sig.stacked)
         frames = np.concatenate([unpack(stacked_field, c.stacked, c.steps) for c in chunks])
-        used, window = np.unique(window, return_inverse=True)
-        at_t = used[window[:, -2]]
+        used, inverse = np.unique(rows, return_inverse=True)
         fields = {
-            name: np.concatenate([c.values[name] for c in chunks])[at_t]
+            name: np.concatenate([c.values[name] for c in chunks])[rows[:, -2]]
             for name in chunks[0].values
         }
-        return SampledRows(frames[used], window.reshape(len(plans), -1).astype(np.int32), fields)
+        return SampledRows(frames[used], inverse.reshape(rows.shape).astype(np.int32), fields)
 
     # --- the rest ----------------------------------------------------------------------------
 

@@ -1,0 +1,243 @@
+"""``flappy-dist bench replay``: the replay server's speed and memory, against Reverb's figures.
+
+Three processes, as in production: ``flappy-dist server`` on a free local port, one writer
+process and one sampler process. Items are DQN transitions of 16-frame stacks of real LIDAR
+frames, recorded from FlappyBirdVectorEnv(64) driven by the scripted policy (so the frames
+compress as real ones do, not as random data). Server memory and CPU are read from /proc.
+"""
+
+import multiprocessing as mp
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from flappy_dist.env import FlappyBirdVectorEnv
+from flappy_dist.env.scripted import ScriptedPolicy
+
+# Reverb 0.14.0 on this machine (SPEC section 3), frames stored once.
+REVERB = {"inserts_per_s": 9400, "samples_per_s": 9400, "bytes_per_item": 3700}
+CONFIG = """
+replay:
+  tables:
+    - name: experience
+      max_size: {max_size}
+      rate_limiter: {{min_size_to_sample: 1}}
+      signature:
+        stack: 16
+        fields:
+          obs: {{dtype: float32, shape: [180]}}
+          action: {{dtype: int64}}
+          reward: {{dtype: float32}}
+          terminal: {{dtype: bool}}
+"""
+
+
+def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``num_envs`` scripted games of ``steps`` transitions each (the policy rarely crashes)."""
+    env = FlappyBirdVectorEnv(num_envs, private_zone=15)
+    obs, _ = env.reset(seed=seed)
+    policy = ScriptedPolicy()
+    frames, actions, rewards, terminals = [obs], [], [], []
+    for _ in range(steps):
+        action = policy(env.game)
+        obs, reward, terminated, _, _ = env.step(action)
+        frames.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        terminals.append(terminated)
+    return {
+        "frames": np.stack(frames, axis=1).astype(np.float32),  # (envs, steps + 1, 180)
+        "actions": np.stack(actions, axis=1),
+        "rewards": np.stack(rewards, axis=1).astype(np.float32),
+        "terminals": np.stack(terminals, axis=1),
+    }
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def proc_rss_bytes(pid: int) -> int:
+    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no VmRSS for process {pid}")
+
+
+def proc_cpu_seconds(pid: int) -> float:
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def write_all(address: str, data_path: str, chunk_length: int, results, start_env: int = 0):
+    """Writer process: every recorded game as an episode; reports items/s and flush latency."""
+    from flappy_dist.replay.client import ReplayClient
+
+    data = np.load(data_path)
+    frames, actions, rewards, terminals = (
+        data["frames"],
+        data["actions"],
+        data["rewards"],
+        data["terminals"],
+    )
+    with ReplayClient(address, timeout=30) as client:
+        writer = client.writer("experience", chunk_length=chunk_length)
+        start = time.perf_counter()
+        for e in range(start_env, len(frames)):
+            writer.begin_episode(frames[e, 0])
+            for k in range(actions.shape[1]):
+                writer.step(actions[e, k], rewards[e, k], terminals[e, k], frames[e, k + 1])
+            writer.end_episode()
+        writer.flush()
+        elapsed = time.perf_counter() - start
+        items = writer.items_confirmed
+        # One chunk's round trip: send it, wait for the confirmation.
+        latencies = []
+        writer.begin_episode(frames[0, 0])
+        for k in range(200 * chunk_length):
+            writer.step(0, 0.0, False, frames[0, (k + 1) % frames.shape[1]])
+            if (k + 1) % chunk_length == 0:
+                t = time.perf_counter()
+                writer.flush()
+                latencies.append(time.perf_counter() - t)
+        writer.close()
+    results.put(
+        {"items": items, "seconds": elapsed, "flush_p50_us": 1e6 * float(np.median(latencies))}
+    )
+
+
+def sample_for(address: str, seconds: float, batch_size: int, results):
+    """Sampler process: batches for ``seconds``; reports sampled items per second."""
+    from flappy_dist.replay.client import ReplayClient
+
+    with ReplayClient(address, timeout=30) as client:
+        sampler = client.sampler("experience", batch_size, prefetch=4)
+        sampler.next()  # the stream is open and the table has items
+        start, batches = time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            batch = sampler.next()
+            batches += 1
+        elapsed = time.perf_counter() - start
+        sampler.close()
+    assert batch["obs"].shape == (batch_size, 16, 180)
+    results.put({"items": batches * batch_size, "seconds": elapsed})
+
+
+def run(envs: int, steps: int, sample_seconds: float, chunk_length: int, log=sys.stderr) -> dict:
+    ctx = mp.get_context("spawn")
+    with tempfile.TemporaryDirectory() as tmp:
+        print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
+        data_path = os.path.join(tmp, "episodes.npz")
+        np.savez(data_path, **record_episodes(envs, steps))
+        config = os.path.join(tmp, "replay.yaml")
+        pathlib.Path(config).write_text(CONFIG.format(max_size=2 * envs * steps + 100_000))
+        port = free_port()
+        address = f"127.0.0.1:{port}"
+        server = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flappy_dist",
+                "server",
+                "--config",
+                config,
+                "--port",
+                str(port),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            server.stdout.readline()  # "listening on ..."
+            results = ctx.Queue()
+            from flappy_dist.replay.client import ReplayClient
+
+            with ReplayClient(address, timeout=30) as client:
+                rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+                print("filling the table ...", file=log, flush=True)
+                writer = ctx.Process(
+                    target=write_all, args=(address, data_path, chunk_length, results)
+                )
+                writer.start()
+                filled = results.get(timeout=600)
+                writer.join()
+                info = client.server_info().tables[0]
+                rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+                fill_items = filled["items"]
+                print(
+                    f"  {fill_items / filled['seconds']:,.0f} inserts/s; sampling ...",
+                    file=log,
+                    flush=True,
+                )
+                sampler = ctx.Process(
+                    target=sample_for, args=(address, sample_seconds, 256, results)
+                )
+                sampler.start()
+                sampled = results.get(timeout=600)
+                sampler.join()
+                cpu2 = proc_cpu_seconds(server.pid)
+                print(
+                    f"  {sampled['items'] / sampled['seconds']:,.0f} samples/s; mixed ...",
+                    file=log,
+                    flush=True,
+                )
+                mixed_writer = ctx.Process(
+                    target=write_all, args=(address, data_path, chunk_length, results)
+                )
+                mixed_sampler = ctx.Process(
+                    target=sample_for, args=(address, sample_seconds, 256, results)
+                )
+                mixed_writer.start()
+                mixed_sampler.start()
+                mixed = [results.get(timeout=600), results.get(timeout=600)]
+                mixed_writer.join()
+                mixed_sampler.join()
+                mixed_w = next(m for m in mixed if "flush_p50_us" in m)
+                mixed_s = next(m for m in mixed if "flush_p50_us" not in m)
+                blob = np.random.default_rng(0).bytes(4_300_000)  # the paper model's size
+                push = []
+                pull = []
+                for version in range(1, 21):
+                    t = time.perf_counter()
+                    client.set_params(blob, version)
+                    push.append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    client.get_params(version - 1)
+                    pull.append(time.perf_counter() - t)
+        finally:
+            server.terminate()
+            server.wait(30)
+    inserts_per_s = fill_items / filled["seconds"]
+    samples_per_s = sampled["items"] / sampled["seconds"]
+    inserted = info.inserts  # the fill, then the chunks timed one by one
+    bytes_per_item = (rss1 - rss0) / inserted
+    return {
+        "inserts_per_s": round(inserts_per_s),
+        "samples_per_s": round(samples_per_s),
+        "bytes_per_item": round(bytes_per_item),
+        "stored_bytes_per_item": round(info.stored_bytes / info.size),
+        "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / inserted, 1),
+        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu1) / sampled["items"], 1),
+        "mixed_inserts_per_s": round(mixed_w["items"] / mixed_w["seconds"]),
+        "mixed_samples_per_s": round(mixed_s["items"] / mixed_s["seconds"]),
+        "flush_p50_us": round(filled["flush_p50_us"]),
+        "param_push_ms": round(1e3 * float(np.median(push)), 2),
+        "param_pull_ms": round(1e3 * float(np.median(pull)), 2),
+        "items": inserted,
+        "chunk_length": chunk_length,
+        "inserts_vs_reverb": round(inserts_per_s / REVERB["inserts_per_s"], 2),
+        "samples_vs_reverb": round(samples_per_s / REVERB["samples_per_s"], 2),
+        "bytes_per_item_vs_reverb": round(bytes_per_item / REVERB["bytes_per_item"], 3),
+    }
+
+
+def format_table(result: dict) -> str:
+    return "\n".join(f"{key:28s} {value:>14,}" for key, value in result.items())
