@@ -37,10 +37,19 @@ def serve(args) -> int:
     from flappy_dist.config import ConfigError, replay_tables
     from flappy_dist.replay.server import ReplayServer
 
+    if args.checkpoint_every is not None and args.checkpoint_dir is None:
+        print("flappy-dist server: --checkpoint-every needs --checkpoint-dir", file=sys.stderr)
+        return 2
     try:
         tables = replay_tables(args.config)
         server = ReplayServer(
-            tables, args.host, args.port, max_message_bytes=args.max_message_mb << 20
+            tables,
+            args.host,
+            args.port,
+            max_message_bytes=args.max_message_mb << 20,
+            checkpoint_dir=args.checkpoint_dir,
+            checkpoint_every=args.checkpoint_every,
+            log=lambda line: print(line, flush=True),
         )
     except (ConfigError, OSError) as error:
         print(f"flappy-dist server: {error}", file=sys.stderr)
@@ -74,6 +83,18 @@ def bench_replay(args) -> int:
 
     result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
     print(json.dumps(result) if args.json else replay.format_table(result))
+    return 0
+
+
+def take_checkpoint(args) -> int:
+    from flappy_dist.replay.client import ReplayClient, ReplayError
+
+    try:
+        with ReplayClient(args.server, timeout=args.timeout) as client:
+            print(client.checkpoint())
+    except ReplayError as error:
+        print(f"flappy-dist checkpoint: {error}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -112,7 +133,34 @@ def build_parser() -> argparse.ArgumentParser:
         default=5.0,
         help="seconds calls may finish in at shutdown (default 5)",
     )
+    server.add_argument(
+        "--checkpoint-dir",
+        help="folder for checkpoints: the newest valid one is loaded at start, "
+        "one is written at SIGTERM/SIGINT (default: no checkpoints)",
+    )
+    server.add_argument(
+        "--checkpoint-every",
+        type=float,
+        metavar="SECONDS",
+        help="also write a checkpoint every SECONDS (needs --checkpoint-dir)",
+    )
     server.set_defaults(run=serve)
+
+    ckpt = roles.add_parser(
+        "checkpoint",
+        help="ask a replay server to write a checkpoint now; prints its path",
+        description="Ask a replay server (started with --checkpoint-dir) to write a checkpoint.",
+    )
+    ckpt.add_argument(
+        "--server",
+        type=address,
+        default="127.0.0.1:8000",
+        help="HOST:PORT of the server (default 127.0.0.1:8000)",
+    )
+    ckpt.add_argument(
+        "--timeout", type=float, default=600.0, help="seconds to wait for it (default 600)"
+    )
+    ckpt.set_defaults(run=take_checkpoint)
 
     show = roles.add_parser(
         "stats",

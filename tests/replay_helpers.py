@@ -55,8 +55,13 @@ class ServerProcess:
             stderr=subprocess.STDOUT,
             text=True,
         )
-        line = self.process.stdout.readline()
-        assert "listening on" in line, line + self.process.stdout.read()
+        self.log = []  # what the server printed before it listened (checkpoint loading)
+        for line in self.process.stdout:
+            self.log.append(line)
+            if "listening on" in line:
+                break
+        else:
+            raise AssertionError("server did not start:\n" + "".join(self.log))
 
     def stop(self, timeout=15) -> int:
         if self.process.poll() is None:

@@ -54,6 +54,11 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ResetRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ResetResponse.FromString,
                 _registered_method=True)
+        self.Checkpoint = channel.unary_unary(
+                '/flappy_dist.v1.Replay/Checkpoint',
+                request_serializer=flappy__dist_dot_proto_dot_replay__pb2.CheckpointRequest.SerializeToString,
+                response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.CheckpointResponse.FromString,
+                _registered_method=True)
         self.SetParams = channel.stream_unary(
                 '/flappy_dist.v1.Replay/SetParams',
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ParamsPiece.SerializeToString,
@@ -97,6 +102,13 @@ class ReplayServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Checkpoint(self, request, context):
+        """Writes every table and the parameters to the server's checkpoint folder.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def SetParams(self, request_iterator, context):
         """Weight blobs of any size travel as a stream of pieces.
         """
@@ -133,6 +145,11 @@ def add_ReplayServicer_to_server(servicer, server):
                     servicer.Reset,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ResetRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.ResetResponse.SerializeToString,
+            ),
+            'Checkpoint': grpc.unary_unary_rpc_method_handler(
+                    servicer.Checkpoint,
+                    request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.CheckpointRequest.FromString,
+                    response_serializer=flappy__dist_dot_proto_dot_replay__pb2.CheckpointResponse.SerializeToString,
             ),
             'SetParams': grpc.stream_unary_rpc_method_handler(
                     servicer.SetParams,
@@ -253,6 +270,33 @@ class Replay:
             '/flappy_dist.v1.Replay/Reset',
             flappy__dist_dot_proto_dot_replay__pb2.ResetRequest.SerializeToString,
             flappy__dist_dot_proto_dot_replay__pb2.ResetResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Checkpoint(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flappy_dist.v1.Replay/Checkpoint',
+            flappy__dist_dot_proto_dot_replay__pb2.CheckpointRequest.SerializeToString,
+            flappy__dist_dot_proto_dot_replay__pb2.CheckpointResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -75,6 +75,10 @@ class ReplayClient:
     def server_info(self) -> replay_pb2.ServerInfoResponse:
         return self._call(self.stub.ServerInfo, replay_pb2.ServerInfoRequest())
 
+    def checkpoint(self) -> str:
+        """Have the server write a checkpoint; returns its path on the server's machine."""
+        return self._call(self.stub.Checkpoint, replay_pb2.CheckpointRequest()).path
+
     def reset(self, table: str) -> None:
         self._call(self.stub.Reset, replay_pb2.ResetRequest(table=table))
 

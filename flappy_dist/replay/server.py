@@ -16,6 +16,7 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
@@ -25,6 +26,7 @@ SERVICE = "flappy_dist.v1.Replay"
 MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
 PARAMS_PIECE_BYTES = 1 << 20
 DEFAULT_TIMEOUT_S = 10.0
+KEEP_CHECKPOINTS = 3
 
 
 def to_tensor(array: np.ndarray) -> replay_pb2.Tensor:
@@ -33,9 +35,10 @@ def to_tensor(array: np.ndarray) -> replay_pb2.Tensor:
 
 
 class ReplayService(replay_pb2_grpc.ReplayServicer):
-    def __init__(self, tables: dict[str, Table], params: ParamStore):
+    def __init__(self, tables: dict[str, Table], params: ParamStore, checkpointer=None):
         self.tables = tables
         self.params = params
+        self.checkpointer = checkpointer  # None: no --checkpoint-dir
         self.started = time.monotonic()
         self._lock = threading.Lock()
         self.writers = 0
@@ -132,6 +135,14 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self._table(request.table, context).reset()
         return replay_pb2.ResetResponse()
 
+    def Checkpoint(self, request, context):
+        if self.checkpointer is None:
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                "this server keeps no checkpoints: start it with --checkpoint-dir",
+            )
+        return replay_pb2.CheckpointResponse(path=str(self.checkpointer()))
+
     def SetParams(self, pieces, context):
         first, data = None, bytearray()
         for piece in pieces:
@@ -183,9 +194,22 @@ class ReplayServer:
         max_workers: int = 64,
         max_message_bytes: int = MAX_MESSAGE_BYTES,
         max_params_bytes: int = 1 << 30,
+        checkpoint_dir=None,
+        checkpoint_every: float | None = None,
+        log=print,
     ):
         self.tables = {config.name: Table(config) for config in tables}
-        self.service = ReplayService(self.tables, ParamStore(max_params_bytes))
+        self.params = ParamStore(max_params_bytes)
+        self.checkpoint_dir = checkpoint_dir
+        self.checkpoint_every = checkpoint_every
+        self.log = log
+        self._stopping = threading.Event()
+        self._checkpoint_lock = threading.Lock()
+        if checkpoint_dir is not None:
+            self._load_checkpoint()
+        self.service = ReplayService(
+            self.tables, self.params, self.checkpoint if checkpoint_dir is not None else None
+        )
         options = [
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
@@ -212,13 +236,56 @@ class ReplayServer:
         self.grpc_server.start()
         for name in ("", SERVICE):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        if self.checkpoint_dir is not None and self.checkpoint_every:
+            threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
 
     def stop(self, grace: float = 5.0) -> None:
-        """Stop taking calls, cancel the waiting ones, let the rest finish for ``grace`` s."""
+        """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
+        let the calls still running finish for ``grace`` s."""
+        self._stopping.set()
         self.health.enter_graceful_shutdown()
         for table in self.tables.values():
             table.close()
+        if self.checkpoint_dir is not None:
+            self.log(f"checkpoint written to {self.checkpoint()}")
         self.grpc_server.stop(grace).wait()
+
+    def checkpoint(self):
+        """Write a checkpoint; keep the newest KEEP_CHECKPOINTS. Returns its path."""
+        with self._checkpoint_lock:  # the RPC, the timer and SIGTERM may overlap
+            snapshots = [table.snapshot() for table in self.tables.values()]
+            newer = self.params.newer_than(-1)
+            params = (newer[0], newer[1], newer[2]) if newer else (0, b"", {})
+            path = checkpoint.write(self.checkpoint_dir, snapshots, params)
+            for old in sorted(path.parent.glob(f"*{checkpoint.SUFFIX}"))[:-KEEP_CHECKPOINTS]:
+                old.unlink()
+            return path
+
+    def _checkpoint_periodically(self) -> None:
+        while not self._stopping.wait(self.checkpoint_every):
+            try:
+                self.log(f"checkpoint written to {self.checkpoint()}")
+            except OSError as error:
+                self.log(f"checkpoint failed, will retry: {error}")
+
+    def _load_checkpoint(self) -> None:
+        found = checkpoint.newest_valid(self.checkpoint_dir, self.log)
+        if found is None:
+            self.log(f"no checkpoint in {self.checkpoint_dir}: starting empty")
+            return
+        path, snapshots, params = found
+        for snap in snapshots:
+            table = self.tables.get(snap["name"])
+            if table is None:
+                self.log(f"checkpoint {path}: table {snap['name']!r} is not in the config, dropped")
+                continue
+            table.restore(snap)
+        if params is not None and params[0] > 0:
+            self.params.set(*params)
+        sizes = ", ".join(f"{t.config.name} {t.size:,} items" for t in self.tables.values())
+        self.log(
+            f"restored checkpoint {path}: {sizes}; params version {params[0] if params else 0}"
+        )
 
     def wait(self, timeout: float | None = None) -> bool:
         return self.grpc_server.wait_for_termination(timeout)

@@ -376,6 +376,50 @@ class Table:
             rl.inserts = rl.samples = rl.deletes = 0
             self._cond.notify_all()
 
+    def snapshot(self) -> dict:
+        """Everything a checkpoint needs, taken at one instant (chunks are immutable)."""
+        with self._cond:
+            rl = self.limiter
+            positions = (self._head + np.arange(self._size)) % self.config.max_size
+            item_episodes = np.array([self._item_episode[p].id for p in positions], np.int64)
+            return {
+                "name": self.config.name,
+                "inserts": rl.inserts,
+                "samples": rl.samples,
+                "deletes": rl.deletes,
+                "episodes_started": self.episodes_started,
+                "episodes": [
+                    {
+                        "id": e.id,
+                        "next_step": e.next_step,
+                        "next_item": e.next_item,
+                        "ended": e.ended,
+                        "chunks": [(c.first_step, c.steps, c.stacked, c.values) for c in e.chunks],
+                    }
+                    for e in self._episodes.values()
+                ],
+                "items": (item_episodes, self._item_step[positions].copy()),
+            }
+
+    def restore(self, snap: dict) -> None:
+        """Replace the contents with a snapshot's: items in their FIFO order, counters as saved."""
+        with self._cond:
+            self.reset()
+            for saved in snap["episodes"]:
+                episode = self._open_episode(saved["id"])
+                for first_step, steps, stacked, values in saved["chunks"]:
+                    self._store(episode, _Chunk(first_step, steps, stacked, values))
+            for episode_id, t in zip(*snap["items"], strict=True):
+                self._add_item(self._episodes[int(episode_id)], int(t))
+            for saved in snap["episodes"]:
+                episode = self._episodes[saved["id"]]
+                episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]
+                episode.ended = saved["ended"]
+            rl = self.limiter
+            rl.inserts, rl.samples, rl.deletes = snap["inserts"], snap["samples"], snap["deletes"]
+            self.episodes_started = snap["episodes_started"]
+            self._cond.notify_all()
+
     def close(self) -> None:
         """Cancel every waiting insert and sample; later calls raise Cancelled."""
         with self._cond:

@@ -1,0 +1,181 @@
+"""Checkpoints of the replay server: tables (chunks, items, limiter counters) and parameters.
+
+A checkpoint is one file of records, each ``kind (4 bytes) | length (8) | payload | crc32 (4)``,
+ending with a DONE record: no size limit (Reverb's fail past 2 GB), a checksum per record, and
+a truncated file is recognisably incomplete. It is written to a temporary name, flushed to disk
+and renamed, so a crash never leaves a half-written checkpoint under a real name. Loading reads
+and checks the whole file before anything is built from it: a bad file is reported and skipped,
+never half-loaded.
+"""
+
+import json
+import os
+import pathlib
+import struct
+import time
+import zlib
+
+import numpy as np
+
+SUFFIX = ".fdckpt"
+_HEADER = struct.Struct("<4sQ")
+_CRC = struct.Struct("<I")
+FORMAT = 1
+
+
+class CorruptCheckpoint(ValueError):
+    """A checkpoint file that is truncated, fails a checksum or does not fit this server."""
+
+
+def _record(out, kind: bytes, *parts: bytes) -> None:
+    payload_length = sum(len(p) for p in parts)
+    out.write(_HEADER.pack(kind, payload_length))
+    crc = 0
+    for part in parts:
+        out.write(part)
+        crc = zlib.crc32(part, crc)
+    out.write(_CRC.pack(crc))
+
+
+def _json(value) -> bytes:
+    text = json.dumps(value).encode()
+    return struct.pack("<I", len(text)) + text
+
+
+def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
+    """Write a checkpoint of table snapshots (``Table.snapshot()``) and params; return its path."""
+    directory = pathlib.Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    name = time.strftime("%Y%m%dT%H%M%S") + f"-{time.time_ns() % 10**9:09d}{SUFFIX}"
+    final = directory / name
+    temporary = directory / f".{name}.tmp"
+    records = 0
+    with open(temporary, "wb") as out:
+        _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
+        records += 1
+        for snap in snapshots:
+            _record(
+                out,
+                b"TABL",
+                _json({k: v for k, v in snap.items() if k not in ("episodes", "items")}),
+            )
+            records += 1
+            for episode in snap["episodes"]:
+                meta = {k: v for k, v in episode.items() if k != "chunks"}
+                meta["chunks"] = len(episode["chunks"])
+                _record(out, b"EPIS", _json(meta))
+                records += 1
+                for first_step, steps, stacked, values in episode["chunks"]:
+                    layout = [[n, v.dtype.str, list(v.shape)] for n, v in values.items()]
+                    head = {
+                        "first_step": first_step,
+                        "steps": steps,
+                        "stacked": len(stacked),
+                        "values": layout,
+                    }
+                    _record(
+                        out, b"CHNK", _json(head), stacked, *(v.tobytes() for v in values.values())
+                    )
+                    records += 1
+            episodes, steps = snap["items"]
+            _record(out, b"ITEM", episodes.astype("<i8").tobytes(), steps.astype("<i8").tobytes())
+            records += 1
+        version, blob, metadata = params
+        _record(out, b"PARA", _json({"version": version, "metadata": metadata}), blob)
+        _record(out, b"DONE", _json({"records": records + 2}))
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(temporary, final)
+    return final
+
+
+def _read_records(data: memoryview):
+    position = 0
+    while position < len(data):
+        if position + _HEADER.size > len(data):
+            raise CorruptCheckpoint(f"truncated at byte {position}: a record header is cut off")
+        kind, length = _HEADER.unpack_from(data, position)
+        start = position + _HEADER.size
+        end = start + length
+        if end + _CRC.size > len(data):
+            raise CorruptCheckpoint(f"truncated at byte {position}: a {kind!r} record is cut off")
+        payload = data[start:end]
+        (crc,) = _CRC.unpack_from(data, end)
+        if zlib.crc32(payload) != crc:
+            raise CorruptCheckpoint(f"checksum mismatch in the {kind!r} record at byte {position}")
+        yield kind, payload
+        position = end + _CRC.size
+
+
+def _split_json(payload: memoryview) -> tuple[dict, memoryview]:
+    (length,) = struct.unpack_from("<I", payload)
+    return json.loads(bytes(payload[4 : 4 + length])), payload[4 + length :]
+
+
+def read(path) -> tuple[list[dict], tuple]:
+    """The snapshots and params in a checkpoint; CorruptCheckpoint if it is not whole."""
+    data = memoryview(pathlib.Path(path).read_bytes())
+    snapshots: list[dict] = []
+    params = None
+    done = False
+    count = 0
+    for kind, payload in _read_records(data):
+        count += 1
+        if done:
+            raise CorruptCheckpoint("records after the end record")
+        if kind == b"HEAD":
+            head, _ = _split_json(payload)
+            if head.get("format") != FORMAT:
+                raise CorruptCheckpoint(f"format {head.get('format')} is not {FORMAT}")
+        elif kind == b"TABL":
+            snapshots.append({**_split_json(payload)[0], "episodes": []})
+        elif kind == b"EPIS":
+            meta, _ = _split_json(payload)
+            meta["chunks"] = []
+            snapshots[-1]["episodes"].append(meta)
+        elif kind == b"CHNK":
+            head, rest = _split_json(payload)
+            stacked = bytes(rest[: head["stacked"]])
+            offset = head["stacked"]
+            values = {}
+            for name, dtype, shape in head["values"]:
+                dtype = np.dtype(dtype)
+                size = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+                values[name] = np.frombuffer(bytes(rest[offset : offset + size]), dtype).reshape(
+                    shape
+                )
+                offset += size
+            snapshots[-1]["episodes"][-1]["chunks"].append(
+                (head["first_step"], head["steps"], stacked, values)
+            )
+        elif kind == b"ITEM":
+            half = len(payload) // 2
+            snapshots[-1]["items"] = (
+                np.frombuffer(bytes(payload[:half]), "<i8"),
+                np.frombuffer(bytes(payload[half:]), "<i8"),
+            )
+        elif kind == b"PARA":
+            meta, blob = _split_json(payload)
+            params = (meta["version"], bytes(blob), meta["metadata"])
+        elif kind == b"DONE":
+            if _split_json(payload)[0]["records"] != count:
+                raise CorruptCheckpoint("the end record counts other records than the file holds")
+            done = True
+        else:
+            raise CorruptCheckpoint(f"unknown record kind {kind!r}")
+    if not done:
+        raise CorruptCheckpoint("truncated: the end record is missing")
+    return snapshots, params
+
+
+def newest_valid(directory, report) -> tuple[pathlib.Path, list[dict], tuple] | None:
+    """The newest checkpoint in ``directory`` that reads whole; ``report`` hears of bad ones."""
+    directory = pathlib.Path(directory)
+    for path in sorted(directory.glob(f"*{SUFFIX}"), reverse=True):
+        try:
+            snapshots, params = read(path)
+        except (CorruptCheckpoint, OSError, ValueError, KeyError, IndexError) as error:
+            report(f"skipping checkpoint {path}: {error}")
+            continue
+        return path, snapshots, params
+    return None

@@ -1,0 +1,160 @@
+"""Checkpoints: a restarted server holds what it held; bad files are reported and skipped."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from replay_helpers import ServerProcess, wait_until, write_episode
+
+from flappy_dist.replay import checkpoint
+from flappy_dist.replay.client import ReplayClient, ReplayError
+
+
+def state(client):
+    (t,) = client.server_info().tables
+    return (t.size, t.inserts, t.samples, t.deletes, t.chunks, t.episodes, t.stored_bytes)
+
+
+def all_items(client, batch_size=2000):
+    """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
+    sampler = client.sampler("experience", batch_size)
+    batch = sampler.next()
+    sampler.close()
+    return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}
+
+
+def fill(client):
+    writer = client.writer("experience", chunk_length=8)
+    write_episode(writer, 40)
+    write_episode(writer, 25, start=1000)
+    writer.begin_episode(np.full(180, 5000, np.float32))  # an episode still open
+    for k in range(12):
+        writer.step(1, float(k), False, np.full(180, 5001 + k, np.float32))
+    writer.flush()
+    return writer
+
+
+def test_a_restarted_server_holds_what_it_held(tmp_path):
+    folder = tmp_path / "ckpt"
+    server = ServerProcess(tmp_path, 50, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder))
+    with ReplayClient(server.address) as client:
+        fill(client)
+        client.set_params(b"weights" * 1000, version=9, metadata={"train_step": "90"})
+        items = all_items(client)
+        assert len(items) == 50  # FIFO kept the newest 50 of 72
+        path = subprocess.run(
+            [sys.executable, "-m", "flappy_dist", "checkpoint", "--server", server.address],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=True,
+        ).stdout.strip()
+        assert path.endswith(checkpoint.SUFFIX)
+        before = state(client)
+    assert server.stop() == 0  # SIGTERM writes one more
+    server = ServerProcess(tmp_path, 50, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder))
+    try:
+        assert any("restored checkpoint" in line for line in server.log)
+        with ReplayClient(server.address) as client:
+            restored = state(client)
+            assert restored[:2] == before[:2] and restored[4:] == before[4:]
+            assert restored[2] >= before[2]  # the samples counter survives (plus prefetches)
+            assert all_items(client) == items
+            version, blob, metadata = client.get_params(0)
+            assert (version, blob, metadata) == (9, b"weights" * 1000, {"train_step": "90"})
+            writer = client.writer("experience")  # and it takes new data
+            write_episode(writer, 5, start=7000)
+            writer.close()
+            assert state(client)[1] == restored[1] + 5
+    finally:
+        assert server.stop() == 0
+
+
+def test_a_corrupt_or_truncated_newest_checkpoint_is_skipped(tmp_path):
+    folder = tmp_path / "ckpt"
+    server = ServerProcess(
+        tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder)
+    )
+    with ReplayClient(server.address) as client:
+        writer = client.writer("experience")
+        write_episode(writer, 30)
+        writer.close()
+        good = client.checkpoint()
+        writer = client.writer("experience")
+        write_episode(writer, 30, start=100)
+        writer.close()
+        newer = client.checkpoint()
+    server.process.kill()  # no checkpoint at exit
+    server.process.wait()
+    data = bytearray(open(newer, "rb").read())
+    data[len(data) // 2] ^= 0xFF
+    open(newer, "wb").write(bytes(data))
+    truncated = folder / ("zzzz" + checkpoint.SUFFIX)  # sorts newest
+    truncated.write_bytes(open(good, "rb").read()[:-40])
+    server = ServerProcess(
+        tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder)
+    )
+    try:
+        log = "".join(server.log)
+        assert f"skipping checkpoint {truncated}: truncated" in log
+        assert f"skipping checkpoint {newer}: checksum mismatch" in log
+        assert f"restored checkpoint {good}" in log
+        with ReplayClient(server.address) as client:
+            assert state(client)[0] == 30
+    finally:
+        assert server.stop() == 0
+
+
+def test_periodic_checkpoints_keep_the_newest_three(tmp_path):
+    folder = tmp_path / "ckpt"
+    server = ServerProcess(
+        tmp_path,
+        1000,
+        "{min_size_to_sample: 1}",
+        "--checkpoint-dir",
+        str(folder),
+        "--checkpoint-every",
+        "0.2",
+    )
+    try:
+        assert wait_until(lambda: len(list(folder.glob("*" + checkpoint.SUFFIX))) == 3)
+        assert "checkpoint written" in server.process.stdout.readline()
+        time.sleep(0.5)  # two more periods: still three files (four for a moment while writing)
+        assert wait_until(lambda: len(list(folder.glob("*" + checkpoint.SUFFIX))) == 3)
+    finally:
+        assert server.stop() == 0
+
+
+def test_checkpoint_without_a_folder_says_how_to_get_one(tmp_path):
+    server = ServerProcess(tmp_path)
+    try:
+        with (
+            ReplayClient(server.address) as client,
+            pytest.raises(ReplayError, match="--checkpoint-dir"),
+        ):
+            client.checkpoint()
+    finally:
+        assert server.stop() == 0
+
+
+def test_checkpoint_records_refuse_tampering(tmp_path):
+    snaps = [
+        {
+            "name": "t",
+            "inserts": 0,
+            "samples": 0,
+            "deletes": 0,
+            "episodes_started": 0,
+            "episodes": [],
+            "items": (np.zeros(0, np.int64), np.zeros(0, np.int64)),
+        }
+    ]
+    path = checkpoint.write(tmp_path, snaps, (0, b"", {}))
+    assert checkpoint.read(path)[0][0]["name"] == "t"
+    data = path.read_bytes()
+    for bad in (data[:-1], data[:10], data + data[-20:]):
+        path.write_bytes(bad)
+        with pytest.raises(checkpoint.CorruptCheckpoint):
+            checkpoint.read(path)
