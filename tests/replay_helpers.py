@@ -32,10 +32,12 @@ def free_port() -> int:
 class ServerProcess:
     """``flappy-dist server`` in its own process, on a free port of 127.0.0.1."""
 
-    def __init__(self, tmp_path, max_size=10_000, rate_limiter="{min_size_to_sample: 1}", *args):
+    def __init__(
+        self, tmp_path, max_size=10_000, rate_limiter="{min_size_to_sample: 1}", *args, port=None
+    ):
         config = tmp_path / "replay.yaml"
         config.write_text(SMALL_CONFIG.format(max_size=max_size, rate_limiter=rate_limiter))
-        self.port = free_port()
+        self.port = port or free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.process = subprocess.Popen(
             [

@@ -275,3 +275,28 @@ def test_committed_stubs_match_the_proto(tmp_path):
         generated = (tmp_path / "flappy_dist/proto" / name).read_text()
         committed = open(f"flappy_dist/proto/{name}").read()
         assert generated == committed, f"{name} is stale: run `make proto` and commit"
+
+
+def test_a_writer_reconnects_when_the_server_comes_back(tmp_path):
+    server = ServerProcess(tmp_path)
+    port = server.port
+    client = ReplayClient(server.address, timeout=20)
+    writer = client.writer("experience", chunk_length=4)
+    writer.begin_episode(step_obs(0))
+    for k in range(10):
+        writer.step(0, float(k), False, step_obs(k + 1))
+    writer.flush()
+    server.process.kill()
+    server.process.wait()
+    restarted = ServerProcess(tmp_path, port=port)
+    try:
+        for k in range(10, 30):
+            writer.step(0, float(k), False, step_obs(k + 1))
+        writer.close()
+        assert writer.reconnects == 1
+        (info,) = client.server_info().tables
+        assert info.size > 10  # the episode went on in the new server as a new episode
+        assert info.episodes_started == 1
+    finally:
+        client.close()
+        assert restarted.stop() == 0

@@ -7,6 +7,7 @@ server's own status codes come back as ``ReplayError`` with its message.
 import itertools
 import queue
 import threading
+import time
 
 import grpc
 import numpy as np
@@ -173,37 +174,72 @@ class Writer:
     transition, then ``end_episode()``. Each step makes one item. At most ``max_in_flight``
     chunks wait for the server's confirmation: the rate limiter's backpressure reaches the
     caller as a wait (up to the client's timeout) in ``step``.
+
+    If the server goes away (or restarts), the writer reconnects with backoff, for up to the
+    client's timeout. The server ended the episode when the stream broke, so what was not
+    confirmed is dropped and the episode goes on as a new one from the steps not yet sent
+    (``reconnects`` counts these).
     """
+
+    RECONNECT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
 
     def __init__(self, client: ReplayClient, table: str, chunk_length: int, max_in_flight: int):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
-        self._requests: queue.Queue = queue.Queue()
-        self._in_flight = threading.Semaphore(max_in_flight)
         self._max_in_flight = max_in_flight
-        self._error: ReplayError | None = None
         self._ids = itertools.count(1)
-        self._episode_ids = itertools.count(np.random.default_rng().integers(1 << 62))
+        self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
+        self.reconnects = 0
         self._steps: list[dict] = []  # steps not sent yet; the last one may await its action
         self._episode = None
         self._next_step = 0  # first step not sent yet
         self._next_item = 0  # first transition not created yet
-        self._call = client.stub.InsertStream(iter(self._requests.get, None))
+        self._open_stream()
+
+    def _open_stream(self) -> None:
+        self._requests: queue.Queue = queue.Queue()
+        self._in_flight = threading.Semaphore(self._max_in_flight)
+        self._error: ReplayError | None = None
+        self._call = self.client.stub.InsertStream(iter(self._requests.get, None))
         self._thread = threading.Thread(target=self._confirmations, daemon=True, name="writer")
         self._thread.start()
 
     def _confirmations(self) -> None:
+        call, in_flight = self._call, self._in_flight
         try:
-            for response in self._call:
+            for response in call:
                 self.items_confirmed += response.items_inserted
-                self._in_flight.release()
+                in_flight.release()
         except grpc.RpcError as error:
-            if error.code() != grpc.StatusCode.CANCELLED:
+            if call is self._call:
                 self._error = _error(self.client.address, error)
             for _ in range(self._max_in_flight):
-                self._in_flight.release()  # wake a blocked sender to see the error
+                in_flight.release()  # wake a blocked sender to see the error
+
+    def _reconnect(self) -> None:
+        self._requests.put(None)
+        self._call.cancel()
+        deadline = time.monotonic() + self.client.timeout
+        delay = 0.05
+        while True:
+            try:
+                wait = max(0.0, min(delay, deadline - time.monotonic()))
+                grpc.channel_ready_future(self.client.channel).result(timeout=wait)
+                break
+            except grpc.FutureTimeoutError:
+                if time.monotonic() >= deadline:
+                    raise ReplayError(
+                        f"lost replay server {self.client.address} and could not reconnect "
+                        f"within {self.client.timeout:g} s"
+                    ) from None
+                delay = min(2 * delay, 2.0)
+        self._open_stream()
+        self.reconnects += 1
+        if self._episode is not None:  # the server ended it: go on as a new episode
+            self._episode = next(self._episode_ids)
+            self._next_step = self._next_item = 0
 
     def begin_episode(self, obs) -> None:
         if self._episode is not None:
@@ -234,11 +270,6 @@ class Writer:
         self._steps, self._episode = [], None
 
     def _send(self, steps: list[dict], end: bool) -> None:
-        first = self._next_step
-        self._next_step += len(steps)
-        # Transitions whose next step is now sent become items.
-        items = list(range(self._next_item, self._next_step - 1))
-        self._next_item = self._next_step - 1
         columns = []
         for name, dtype in (
             ("obs", np.float32),
@@ -247,30 +278,40 @@ class Writer:
             ("terminal", bool),
         ):
             values = np.asarray([s[name] for s in steps], dtype=dtype)
-            columns.append(
-                replay_pb2.Column(
-                    name=name, data=encode_column(Field(name, dtype, values.shape[1:]), values)
-                )
-            )
+            field = Field(name, dtype, values.shape[1:])
+            columns.append(replay_pb2.Column(name=name, data=encode_column(field, values)))
+        self._acquire()
         request = replay_pb2.InsertRequest(
             table=self.table,
             episode_id=self._episode,
-            first_step=first,
+            first_step=self._next_step,
             steps=len(steps),
             columns=columns,
-            items=items,
+            items=list(range(self._next_item, self._next_step + len(steps) - 1)),
             end_of_episode=end,
             request_id=next(self._ids),
             timeout_s=self.client.timeout,
         )
-        if not self._in_flight.acquire(timeout=self.client.timeout):
+        self._next_step += len(steps)
+        self._next_item = self._next_step - 1  # transitions whose next step is sent are items
+        self._requests.put(request)
+
+    def _acquire(self) -> None:
+        """Wait for room in flight; reconnect if the stream broke, raise on other errors."""
+        deadline = time.monotonic() + self.client.timeout
+        while True:
+            if self._error is not None:
+                if self._error.code not in self.RECONNECT:
+                    raise self._error
+                self._reconnect()
+            if self._in_flight.acquire(timeout=max(0.0, deadline - time.monotonic())):
+                if self._error is None:
+                    return
+                continue  # woken by a broken stream
             raise ReplayError(
                 f"replay server {self.client.address} confirmed nothing for "
                 f"{self.client.timeout:g} s: the table's rate limiter is holding inserts back"
             )
-        if self._error is not None:
-            raise self._error
-        self._requests.put(request)
 
     def flush(self, timeout: float | None = None) -> None:
         """Wait until every chunk sent so far is confirmed."""
@@ -282,10 +323,14 @@ class Writer:
                     raise ReplayError(f"chunks unconfirmed after {timeout:g} s")
                 taken += 1
                 if self._error is not None:
-                    raise self._error
+                    break
         finally:
             for _ in range(taken):
                 self._in_flight.release()
+        if self._error is not None:
+            if self._error.code not in self.RECONNECT:
+                raise self._error
+            self._reconnect()  # what was in flight is lost with the stream
 
     def close(self) -> None:
         """End the episode, wait for confirmations, close the stream."""
