@@ -300,3 +300,26 @@ def test_a_writer_reconnects_when_the_server_comes_back(tmp_path):
     finally:
         client.close()
         assert restarted.stop() == 0
+
+
+def test_stats_watch_refreshes_with_rates_until_interrupted(server):
+    run = [
+        sys.executable,
+        "-m",
+        "flappy_dist",
+        "stats",
+        "--server",
+        server.address,
+        "--watch",
+        "0.2",
+    ]
+    watcher = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with ReplayClient(server.address) as client:
+        writer = client.writer("experience")
+        write_episode(writer, 50)
+        writer.close()
+    time.sleep(1.0)
+    watcher.send_signal(signal.SIGINT)
+    out, err = watcher.communicate(timeout=10)
+    assert watcher.returncode == 0 and "Traceback" not in err
+    assert out.count("table experience") >= 2 and "inserts/s" in out
