@@ -5,6 +5,7 @@ replay:
       max_size: 1000000
       sampler: uniform
       remover: fifo
+      max_times_sampled: 0   # 0: items leave only by FIFO eviction
       # 32 samples per insert with 10% tolerance; sampling starts at 1000 items (actor warm-up).
       rate_limiter: {samples_per_insert: 32, min_size_to_sample: 1000, error_buffer: 3200}
       signature:

@@ -8,6 +8,7 @@ Only the replay server's section exists so far:
           max_size: 1000000
           sampler: uniform          # the only sampler
           remover: fifo             # the only remover
+          max_times_sampled: 0      # delete an item once sampled this often; 0: never
           rate_limiter: {samples_per_insert: 32, min_size_to_sample: 1000, error_buffer: 3200}
           signature:
             stacked: obs            # the field each item stacks `stack` steps of
@@ -120,7 +121,15 @@ def _signature(value, where: str) -> Signature:
 
 
 def _table(value, where: str) -> TableConfig:
-    keys = {"name", "max_size", "sampler", "remover", "rate_limiter", "signature"}
+    keys = {
+        "name",
+        "max_size",
+        "sampler",
+        "remover",
+        "max_times_sampled",
+        "rate_limiter",
+        "signature",
+    }
     value = _mapping(value, where, keys, {"name", "max_size", "rate_limiter", "signature"})
     try:
         return TableConfig(
@@ -130,6 +139,9 @@ def _table(value, where: str) -> TableConfig:
             signature=_signature(value["signature"], f"{where}.signature"),
             sampler=value.get("sampler", "uniform"),
             remover=value.get("remover", "fifo"),
+            max_times_sampled=_int(
+                value.get("max_times_sampled", 0), f"{where}.max_times_sampled", 0
+            ),
         )
     except ValueError as error:
         if isinstance(error, ConfigError):

@@ -241,6 +241,12 @@ def test_stats_of_a_server_that_is_not_there(tmp_path):
             "max_size: expected a whole number >= 1, got -1",
         ),
         ("[1, 2", "not valid YAML"),
+        (
+            "replay:\n  tables:\n    - name: x\n      max_size: 5\n      max_times_sampled: -1\n"
+            "      rate_limiter: {min_size_to_sample: 1}\n"
+            "      signature: {fields: {obs: {dtype: float32}}}",
+            "max_times_sampled: expected a whole number >= 0, got -1",
+        ),
     ],
 )
 def test_a_bad_config_is_a_message_not_a_traceback(tmp_path, config, message):

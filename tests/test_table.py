@@ -20,11 +20,12 @@ SIGNATURE = Signature(
 )
 
 
-def make_table(max_size=1000, limiter=None, seed=0):
-    return Table(
-        TableConfig("experience", max_size, limiter or RateLimiterConfig.min_size(1), SIGNATURE),
-        seed=seed,
+def make_table(max_size=1000, limiter=None, seed=0, max_times_sampled=0):
+    limiter = limiter or RateLimiterConfig.min_size(1)
+    config = TableConfig(
+        "experience", max_size, limiter, SIGNATURE, max_times_sampled=max_times_sampled
     )
+    return Table(config, seed=seed)
 
 
 def steps_of(episode, first, n, length):
@@ -194,3 +195,32 @@ def test_sampling_waits_for_min_size_and_close_cancels():
     table.close()
     with pytest.raises(Cancelled):
         table.sample(1, timeout=1)
+
+
+def test_items_sampled_max_times_sampled_times_are_deleted():
+    table = make_table(max_times_sampled=1)
+    insert_episode(table, 1, 10, chunk=4)
+    seen = [int(table.sample(1, timeout=1)["action"][0]) for _ in range(10)]
+    assert sorted(seen) == list(range(10))  # each item once, then gone
+    stats = table.stats()
+    assert (stats["size"], stats["deletes"], stats["samples"]) == (0, 10, 10)
+    assert stats["chunks"] == 0 and stats["episodes"] == 0  # everything freed
+    with pytest.raises(DeadlineExceeded):
+        table.sample(1, timeout=0.05)
+
+
+def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
+    table = make_table(max_size=6, max_times_sampled=3, seed=1)
+    rng = np.random.default_rng(0)
+    first, sampled_away = 0, False
+    for _ in range(40):  # enough to wrap and compact the ring many times
+        n = int(rng.integers(1, 5))
+        items = list(range(max(0, first - 1), first + n - 1))
+        table.insert(1, first, n, columns(steps_of(1, first, n, 10**6)), items, timeout=1)
+        first += n
+        if table.size:
+            check_batch(table.sample(int(rng.integers(1, 4)), timeout=1), {1: 10**6})
+        stats = table.stats()
+        assert stats["size"] <= 6 and stats["size"] == stats["inserts"] - stats["deletes"]
+        sampled_away |= stats["inserts"] >= 6 and stats["size"] < 6  # not by FIFO
+    assert sampled_away

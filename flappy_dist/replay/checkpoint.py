@@ -77,8 +77,7 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
                         out, b"CHNK", _json(head), stacked, *(v.tobytes() for v in values.values())
                     )
                     records += 1
-            episodes, steps = snap["items"]
-            _record(out, b"ITEM", episodes.astype("<i8").tobytes(), steps.astype("<i8").tobytes())
+            _record(out, b"ITEM", *(column.astype("<i8").tobytes() for column in snap["items"]))
             records += 1
         version, blob, metadata = params
         _record(out, b"PARA", _json({"version": version, "metadata": metadata}), blob)
@@ -149,10 +148,9 @@ def read(path) -> tuple[list[dict], tuple]:
                 (head["first_step"], head["steps"], stacked, values)
             )
         elif kind == b"ITEM":
-            half = len(payload) // 2
-            snapshots[-1]["items"] = (
-                np.frombuffer(bytes(payload[:half]), "<i8"),
-                np.frombuffer(bytes(payload[half:]), "<i8"),
+            third = len(payload) // 3  # episode ids, steps, times sampled
+            snapshots[-1]["items"] = tuple(
+                np.frombuffer(bytes(payload[i * third : (i + 1) * third]), "<i8") for i in range(3)
             )
         elif kind == b"PARA":
             meta, blob = _split_json(payload)

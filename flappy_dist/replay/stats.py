@@ -2,6 +2,8 @@
 
 import json
 import math
+import signal
+import threading
 import time
 
 
@@ -65,16 +67,19 @@ def show(client, as_json: bool, watch: float | None) -> int:
     if as_json or not watch:
         print(json.dumps(_json_safe(info)) if as_json else format_info(info))
         return 0
-    try:
-        while True:
-            before, start = info, time.monotonic()
-            time.sleep(watch)
-            info = info_dict(client.server_info())
-            elapsed = time.monotonic() - start
-            rates = {
-                t["name"]: {key: (t[key] - b[key]) / elapsed for key in ("inserts", "samples")}
-                for t, b in zip(info["tables"], before["tables"], strict=True)
-            }
-            print("\033[2J\033[H" + format_info(info, rates), flush=True)
-    except KeyboardInterrupt:
-        return 0
+    # Ctrl-C or SIGTERM ends the loop between two refreshes, never inside a gRPC call.
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    print(format_info(info), flush=True)
+    while True:
+        before, start = info, time.monotonic()
+        if stop.wait(watch):
+            return 0
+        info = info_dict(client.server_info())
+        elapsed = time.monotonic() - start
+        rates = {
+            t["name"]: {key: (t[key] - b[key]) / elapsed for key in ("inserts", "samples")}
+            for t, b in zip(info["tables"], before["tables"], strict=True)
+        }
+        print("\033[2J\033[H" + format_info(info, rates), flush=True)

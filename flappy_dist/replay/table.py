@@ -57,8 +57,14 @@ class TableConfig:
     signature: Signature
     sampler: str = "uniform"
     remover: str = "fifo"
+    max_times_sampled: int = 0  # an item sampled this often is deleted; 0: never
 
     def __post_init__(self):
+        if self.max_times_sampled < 0:
+            raise ValueError(
+                f"table {self.name!r}: max_times_sampled must be >= 0 (0: no limit), "
+                f"got {self.max_times_sampled}"
+            )
         if self.max_size < 1:
             raise ValueError(f"table {self.name!r}: max_size must be >= 1, got {self.max_size}")
         if self.sampler != "uniform":
@@ -112,11 +118,17 @@ class Table:
         self._cond = threading.Condition()
         self.limiter = RateLimiter(config.rate_limiter, self._cond)
         self._rng = np.random.default_rng(seed)
-        capacity = config.max_size
+        # Items live in a ring in insertion order (FIFO). Items deleted for max_times_sampled
+        # leave dead slots, so the ring then has room for twice max_size and is compacted when
+        # it fills.
+        capacity = config.max_size * (2 if config.max_times_sampled else 1)
         self._item_episode = np.empty(capacity, dtype=object)
         self._item_step = np.zeros(capacity, dtype=np.int64)
-        self._head = 0  # ring position of the oldest item
-        self._size = 0
+        self._times_sampled = np.zeros(capacity, dtype=np.int64)
+        self._alive = np.zeros(capacity, dtype=bool)
+        self._head = 0  # ring position of the oldest slot
+        self._slots = 0  # slots in use, dead ones included
+        self._size = 0  # live items
         self._episodes: dict[int, _Episode] = {}
         self.episodes_started = 0
         self.chunks_stored = 0
@@ -236,26 +248,51 @@ class Table:
         if self._size == self.config.max_size:
             self._delete_oldest()
             deleted = 1
+        if self._slots == len(self._alive):
+            self._compact()
         for i in episode.chunk_range(*self._window(t)):
             episode.chunks[i].refs += 1
         episode.next_item = t + 1
-        position = (self._head + self._size) % self.config.max_size
+        position = (self._head + self._slots) % len(self._alive)
         self._item_episode[position] = episode
         self._item_step[position] = t
+        self._times_sampled[position] = 0
+        self._alive[position] = True
+        self._slots += 1
         self._size += 1
         return deleted
 
-    # --- removing ----------------------------------------------------------------------------
-
     def _delete_oldest(self) -> None:
-        episode = self._item_episode[self._head]
-        t = int(self._item_step[self._head])
-        self._item_episode[self._head] = None
-        self._head = (self._head + 1) % self.config.max_size
+        while not self._alive[self._head]:  # slots of items already deleted
+            self._head = (self._head + 1) % len(self._alive)
+            self._slots -= 1
+        self._delete(self._head)
+        self._head = (self._head + 1) % len(self._alive)
+        self._slots -= 1
+
+    def _delete(self, position: int) -> None:
+        episode = self._item_episode[position]
+        t = int(self._item_step[position])
+        self._item_episode[position] = None
+        self._alive[position] = False
         self._size -= 1
         for i in episode.chunk_range(*self._window(t)):
             episode.chunks[i].refs -= 1
         self._release(episode)
+
+    def _live_positions(self) -> np.ndarray:
+        """Ring positions of the live items, oldest first."""
+        positions = (self._head + np.arange(self._slots)) % len(self._alive)
+        return positions if self._size == self._slots else positions[self._alive[positions]]
+
+    def _compact(self) -> None:
+        """Move the live items to the front of the ring, in order."""
+        live = self._live_positions()
+        for array in (self._item_episode, self._item_step, self._times_sampled, self._alive):
+            array[: len(live)] = array[live]
+        self._item_episode[len(live) :] = None
+        self._alive[len(live) :] = False
+        self._head, self._slots = 0, len(live)
 
     def _end(self, episode: _Episode) -> None:
         episode.ended = True
@@ -290,12 +327,23 @@ class Table:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
             self.limiter.wait_to_sample(batch_size, timeout)
-            positions = self._head + self._rng.integers(0, self._size, batch_size)
-            positions %= len(self._item_step)
+            live = self._live_positions()
+            positions = live[self._rng.integers(0, len(live), batch_size)]
             plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
-            self.limiter.record(samples=batch_size)
+            self.limiter.record(samples=batch_size, deletes=self._count_samples(positions))
         # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
         return self._assemble(plans)
+
+    def _count_samples(self, positions: np.ndarray) -> int:
+        """Count the samples of each item; delete those sampled max_times_sampled times."""
+        limit = self.config.max_times_sampled
+        if not limit:
+            return 0
+        np.add.at(self._times_sampled, positions, 1)
+        spent = np.unique(positions[self._times_sampled[positions] >= limit])
+        for position in spent.tolist():
+            self._delete(position)
+        return len(spent)
 
     def _read_plan(self, episode: _Episode, t) -> tuple[int, list[_Chunk]]:
         t = int(t)
@@ -369,7 +417,8 @@ class Table:
         """Drop every item, chunk and episode and zero the limiter's counters."""
         with self._cond:
             self._item_episode[:] = None
-            self._head = self._size = 0
+            self._alive[:] = False
+            self._head = self._slots = self._size = 0
             self._episodes.clear()
             self.stored_bytes = self.raw_bytes = self.chunks_stored = 0
             rl = self.limiter
@@ -380,7 +429,7 @@ class Table:
         """Everything a checkpoint needs, taken at one instant (chunks are immutable)."""
         with self._cond:
             rl = self.limiter
-            positions = (self._head + np.arange(self._size)) % self.config.max_size
+            positions = self._live_positions()
             item_episodes = np.array([self._item_episode[p].id for p in positions], np.int64)
             return {
                 "name": self.config.name,
@@ -398,7 +447,11 @@ class Table:
                     }
                     for e in self._episodes.values()
                 ],
-                "items": (item_episodes, self._item_step[positions].copy()),
+                "items": (
+                    item_episodes,
+                    self._item_step[positions].copy(),
+                    self._times_sampled[positions].copy(),
+                ),
             }
 
     def restore(self, snap: dict) -> None:
@@ -409,8 +462,9 @@ class Table:
                 episode = self._open_episode(saved["id"])
                 for first_step, steps, stacked, values in saved["chunks"]:
                     self._store(episode, _Chunk(first_step, steps, stacked, values))
-            for episode_id, t in zip(*snap["items"], strict=True):
+            for episode_id, t, times in zip(*snap["items"], strict=True):
                 self._add_item(self._episodes[int(episode_id)], int(t))
+                self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
             for saved in snap["episodes"]:
                 episode = self._episodes[saved["id"]]
                 episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]
