@@ -327,8 +327,11 @@ class Table:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
             self.limiter.wait_to_sample(batch_size, timeout)
-            live = self._live_positions()
-            positions = live[self._rng.integers(0, len(live), batch_size)]
+            draws = self._rng.integers(0, self._size, batch_size)
+            if self._size == self._slots:  # no dead slots: no need to list the live ones
+                positions = (self._head + draws) % len(self._alive)
+            else:
+                positions = self._live_positions()[draws]
             plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
             self.limiter.record(samples=batch_size, deletes=self._count_samples(positions))
         # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
