@@ -98,6 +98,22 @@ def take_checkpoint(args) -> int:
     return 0
 
 
+def add_server_arguments(parser, timeout: float) -> None:
+    """--server and --timeout, for the commands that talk to a replay server."""
+    parser.add_argument(
+        "--server",
+        type=address,
+        default="127.0.0.1:8000",
+        help="HOST:PORT of the server (default 127.0.0.1:8000)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=timeout,
+        help=f"seconds to wait for the server (default {timeout:g})",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flappy-dist",
@@ -151,15 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="ask a replay server to write a checkpoint now; prints its path",
         description="Ask a replay server (started with --checkpoint-dir) to write a checkpoint.",
     )
-    ckpt.add_argument(
-        "--server",
-        type=address,
-        default="127.0.0.1:8000",
-        help="HOST:PORT of the server (default 127.0.0.1:8000)",
-    )
-    ckpt.add_argument(
-        "--timeout", type=float, default=600.0, help="seconds to wait for it (default 600)"
-    )
+    add_server_arguments(ckpt, timeout=600.0)
     ckpt.set_defaults(run=take_checkpoint)
 
     show = roles.add_parser(
@@ -168,12 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Per table: size, inserts, samples, the limiter and its blocked time, "
         "stored against raw bytes; the parameter version; writers, samplers, uptime.",
     )
-    show.add_argument(
-        "--server",
-        type=address,
-        default="127.0.0.1:8000",
-        help="HOST:PORT of the server (default 127.0.0.1:8000)",
-    )
+    add_server_arguments(show, timeout=5.0)
     show.add_argument(
         "--json", action="store_true", help="print one JSON object and nothing else on stdout"
     )
@@ -182,9 +185,6 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="SECONDS",
         help="refresh every SECONDS with rates per second, until Ctrl-C",
-    )
-    show.add_argument(
-        "--timeout", type=float, default=5.0, help="seconds to wait for the server (default 5)"
     )
     show.set_defaults(run=stats)
 

@@ -16,7 +16,18 @@ def flappy_dist(*args, timeout=300):
     )
 
 
-@pytest.mark.parametrize("args", [["--help"], ["bench", "--help"], ["bench", "env", "--help"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--help"],
+        ["server", "--help"],
+        ["stats", "--help"],
+        ["checkpoint", "--help"],
+        ["bench", "--help"],
+        ["bench", "env", "--help"],
+        ["bench", "replay", "--help"],
+    ],
+)
 def test_help(args):
     result = flappy_dist(*args)
     assert result.returncode == 0 and "usage: flappy-dist" in result.stdout
