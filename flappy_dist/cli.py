@@ -98,6 +98,12 @@ def take_checkpoint(args) -> int:
     return 0
 
 
+def add_json_argument(parser) -> None:
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
+    )
+
+
 def add_server_arguments(parser, timeout: float) -> None:
     """--server and --timeout, for the commands that talk to a replay server."""
     parser.add_argument(
@@ -177,9 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
         "stored against raw bytes; the parameter version; writers, samplers, uptime.",
     )
     add_server_arguments(show, timeout=5.0)
-    show.add_argument(
-        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
-    )
+    add_json_argument(show)
     show.add_argument(
         "--watch",
         type=float,
@@ -197,9 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
         "flappy-bird-gymnasium 0.4.0, measured side by side in one process pinned to one core, "
         "all driven by the scripted policy that survives for hundreds of pipes.",
     )
-    env.add_argument(
-        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
-    )
+    add_json_argument(env)
     env.add_argument(
         "--steps",
         type=positive_int,
@@ -223,9 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fill a replay server with items of real LIDAR frames, sample batches of 256, "
         "then both at once; server memory and CPU per item from /proc; 4.3 MB parameter push/pull.",
     )
-    replay.add_argument(
-        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
-    )
+    add_json_argument(replay)
     replay.add_argument(
         "--envs",
         type=positive_int,

@@ -236,7 +236,11 @@ class Table:
         episode.next_step = chunk.end
         self.chunks_stored += 1
         self.stored_bytes += chunk.nbytes
-        self.raw_bytes += sum(f.nbytes(chunk.steps) for f in self.signature.fields)
+        self.raw_bytes += self._raw_bytes(chunk)
+
+    def _raw_bytes(self, chunk: _Chunk) -> int:
+        """What a chunk holds once decompressed."""
+        return sum(f.nbytes(chunk.steps) for f in self.signature.fields)
 
     def _window(self, t: int) -> tuple[int, int]:
         """First and last step that item t reads."""
@@ -309,7 +313,7 @@ class Table:
             episode.chunks.pop(0)
             episode.firsts.pop(0)
             self.stored_bytes -= chunk.nbytes
-            self.raw_bytes -= sum(f.nbytes(chunk.steps) for f in self.signature.fields)
+            self.raw_bytes -= self._raw_bytes(chunk)
             self.chunks_stored -= 1
         if episode.ended and not episode.chunks:
             del self._episodes[episode.id]
