@@ -147,6 +147,7 @@ def test_checkpoint_records_refuse_tampering(tmp_path):
             "samples": 0,
             "deletes": 0,
             "episodes_started": 0,
+            "dictionary": b"",
             "episodes": [],
             "items": (np.zeros(0, np.int64), np.zeros(0, np.int64)),
         }

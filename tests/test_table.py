@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
-from flappy_dist.replay.table import InvalidInsert, Signature, Table, TableConfig
+from flappy_dist.replay.table import DICTIONARY_ROWS, InvalidInsert, Signature, Table, TableConfig
 
 STACK = 4
 SIGNATURE = Signature(
@@ -224,3 +225,21 @@ def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
         assert stats["size"] <= 6 and stats["size"] == stats["inserts"] - stats["deletes"]
         sampled_away |= stats["inserts"] >= 6 and stats["size"] < 6  # not by FIFO
     assert sampled_away
+
+
+def test_blocks_and_the_dictionary_survive_a_checkpoint(tmp_path):
+    """More chunks than DICTIONARY_ROWS (the first packed without the dictionary, the later ones
+    against it), windows across block and chunk edges: the same items before and after a
+    checkpoint file is written, read and restored."""
+    lengths = {e: 150 + e for e in range(1, 11)}
+    table = make_table(max_size=5000)
+    for episode, length in lengths.items():
+        insert_episode(table, episode, length, chunk=20)  # blocks of 16 and 4 steps
+    assert table.stats()["chunks"] > DICTIONARY_ROWS and table._dictionary  # both kinds held
+    check_batch(table.sample(3000, timeout=1), lengths)
+    path = checkpoint.write(tmp_path, [table.snapshot()], (0, b"", {}))
+    (snap,), _ = checkpoint.read(path)
+    restored = make_table(max_size=5000)
+    restored.restore(snap)
+    assert stats_without_time(restored) == stats_without_time(table)
+    check_batch(restored.sample(3000, timeout=1), lengths)

@@ -20,7 +20,7 @@ import numpy as np
 SUFFIX = ".fdckpt"
 _HEADER = struct.Struct("<4sQ")
 _CRC = struct.Struct("<I")
-FORMAT = 1
+FORMAT = 2  # 2: blocks of BLOCK_STEPS steps and the table's lz4 dictionary
 
 
 class CorruptCheckpoint(ValueError):
@@ -54,27 +54,25 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
         records += 1
         for snap in snapshots:
-            _record(
-                out,
-                b"TABL",
-                _json({k: v for k, v in snap.items() if k not in ("episodes", "items")}),
-            )
+            meta = {k: v for k, v in snap.items() if k not in ("episodes", "items", "dictionary")}
+            _record(out, b"TABL", _json(meta), snap["dictionary"])
             records += 1
             for episode in snap["episodes"]:
                 meta = {k: v for k, v in episode.items() if k != "chunks"}
                 meta["chunks"] = len(episode["chunks"])
                 _record(out, b"EPIS", _json(meta))
                 records += 1
-                for first_step, steps, stacked, values in episode["chunks"]:
+                for first_step, steps, blocks, with_dictionary, values in episode["chunks"]:
                     layout = [[n, v.dtype.str, list(v.shape)] for n, v in values.items()]
                     head = {
                         "first_step": first_step,
                         "steps": steps,
-                        "stacked": len(stacked),
+                        "blocks": [len(b) for b in blocks],
+                        "dictionary": with_dictionary,
                         "values": layout,
                     }
                     _record(
-                        out, b"CHNK", _json(head), stacked, *(v.tobytes() for v in values.values())
+                        out, b"CHNK", _json(head), *blocks, *(v.tobytes() for v in values.values())
                     )
                     records += 1
             _record(out, b"ITEM", *(column.astype("<i8").tobytes() for column in snap["items"]))
@@ -127,15 +125,18 @@ def read(path) -> tuple[list[dict], tuple]:
             if head.get("format") != FORMAT:
                 raise CorruptCheckpoint(f"format {head.get('format')} is not {FORMAT}")
         elif kind == b"TABL":
-            snapshots.append({**_split_json(payload)[0], "episodes": []})
+            meta, dictionary = _split_json(payload)
+            snapshots.append({**meta, "dictionary": bytes(dictionary), "episodes": []})
         elif kind == b"EPIS":
             meta, _ = _split_json(payload)
             meta["chunks"] = []
             snapshots[-1]["episodes"].append(meta)
         elif kind == b"CHNK":
             head, rest = _split_json(payload)
-            stacked = bytes(rest[: head["stacked"]])
-            offset = head["stacked"]
+            blocks, offset = [], 0
+            for length in head["blocks"]:
+                blocks.append(bytes(rest[offset : offset + length]))
+                offset += length
             values = {}
             for name, dtype, shape in head["values"]:
                 dtype = np.dtype(dtype)
@@ -145,7 +146,7 @@ def read(path) -> tuple[list[dict], tuple]:
                 )
                 offset += size
             snapshots[-1]["episodes"][-1]["chunks"].append(
-                (head["first_step"], head["steps"], stacked, values)
+                (head["first_step"], head["steps"], tuple(blocks), head["dictionary"], values)
             )
         elif kind == b"ITEM":
             third = len(payload) // 3  # episode ids, steps, times sampled

@@ -20,8 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flappy_dist.replay.chunk_codec import Field, decode_column, pack, unpack
+from flappy_dist.replay.chunk_codec import BLOCK_STEPS, Field, decode_column, pack, unpack
 from flappy_dist.replay.rate_limiter import RateLimiter, RateLimiterConfig
+
+DICTIONARY_ROWS = 64  # the lz4 dictionary: the last row of each of the first 64 chunks
 
 
 class InvalidInsert(ValueError):
@@ -77,12 +79,13 @@ class TableConfig:
 
 @dataclass(eq=False)
 class _Chunk:
-    """Steps first_step.. of one episode: the stacked field as an lz4 block, the small per-step
-    fields decoded (a few bytes a step), so that sampling decompresses once a chunk."""
+    """Steps first_step.. of one episode: the stacked field as lz4 blocks of BLOCK_STEPS steps,
+    the small per-step fields decoded (a few bytes a step)."""
 
     first_step: int
     steps: int
-    stacked: bytes
+    blocks: tuple[bytes, ...]
+    dictionary: bytes  # what the blocks were compressed against (b"": none)
     values: dict[str, np.ndarray]
     refs: int = 0  # items that read this chunk
 
@@ -92,7 +95,7 @@ class _Chunk:
 
     @property
     def nbytes(self) -> int:
-        return len(self.stacked) + sum(v.nbytes for v in self.values.values())
+        return sum(map(len, self.blocks)) + sum(v.nbytes for v in self.values.values())
 
 
 @dataclass(eq=False)
@@ -130,6 +133,8 @@ class Table:
         self._slots = 0  # slots in use, dead ones included
         self._size = 0  # live items
         self._episodes: dict[int, _Episode] = {}
+        self._dictionary = b""  # made from the first chunks' rows, then kept for good
+        self._dictionary_rows: list[np.ndarray] = []
         self.episodes_started = 0
         self.chunks_stored = 0
         self.stored_bytes = 0  # compressed bytes of the chunks held now
@@ -206,8 +211,23 @@ class Table:
             )
         # Decoding checks every column (ChunkError names the field), the stacked one included.
         values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
-        stacked = pack(values.pop(self.signature.stacked))
-        return _Chunk(-1, steps, stacked, values)
+        stacked = values.pop(self.signature.stacked)
+        dictionary = self._compression_dictionary(stacked)
+        return _Chunk(-1, steps, pack(stacked, dictionary), dictionary, values)
+
+    def _compression_dictionary(self, rows: np.ndarray) -> bytes:
+        """The lz4 dictionary to pack a new chunk against. The first DICTIONARY_ROWS chunks each
+        give their last row and are packed without one; every later chunk is packed against
+        those rows, which come from many moments of many episodes (the first rows of a game,
+        before any pipe is in view, would make a poor dictionary)."""
+        with self._cond:
+            if self._dictionary:
+                return self._dictionary
+            self._dictionary_rows.append(rows[-1].copy())
+            if len(self._dictionary_rows) == DICTIONARY_ROWS:
+                self._dictionary = np.stack(self._dictionary_rows).tobytes()
+                self._dictionary_rows = []
+            return b""
 
     def _check_items(self, episode_id, episode, items, stored) -> None:
         next_item = episode.next_item if episode else 0
@@ -352,38 +372,57 @@ class Table:
             self._delete(position)
         return len(spent)
 
-    def _read_plan(self, episode: _Episode, t) -> tuple[int, list[_Chunk]]:
+    def _read_plan(self, episode: _Episode, t) -> tuple[int, list[tuple[_Chunk, int]]]:
+        """Item t's step and the (chunk, block index) pairs that hold its window, in order."""
         t = int(t)
-        return t, [episode.chunks[i] for i in episode.chunk_range(*self._window(t))]
+        lo, hi = self._window(t)
+        pieces = []
+        for i in episode.chunk_range(lo, hi):
+            chunk = episode.chunks[i]
+            first = max(lo, chunk.first_step) - chunk.first_step
+            last = min(hi, chunk.end - 1) - chunk.first_step
+            pieces.extend((chunk, b) for b in range(first // BLOCK_STEPS, last // BLOCK_STEPS + 1))
+        return t, pieces
 
     def _assemble(self, plans) -> "SampledRows":
         sig = self.signature
-        offsets: dict[int, int] = {}  # id(chunk) -> its first row in the concatenation
+        block_rows: dict[tuple[int, int], int] = {}  # (id(chunk), block) -> its first row
+        value_rows: dict[int, int] = {}  # id(chunk) -> the first row of its small fields
+        blocks: list[tuple[bytes, int]] = []
         chunks: list[_Chunk] = []
-        rows_so_far = 0
-        width = max(len(read) for _, read in plans)
-        firsts = np.full((len(plans), width), np.iinfo(np.int64).max)  # per item, its chunks
+        width = max(len(pieces) for _, pieces in plans)
+        firsts = np.full((len(plans), width), np.iinfo(np.int64).max)  # per item, its blocks
         bases = np.zeros((len(plans), width), dtype=np.int64)  # row of step s: bases + s
+        value_bases = np.zeros((len(plans), width), dtype=np.int64)  # the same, small fields
         steps = np.empty(len(plans), dtype=np.int64)
-        for i, (t, read) in enumerate(plans):
+        rows_so_far = values_so_far = 0
+        for i, (t, pieces) in enumerate(plans):
             steps[i] = t
-            for k, chunk in enumerate(read):
-                row = offsets.get(id(chunk))
+            for k, (chunk, b) in enumerate(pieces):
+                first = chunk.first_step + b * BLOCK_STEPS
+                row = block_rows.get((id(chunk), b))
                 if row is None:
-                    row = offsets[id(chunk)] = rows_so_far
-                    rows_so_far += chunk.steps
+                    row = block_rows[id(chunk), b] = rows_so_far
+                    length = min(BLOCK_STEPS, chunk.end - first)
+                    rows_so_far += length
+                    blocks.append((chunk.blocks[b], length, chunk.dictionary))
+                value_row = value_rows.get(id(chunk))
+                if value_row is None:
+                    value_row = value_rows[id(chunk)] = values_so_far
+                    values_so_far += chunk.steps
                     chunks.append(chunk)
-                firsts[i, k] = chunk.first_step
-                bases[i, k] = row - chunk.first_step
+                firsts[i, k] = first
+                bases[i, k] = row - first
+                value_bases[i, k] = value_row - chunk.first_step
         # Steps t - stack + 1 .. t + 1; before step 0 the episode's step 0 repeats.
         window = np.maximum(steps[:, None] + np.arange(2 - sig.stack - 1, 2), 0)
         holder = (window[:, :, None] >= firsts[:, None, :]).sum(axis=2) - 1
         rows = np.take_along_axis(bases, holder, axis=1) + window
-        stacked_field = sig.field(sig.stacked)
-        frames = np.concatenate([unpack(stacked_field, c.stacked, c.steps) for c in chunks])
+        frames = unpack(sig.field(sig.stacked), blocks)
         used, inverse = np.unique(rows, return_inverse=True)
+        at_t = np.take_along_axis(value_bases, holder[:, -2:-1], axis=1)[:, 0] + steps
         fields = {
-            name: np.concatenate([c.values[name] for c in chunks])[rows[:, -2]]
+            name: np.concatenate([c.values[name] for c in chunks])[at_t]
             for name in chunks[0].values
         }
         return SampledRows(frames[used], inverse.reshape(rows.shape).astype(np.int32), fields)
@@ -444,13 +483,17 @@ class Table:
                 "samples": rl.samples,
                 "deletes": rl.deletes,
                 "episodes_started": self.episodes_started,
+                "dictionary": self._dictionary,
                 "episodes": [
                     {
                         "id": e.id,
                         "next_step": e.next_step,
                         "next_item": e.next_item,
                         "ended": e.ended,
-                        "chunks": [(c.first_step, c.steps, c.stacked, c.values) for c in e.chunks],
+                        "chunks": [
+                            (c.first_step, c.steps, c.blocks, bool(c.dictionary), c.values)
+                            for c in e.chunks
+                        ],
                     }
                     for e in self._episodes.values()
                 ],
@@ -465,10 +508,12 @@ class Table:
         """Replace the contents with a snapshot's: items in their FIFO order, counters as saved."""
         with self._cond:
             self.reset()
+            self._dictionary = snap["dictionary"]
             for saved in snap["episodes"]:
                 episode = self._open_episode(saved["id"])
-                for first_step, steps, stacked, values in saved["chunks"]:
-                    self._store(episode, _Chunk(first_step, steps, stacked, values))
+                for first_step, steps, blocks, packed_with_dictionary, values in saved["chunks"]:
+                    dictionary = self._dictionary if packed_with_dictionary else b""
+                    self._store(episode, _Chunk(first_step, steps, blocks, dictionary, values))
             for episode_id, t, times in zip(*snap["items"], strict=True):
                 self._add_item(self._episodes[int(episode_id)], int(t))
                 self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
