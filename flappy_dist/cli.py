@@ -15,6 +15,76 @@ def positive_int(text: str) -> int:
     return value
 
 
+def nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def private_zone(text: str) -> int | None:
+    if text.lower() in ("none", "null"):
+        return None
+    if text not in ("0", "15", "30"):
+        raise argparse.ArgumentTypeError(f"expected none, 0, 15 or 30, got {text!r}")
+    return int(text)
+
+
+def run_eval(args) -> int:
+    import torch
+
+    from flappy_dist.agent import WeightsError, load_model
+    from flappy_dist.evaluate import evaluate, evaluate_reference
+
+    torch.set_num_threads(args.threads)
+    try:
+        model = load_model(args.checkpoint)
+        if args.reference:
+            result = evaluate_reference(model, args.episodes, args.score_limit, args.seed)
+        else:
+            result = evaluate(
+                model, args.episodes, args.score_limit, args.seed, args.private_zone, args.envs
+            )
+    except (WeightsError, RuntimeError) as error:
+        print(f"flappy-dist eval: {error}", file=sys.stderr)
+        return 1
+    result = {"checkpoint": args.checkpoint, "reference_env": args.reference, **result}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        crashes = ", ".join(f"{k} {v}" for k, v in result["crashes"].items() if v)
+        print(
+            f"{args.checkpoint}: {result['episodes']} episodes, mean {result['mean_score']:.1f} "
+            f"pipes, max {result['max_score']}, {result['steps']:,} steps; ended by: {crashes}"
+        )
+        print("scores:", " ".join(map(str, result["scores"])))
+    return 0
+
+
+def import_keras(args) -> int:
+    import torch
+
+    from flappy_dist.agent import load_keras_weights
+    from flappy_dist.agent.keras import KerasWeightsError
+    from flappy_dist.agent.weights import model_record
+
+    try:
+        model = load_keras_weights(args.input)
+    except KerasWeightsError as error:
+        print(f"flappy-dist import-keras: {error}", file=sys.stderr)
+        return 1
+    torch.save(model_record(model), args.output)
+    c = model.config
+    print(
+        f"wrote {args.output}: T={c.frames}, reduction {c.reduction}, "
+        f"{sum(p.numel() for p in model.parameters()):,} parameters"
+    )
+    return 0
+
+
 def bench_env(args) -> int:
     from flappy_dist.bench import env
 
@@ -191,6 +261,63 @@ def build_parser() -> argparse.ArgumentParser:
         help="refresh every SECONDS with rates per second, until Ctrl-C",
     )
     show.set_defaults(run=stats)
+
+    evaluation = roles.add_parser(
+        "eval",
+        help="play greedy episodes with a checkpoint and report pipes per episode",
+        description="Greedy evaluation: per-episode scores (pipes passed), mean, max, steps and "
+        "what ended each episode (upper pipe, lower pipe, ground, or the score limit).",
+    )
+    evaluation.add_argument(
+        "--checkpoint",
+        required=True,
+        help="a .pt model or learner checkpoint, a Keras .h5 file, or paper:NAME "
+        "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights)",
+    )
+    evaluation.add_argument(
+        "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"
+    )
+    evaluation.add_argument(
+        "--score-limit",
+        type=positive_int,
+        default=1000,
+        help="end an episode at this many pipes (default 1000)",
+    )
+    evaluation.add_argument(
+        "--seed", type=int, default=0, help="seed of the first env; env j gets seed + j (default 0)"
+    )
+    evaluation.add_argument(
+        "--private-zone",
+        type=private_zone,
+        default=15,
+        help="none, 0, 15 or 30 (default 15); changes rewards only, not what the bird sees",
+    )
+    evaluation.add_argument(
+        "--envs",
+        type=positive_int,
+        default=64,
+        help="episodes played side by side in one vector env (default 64)",
+    )
+    evaluation.add_argument(
+        "--reference",
+        action="store_true",
+        help="play on the authors' env (flappy-bird-gymnasium 0.4.0) instead, one at a time",
+    )
+    evaluation.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+    )
+    add_json_argument(evaluation)
+    evaluation.set_defaults(run=run_eval)
+
+    keras = roles.add_parser(
+        "import-keras",
+        help="convert the authors' Keras .h5 weights to a flappy-dist .pt model",
+        description="Read a motion-transformer .h5 file (as shipped in flappy-bird-gymnasium "
+        "0.4.0, needs h5py) and write it as a flappy-dist model file.",
+    )
+    keras.add_argument("input", metavar="IN.h5", help="the Keras weights file")
+    keras.add_argument("output", metavar="OUT.pt", help="the model file to write")
+    keras.set_defaults(run=import_keras)
 
     bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
     targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)

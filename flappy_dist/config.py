@@ -1,7 +1,10 @@
 """Typed configuration read from YAML (configs/*.yaml); every bad value is named in the error.
 
-Only the replay server's section exists so far:
+A config has four sections, each optional but ``replay`` (defaults are the paper's Table 4):
 
+    model:   {frames: 16, embed_dim: 128, num_heads: 6, ...}       ModelConfig
+    actor:   {envs: 16, private_zone: 15, ...}                     ActorConfig
+    learner: {batch_size: 256, learning_rate: 0.0003, ...}         LearnerConfig
     replay:
       tables:
         - name: experience
@@ -19,10 +22,13 @@ Only the replay server's section exists so far:
               reward: {dtype: float32}
               terminal: {dtype: bool}
 
-A rate limiter with only ``min_size_to_sample`` is Reverb's MinSize.
+A rate limiter with only ``min_size_to_sample`` is Reverb's MinSize. ``--set section.key=value``
+on the command line overrides one value (parsed as YAML: ``--set learner.batch_size=64``).
 """
 
+import dataclasses
 import pathlib
+import typing
 
 import numpy as np
 import yaml
@@ -151,7 +157,10 @@ def _table(value, where: str) -> TableConfig:
 
 def replay_tables(path) -> list[TableConfig]:
     """The tables of the ``replay`` section of a config file."""
-    data = load_yaml(path)
+    return _tables(load_yaml(path), path)
+
+
+def _tables(data: dict, path) -> list[TableConfig]:
     replay = _mapping(data.get("replay"), f"{path}: replay", {"tables"}, {"tables"})
     tables = replay["tables"]
     if not isinstance(tables, list) or not tables:
@@ -161,3 +170,182 @@ def replay_tables(path) -> list[TableConfig]:
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: replay.tables: table names must differ, got {names}")
     return parsed
+
+
+PRIVATE_ZONES = (None, 0, 15, 30)
+REDUCTIONS = ("avg", "max", "last")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The motion transformer (SPEC section 2)."""
+
+    frames: int = 16  # T: frames of episodic memory the network sees, newest last
+    embed_dim: int = 128
+    num_heads: int = 6
+    head_dim: int = 128  # dims per attention head (the paper's: not embed_dim / num_heads)
+    num_layers: int = 2  # encoder blocks
+    ff_mult: int = 4  # the MLP of a block is ff_mult * embed_dim wide
+    reduction: str = "avg"  # how the T outputs become one: avg, max or last
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        _positive(self, "frames", "embed_dim", "num_heads", "head_dim", "num_layers", "ff_mult")
+        _one_of("reduction", self.reduction, REDUCTIONS)
+        _between("dropout", self.dropout, 0.0, 0.99)
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorConfig:
+    """One actor process: a vector env, Boltzmann exploration, a replay writer per env."""
+
+    envs: int = 16  # games stepped together, inference batched over them
+    private_zone: int | None = 15  # x of the paper's Equation (12); None: no penalty
+    score_limit: int | None = None  # end (truncate) an episode at this many pipes; None: never
+    warmup_steps: int = 1000  # env steps of random actions first (the paper: 1000 per actor)
+    temp_init: float = 0.5  # Boltzmann temperature at the start
+    temp_min: float = 0.01
+    temp_decay: float = 0.999999  # temperature factor per env step
+    param_pull_steps: int = 400  # env steps between checks for newer weights
+    chunk_length: int = 64  # steps per chunk sent to the replay server
+    table: str = "experience"
+
+    def __post_init__(self):
+        _positive(self, "envs", "param_pull_steps", "chunk_length")
+        _one_of("private_zone", self.private_zone, PRIVATE_ZONES)
+        _between("temp_decay", self.temp_decay, 0.0, 1.0)
+        if not 0 < self.temp_min <= self.temp_init:
+            raise ValueError(f"temp_min must be > 0 and <= temp_init, got {self.temp_min}")
+        if self.score_limit is not None and self.score_limit < 1:
+            raise ValueError(f"score_limit must be >= 1 or null, got {self.score_limit}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """The train step of SPEC section 2 and how often the learner publishes and saves."""
+
+    batch_size: int = 256
+    train_steps: int = 1_000_000  # the cosine schedule reaches 0 here; the learner stops
+    learning_rate: float = 3e-4
+    warmup_steps: int = 1000  # linear learning-rate warm-up, then cosine decay
+    weight_decay: float = 1e-4  # AdamW; not on biases, LayerNorm or the position embedding
+    global_clipnorm: float = 1.0
+    gamma: float = 0.99
+    tau: float = 0.005  # EMA (target network) step after every update
+    publish_every: int = 100  # updates between publications of the EMA weights
+    checkpoint_every: int = 5000  # updates between checkpoints (and one at the end)
+    log_every: int = 100  # updates between TensorBoard points and progress lines
+    prefetch: int = 4  # batches the sampler thread keeps ready
+    table: str = "experience"
+
+    def __post_init__(self):
+        _positive(self, "batch_size", "train_steps", "publish_every", "checkpoint_every")
+        _positive(self, "log_every", "prefetch")
+        _between("gamma", self.gamma, 0.0, 1.0)
+        _between("learning_rate", self.learning_rate, 0.0, 1.0)
+        _between("tau", self.tau, 0.0, 1.0)
+        if self.warmup_steps >= self.train_steps:
+            raise ValueError(
+                f"warmup_steps ({self.warmup_steps}) must be < train_steps ({self.train_steps})"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    model: ModelConfig
+    actor: ActorConfig
+    learner: LearnerConfig
+    tables: tuple[TableConfig, ...]
+
+
+def _positive(config, *names) -> None:
+    for name in names:
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+
+
+def _one_of(name, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def _between(name, value, low, high) -> None:
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}")
+
+
+def _dataclass_section(cls, value, where: str):
+    """``cls`` from a YAML mapping: unknown keys, wrong types and bad values named."""
+    value = {} if value is None else value
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    value = _mapping(value, where, set(fields), set())
+    kwargs = {}
+    for key, given in value.items():
+        kind = fields[key]
+        optional = type(None) in typing.get_args(kind)
+        base = next(t for t in (int, float, str) if t is kind or t in typing.get_args(kind))
+        if given is None and optional:
+            kwargs[key] = None
+        elif base is float and isinstance(given, (int, float)) and not isinstance(given, bool):
+            kwargs[key] = float(given)
+        elif base is int and isinstance(given, int) and not isinstance(given, bool):
+            if given < 0:
+                raise ConfigError(f"{where}.{key}: expected a whole number >= 0, got {given!r}")
+            kwargs[key] = given
+        elif base is str and isinstance(given, str):
+            kwargs[key] = given
+        else:
+            allowed = f"{base.__name__}{' or null' if optional else ''}"
+            raise ConfigError(f"{where}.{key}: expected {allowed}, got {given!r}")
+    try:
+        return cls(**kwargs)
+    except ValueError as error:
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def _override(data: dict, assignment: str) -> None:
+    key, sep, text = assignment.partition("=")
+    path = key.split(".")
+    if not sep or len(path) != 2 or not all(path):
+        raise ConfigError(
+            f"--set {assignment!r}: expected section.key=value, like learner.tau=0.01"
+        )
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise ConfigError(f"--set {assignment!r}: the value is not valid YAML ({error})") from None
+    section = data.setdefault(path[0], {})
+    if not isinstance(section, dict):
+        raise ConfigError(f"--set {assignment!r}: {path[0]} is not a mapping")
+    section[path[1]] = value
+
+
+def load(path, overrides: typing.Sequence[str] = ()) -> Config:
+    """The whole config of a file, with ``section.key=value`` overrides applied."""
+    data = load_yaml(path)
+    unknown = set(data) - {"model", "actor", "learner", "replay"}
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown section(s) {sorted(unknown)}; allowed: actor, learner, model, replay"
+        )
+    for assignment in overrides:
+        _override(data, assignment)
+    config = Config(
+        model=_dataclass_section(ModelConfig, data.get("model"), f"{path}: model"),
+        actor=_dataclass_section(ActorConfig, data.get("actor"), f"{path}: actor"),
+        learner=_dataclass_section(LearnerConfig, data.get("learner"), f"{path}: learner"),
+        tables=tuple(_tables(data, path)),
+    )
+    names = [t.name for t in config.tables]
+    for role in ("actor", "learner"):
+        table = getattr(config, role).table
+        if table not in names:
+            raise ConfigError(f"{path}: {role}.table: {table!r} is not a table; tables: {names}")
+    stack = next(t for t in config.tables if t.name == config.learner.table).signature.stack
+    if stack != config.model.frames:
+        raise ConfigError(
+            f"{path}: model.frames ({config.model.frames}) must equal the stack of table "
+            f"{config.learner.table!r} ({stack})"
+        )
+    return config

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1e\x66lappy_dist/proto/replay.proto\x12\x0e\x66lappy_dist.v1\"$\n\x06\x43olumn\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"\xcc\x01\n\rInsertRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nepisode_id\x18\x02 \x01(\x04\x12\x12\n\nfirst_step\x18\x03 \x01(\x04\x12\r\n\x05steps\x18\x04 \x01(\r\x12\'\n\x07\x63olumns\x18\x05 \x03(\x0b\x32\x16.flappy_dist.v1.Column\x12\r\n\x05items\x18\x06 \x03(\x04\x12\x16\n\x0e\x65nd_of_episode\x18\x07 \x01(\x08\x12\x12\n\nrequest_id\x18\x08 \x01(\x04\x12\x11\n\ttimeout_s\x18\t \x01(\x02\"<\n\x0eInsertResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\x04\x12\x16\n\x0eitems_inserted\x18\x02 \x01(\r\"V\n\rSampleRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x11\n\ttimeout_s\x18\x03 \x01(\x02\x12\x0f\n\x07\x62\x61tches\x18\x04 \x01(\r\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xe1\x01\n\x0eSampleResponse\x12$\n\x04rows\x18\x01 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor\x12&\n\x06window\x18\x02 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor\x12:\n\x06\x66ields\x18\x03 \x03(\x0b\x32*.flappy_dist.v1.SampleResponse.FieldsEntry\x1a\x45\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor:\x02\x38\x01\"\x13\n\x11ServerInfoRequest\"\x9f\x03\n\tTableInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04size\x18\x02 \x01(\x04\x12\x10\n\x08max_size\x18\x03 \x01(\x04\x12\x0f\n\x07inserts\x18\x04 \x01(\x04\x12\x0f\n\x07samples\x18\x05 \x01(\x04\x12\x0f\n\x07\x64\x65letes\x18\x06 \x01(\x04\x12\x1a\n\x12samples_per_insert\x18\x07 \x01(\x01\x12\x1a\n\x12min_size_to_sample\x18\x08 \x01(\x04\x12\x10\n\x08min_diff\x18\t \x01(\x01\x12\x10\n\x08max_diff\x18\n \x01(\x01\x12\x1e\n\x16\x62locked_insert_seconds\x18\x0b \x01(\x01\x12\x1e\n\x16\x62locked_sample_seconds\x18\x0c \x01(\x01\x12\x17\n\x0fwaiting_inserts\x18\r \x01(\r\x12\x17\n\x0fwaiting_samples\x18\x0e \x01(\r\x12\x14\n\x0cstored_bytes\x18\x0f \x01(\x04\x12\x11\n\traw_bytes\x18\x10 \x01(\x04\x12\x0e\n\x06\x63hunks\x18\x11 \x01(\x04\x12\x10\n\x08\x65pisodes\x18\x12 \x01(\x04\x12\x18\n\x10\x65pisodes_started\x18\x13 \x01(\x04\"F\n\nParamsInfo\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x12\n\nsize_bytes\x18\x02 \x01(\x04\x12\x13\n\x0b\x61ge_seconds\x18\x03 \x01(\x01\"\xa6\x01\n\x12ServerInfoResponse\x12)\n\x06tables\x18\x01 \x03(\x0b\x32\x19.flappy_dist.v1.TableInfo\x12*\n\x06params\x18\x02 \x01(\x0b\x32\x1a.flappy_dist.v1.ParamsInfo\x12\x0f\n\x07writers\x18\x03 \x01(\r\x12\x10\n\x08samplers\x18\x04 \x01(\r\x12\x16\n\x0euptime_seconds\x18\x05 \x01(\x01\"\x1d\n\x0cResetRequest\x12\r\n\x05table\x18\x01 \x01(\t\"\x0f\n\rResetResponse\"\x13\n\x11\x43heckpointRequest\"\"\n\x12\x43heckpointResponse\x12\x0c\n\x04path\x18\x01 \x01(\t\"\xaf\x01\n\x0bParamsPiece\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\x02 \x01(\x04\x12;\n\x08metadata\x18\x03 \x03(\x0b\x32).flappy_dist.v1.ParamsPiece.MetadataEntry\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"$\n\x11SetParamsResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"&\n\x10GetParamsRequest\x12\x12\n\nnewer_than\x18\x01 \x01(\x04\x32\xb9\x04\n\x06Replay\x12Q\n\x0cInsertStream\x12\x1d.flappy_dist.v1.InsertRequest\x1a\x1e.flappy_dist.v1.InsertResponse(\x01\x30\x01\x12O\n\x0cSampleStream\x12\x1d.flappy_dist.v1.SampleRequest\x1a\x1e.flappy_dist.v1.SampleResponse0\x01\x12S\n\nServerInfo\x12!.flappy_dist.v1.ServerInfoRequest\x1a\".flappy_dist.v1.ServerInfoResponse\x12\x44\n\x05Reset\x12\x1c.flappy_dist.v1.ResetRequest\x1a\x1d.flappy_dist.v1.ResetResponse\x12S\n\nCheckpoint\x12!.flappy_dist.v1.CheckpointRequest\x1a\".flappy_dist.v1.CheckpointResponse\x12M\n\tSetParams\x12\x1b.flappy_dist.v1.ParamsPiece\x1a!.flappy_dist.v1.SetParamsResponse(\x01\x12L\n\tGetParams\x12 .flappy_dist.v1.GetParamsRequest\x1a\x1b.flappy_dist.v1.ParamsPiece0\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1e\x66lappy_dist/proto/replay.proto\x12\x0e\x66lappy_dist.v1\"$\n\x06\x43olumn\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"\xcc\x01\n\rInsertRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nepisode_id\x18\x02 \x01(\x04\x12\x12\n\nfirst_step\x18\x03 \x01(\x04\x12\r\n\x05steps\x18\x04 \x01(\r\x12\'\n\x07\x63olumns\x18\x05 \x03(\x0b\x32\x16.flappy_dist.v1.Column\x12\r\n\x05items\x18\x06 \x03(\x04\x12\x16\n\x0e\x65nd_of_episode\x18\x07 \x01(\x08\x12\x12\n\nrequest_id\x18\x08 \x01(\x04\x12\x11\n\ttimeout_s\x18\t \x01(\x02\"<\n\x0eInsertResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\x04\x12\x16\n\x0eitems_inserted\x18\x02 \x01(\r\"V\n\rSampleRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x11\n\ttimeout_s\x18\x03 \x01(\x02\x12\x0f\n\x07\x62\x61tches\x18\x04 \x01(\r\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xe1\x01\n\x0eSampleResponse\x12$\n\x04rows\x18\x01 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor\x12&\n\x06window\x18\x02 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor\x12:\n\x06\x66ields\x18\x03 \x03(\x0b\x32*.flappy_dist.v1.SampleResponse.FieldsEntry\x1a\x45\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.flappy_dist.v1.Tensor:\x02\x38\x01\"\x13\n\x11ServerInfoRequest\"\x9f\x03\n\tTableInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04size\x18\x02 \x01(\x04\x12\x10\n\x08max_size\x18\x03 \x01(\x04\x12\x0f\n\x07inserts\x18\x04 \x01(\x04\x12\x0f\n\x07samples\x18\x05 \x01(\x04\x12\x0f\n\x07\x64\x65letes\x18\x06 \x01(\x04\x12\x1a\n\x12samples_per_insert\x18\x07 \x01(\x01\x12\x1a\n\x12min_size_to_sample\x18\x08 \x01(\x04\x12\x10\n\x08min_diff\x18\t \x01(\x01\x12\x10\n\x08max_diff\x18\n \x01(\x01\x12\x1e\n\x16\x62locked_insert_seconds\x18\x0b \x01(\x01\x12\x1e\n\x16\x62locked_sample_seconds\x18\x0c \x01(\x01\x12\x17\n\x0fwaiting_inserts\x18\r \x01(\r\x12\x17\n\x0fwaiting_samples\x18\x0e \x01(\r\x12\x14\n\x0cstored_bytes\x18\x0f \x01(\x04\x12\x11\n\traw_bytes\x18\x10 \x01(\x04\x12\x0e\n\x06\x63hunks\x18\x11 \x01(\x04\x12\x10\n\x08\x65pisodes\x18\x12 \x01(\x04\x12\x18\n\x10\x65pisodes_started\x18\x13 \x01(\x04\"\xb3\x01\n\nParamsInfo\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x12\n\nsize_bytes\x18\x02 \x01(\x04\x12\x13\n\x0b\x61ge_seconds\x18\x03 \x01(\x01\x12:\n\x08metadata\x18\x04 \x03(\x0b\x32(.flappy_dist.v1.ParamsInfo.MetadataEntry\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xd6\x01\n\x12ServerInfoResponse\x12)\n\x06tables\x18\x01 \x03(\x0b\x32\x19.flappy_dist.v1.TableInfo\x12*\n\x06params\x18\x02 \x01(\x0b\x32\x1a.flappy_dist.v1.ParamsInfo\x12\x0f\n\x07writers\x18\x03 \x01(\r\x12\x10\n\x08samplers\x18\x04 \x01(\r\x12\x16\n\x0euptime_seconds\x18\x05 \x01(\x01\x12.\n\x08\x65pisodes\x18\x06 \x01(\x0b\x32\x1c.flappy_dist.v1.EpisodesInfo\"\\\n\x07\x45pisode\x12\r\n\x05\x61\x63tor\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\r\x12\r\n\x05steps\x18\x03 \x01(\x04\x12\r\n\x05\x63\x61use\x18\x04 \x01(\t\x12\x15\n\rparam_version\x18\x05 \x01(\x04\"Y\n\x0c\x45pisodesInfo\x12\x10\n\x08reported\x18\x01 \x01(\x04\x12\x0e\n\x06\x61\x63tors\x18\x02 \x01(\r\x12\'\n\x06recent\x18\x03 \x03(\x0b\x32\x17.flappy_dist.v1.Episode\"B\n\x15ReportEpisodesRequest\x12)\n\x08\x65pisodes\x18\x01 \x03(\x0b\x32\x17.flappy_dist.v1.Episode\"\x18\n\x16ReportEpisodesResponse\"\x1d\n\x0cResetRequest\x12\r\n\x05table\x18\x01 \x01(\t\"\x0f\n\rResetResponse\"\x13\n\x11\x43heckpointRequest\"\"\n\x12\x43heckpointResponse\x12\x0c\n\x04path\x18\x01 \x01(\t\"\xaf\x01\n\x0bParamsPiece\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\x02 \x01(\x04\x12;\n\x08metadata\x18\x03 \x03(\x0b\x32).flappy_dist.v1.ParamsPiece.MetadataEntry\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"$\n\x11SetParamsResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"&\n\x10GetParamsRequest\x12\x12\n\nnewer_than\x18\x01 \x01(\x04\x32\x9a\x05\n\x06Replay\x12Q\n\x0cInsertStream\x12\x1d.flappy_dist.v1.InsertRequest\x1a\x1e.flappy_dist.v1.InsertResponse(\x01\x30\x01\x12O\n\x0cSampleStream\x12\x1d.flappy_dist.v1.SampleRequest\x1a\x1e.flappy_dist.v1.SampleResponse0\x01\x12S\n\nServerInfo\x12!.flappy_dist.v1.ServerInfoRequest\x1a\".flappy_dist.v1.ServerInfoResponse\x12\x44\n\x05Reset\x12\x1c.flappy_dist.v1.ResetRequest\x1a\x1d.flappy_dist.v1.ResetResponse\x12S\n\nCheckpoint\x12!.flappy_dist.v1.CheckpointRequest\x1a\".flappy_dist.v1.CheckpointResponse\x12M\n\tSetParams\x12\x1b.flappy_dist.v1.ParamsPiece\x1a!.flappy_dist.v1.SetParamsResponse(\x01\x12L\n\tGetParams\x12 .flappy_dist.v1.GetParamsRequest\x1a\x1b.flappy_dist.v1.ParamsPiece0\x01\x12_\n\x0eReportEpisodes\x12%.flappy_dist.v1.ReportEpisodesRequest\x1a&.flappy_dist.v1.ReportEpisodesResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,6 +33,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SAMPLERESPONSE_FIELDSENTRY']._loaded_options = None
   _globals['_SAMPLERESPONSE_FIELDSENTRY']._serialized_options = b'8\001'
+  _globals['_PARAMSINFO_METADATAENTRY']._loaded_options = None
+  _globals['_PARAMSINFO_METADATAENTRY']._serialized_options = b'8\001'
   _globals['_PARAMSPIECE_METADATAENTRY']._loaded_options = None
   _globals['_PARAMSPIECE_METADATAENTRY']._serialized_options = b'8\001'
   _globals['_COLUMN']._serialized_start=50
@@ -53,26 +55,36 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_SERVERINFOREQUEST']._serialized_end=746
   _globals['_TABLEINFO']._serialized_start=749
   _globals['_TABLEINFO']._serialized_end=1164
-  _globals['_PARAMSINFO']._serialized_start=1166
-  _globals['_PARAMSINFO']._serialized_end=1236
-  _globals['_SERVERINFORESPONSE']._serialized_start=1239
-  _globals['_SERVERINFORESPONSE']._serialized_end=1405
-  _globals['_RESETREQUEST']._serialized_start=1407
-  _globals['_RESETREQUEST']._serialized_end=1436
-  _globals['_RESETRESPONSE']._serialized_start=1438
-  _globals['_RESETRESPONSE']._serialized_end=1453
-  _globals['_CHECKPOINTREQUEST']._serialized_start=1455
-  _globals['_CHECKPOINTREQUEST']._serialized_end=1474
-  _globals['_CHECKPOINTRESPONSE']._serialized_start=1476
-  _globals['_CHECKPOINTRESPONSE']._serialized_end=1510
-  _globals['_PARAMSPIECE']._serialized_start=1513
-  _globals['_PARAMSPIECE']._serialized_end=1688
-  _globals['_PARAMSPIECE_METADATAENTRY']._serialized_start=1641
-  _globals['_PARAMSPIECE_METADATAENTRY']._serialized_end=1688
-  _globals['_SETPARAMSRESPONSE']._serialized_start=1690
-  _globals['_SETPARAMSRESPONSE']._serialized_end=1726
-  _globals['_GETPARAMSREQUEST']._serialized_start=1728
-  _globals['_GETPARAMSREQUEST']._serialized_end=1766
-  _globals['_REPLAY']._serialized_start=1769
-  _globals['_REPLAY']._serialized_end=2338
+  _globals['_PARAMSINFO']._serialized_start=1167
+  _globals['_PARAMSINFO']._serialized_end=1346
+  _globals['_PARAMSINFO_METADATAENTRY']._serialized_start=1299
+  _globals['_PARAMSINFO_METADATAENTRY']._serialized_end=1346
+  _globals['_SERVERINFORESPONSE']._serialized_start=1349
+  _globals['_SERVERINFORESPONSE']._serialized_end=1563
+  _globals['_EPISODE']._serialized_start=1565
+  _globals['_EPISODE']._serialized_end=1657
+  _globals['_EPISODESINFO']._serialized_start=1659
+  _globals['_EPISODESINFO']._serialized_end=1748
+  _globals['_REPORTEPISODESREQUEST']._serialized_start=1750
+  _globals['_REPORTEPISODESREQUEST']._serialized_end=1816
+  _globals['_REPORTEPISODESRESPONSE']._serialized_start=1818
+  _globals['_REPORTEPISODESRESPONSE']._serialized_end=1842
+  _globals['_RESETREQUEST']._serialized_start=1844
+  _globals['_RESETREQUEST']._serialized_end=1873
+  _globals['_RESETRESPONSE']._serialized_start=1875
+  _globals['_RESETRESPONSE']._serialized_end=1890
+  _globals['_CHECKPOINTREQUEST']._serialized_start=1892
+  _globals['_CHECKPOINTREQUEST']._serialized_end=1911
+  _globals['_CHECKPOINTRESPONSE']._serialized_start=1913
+  _globals['_CHECKPOINTRESPONSE']._serialized_end=1947
+  _globals['_PARAMSPIECE']._serialized_start=1950
+  _globals['_PARAMSPIECE']._serialized_end=2125
+  _globals['_PARAMSPIECE_METADATAENTRY']._serialized_start=1299
+  _globals['_PARAMSPIECE_METADATAENTRY']._serialized_end=1346
+  _globals['_SETPARAMSRESPONSE']._serialized_start=2127
+  _globals['_SETPARAMSRESPONSE']._serialized_end=2163
+  _globals['_GETPARAMSREQUEST']._serialized_start=2165
+  _globals['_GETPARAMSREQUEST']._serialized_end=2203
+  _globals['_REPLAY']._serialized_start=2206
+  _globals['_REPLAY']._serialized_end=2872
 # @@protoc_insertion_point(module_scope)

@@ -69,6 +69,11 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.GetParamsRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ParamsPiece.FromString,
                 _registered_method=True)
+        self.ReportEpisodes = channel.unary_unary(
+                '/flappy_dist.v1.Replay/ReportEpisodes',
+                request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.SerializeToString,
+                response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.FromString,
+                _registered_method=True)
 
 
 class ReplayServicer:
@@ -123,6 +128,13 @@ class ReplayServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ReportEpisodes(self, request, context):
+        """Actors report the episodes they finish; ServerInfo shows the recent ones.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ReplayServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -160,6 +172,11 @@ def add_ReplayServicer_to_server(servicer, server):
                     servicer.GetParams,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.GetParamsRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.ParamsPiece.SerializeToString,
+            ),
+            'ReportEpisodes': grpc.unary_unary_rpc_method_handler(
+                    servicer.ReportEpisodes,
+                    request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.FromString,
+                    response_serializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -351,6 +368,33 @@ class Replay:
             '/flappy_dist.v1.Replay/GetParams',
             flappy__dist_dot_proto_dot_replay__pb2.GetParamsRequest.SerializeToString,
             flappy__dist_dot_proto_dot_replay__pb2.ParamsPiece.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ReportEpisodes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flappy_dist.v1.Replay/ReportEpisodes',
+            flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.SerializeToString,
+            flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.FromString,
             options,
             channel_credentials,
             insecure,

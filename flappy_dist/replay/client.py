@@ -26,6 +26,13 @@ class ReplayError(RuntimeError):
         self.code = code
 
 
+class WriterCancelled(RuntimeError):
+    """A writer's cancel event was set while it waited for the server to take a chunk."""
+
+
+CANCEL_CHECK_S = 0.5  # how often a waiting writer looks at its cancel event
+
+
 def _error(address: str, error: grpc.RpcError) -> ReplayError:
     code = error.code()
     if code == grpc.StatusCode.UNAVAILABLE:
@@ -115,11 +122,24 @@ class ReplayClient:
             dict(pieces[0].metadata),
         )
 
+    def report_episodes(self, episodes: list[dict]) -> None:
+        """Tell the server about finished episodes (dicts of the Episode message's fields)."""
+        request = replay_pb2.ReportEpisodesRequest(
+            episodes=[replay_pb2.Episode(**e) for e in episodes]
+        )
+        self._call(self.stub.ReportEpisodes, request)
+
     def sampler(self, table: str, batch_size: int, prefetch: int = 4, timeout: float | None = None):
         return Sampler(self, table, batch_size, prefetch, timeout or self.timeout)
 
-    def writer(self, table: str, chunk_length: int = 64, max_in_flight: int = 8):
-        return Writer(self, table, chunk_length, max_in_flight)
+    def writer(
+        self,
+        table: str,
+        chunk_length: int = 64,
+        max_in_flight: int = 8,
+        cancel: threading.Event | None = None,
+    ):
+        return Writer(self, table, chunk_length, max_in_flight, cancel)
 
 
 class Sampler:
@@ -183,11 +203,19 @@ class Writer:
 
     RECONNECT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
 
-    def __init__(self, client: ReplayClient, table: str, chunk_length: int, max_in_flight: int):
+    def __init__(
+        self,
+        client: ReplayClient,
+        table: str,
+        chunk_length: int,
+        max_in_flight: int,
+        cancel: threading.Event | None = None,
+    ):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
         self._max_in_flight = max_in_flight
+        self._cancel = cancel  # once set, a send waiting for room raises WriterCancelled
         self._ids = itertools.count(1)
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
@@ -304,10 +332,15 @@ class Writer:
                 if self._error.code not in self.RECONNECT:
                     raise self._error
                 self._reconnect()
-            if self._in_flight.acquire(timeout=max(0.0, deadline - time.monotonic())):
+            left = deadline - time.monotonic()
+            if self._in_flight.acquire(timeout=max(0.0, min(left, CANCEL_CHECK_S))):
                 if self._error is None:
                     return
                 continue  # woken by a broken stream
+            if self._cancel is not None and self._cancel.is_set():
+                raise WriterCancelled("the writer was cancelled while the server held it back")
+            if left > CANCEL_CHECK_S:
+                continue
             raise ReplayError(
                 f"replay server {self.client.address} confirmed nothing for "
                 f"{self.client.timeout:g} s: the table's rate limiter is holding inserts back"

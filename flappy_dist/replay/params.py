@@ -26,8 +26,8 @@ class ParamStore:
                 return None
             return self.version, self.blob, dict(self.metadata)
 
-    def info(self) -> tuple[int, int, float]:
-        """Version, size in bytes and age in seconds (-1: never set)."""
+    def info(self) -> tuple[int, int, float, dict[str, str]]:
+        """Version, size in bytes, age in seconds (-1: never set) and metadata."""
         with self._lock:
             age = -1.0 if self._set_at is None else time.monotonic() - self._set_at
-            return self.version, len(self.blob), age
+            return self.version, len(self.blob), age, dict(self.metadata)

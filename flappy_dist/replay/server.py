@@ -18,6 +18,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError
+from flappy_dist.replay.episodes import EpisodeLog
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
 from flappy_dist.replay.table import InvalidInsert, Table, TableConfig
@@ -46,6 +47,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self._lock = threading.Lock()
         self.writers = 0
         self.samplers = 0
+        self.episodes = EpisodeLog()
 
     def _table(self, name: str, context) -> Table:
         table = self.tables.get(name)
@@ -124,15 +126,19 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             self._count("samplers", -1)
 
     def ServerInfo(self, request, context):
-        version, size, age = self.params.info()
+        version, size, age, metadata = self.params.info()
+        reported, actors, recent = self.episodes.info()
         with self._lock:
             writers, samplers = self.writers, self.samplers
         return replay_pb2.ServerInfoResponse(
             tables=[replay_pb2.TableInfo(**t.stats()) for t in self.tables.values()],
-            params=replay_pb2.ParamsInfo(version=version, size_bytes=size, age_seconds=age),
+            params=replay_pb2.ParamsInfo(
+                version=version, size_bytes=size, age_seconds=age, metadata=metadata
+            ),
             writers=writers,
             samplers=samplers,
             uptime_seconds=time.monotonic() - self.started,
+            episodes=replay_pb2.EpisodesInfo(reported=reported, actors=actors, recent=recent),
         )
 
     def Reset(self, request, context):
@@ -185,6 +191,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 metadata=metadata if start == 0 else {},
                 data=blob[start : start + PARAMS_PIECE_BYTES],
             )
+
+    def ReportEpisodes(self, request, context):
+        try:
+            self.episodes.add(request.episodes)
+        except ValueError as error:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        return replay_pb2.ReportEpisodesResponse()
 
 
 class ReplayServer:

@@ -12,7 +12,9 @@ def info_dict(message) -> dict:
     out = {}
     for field in message.DESCRIPTOR.fields:
         value = getattr(message, field.name)
-        if field.message_type is not None:
+        if field.message_type is not None and field.message_type.GetOptions().map_entry:
+            value = dict(value)  # the maps hold strings
+        elif field.message_type is not None:
             value = [info_dict(v) for v in value] if field.is_repeated else info_dict(value)
         out[field.name] = value
     return out
@@ -39,7 +41,17 @@ def format_info(info: dict, rates: dict | None = None) -> str:
     lines.append(
         f"params: version {params['version']}, {params['size_bytes']:,} bytes, "
         + ("never set" if age < 0 else f"set {age:.1f} s ago")
+        + "".join(f", {k} {v}" for k, v in sorted(params["metadata"].items()))
     )
+    episodes = info["episodes"]
+    scores = [e["score"] for e in episodes["recent"]]
+    if scores:
+        lines.append(
+            f"episodes: {episodes['reported']:,} reported, {episodes['actors']} actors active; "
+            f"last {len(scores)}: mean {sum(scores) / len(scores):.1f} pipes, max {max(scores)}"
+        )
+    else:
+        lines.append("episodes: none reported yet")
     for t in info["tables"]:
         size, stored, raw = t["size"], t["stored_bytes"], t["raw_bytes"]
         observed = t["samples"] / max(1, t["inserts"])

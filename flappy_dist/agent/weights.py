@@ -1,0 +1,62 @@
+"""Model files: ours (``.pt``, also the learner's checkpoints), the authors' (``.h5``, ``paper:NAME``).
+
+A model file is a torch pickle of plain data, ``{"model_config": {...}, "policy": state_dict}``;
+a learner checkpoint holds the same two keys (``policy`` is its EMA network, what the actors
+run) besides its training state. The same bytes are what the learner publishes to the actors.
+"""
+
+import dataclasses
+import io
+import pathlib
+
+import torch
+
+from flappy_dist.agent.keras import KerasWeightsError, load_keras_weights, paper_weights_path
+from flappy_dist.agent.model import MotionTransformer
+from flappy_dist.config import ConfigError, ModelConfig
+
+
+class WeightsError(ValueError):
+    """A checkpoint that cannot be read as a model."""
+
+
+def model_record(model: MotionTransformer) -> dict:
+    return {"model_config": dataclasses.asdict(model.config), "policy": model.state_dict()}
+
+
+def model_from_record(record: dict, where: str) -> MotionTransformer:
+    try:
+        model = MotionTransformer(ModelConfig(**record["model_config"]))
+        model.load_state_dict(record["policy"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise WeightsError(f"{where}: not a flappy-dist model ({error})") from None
+    return model.eval()
+
+
+def to_bytes(model: MotionTransformer) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(model_record(model), buffer)
+    return buffer.getvalue()
+
+
+def from_bytes(blob: bytes, where: str = "published weights") -> MotionTransformer:
+    try:
+        record = torch.load(io.BytesIO(blob), weights_only=True)
+    except Exception as error:  # torch raises many kinds on a bad pickle
+        raise WeightsError(f"{where}: cannot read weights ({error})") from None
+    return model_from_record(record, where)
+
+
+def load_model(spec: str) -> MotionTransformer:
+    """The model of ``paper:NAME``, a Keras ``.h5`` file, or one of our ``.pt`` files."""
+    try:
+        if spec.startswith("paper:"):
+            return load_keras_weights(paper_weights_path(spec.removeprefix("paper:")))
+        path = pathlib.Path(spec)
+        if not path.is_file():
+            raise WeightsError(f"checkpoint {spec}: no such file (or use paper:NAME)")
+        if path.suffix == ".h5":
+            return load_keras_weights(path)
+        return from_bytes(path.read_bytes(), spec)
+    except (KerasWeightsError, ConfigError) as error:
+        raise WeightsError(str(error)) from None
