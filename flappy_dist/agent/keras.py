@@ -130,7 +130,7 @@ def _group_names(weights, group: str) -> set[str]:
 
 
 def paper_weights_path(name: str) -> pathlib.Path:
-    """The file of ``paper:NAME`` in the installed flappy-bird-gymnasium (the dev or paper extra)."""
+    """The file of ``paper:NAME`` in the installed flappy-bird-gymnasium (the paper extra)."""
     try:
         import importlib.util
 

@@ -1,4 +1,4 @@
-"""Model files: ours (``.pt``, also the learner's checkpoints), the authors' (``.h5``, ``paper:NAME``).
+"""Model files: ours (``.pt``, learner checkpoints included) and the authors' (.h5, paper:NAME).
 
 A model file is a torch pickle of plain data, ``{"model_config": {...}, "policy": state_dict}``;
 a learner checkpoint holds the same two keys (``policy`` is its EMA network, what the actors
