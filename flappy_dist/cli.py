@@ -85,6 +85,86 @@ def import_keras(args) -> int:
     return 0
 
 
+def load_config(args):
+    """The config of --config with --set overrides, or None after printing why not."""
+    from flappy_dist.config import ConfigError, load
+
+    try:
+        return load(args.config, args.set)
+    except ConfigError as error:
+        print(f"flappy-dist {args.command}: {error}", file=sys.stderr)
+        return None
+
+
+def run_actor_command(args) -> int:
+    from flappy_dist.actor import run_actor
+    from flappy_dist.replay.client import ReplayError
+
+    config = load_config(args)
+    if config is None:
+        return 2
+    try:
+        return run_actor(args.server, config, args.envs, args.seed)
+    except ReplayError as error:
+        print(f"flappy-dist actor: {error}", file=sys.stderr)
+        return 1
+
+
+def run_learner_command(args) -> int:
+    import pathlib
+    import signal
+    import threading
+
+    import torch
+
+    from flappy_dist.learner import pick_device, train
+    from flappy_dist.replay.client import ReplayError
+
+    config = load_config(args)
+    if config is None:
+        return 2
+    try:
+        device = pick_device(args.device)
+    except ValueError as error:
+        print(f"flappy-dist learner: {error}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        train(
+            args.server,
+            config,
+            device,
+            pathlib.Path(args.run_dir),
+            args.resume,
+            stop,
+            log=lambda line: print(line, flush=True),
+        )
+    except (ReplayError, TimeoutError) as error:
+        print(f"flappy-dist learner: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_local(args) -> int:
+    import pathlib
+
+    from flappy_dist.launch import launch
+
+    if load_config(args) is None:
+        return 2
+    run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
+    return launch(args.config, args.set, args.actors, args.train_steps, args.minutes, run_dir)
+
+
+def time_stamped_run_dir() -> str:
+    import time
+
+    return time.strftime("runs/%Y%m%d-%H%M%S")
+
+
 def bench_env(args) -> int:
     from flappy_dist.bench import env
 
@@ -190,6 +270,17 @@ def add_server_arguments(parser, timeout: float) -> None:
     )
 
 
+def add_config_arguments(parser, default: str) -> None:
+    parser.add_argument("--config", default=default, help=f"YAML config (default {default})")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one config value, e.g. --set learner.batch_size=64 (repeatable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flappy-dist",
@@ -261,6 +352,68 @@ def build_parser() -> argparse.ArgumentParser:
         help="refresh every SECONDS with rates per second, until Ctrl-C",
     )
     show.set_defaults(run=stats)
+
+    actor = roles.add_parser(
+        "actor",
+        help="play the env with the newest weights and write every step to the replay server",
+        description="An actor process: a vector env, batched inference, Boltzmann exploration, "
+        "chunked writes, weights pulled every actor.param_pull_steps env steps. Stops on "
+        "SIGTERM/SIGINT or when the learner publishes stop=1.",
+    )
+    add_server_arguments(actor, timeout=30.0)
+    add_config_arguments(actor, "configs/cpu.yaml")
+    actor.add_argument(
+        "--envs", type=positive_int, help="envs in this actor (default: the config's actor.envs)"
+    )
+    actor.add_argument(
+        "--seed", type=int, default=0, help="seed of env 0 and of exploration (default 0)"
+    )
+    actor.set_defaults(run=run_actor_command)
+
+    learner = roles.add_parser(
+        "learner",
+        help="train the motion transformer from the replay server and publish its EMA weights",
+        description="The learner process: samples batches, trains, publishes the EMA weights "
+        "every learner.publish_every updates, checkpoints into RUN_DIR/checkpoints and logs "
+        "TensorBoard scalars into RUN_DIR/tensorboard. SIGTERM/SIGINT: checkpoint, then exit.",
+    )
+    add_server_arguments(learner, timeout=30.0)
+    add_config_arguments(learner, "configs/cpu.yaml")
+    learner.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default="auto",
+        help="where to train (default auto: cuda if there is one)",
+    )
+    learner.add_argument(
+        "--run-dir", default="runs/learner", help="checkpoints and TensorBoard logs go here"
+    )
+    learner.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest checkpoint in RUN_DIR/checkpoints",
+    )
+    learner.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+    )
+    learner.set_defaults(run=run_learner_command)
+
+    local = roles.add_parser(
+        "run",
+        help="run a server, N actors and a learner on this machine, with one progress line",
+        description="Start the replay server, the actors and the learner as child processes on "
+        "127.0.0.1; stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
+        "TensorBoard logs and every process's log land in the run directory.",
+    )
+    add_config_arguments(local, "configs/cpu.yaml")
+    local.add_argument("--actors", type=positive_int, default=1, help="actor processes (default 1)")
+    budget = local.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--train-steps", type=positive_int, help="stop after this many learner updates"
+    )
+    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
+    local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
+    local.set_defaults(run=run_local)
 
     evaluation = roles.add_parser(
         "eval",

@@ -175,6 +175,42 @@ def test_the_server_survives_a_killed_writer_and_keeps_what_it_confirmed(server)
         assert table_info(client).size == 29
 
 
+BLOCKED_WRITER = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, "tests")
+    from replay_helpers import write_episode
+    from flappy_dist.replay.client import ReplayClient
+    client = ReplayClient(sys.argv[1], timeout=600)
+    writer = client.writer("experience", chunk_length=4)
+    write_episode(writer, 50)
+    writer.flush()  # held back after 20 items: waits here, stream open, until killed
+    """
+)
+
+
+def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_path):
+    # spi 1, min_size 10, error_buffer 10: inserts block at 20 items until something samples.
+    limiter = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 10}"
+    server = ServerProcess(tmp_path, 1000, limiter)
+    try:
+        with ReplayClient(server.address) as client:
+            writers = [
+                subprocess.Popen([sys.executable, "-c", BLOCKED_WRITER, server.address])
+                for _ in range(3)
+            ]
+            assert wait_until(lambda: table_info(client).waiting_inserts == 3, timeout=30)
+            for writer in writers:
+                writer.send_signal(signal.SIGKILL)
+                writer.wait(10)
+            # Each insert waited with a 600 s timeout: it is the cancellation that ends it.
+            assert wait_until(lambda: table_info(client).waiting_inserts == 0, timeout=5)
+            assert wait_until(lambda: client.server_info().writers == 0, timeout=5)
+            assert table_info(client).size == 20  # what was confirmed stays
+    finally:
+        assert server.stop() == 0
+
+
 def test_a_server_that_is_not_there_is_named_after_the_timeout():
     address = f"127.0.0.1:{free_port()}"
     start = time.monotonic()

@@ -138,8 +138,9 @@ class ReplayClient:
         chunk_length: int = 64,
         max_in_flight: int = 8,
         cancel: threading.Event | None = None,
+        timeout: float | None = None,
     ):
-        return Writer(self, table, chunk_length, max_in_flight, cancel)
+        return Writer(self, table, chunk_length, max_in_flight, cancel, timeout)
 
 
 class Sampler:
@@ -171,12 +172,20 @@ class Sampler:
                 self._queue.put(_error(self.client.address, error))
 
     def next(self) -> dict[str, np.ndarray]:
-        try:
-            item = self._queue.get(timeout=self.timeout + 1.0)
-        except queue.Empty:
+        item = self.poll(self.timeout + 1.0)
+        if item is None:
             raise ReplayError(
                 f"no batch from {self.client.address} within {self.timeout + 1:g} s", None
-            ) from None
+            )
+        return item
+
+    def poll(self, timeout: float) -> dict[str, np.ndarray] | None:
+        """The next batch, or None if none came within ``timeout`` s (for callers that check
+        something else between waits)."""
+        try:
+            item = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
         if isinstance(item, ReplayError):
             raise item
         return item
@@ -210,12 +219,15 @@ class Writer:
         chunk_length: int,
         max_in_flight: int,
         cancel: threading.Event | None = None,
+        timeout: float | None = None,
     ):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
         self._max_in_flight = max_in_flight
         self._cancel = cancel  # once set, a send waiting for room raises WriterCancelled
+        # How long a chunk may wait for room (the rate limiter) or a reconnect; the client's.
+        self.timeout = client.timeout if timeout is None else timeout
         self._ids = itertools.count(1)
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
@@ -249,7 +261,7 @@ class Writer:
     def _reconnect(self) -> None:
         self._requests.put(None)
         self._call.cancel()
-        deadline = time.monotonic() + self.client.timeout
+        deadline = time.monotonic() + self.timeout
         delay = 0.05
         while True:
             try:
@@ -260,7 +272,7 @@ class Writer:
                 if time.monotonic() >= deadline:
                     raise ReplayError(
                         f"lost replay server {self.client.address} and could not reconnect "
-                        f"within {self.client.timeout:g} s"
+                        f"within {self.timeout:g} s"
                     ) from None
                 delay = min(2 * delay, 2.0)
         self._open_stream()
@@ -318,7 +330,7 @@ class Writer:
             items=list(range(self._next_item, self._next_step + len(steps) - 1)),
             end_of_episode=end,
             request_id=next(self._ids),
-            timeout_s=self.client.timeout,
+            timeout_s=self.timeout,
         )
         self._next_step += len(steps)
         self._next_item = self._next_step - 1  # transitions whose next step is sent are items
@@ -326,34 +338,41 @@ class Writer:
 
     def _acquire(self) -> None:
         """Wait for room in flight; reconnect if the stream broke, raise on other errors."""
-        deadline = time.monotonic() + self.client.timeout
+        deadline = time.monotonic() + self.timeout
         while True:
             if self._error is not None:
                 if self._error.code not in self.RECONNECT:
                     raise self._error
                 self._reconnect()
-            left = deadline - time.monotonic()
-            if self._in_flight.acquire(timeout=max(0.0, min(left, CANCEL_CHECK_S))):
+            if self._in_flight.acquire(timeout=self._wait_slice(deadline)):
                 if self._error is None:
                     return
                 continue  # woken by a broken stream
-            if self._cancel is not None and self._cancel.is_set():
-                raise WriterCancelled("the writer was cancelled while the server held it back")
-            if left > CANCEL_CHECK_S:
+            if time.monotonic() < deadline:
                 continue
             raise ReplayError(
                 f"replay server {self.client.address} confirmed nothing for "
-                f"{self.client.timeout:g} s: the table's rate limiter is holding inserts back"
+                f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
             )
+
+    def _wait_slice(self, deadline: float) -> float:
+        """How long to wait for room before looking again; WriterCancelled once cancelled."""
+        if self._cancel is not None and self._cancel.is_set():
+            raise WriterCancelled("the writer was cancelled while the server held it back")
+        return max(0.0, min(deadline - time.monotonic(), CANCEL_CHECK_S))
 
     def flush(self, timeout: float | None = None) -> None:
         """Wait until every chunk sent so far is confirmed."""
-        timeout = self.client.timeout if timeout is None else timeout
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         taken = 0
         try:
             for _ in range(self._max_in_flight):
-                if not self._in_flight.acquire(timeout=timeout):
-                    raise ReplayError(f"chunks unconfirmed after {timeout:g} s")
+                while not self._in_flight.acquire(timeout=self._wait_slice(deadline)):
+                    if time.monotonic() >= deadline:
+                        raise ReplayError(
+                            f"chunks sent to {self.client.address} unconfirmed after "
+                            f"{self.timeout if timeout is None else timeout:g} s"
+                        )
                 taken += 1
                 if self._error is not None:
                     break
@@ -366,10 +385,14 @@ class Writer:
             self._reconnect()  # what was in flight is lost with the stream
 
     def close(self) -> None:
-        """End the episode, wait for confirmations, close the stream."""
+        """End the episode, wait for confirmations, close the stream. Cancelled (WriterCancelled),
+        it drops what the server has not confirmed and closes at once."""
         try:
             self.end_episode()
             self.flush()
+        except WriterCancelled:
+            self._call.cancel()
+            raise
         finally:
             self._requests.put(None)
-            self._thread.join(timeout=self.client.timeout)
+            self._thread.join(timeout=self.timeout)

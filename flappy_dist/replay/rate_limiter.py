@@ -129,14 +129,16 @@ class RateLimiter:
             return False
         return self.inserts * c.samples_per_insert - self.samples - n >= c.min_diff
 
-    def wait_to_insert(self, timeout: float) -> int:
-        """Block until at least one item may be inserted; return how many may."""
-        self._wait(lambda: self.insertable() > 0, timeout, inserting=True)
+    def wait_to_insert(self, timeout: float, gone=None) -> int:
+        """Block until at least one item may be inserted; return how many may. ``gone``: a
+        callable that says the caller went away (Cancelled then); whoever makes it true must
+        notify the condition."""
+        self._wait(lambda: self.insertable() > 0, timeout, True, gone)
         return self.insertable()
 
-    def wait_to_sample(self, n: int, timeout: float) -> None:
-        """Block until ``n`` items may be sampled at once."""
-        self._wait(lambda: self.can_sample(n), timeout, inserting=False)
+    def wait_to_sample(self, n: int, timeout: float, gone=None) -> None:
+        """Block until ``n`` items may be sampled at once (``gone``: as for wait_to_insert)."""
+        self._wait(lambda: self.can_sample(n), timeout, False, gone)
 
     def record(self, inserts: int = 0, samples: int = 0, deletes: int = 0) -> None:
         """Count what the table did and wake the waiters of the other side."""
@@ -150,7 +152,7 @@ class RateLimiter:
         self.closed = True
         self._condition.notify_all()
 
-    def _wait(self, ready, timeout: float, inserting: bool) -> None:
+    def _wait(self, ready, timeout: float, inserting: bool, gone) -> None:
         what = "insert" if inserting else "sample"
         if self.closed:
             raise Cancelled(f"{what} cancelled: the table is closed")
@@ -173,6 +175,8 @@ class RateLimiter:
                 self._condition.wait(remaining)
                 if self.closed:
                     raise Cancelled(f"{what} cancelled: the table was closed while it waited")
+                if gone is not None and gone():
+                    raise Cancelled(f"{what} cancelled: the caller went away while it waited")
         finally:
             blocked = time.monotonic() - start
             if inserting:

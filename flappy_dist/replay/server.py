@@ -62,8 +62,15 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         with self._lock:
             setattr(self, attribute, getattr(self, attribute) + delta)
 
+    def _watch_client(self, context):
+        """A ``gone()`` for the tables' waits: true once the client cancelled or vanished
+        (a killed actor must not hold a server thread in the rate limiter)."""
+        context.add_callback(lambda: [table.wake() for table in self.tables.values()])
+        return lambda: not context.is_active()
+
     def InsertStream(self, requests, context):
         self._count("writers", 1)
+        gone = self._watch_client(context)
         open_episodes: set[tuple[str, int]] = set()
         try:
             for request in requests:
@@ -79,6 +86,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                         list(request.items),
                         end_of_episode=request.end_of_episode,
                         timeout=request.timeout_s or DEFAULT_TIMEOUT_S,
+                        gone=gone,
                     )
                 except (ChunkError, InvalidInsert) as error:
                     context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
@@ -104,12 +112,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         if request.batch_size < 1:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
         self._count("samplers", 1)
+        gone = self._watch_client(context)
         try:
             sent = 0
             while context.is_active() and (request.batches == 0 or sent < request.batches):
                 try:
                     batch = table.sample_rows(
-                        request.batch_size, request.timeout_s or DEFAULT_TIMEOUT_S
+                        request.batch_size, request.timeout_s or DEFAULT_TIMEOUT_S, gone
                     )
                 except DeadlineExceeded as error:
                     context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))

@@ -151,12 +151,15 @@ class Table:
         items: list[int],
         end_of_episode: bool = False,
         timeout: float = 10.0,
+        gone=None,
     ) -> int:
         """Store ``steps`` steps of an episode, then create ``items`` (transition steps).
 
         Raises ChunkError or InvalidInsert, leaving the table untouched, if the data do not fit
         the signature or the episode. Items wait for the rate limiter up to ``timeout`` s in
         total; on DeadlineExceeded or Cancelled, ``error.inserted`` tells how many were created.
+        ``gone()`` true means the caller went away: a waiting insert is Cancelled (call
+        ``wake()`` when it turns true).
         Returns the number of items created (all of them).
         """
         chunk = self._check_chunk(columns, steps) if steps else None
@@ -181,7 +184,9 @@ class Table:
             try:
                 deadline = time.monotonic() + timeout
                 while created < len(items):
-                    allowed = self.limiter.wait_to_insert(max(0.0, deadline - time.monotonic()))
+                    allowed = self.limiter.wait_to_insert(
+                        max(0.0, deadline - time.monotonic()), gone
+                    )
                     batch = items[created : created + min(allowed, len(items) - created)]
                     deleted = sum(self._add_item(episode, t) for t in batch)
                     created += len(batch)
@@ -344,13 +349,13 @@ class Table:
         """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``)."""
         return stack(self.sample_rows(batch_size, timeout), self.signature.stacked)
 
-    def sample_rows(self, batch_size: int, timeout: float = 10.0) -> "SampledRows":
+    def sample_rows(self, batch_size: int, timeout: float = 10.0, gone=None) -> "SampledRows":
         """A batch as the rows of the stacked field it reads, each row once (what the server
         sends): waits for the rate limiter up to ``timeout`` s."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
-            self.limiter.wait_to_sample(batch_size, timeout)
+            self.limiter.wait_to_sample(batch_size, timeout, gone)
             draws = self._rng.integers(0, self._size, batch_size)
             if self._size == self._slots:  # no dead slots: no need to list the live ones
                 positions = (self._head + draws) % len(self._alive)
@@ -524,6 +529,11 @@ class Table:
             rl = self.limiter
             rl.inserts, rl.samples, rl.deletes = snap["inserts"], snap["samples"], snap["deletes"]
             self.episodes_started = snap["episodes_started"]
+            self._cond.notify_all()
+
+    def wake(self) -> None:
+        """Have waiting inserts and samples look again (at their ``gone``, say)."""
+        with self._cond:
             self._cond.notify_all()
 
     def close(self) -> None:

@@ -1,0 +1,188 @@
+"""``flappy-dist run``: the replay server, N actors and the learner as child processes on
+127.0.0.1, one progress line, and a clean stop of every child at the end or on Ctrl-C.
+
+Everything lands in the run directory: ``logs/`` (one file per process), ``checkpoints/`` and
+``tensorboard/`` (the learner's). The run ends when the learner has done its train steps (it
+tells the actors to stop), when ``minutes`` have passed, or on Ctrl-C/SIGTERM: then the
+learner is stopped first (it writes a checkpoint), the actors next, the server last.
+"""
+
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+from flappy_dist.replay.client import ReplayClient, ReplayError
+
+STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
+POLL_S = 2.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Child:
+    def __init__(self, name: str, args: list[str], log_dir):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self.log_file = open(self.log_path, "w")  # noqa: SIM115 (closed in stop)
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "flappy_dist", *args],
+            stdout=self.log_file,
+            stderr=subprocess.STDOUT,
+        )
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(STOP_WAIT_S)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.log_file.close()
+        return self.process.returncode
+
+    def tail(self, lines: int = 5) -> str:
+        self.log_file.flush()
+        return "\n".join(self.log_path.read_text().splitlines()[-lines:])
+
+
+def launch(
+    config: str,
+    overrides: list[str],
+    actors: int,
+    train_steps: int | None,
+    minutes: float | None,
+    run_dir,
+    log=print,
+) -> int:
+    log_dir = run_dir / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    sets = [a for o in overrides for a in ("--set", o)]
+    if train_steps is not None:
+        sets += ["--set", f"learner.train_steps={train_steps}"]
+    address = f"127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    server = Child(
+        "server", ["server", "--config", config, "--port", address.split(":")[1]], log_dir
+    )
+    children = [server]
+    try:
+        with ReplayClient(address, timeout=30.0) as client:
+            learner = Child(
+                "learner",
+                [
+                    "learner",
+                    "--server",
+                    address,
+                    "--config",
+                    config,
+                    "--run-dir",
+                    str(run_dir),
+                    *sets,
+                ],
+                log_dir,
+            )
+            children.append(learner)
+            for i in range(actors):
+                children.append(
+                    Child(
+                        f"actor-{i}",
+                        [
+                            "actor",
+                            "--server",
+                            address,
+                            "--config",
+                            config,
+                            "--seed",
+                            str(1000 * i),
+                            *sets,
+                        ],
+                        log_dir,
+                    )
+                )
+            log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
+            outcome = _watch(client, children, learner, minutes, stop, log)
+    except ReplayError as error:
+        outcome = f"the replay server did not come up: {error}\n{server.tail()}"
+    finally:
+        codes = _stop_all(children)
+    failed = {name: code for name, code in codes.items() if code != 0}
+    if outcome:
+        log(f"run stopped: {outcome}")
+    if failed:
+        log(f"exit codes: {failed} (see {log_dir})")
+    log(f"run directory: {run_dir} (checkpoints/, tensorboard/, logs/)")
+    return 1 if failed or outcome.startswith("the replay server") else 0
+
+
+def _watch(client, children, learner, minutes, stop, log) -> str:
+    """Show progress until the run should end; say why it ended ("" if the learner finished)."""
+    deadline = None if minutes is None else time.monotonic() + 60 * minutes
+    before, before_time = None, time.monotonic()
+    interactive = sys.stdout.isatty()
+    last_line = 0.0
+    while True:
+        if stop.wait(POLL_S):
+            return "interrupted"
+        if learner.process.poll() is not None:
+            if learner.process.returncode == 0:
+                log("")
+                return ""
+            return f"the learner failed:\n{learner.tail()}"
+        for child in children:
+            code = child.process.poll()
+            # An actor exits 0 when the learner tells it to stop; anything else is a failure.
+            if child is not learner and code is not None and (code != 0 or child is children[0]):
+                return f"{child.name} exited ({code}):\n{child.tail()}"
+        if deadline is not None and time.monotonic() >= deadline:
+            return f"{minutes:g} minutes are up"
+        try:
+            info = client.server_info()
+        except ReplayError:
+            continue
+        now = time.monotonic()
+        line = _progress_line(info, before, now - before_time)
+        before, before_time = info, now
+        if interactive:
+            print("\r" + line.ljust(120)[:160], end="", flush=True)
+        elif now - last_line >= 30:
+            log(line)
+            last_line = now
+
+
+def _progress_line(info, before, elapsed: float) -> str:
+    table = info.tables[0]
+    step = int(info.params.metadata.get("train_step", "0"))
+    if before is None:
+        updates = env_steps = 0.0
+    else:
+        step_before = int(before.params.metadata.get("train_step", "0"))
+        updates = (step - step_before) / elapsed
+        env_steps = (table.inserts - before.tables[0].inserts) / elapsed
+    ratio = table.samples / max(1, table.inserts)
+    recent = [e.score for e in info.episodes.recent][-20:]
+    scores = f"mean {sum(recent) / len(recent):.1f}, max {max(recent)}" if recent else "-"
+    return (
+        f"step {step:,} ({updates:,.0f} updates/s) | {env_steps:,.0f} env steps/s | "
+        f"table {table.size:,} | {ratio:.1f} samples/insert | last scores {scores}"
+    )
+
+
+def _stop_all(children) -> dict[str, int]:
+    """The learner first (its checkpoint), then the actors, the server last."""
+    order = [c for c in children if c.name == "learner"]
+    order += [c for c in children if c.name.startswith("actor")]
+    order += [c for c in children if c.name == "server"]
+    codes = {}
+    for child in order:
+        codes[child.name] = child.stop()
+    return codes
