@@ -2,8 +2,21 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
+FD     := $(VENV)/bin/flappy-dist
 
-.PHONY: install test test-fast lint proto bench-env clean
+# Knobs of the run targets:  make actor SERVER=10.0.0.5:8000 N=16
+CONFIG     ?= configs/cpu.yaml
+SERVER     ?= 127.0.0.1:8000
+HOST       ?= 127.0.0.1
+PORT       ?= 8000
+N          ?= 16
+ACTORS     ?= 1
+MINUTES    ?= 10
+RUN_DIR    ?= runs/learner
+CHECKPOINT ?= paper:LIDAR_AVG_16steps_15px
+EPISODES   ?= 20
+
+.PHONY: install test test-fast lint proto bench-env clean run server actor learner stats eval
 
 install: $(VENV)/.installed
 
@@ -30,6 +43,24 @@ proto: install         ## regenerate flappy_dist/proto/ from protos/
 
 bench-env: install     ## env speed against the reference, on one core
 	$(VENV)/bin/flappy-dist bench env
+
+run: install           ## server, ACTORS actors and a learner here, for MINUTES minutes
+	$(FD) run --config $(CONFIG) --actors $(ACTORS) --minutes $(MINUTES)
+
+server: install        ## the replay server on HOST:PORT
+	$(FD) server --config $(CONFIG) --host $(HOST) --port $(PORT)
+
+actor: install         ## one actor with N envs, writing to SERVER
+	$(FD) actor --server $(SERVER) --config $(CONFIG) --envs $(N)
+
+learner: install       ## the learner, training from SERVER into RUN_DIR (resumes if it can)
+	$(FD) learner --server $(SERVER) --config $(CONFIG) --run-dir $(RUN_DIR) --resume
+
+stats: install         ## the server's tables, limiter, params and actors' scores
+	$(FD) stats --server $(SERVER)
+
+eval: install          ## greedy episodes with CHECKPOINT (default: the paper's best weights)
+	$(FD) eval --checkpoint $(CHECKPOINT) --episodes $(EPISODES)
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

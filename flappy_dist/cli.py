@@ -29,7 +29,7 @@ def private_zone(text: str) -> int | None:
     if text.lower() in ("none", "null"):
         return None
     if text not in ("0", "15", "30"):
-        raise argparse.ArgumentTypeError(f"expected none, 0, 15 or 30, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a zone of none, 0, 15 or 30, got {text!r}")
     return int(text)
 
 

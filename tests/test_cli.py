@@ -26,6 +26,11 @@ def flappy_dist(*args, timeout=300):
         ["bench", "--help"],
         ["bench", "env", "--help"],
         ["bench", "replay", "--help"],
+        ["actor", "--help"],
+        ["learner", "--help"],
+        ["run", "--help"],
+        ["eval", "--help"],
+        ["import-keras", "--help"],
     ],
 )
 def test_help(args):
@@ -58,12 +63,102 @@ def test_bench_env_json_prints_one_object_with_the_figures():
 
 
 @pytest.mark.parametrize(
-    "args", [["bench", "env", "--num-envs", "0"], ["bench", "env", "--steps", "many"]]
+    "args",
+    [
+        ["bench", "env", "--num-envs", "0"],
+        ["bench", "env", "--steps", "many"],
+        ["eval", "--checkpoint", "paper:LIDAR_AVG_16steps", "--private-zone", "10"],
+    ],
 )
 def test_bad_arguments_give_a_message_not_a_traceback(args):
     result = flappy_dist(*args)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "expected a" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "command, override, message",
+    [
+        ("actor", "actor.private_zone=10", "actor: private_zone must be one of [None, 0, 15, 30]"),
+        ("learner", "learner.batch_size=0", "learner: batch_size must be >= 1, got 0"),
+        ("run", "model.reduction=mean", "reduction must be one of ['avg', 'max', 'last']"),
+        ("learner", "learner.gamma=high", "learner.gamma: expected float, got 'high'"),
+        ("actor", "actor.colour=red", "unknown key(s) ['colour']"),
+        ("actor", "model.frames=12", "model.frames (12) must equal the stack"),
+    ],
+)
+def test_a_bad_config_value_is_named_at_start(command, override, message):
+    result = flappy_dist(command, "--config", "configs/cpu.yaml", "--set", override, timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert message in result.stderr
+
+
+def test_a_learner_and_an_actor_name_a_missing_server():
+    for command in ("actor", "learner"):
+        result = flappy_dist(command, "--server", "127.0.0.1:1", "--config", "tests/tiny.yaml")
+        assert result.returncode == 1 and "Traceback" not in result.stderr
+        assert "no replay server answered at 127.0.0.1:1" in result.stderr
+
+
+def test_eval_json_with_the_papers_weights_on_both_envs():
+    for extra in ([], ["--reference"]):
+        result = flappy_dist(
+            "eval",
+            "--checkpoint",
+            "paper:LIDAR_AVG_16steps_15px",
+            "--episodes",
+            "3",
+            "--score-limit",
+            "3",
+            "--seed",
+            "7",
+            "--json",
+            *extra,
+        )
+        assert result.returncode == 0, result.stderr
+        out = json.loads(result.stdout)
+        assert out["scores"] == [3, 3, 3] and out["mean_score"] == 3 and out["max_score"] == 3
+        assert out["crashes"] == {"upper_pipe": 0, "lower_pipe": 0, "ground": 0, "limit": 3}
+        assert out["steps"] > 3 * 3 * 30 and out["reference_env"] == bool(extra)
+
+
+def test_eval_counts_crashes_by_cause(tmp_path):
+    import torch
+
+    from flappy_dist.agent import MotionTransformer
+    from flappy_dist.agent.weights import model_record
+    from flappy_dist.config import load
+
+    torch.manual_seed(0)
+    path = tmp_path / "untrained.pt"
+    torch.save(model_record(MotionTransformer(load("tests/tiny.yaml").model)), path)
+    result = flappy_dist("eval", "--checkpoint", str(path), "--episodes", "8", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert len(out["scores"]) == 8 and sum(out["crashes"].values()) == 8
+    assert out["crashes"]["limit"] == 0  # untrained weights crash long before 1000 pipes
+    assert [e["score"] for e in out["per_episode"]] == out["scores"]
+
+
+def test_import_keras_writes_a_model_that_plays_like_the_original(tmp_path):
+    from flappy_dist.agent.keras import paper_weights_path
+
+    out = tmp_path / "paper.pt"
+    source = paper_weights_path("LIDAR_MAX_12steps")
+    converted = flappy_dist("import-keras", str(source), str(out))
+    assert converted.returncode == 0, converted.stderr
+    assert "T=12, reduction max, 1,080,835 parameters" in converted.stdout
+    runs = [
+        json.loads(
+            flappy_dist(
+                "eval", "--checkpoint", spec, "--episodes", "2", "--score-limit", "4", "--json"
+            ).stdout
+        )
+        for spec in (str(out), "paper:LIDAR_MAX_12steps")
+    ]
+    assert runs[0]["per_episode"] == runs[1]["per_episode"]
+    bad = flappy_dist("import-keras", str(tmp_path / "missing.h5"), str(out))
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr
 
 
 def test_bench_replay_json_prints_the_figures_of_three_processes():

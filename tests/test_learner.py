@@ -1,0 +1,104 @@
+"""The learner's train step and checkpoints: the loss, the schedule, an exact resume."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from flappy_dist.config import load
+from flappy_dist.learner import (
+    Learner,
+    learning_rate_factor,
+    load_checkpoint,
+    log_cosh,
+    newest_checkpoint,
+)
+
+
+def batches(config, count, seed=0):
+    rng = np.random.default_rng(seed)
+    b, t = config.learner.batch_size, config.model.frames
+    for _ in range(count):
+        yield {
+            "obs": rng.random((b, t, 180), dtype=np.float32),
+            "next_obs": rng.random((b, t, 180), dtype=np.float32),
+            "action": rng.integers(0, 2, b),
+            "reward": rng.choice([-1.0, 0.1, 1.0], b).astype(np.float32),
+            "terminal": rng.random(b) < 0.1,
+        }
+
+
+def test_log_cosh_is_stable_and_right():
+    x = torch.tensor([-1000.0, -2.0, 0.0, 0.5, 1000.0], dtype=torch.float64)
+    expected = [
+        1000 - math.log(2),
+        math.log(math.cosh(2)),
+        0,
+        math.log(math.cosh(0.5)),
+        1000 - math.log(2),
+    ]
+    assert torch.allclose(log_cosh(x), torch.tensor(expected, dtype=torch.float64))
+
+
+def test_learning_rate_warms_up_linearly_then_decays_to_zero():
+    assert learning_rate_factor(0, 10, 110) == pytest.approx(0.1)
+    assert learning_rate_factor(9, 10, 110) == pytest.approx(1.0)
+    assert learning_rate_factor(60, 10, 110) == pytest.approx(0.5)
+    assert learning_rate_factor(110, 10, 110) == pytest.approx(0.0)
+
+
+def test_no_weight_decay_on_biases_norms_and_position():
+    learner = Learner(load("tests/tiny.yaml"), torch.device("cpu"))
+    decayed, kept = (g["params"] for g in learner.optimizer.param_groups)
+    names = {id(p): n for n, p in learner.model.named_parameters()}
+    assert all(names[id(p)].endswith("weight") and "norm" not in names[id(p)] for p in decayed)
+    assert {names[id(p)] for p in kept} >= {"position", "embed.bias", "blocks.0.mlp_norm.weight"}
+
+
+def test_the_train_step_learns_a_fixed_target():
+    config = load("tests/tiny.yaml", ["learner.learning_rate=0.003", "learner.train_steps=400"])
+    learner = Learner(config, torch.device("cpu"))
+    batch = next(batches(config, 1))
+    batch["terminal"][:] = True  # y = r: a regression the network must fit
+    first = learner.train_step(batch)["loss"]
+    for _ in range(300):
+        last = learner.train_step(batch)["loss"]
+    assert last < 0.2 * first
+
+
+def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):
+    config = load("tests/tiny.yaml", ["model.dropout=0.1"])  # dropout: the RNG state matters
+    data = list(batches(config, 30))
+    torch.manual_seed(0)
+    straight = Learner(config, torch.device("cpu"))
+    for batch in data:
+        straight.train_step(batch)
+
+    torch.manual_seed(0)
+    first = Learner(config, torch.device("cpu"))
+    for batch in data[:12]:
+        first.train_step(batch)
+    path = first.save(tmp_path)
+    assert newest_checkpoint(tmp_path) == path
+    torch.manual_seed(123)  # a fresh process: other weights, other RNG state
+    resumed = Learner(config, torch.device("cpu"))
+    resumed.load_state(load_checkpoint(path))
+    assert resumed.step == 12
+    for batch in data[12:]:
+        resumed.train_step(batch)
+    for net in ("model", "ema"):
+        ours = getattr(resumed, net).state_dict()
+        for name, value in getattr(straight, net).state_dict().items():
+            assert torch.equal(ours[name], value), f"{net}.{name}"
+    assert resumed.scheduler.get_last_lr() == straight.scheduler.get_last_lr()
+
+
+def test_only_the_newest_three_checkpoints_are_kept(tmp_path):
+    learner = Learner(load("tests/tiny.yaml"), torch.device("cpu"))
+    for step in range(5):
+        learner.step = step
+        learner.save(tmp_path)
+    assert [p.name for p in sorted(tmp_path.glob("learner-*.pt"))] == [
+        f"learner-{s:09d}.pt" for s in (2, 3, 4)
+    ]

@@ -1,0 +1,123 @@
+"""The whole system in real processes: a replay server, two actors and a learner, over gRPC."""
+
+import json
+import signal
+import subprocess
+import sys
+
+from replay_helpers import free_port, wait_until
+
+from flappy_dist.learner import load_checkpoint, newest_checkpoint
+from flappy_dist.replay.client import ReplayClient
+
+CONFIG = "tests/tiny.yaml"  # spi 8, min_size 100, error_buffer 400; batches of 32
+
+
+def start(tmp_path, name, *args):
+    log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 (the process keeps it)
+    return subprocess.Popen(
+        [sys.executable, "-m", "flappy_dist", *args], stdout=log, stderr=subprocess.STDOUT
+    )
+
+
+def log_of(tmp_path, name) -> str:
+    return (tmp_path / f"{name}.log").read_text()
+
+
+def train_step(client) -> int:
+    return int(client.server_info().params.metadata.get("train_step", "0"))
+
+
+def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    run_dir = tmp_path / "run"
+    server = start(tmp_path, "server", "server", "--config", CONFIG, "--port", str(port))
+    actors = []
+    try:
+        with ReplayClient(address, timeout=30) as client:
+            actors = [
+                start(
+                    tmp_path,
+                    f"actor-{i}",
+                    "actor",
+                    "--server",
+                    address,
+                    "--config",
+                    CONFIG,
+                    "--seed",
+                    str(100 * i),
+                )
+                for i in range(2)
+            ]
+            learn = [
+                "learner",
+                "--server",
+                address,
+                "--config",
+                CONFIG,
+                "--run-dir",
+                str(run_dir),
+                "--set",
+                "learner.train_steps=300",
+            ]
+            learner = start(tmp_path, "learner", *learn)
+            assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
+                tmp_path, "learner"
+            )
+            learner.send_signal(signal.SIGTERM)  # stopped mid-run: a checkpoint, actors go on
+            assert learner.wait(60) == 0, log_of(tmp_path, "learner")
+            stopped_at = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))["step"]
+            assert 100 <= stopped_at < 300
+            version = client.server_info().params.version
+            assert all(actor.poll() is None for actor in actors)
+
+            learner = start(tmp_path, "learner-resumed", *learn, "--resume")
+            assert learner.wait(180) == 0, log_of(tmp_path, "learner-resumed")
+            assert f"at step {stopped_at:,}" in log_of(tmp_path, "learner-resumed")
+            final = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))
+            assert final["step"] == 300
+            # The learner's last publication says stop: the actors finish by themselves.
+            for i, actor in enumerate(actors):
+                assert actor.wait(60) == 0, log_of(tmp_path, f"actor-{i}")
+
+            info = client.server_info()
+            assert info.params.version > version and info.params.metadata["stop"] == "1"
+            (table,) = info.tables
+            # The limiter's bounds held throughout: min_diff <= inserts * spi - samples <= max_diff.
+            balance = table.inserts * table.samples_per_insert - table.samples
+            assert table.min_diff <= balance <= table.max_diff, (table.inserts, table.samples)
+            assert table.samples >= 300 * 32  # every update drew a batch of 32
+            episodes = info.episodes
+            assert episodes.reported > 10 and episodes.actors == 2
+            played_with = {e.param_version for e in episodes.recent}
+            assert len(played_with - {0}) >= 2  # the actors took newer and newer weights
+            assert {e.cause for e in episodes.recent} <= {"upper_pipe", "lower_pipe", "ground"}
+            assert (run_dir / "tensorboard").is_dir()
+            # The checkpoint plays: eval takes it as it is.
+            evaluated = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "flappy_dist",
+                    "eval",
+                    "--checkpoint",
+                    str(newest_checkpoint(run_dir / "checkpoints")),
+                    "--episodes",
+                    "2",
+                    "--score-limit",
+                    "3",
+                    "--json",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            assert evaluated.returncode == 0, evaluated.stderr
+            assert len(json.loads(evaluated.stdout)["scores"]) == 2
+    finally:
+        for actor in actors:
+            if actor.poll() is None:
+                actor.kill()
+        server.send_signal(signal.SIGTERM)
+        assert server.wait(30) == 0
