@@ -16,6 +16,7 @@ import socket
 import threading
 import time
 
+import grpc
 import numpy as np
 import torch
 
@@ -25,20 +26,25 @@ from flappy_dist.agent.policy import boltzmann, temperature
 from flappy_dist.agent.weights import from_bytes
 from flappy_dist.config import Config
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.replay.client import ReplayClient, WriterCancelled
+from flappy_dist.replay.client import ReplayClient, ReplayError, WriterCancelled
 
 STOP_POLL_S = 2.0  # how often the watcher asks the server for the stop flag
 LOG_EVERY_S = 10.0  # progress lines
 REPORT_EVERY_S = 2.0  # finished episodes, to the server
-CALL_TIMEOUT_S = 30.0  # to connect, and for every unary call
 INSERT_TIMEOUT_S = 600.0  # how long the rate limiter may hold a chunk back before it is an error
 
 
 class Actor:
     def __init__(
-        self, address: str, config: Config, envs: int | None = None, seed: int = 0, log=print
+        self,
+        address: str,
+        config: Config,
+        envs: int | None = None,
+        seed: int = 0,
+        timeout: float = 30.0,  # to connect, and for every unary call
+        log=print,
     ):
-        self.address, self.config, self.log = address, config, log
+        self.address, self.config, self.timeout, self.log = address, config, timeout, log
         self.envs = envs or config.actor.envs
         self.seed = seed
         self.name = f"{socket.gethostname()}:{os.getpid()}"
@@ -53,7 +59,7 @@ class Actor:
         """Play until stopped (or ``max_env_steps``); ReplayError if the server is lost."""
         cfg, n = self.config.actor, self.envs
         rng = np.random.default_rng(self.seed)
-        with ReplayClient(self.address, timeout=CALL_TIMEOUT_S) as client:
+        with ReplayClient(self.address, timeout=self.timeout) as client:
             watcher = threading.Thread(target=self._watch_stop, args=(client,), daemon=True)
             watcher.start()
             writers = [
@@ -107,8 +113,7 @@ class Actor:
                     starting = ended  # autoreset: these envs start anew at the next step
                     self.env_steps += int(playing.sum())
                     now = time.monotonic()
-                    if now - last_report >= REPORT_EVERY_S:
-                        self._report(client, finished)
+                    if now - last_report >= REPORT_EVERY_S and self._report(client, finished):
                         finished, last_report = [], now
                     if now - last_log >= LOG_EVERY_S:
                         self._log_progress((self.env_steps - logged_steps) / (now - last_log))
@@ -132,7 +137,11 @@ class Actor:
         return boltzmann(q, temperature(self.env_steps, cfg), rng)
 
     def _pull(self, client: ReplayClient) -> None:
-        newer = client.get_params(newer_than=self.version)
+        try:
+            newer = client.get_params(newer_than=self.version)
+        except ReplayError as error:  # a server restarting: try again at the next pull
+            self.log(f"actor {self.name}: no weights this time ({error})")
+            return
         if newer is None:
             return
         version, blob, metadata = newer
@@ -150,11 +159,19 @@ class Actor:
             except Exception:  # the server restarting: the main loop reconnects or fails
                 continue
 
-    def _report(self, client: ReplayClient, finished: list[dict]) -> None:
-        if finished:
+    def _report(self, client: ReplayClient, finished: list[dict]) -> bool:
+        """Send finished episodes; False (keep them for later) if the server is unreachable."""
+        if not finished:
+            return True
+        try:
             client.report_episodes(finished)
-            self.episodes_done += len(finished)
-            self.recent_scores = [e["score"] for e in finished]
+        except ReplayError as error:
+            if error.code != grpc.StatusCode.UNAVAILABLE:
+                raise
+            return False
+        self.episodes_done += len(finished)
+        self.recent_scores = [e["score"] for e in finished]
+        return True
 
     def _log_progress(self, rate: float) -> None:
         scores = self.recent_scores
@@ -167,9 +184,9 @@ class Actor:
         )
 
 
-def run_actor(address: str, config: Config, envs: int | None, seed: int) -> int:
+def run_actor(address: str, config: Config, envs: int | None, seed: int, timeout: float) -> int:
     torch.set_num_threads(1)
-    actor = Actor(address, config, envs, seed, log=lambda line: print(line, flush=True))
+    actor = Actor(address, config, envs, seed, timeout, log=lambda line: print(line, flush=True))
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: actor.stop.set())
     actor.run()

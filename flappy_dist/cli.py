@@ -104,7 +104,7 @@ def run_actor_command(args) -> int:
     if config is None:
         return 2
     try:
-        return run_actor(args.server, config, args.envs, args.seed)
+        return run_actor(args.server, config, args.envs, args.seed, args.timeout)
     except ReplayError as error:
         print(f"flappy-dist actor: {error}", file=sys.stderr)
         return 1
@@ -140,6 +140,7 @@ def run_learner_command(args) -> int:
             pathlib.Path(args.run_dir),
             args.resume,
             stop,
+            args.timeout,
             log=lambda line: print(line, flush=True),
         )
     except (ReplayError, TimeoutError) as error:
@@ -233,6 +234,19 @@ def bench_replay(args) -> int:
 
     result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
     print(json.dumps(result) if args.json else replay.format_table(result))
+    return 0
+
+
+def bench_learner(args) -> int:
+    from flappy_dist.bench import learner
+    from flappy_dist.config import ConfigError
+
+    try:
+        result = learner.run(args.configs, args.seconds)
+    except ConfigError as error:
+        print(f"flappy-dist bench learner: {error}", file=sys.stderr)
+        return 2
+    print(json.dumps(result) if args.json else learner.format_table(result))
     return 0
 
 
@@ -531,6 +545,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps per chunk the writer sends (default 64)",
     )
     replay.set_defaults(run=bench_replay)
+    learn = targets.add_parser(
+        "learner",
+        help="learner updates/s on batches in memory against batches from a real server",
+        description="Per config: train-step updates/s on batches held in memory (bare) and fed "
+        "by a replay server in another process through the prefetching sampler (served), their "
+        "ratio, and the actor loop's env steps/s with inference at 1, 16 and 64 envs.",
+    )
+    add_json_argument(learn)
+    learn.add_argument(
+        "--configs",
+        nargs="+",
+        default=["configs/cpu.yaml", "configs/paper.yaml"],
+        help="configs to measure (default configs/cpu.yaml configs/paper.yaml)",
+    )
+    learn.add_argument(
+        "--seconds",
+        type=float,
+        default=20.0,
+        help="seconds per measurement (bare, served; a third of it per actor size) (default 20)",
+    )
+    learn.set_defaults(run=bench_learner)
     return parser
 
 

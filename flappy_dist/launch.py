@@ -7,6 +7,7 @@ tells the actors to stop), when ``minutes`` have passed, or on Ctrl-C/SIGTERM: t
 learner is stopped first (it writes a checkpoint), the actors next, the server last.
 """
 
+import collections
 import signal
 import socket
 import subprocess
@@ -18,6 +19,7 @@ from flappy_dist.replay.client import ReplayClient, ReplayError
 
 STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
 POLL_S = 2.0
+RATE_WINDOW_S = 20.0  # rates on the progress line are averages over this long
 
 
 def free_port() -> int:
@@ -111,6 +113,8 @@ def launch(
                 )
             log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
             outcome = _watch(client, children, learner, minutes, stop, log)
+            if sys.stdout.isatty():
+                print()  # end the progress line
     except ReplayError as error:
         outcome = f"the replay server did not come up: {error}\n{server.tail()}"
     finally:
@@ -127,7 +131,7 @@ def launch(
 def _watch(client, children, learner, minutes, stop, log) -> str:
     """Show progress until the run should end; say why it ended ("" if the learner finished)."""
     deadline = None if minutes is None else time.monotonic() + 60 * minutes
-    before, before_time = None, time.monotonic()
+    history: collections.deque = collections.deque()  # (time, info) of the last RATE_WINDOW_S
     interactive = sys.stdout.isatty()
     last_line = 0.0
     while True:
@@ -135,7 +139,6 @@ def _watch(client, children, learner, minutes, stop, log) -> str:
             return "interrupted"
         if learner.process.poll() is not None:
             if learner.process.returncode == 0:
-                log("")
                 return ""
             return f"the learner failed:\n{learner.tail()}"
         for child in children:
@@ -150,8 +153,10 @@ def _watch(client, children, learner, minutes, stop, log) -> str:
         except ReplayError:
             continue
         now = time.monotonic()
-        line = _progress_line(info, before, now - before_time)
-        before, before_time = info, now
+        history.append((now, info))
+        while now - history[0][0] > RATE_WINDOW_S:
+            history.popleft()
+        line = _progress_line(info, *history[0])
         if interactive:
             print("\r" + line.ljust(120)[:160], end="", flush=True)
         elif now - last_line >= 30:
@@ -159,15 +164,13 @@ def _watch(client, children, learner, minutes, stop, log) -> str:
             last_line = now
 
 
-def _progress_line(info, before, elapsed: float) -> str:
+def _progress_line(info, then: float, before) -> str:
+    """Rates over the window since ``before`` (the info at time ``then``)."""
     table = info.tables[0]
     step = int(info.params.metadata.get("train_step", "0"))
-    if before is None:
-        updates = env_steps = 0.0
-    else:
-        step_before = int(before.params.metadata.get("train_step", "0"))
-        updates = (step - step_before) / elapsed
-        env_steps = (table.inserts - before.tables[0].inserts) / elapsed
+    elapsed = max(time.monotonic() - then, 1e-9)
+    updates = (step - int(before.params.metadata.get("train_step", "0"))) / elapsed
+    env_steps = (table.inserts - before.tables[0].inserts) / elapsed
     ratio = table.samples / max(1, table.inserts)
     recent = [e.score for e in info.episodes.recent][-20:]
     scores = f"mean {sum(recent) / len(recent):.1f}, max {max(recent)}" if recent else "-"

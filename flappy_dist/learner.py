@@ -217,9 +217,11 @@ def train(
     run_dir: pathlib.Path,
     resume: bool,
     stop,
+    timeout: float = 30.0,
     log=print,
 ) -> Learner:
-    """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set."""
+    """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set;
+    ``timeout`` for connecting and every unary call."""
     from flappy_dist.replay.client import ReplayClient
 
     cfg = config.learner
@@ -232,7 +234,7 @@ def train(
         else:
             learner.load_state(load_checkpoint(path))
             log(f"learner: resumed from {path} at step {learner.step:,}")
-    with ReplayClient(address, timeout=30.0) as client:
+    with ReplayClient(address, timeout=timeout) as client:
         # Versions must rise past whatever the server holds (a learner started again).
         learner.version = max(learner.version, client.server_info().params.version)
 

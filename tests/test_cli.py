@@ -95,9 +95,11 @@ def test_a_bad_config_value_is_named_at_start(command, override, message):
 
 def test_a_learner_and_an_actor_name_a_missing_server():
     for command in ("actor", "learner"):
-        result = flappy_dist(command, "--server", "127.0.0.1:1", "--config", "tests/tiny.yaml")
+        result = flappy_dist(
+            command, "--server", "127.0.0.1:1", "--timeout", "1", "--config", "tests/tiny.yaml"
+        )
         assert result.returncode == 1 and "Traceback" not in result.stderr
-        assert "no replay server answered at 127.0.0.1:1" in result.stderr
+        assert "no replay server answered at 127.0.0.1:1 within 1 s" in result.stderr
 
 
 def test_eval_json_with_the_papers_weights_on_both_envs():

@@ -164,7 +164,8 @@ class Sampler:
                 rows = SampledRows(
                     from_tensor(response.rows),
                     from_tensor(response.window),
-                    {name: from_tensor(t) for name, t in response.fields.items()},
+                    # copies: the few bytes of each field, so that the arrays are writable
+                    {name: from_tensor(t).copy() for name, t in response.fields.items()},
                 )
                 self._queue.put(stack(rows, "obs"))
         except grpc.RpcError as error:

@@ -1,0 +1,144 @@
+"""``flappy-dist bench learner``: what the distributed plumbing costs the learner.
+
+Per config: train-step updates/s on batches already in memory (``bare``), against updates/s of
+the same learner fed as in production (``served``): a ``flappy-dist server`` in its own
+process holding transitions of real LIDAR frames (the scripted policy's, as in bench replay),
+the learner's prefetching sampler thread pulling batches over gRPC. The table uses a MinSize
+limiter so that no ratio throttles the measurement. Also the actor's loop (vector env, frame
+memory, batched inference with the config's model) in env steps/s at 1, 16 and 64 envs.
+Everything runs with one torch thread, as the learner and actors do by default.
+"""
+
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from flappy_dist.agent.memory import FrameMemory
+from flappy_dist.agent.model import MotionTransformer
+from flappy_dist.agent.policy import boltzmann
+from flappy_dist.bench.replay import CONFIG, free_port, record_episodes
+from flappy_dist.config import load
+from flappy_dist.env import FlappyBirdVectorEnv
+from flappy_dist.learner import Learner
+from flappy_dist.replay.client import ReplayClient
+
+ACTOR_ENVS = (1, 16, 64)
+
+
+def timed(step, seconds: float) -> float:
+    """Calls of ``step`` per second over ``seconds`` (after one warm-up call)."""
+    step()
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+def fill(address: str, data: dict) -> None:
+    with ReplayClient(address, timeout=60) as client:
+        writer = client.writer("experience", chunk_length=64)
+        frames, actions = data["frames"], data["actions"]
+        for e in range(len(frames)):
+            writer.begin_episode(frames[e, 0])
+            for k in range(actions.shape[1]):
+                writer.step(
+                    actions[e, k], data["rewards"][e, k], data["terminals"][e, k], frames[e, k + 1]
+                )
+            writer.end_episode()
+        writer.close()
+
+
+def actor_steps_per_s(model: MotionTransformer, envs: int, seconds: float) -> float:
+    env = FlappyBirdVectorEnv(envs, private_zone=15)
+    obs, _ = env.reset(seed=0)
+    memory = FrameMemory(envs, model.config.frames)
+    memory.reset(slice(None), obs)
+    rng = np.random.default_rng(0)
+
+    def step():
+        with torch.no_grad():
+            q = model(torch.from_numpy(memory.frames)).numpy()
+        memory.push(env.step(boltzmann(q, 0.01, rng))[0])
+
+    return envs * timed(step, seconds)
+
+
+def bench_config(path: str, seconds: float, data: dict, log) -> dict:
+    config = load(path)
+    batch_size = config.learner.batch_size
+    with tempfile.TemporaryDirectory() as tmp:
+        yaml_path = pathlib.Path(tmp) / "replay.yaml"
+        text = CONFIG.format(max_size=200_000).replace("stack: 16", f"stack: {config.model.frames}")
+        yaml_path.write_text(text)
+        port = free_port()
+        address = f"127.0.0.1:{port}"
+        server = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flappy_dist",
+                "server",
+                "--config",
+                yaml_path,
+                "--port",
+                str(port),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            server.stdout.readline()
+            fill(address, data)
+            torch.manual_seed(0)
+            learner = Learner(config, torch.device("cpu"))
+            with ReplayClient(address, timeout=60) as client:
+                sampler = client.sampler("experience", batch_size, config.learner.prefetch)
+                batches = [sampler.next() for _ in range(8)]
+                held = iter(range(1 << 62))
+                log(f"{path}: bare train steps for {seconds:g} s ...")
+                bare = timed(lambda: learner.train_step(batches[next(held) % 8]), seconds)
+                log(f"{path}: served train steps for {seconds:g} s ...")
+                served = timed(lambda: learner.train_step(sampler.next()), seconds)
+                sampler.close()
+        finally:
+            server.terminate()
+            server.wait(30)
+    model = learner.ema.eval()
+    actor = {}
+    for envs in ACTOR_ENVS:
+        log(f"{path}: actor loop with {envs} envs ...")
+        actor[str(envs)] = round(actor_steps_per_s(model, envs, seconds / 3), 1)
+    return {
+        "batch_size": batch_size,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "bare_updates_per_s": round(bare, 2),
+        "served_updates_per_s": round(served, 2),
+        "ratio": round(served / bare, 3),
+        "actor_env_steps_per_s": actor,
+    }
+
+
+def run(configs: list[str], seconds: float, log=lambda line: print(line, file=sys.stderr)):
+    torch.set_num_threads(1)
+    log("recording 16 x 1000 scripted LIDAR steps ...")
+    data = record_episodes(16, 1000)
+    return {pathlib.Path(path).stem: bench_config(path, seconds, data, log) for path in configs}
+
+
+def format_table(result: dict) -> str:
+    lines = []
+    for name, r in result.items():
+        actor = ", ".join(f"{n} envs {v:,.0f}" for n, v in r["actor_env_steps_per_s"].items())
+        lines += [
+            f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}):",
+            f"  bare   {r['bare_updates_per_s']:8.2f} updates/s",
+            f"  served {r['served_updates_per_s']:8.2f} updates/s   ratio {r['ratio']:.3f}",
+            f"  actor env steps/s: {actor}",
+        ]
+    return "\n".join(lines)
