@@ -1,5 +1,5 @@
 # A small motion transformer and budget meant to learn on 2 CPU cores (a starting point: the
-# next step tunes it). ~62k parameters; about an hour of training.
+# next step tunes it). 62,275 parameters; about an hour of training.
 model:
   frames: 8
   embed_dim: 64
@@ -15,12 +15,12 @@ actor:
   warmup_steps: 1000
   temp_init: 0.5
   temp_min: 0.01
-  temp_decay: 0.9999922   # 0.5 -> 0.01 in 500k env steps
+  temp_decay: 0.999987    # 0.5 -> 0.02 in 300k env steps (~17 min at ~290 env steps/s)
   param_pull_steps: 400
   chunk_length: 64
 learner:
   batch_size: 256
-  train_steps: 200000
+  train_steps: 120000    # the cosine schedule ends near the hour (~35 updates/s here)
   learning_rate: 0.0003
   warmup_steps: 1000
   weight_decay: 0.0001

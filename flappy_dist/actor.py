@@ -55,8 +55,9 @@ class Actor:
         self.episodes_done = 0
         self.recent_scores: list[int] = []  # of the last batch of episodes reported
 
-    def run(self, max_env_steps: int | None = None) -> None:
-        """Play until stopped (or ``max_env_steps``); ReplayError if the server is lost."""
+    def run(self) -> None:
+        """Play until stopped; ReplayError if the server is lost for longer than the writers'
+        reconnect timeout."""
         cfg, n = self.config.actor, self.envs
         rng = np.random.default_rng(self.seed)
         with ReplayClient(self.address, timeout=self.timeout) as client:
@@ -81,8 +82,6 @@ class Actor:
             last_log = last_report = time.monotonic()
             try:
                 while not self.stop.is_set():
-                    if max_env_steps is not None and self.env_steps >= max_env_steps:
-                        break
                     if self.env_steps >= next_pull:
                         self._pull(client)
                         next_pull = self.env_steps + cfg.param_pull_steps

@@ -157,7 +157,16 @@ def run_local(args) -> int:
     if load_config(args) is None:
         return 2
     run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
-    return launch(args.config, args.set, args.actors, args.train_steps, args.minutes, run_dir)
+    return launch(
+        args.config,
+        args.set,
+        args.actors,
+        args.train_steps,
+        args.minutes,
+        run_dir,
+        args.eval_every,
+        args.eval_episodes,
+    )
 
 
 def time_stamped_run_dir() -> str:
@@ -427,6 +436,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     budget.add_argument("--minutes", type=float, help="stop after this many minutes")
     local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
+    local.add_argument(
+        "--eval-every",
+        type=float,
+        default=5.0,
+        metavar="MINUTES",
+        help="evaluate the newest checkpoint this often into RUN_DIR/curve.csv and keep the "
+        "best as RUN_DIR/best.pt (default 5; 0: never)",
+    )
+    local.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=10,
+        help="greedy episodes per evaluation, score limit 1000 (default 10)",
+    )
     local.set_defaults(run=run_local)
 
     evaluation = roles.add_parser(

@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 
+from flappy_dist.curve import Curve
 from flappy_dist.replay.client import ReplayClient, ReplayError
 
 STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
@@ -62,8 +63,12 @@ def launch(
     train_steps: int | None,
     minutes: float | None,
     run_dir,
+    eval_every: float = 5.0,
+    eval_episodes: int = 10,
     log=print,
 ) -> int:
+    """Run everything; ``eval_every`` minutes (0: never) the newest checkpoint is evaluated
+    on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py)."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     sets = [a for o in overrides for a in ("--set", o)]
@@ -112,7 +117,12 @@ def launch(
                     )
                 )
             log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
-            outcome = _watch(client, children, learner, minutes, stop, log)
+            curve = Curve(run_dir, 60 * eval_every, eval_episodes, log) if eval_every else None
+            try:
+                outcome = _watch(client, children, learner, minutes, stop, curve, log)
+            finally:
+                if curve is not None:
+                    curve.close()
             if sys.stdout.isatty():
                 print()  # end the progress line
     except ReplayError as error:
@@ -124,11 +134,11 @@ def launch(
         log(f"run stopped: {outcome}")
     if failed:
         log(f"exit codes: {failed} (see {log_dir})")
-    log(f"run directory: {run_dir} (checkpoints/, tensorboard/, logs/)")
+    log(f"run directory: {run_dir} (checkpoints/, tensorboard/, logs/, curve.csv, best.pt)")
     return 1 if failed or outcome.startswith("the replay server") else 0
 
 
-def _watch(client, children, learner, minutes, stop, log) -> str:
+def _watch(client, children, learner, minutes, stop, curve, log) -> str:
     """Show progress until the run should end; say why it ended ("" if the learner finished)."""
     deadline = None if minutes is None else time.monotonic() + 60 * minutes
     history: collections.deque = collections.deque()  # (time, info) of the last RATE_WINDOW_S
@@ -152,6 +162,8 @@ def _watch(client, children, learner, minutes, stop, log) -> str:
             info = client.server_info()
         except ReplayError:
             continue
+        if curve is not None:
+            curve.poll(info.tables[0].inserts)
         now = time.monotonic()
         history.append((now, info))
         while now - history[0][0] > RATE_WINDOW_S:

@@ -1,11 +1,12 @@
 """A real replay server process for tests, and steps that say which step they are."""
 
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
+
+from flappy_dist.launch import free_port
 
 SMALL_CONFIG = """
 replay:
@@ -21,12 +22,6 @@ replay:
           reward: {{dtype: float32}}
           terminal: {{dtype: bool}}
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ServerProcess:

@@ -21,9 +21,10 @@ import torch
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann
-from flappy_dist.bench.replay import CONFIG, free_port, record_episodes
+from flappy_dist.bench.replay import CONFIG, record_episodes
 from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
+from flappy_dist.launch import free_port
 from flappy_dist.learner import Learner
 from flappy_dist.replay.client import ReplayClient
 

@@ -9,7 +9,6 @@ compress as real ones do, not as random data). Server memory and CPU are read fr
 import multiprocessing as mp
 import os
 import pathlib
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,6 +18,7 @@ import numpy as np
 
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
+from flappy_dist.launch import free_port
 
 # Reverb 0.14.0 on this machine (SPEC section 3), frames stored once.
 REVERB = {"inserts_per_s": 9400, "samples_per_s": 9400, "bytes_per_item": 3700}
@@ -57,12 +57,6 @@ def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.nd
         "rewards": np.stack(rewards, axis=1).astype(np.float32),
         "terminals": np.stack(terminals, axis=1),
     }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def proc_rss_bytes(pid: int) -> int:
