@@ -16,7 +16,7 @@ RUN_DIR    ?= runs/learner
 CHECKPOINT ?= paper:LIDAR_AVG_16steps_15px
 EPISODES   ?= 20
 
-.PHONY: install test test-fast lint proto bench-env clean run server actor learner stats eval
+.PHONY: install test test-fast lint proto bench-env clean run server actor learner stats eval play
 
 install: $(VENV)/.installed
 
@@ -61,6 +61,9 @@ stats: install         ## the server's tables, limiter, params and actors' score
 
 eval: install          ## greedy episodes with CHECKPOINT (default: the paper's best weights)
 	$(FD) eval --checkpoint $(CHECKPOINT) --episodes $(EPISODES)
+
+play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
+	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -175,6 +175,49 @@ def time_stamped_run_dir() -> str:
     return time.strftime("runs/%Y%m%d-%H%M%S")
 
 
+def run_plot(args) -> int:
+    import pathlib
+
+    from flappy_dist.plot import plot_curve
+
+    try:
+        out = plot_curve(pathlib.Path(args.run_dir), pathlib.Path(args.out) if args.out else None)
+    except RuntimeError as error:
+        print(f"flappy-dist plot: {error}", file=sys.stderr)
+        return 1
+    print(out)
+    return 0
+
+
+def run_play(args) -> int:
+    import pathlib
+
+    import torch
+
+    from flappy_dist.agent import WeightsError, load_model
+    from flappy_dist.play import play
+
+    torch.set_num_threads(1)
+    try:
+        model = load_model(args.checkpoint)
+        result = play(
+            model,
+            pathlib.Path(args.out),
+            args.seed,
+            args.max_steps,
+            args.frame_skip,
+            args.private_zone,
+        )
+    except (WeightsError, RuntimeError) as error:
+        print(f"flappy-dist play: {error}", file=sys.stderr)
+        return 1
+    print(
+        f"wrote {args.out}: {result['frames']} frames, {result['steps']} steps, "
+        f"{result['score']} pipes, ended by {result['ended']}"
+    )
+    return 0
+
+
 def bench_env(args) -> int:
     from flappy_dist.bench import env
 
@@ -451,6 +494,43 @@ def build_parser() -> argparse.ArgumentParser:
         help="greedy episodes per evaluation, score limit 1000 (default 10)",
     )
     local.set_defaults(run=run_local)
+
+    plot = roles.add_parser(
+        "plot",
+        help="render a run's learning curve (RUN_DIR/curve.csv) to a PNG",
+        description="Mean and max greedy score of the run's periodic evaluations against wall "
+        "time and env steps, as RUN_DIR/curve.png (needs matplotlib: the plot extra).",
+    )
+    plot.add_argument("run_dir", metavar="RUN_DIR", help="a directory made by flappy-dist run")
+    plot.add_argument("--out", help="the PNG to write (default RUN_DIR/curve.png)")
+    plot.set_defaults(run=run_plot)
+
+    show_play = roles.add_parser(
+        "play",
+        help="render one greedy episode, rays and private zone drawn, to a GIF",
+        description="Play one greedy episode with a checkpoint and write it as an animated GIF.",
+    )
+    show_play.add_argument(
+        "--checkpoint", required=True, help="a .pt model or learner checkpoint, .h5, or paper:NAME"
+    )
+    show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
+    show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
+    show_play.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=900,
+        help="stop after this many steps (default 900)",
+    )
+    show_play.add_argument(
+        "--frame-skip",
+        type=positive_int,
+        default=2,
+        help="keep every Nth frame: 30/N frames per second (default 2)",
+    )
+    show_play.add_argument(
+        "--private-zone", type=private_zone, default=15, help="none, 0, 15 or 30 (default 15)"
+    )
+    show_play.set_defaults(run=run_play)
 
     evaluation = roles.add_parser(
         "eval",

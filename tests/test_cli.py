@@ -31,6 +31,9 @@ def flappy_dist(*args, timeout=300):
         ["run", "--help"],
         ["eval", "--help"],
         ["import-keras", "--help"],
+        ["plot", "--help"],
+        ["play", "--help"],
+        ["bench", "learner", "--help"],
     ],
 )
 def test_help(args):
@@ -183,3 +186,37 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
     ):
         assert figures[key] > 0, key
     assert figures["items"] == 2 * 300 + 200 * 64  # the fill, then 200 chunks timed one by one
+
+
+def test_play_writes_a_gif_of_the_episode(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "play.gif"
+    result = flappy_dist(
+        "play",
+        "--checkpoint",
+        "paper:LIDAR_AVG_16steps_15px",
+        "--out",
+        str(out),
+        "--max-steps",
+        "40",
+        "--frame-skip",
+        "4",
+    )
+    assert result.returncode == 0, result.stderr
+    assert "11 frames, 40 steps" in result.stdout  # the first frame, then every 4th
+    with Image.open(out) as gif:
+        assert gif.n_frames == 11 and gif.size == (288, 512)
+
+
+def test_plot_renders_the_curve_and_names_a_missing_one(tmp_path):
+    (tmp_path / "curve.csv").write_text(
+        "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint\n"
+        "300,1000,9000,0.0,0,10,learner-000001000.pt\n"
+        "600,2000,18000,4.5,12,10,learner-000002000.pt\n"
+    )
+    result = flappy_dist("plot", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    missing = flappy_dist("plot", str(tmp_path / "nowhere"))
+    assert missing.returncode == 1 and "no such file" in missing.stderr

@@ -149,3 +149,62 @@ def test_an_actor_rides_out_a_server_restart(tmp_path):
             actor.kill()
         server.send_signal(signal.SIGTERM)
         assert server.wait(30) == 0
+
+
+def run_command(tmp_path, *args, timeout=240):
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "run",
+            "--config",
+            CONFIG,
+            "--run-dir",
+            str(tmp_path / "run"),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path):
+    done = run_command(
+        tmp_path,
+        "--actors",
+        "2",
+        "--train-steps",
+        "600",
+        "--eval-every",
+        "0.05",
+        "--eval-episodes",
+        "2",
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    run = tmp_path / "run"
+    assert "exit codes" not in done.stdout  # every child exited 0
+    assert sorted(p.name for p in (run / "logs").iterdir()) == [
+        "actor-0.log",
+        "actor-1.log",
+        "learner.log",
+        "server.log",
+    ]
+    assert "finished at step 600" in (run / "logs" / "learner.log").read_text()
+    assert load_checkpoint(newest_checkpoint(run / "checkpoints"))["step"] == 600
+    assert any((run / "tensorboard").iterdir())
+    rows = (run / "curve.csv").read_text().splitlines()
+    assert rows[0] == "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint"
+    assert len(rows) >= 2 and (run / "best.pt").is_file()
+    assert not (run / "evaluating.pt").exists()
+
+
+def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
+    done = run_command(tmp_path, "--minutes", "0.3", "--eval-every", "0")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "0.3 minutes are up" in done.stdout
+    learner_log = (tmp_path / "run" / "logs" / "learner.log").read_text()
+    assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
+    assert newest_checkpoint(tmp_path / "run" / "checkpoints") is not None
+    assert "stopped after" in (tmp_path / "run" / "logs" / "actor-0.log").read_text()
