@@ -154,14 +154,15 @@ def run_local(args) -> int:
 
     from flappy_dist.launch import launch
 
-    if load_config(args) is None:
+    if args.train_steps is not None:
+        args.set.append(f"learner.train_steps={args.train_steps}")
+    if load_config(args) is None:  # checked here, with every override, before any child starts
         return 2
     run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
     return launch(
         args.config,
         args.set,
         args.actors,
-        args.train_steps,
         args.minutes,
         run_dir,
         args.eval_every,

@@ -60,7 +60,6 @@ def launch(
     config: str,
     overrides: list[str],
     actors: int,
-    train_steps: int | None,
     minutes: float | None,
     run_dir,
     eval_every: float = 5.0,
@@ -72,8 +71,6 @@ def launch(
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     sets = [a for o in overrides for a in ("--set", o)]
-    if train_steps is not None:
-        sets += ["--set", f"learner.train_steps={train_steps}"]
     address = f"127.0.0.1:{free_port()}"
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):

@@ -96,6 +96,16 @@ def test_a_bad_config_value_is_named_at_start(command, override, message):
     assert message in result.stderr
 
 
+def test_run_checks_its_step_budget_against_the_config_before_starting_anything(tmp_path):
+    result = flappy_dist(
+        "run", "--config", "configs/cpu.yaml", "--train-steps", "500", "--run-dir", str(tmp_path)
+    )
+    assert result.returncode == 2 and "warmup_steps (1000) must be < train_steps (500)" in (
+        result.stderr
+    )
+    assert not any(tmp_path.iterdir())  # no child was started, nothing written
+
+
 def test_a_learner_and_an_actor_name_a_missing_server():
     for command in ("actor", "learner"):
         result = flappy_dist(
