@@ -40,7 +40,12 @@ class Child:
             stderr=subprocess.STDOUT,
         )
 
-    def stop(self) -> int:
+    def stop(self, wait_first: float = 0.0) -> int:
+        """Give it ``wait_first`` s to exit by itself, then SIGTERM, then SIGKILL."""
+        try:
+            self.process.wait(wait_first)
+        except subprocess.TimeoutExpired:
+            pass
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGTERM)
             try:
@@ -190,11 +195,18 @@ def _progress_line(info, then: float, before) -> str:
 
 
 def _stop_all(children) -> dict[str, int]:
-    """The learner first (its checkpoint), then the actors, the server last."""
-    order = [c for c in children if c.name == "learner"]
-    order += [c for c in children if c.name.startswith("actor")]
-    order += [c for c in children if c.name == "server"]
+    """The learner first (its checkpoint), then the actors, the server last. A learner that
+    finished by itself told the actors to stop: they get time to do so (one still starting,
+    its signal handlers not yet in place, would die of a SIGTERM)."""
     codes = {}
-    for child in order:
+    learner = [c for c in children if c.name == "learner"]
+    finished = bool(learner) and learner[0].process.poll() == 0
+    for child in learner:
         codes[child.name] = child.stop()
+    for child in children:
+        if child.name.startswith("actor"):
+            codes[child.name] = child.stop(wait_first=STOP_WAIT_S if finished else 0.0)
+    for child in children:
+        if child.name == "server":
+            codes[child.name] = child.stop()
     return codes
