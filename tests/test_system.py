@@ -201,7 +201,10 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
 
 
 def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
-    done = run_command(tmp_path, "--minutes", "0.3", "--eval-every", "0")
+    # Far more updates than 18 s allow: the minutes end the run, not the learner.
+    done = run_command(
+        tmp_path, "--minutes", "0.3", "--eval-every", "0", "--set", "learner.train_steps=100000"
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0.3 minutes are up" in done.stdout
     learner_log = (tmp_path / "run" / "logs" / "learner.log").read_text()
