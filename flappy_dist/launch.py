@@ -38,6 +38,7 @@ class Child:
             [sys.executable, "-m", "flappy_dist", *args],
             stdout=self.log_file,
             stderr=subprocess.STDOUT,
+            start_new_session=True,  # Ctrl-C reaches only the launcher, which stops in order
         )
 
     def stop(self, wait_first: float = 0.0) -> int:

@@ -271,8 +271,8 @@ def train(
             sampler.close()
             progress.close()
         done = learner.step >= cfg.train_steps
+        path = learner.save(folder)  # first: the one thing a stop must not lose
         publish(stopping=done)
-        path = learner.save(folder)
         log(
             f"learner: {'finished' if done else 'stopped'} at step {learner.step:,}; "
             f"checkpoint {path}"

@@ -211,3 +211,36 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
     assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
     assert newest_checkpoint(tmp_path / "run" / "checkpoints") is not None
     assert "stopped after" in (tmp_path / "run" / "logs" / "actor-0.log").read_text()
+
+
+def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "run",
+            "--config",
+            CONFIG,
+            "--run-dir",
+            str(run),
+            "--eval-every",
+            "0",
+            "--set",
+            "learner.train_steps=100000",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    learner_log = run / "logs" / "learner.log"
+    assert wait_until(
+        lambda: learner_log.exists() and "step 10/" in learner_log.read_text(), timeout=120
+    )
+    launcher.send_signal(signal.SIGINT)  # what Ctrl-C sends (the children are not in its group)
+    out, _ = launcher.communicate(timeout=120)
+    assert launcher.returncode == 0, out
+    assert "run stopped: interrupted" in out and "exit codes" not in out
+    assert "stopped at step" in learner_log.read_text()
+    assert newest_checkpoint(run / "checkpoints") is not None
