@@ -137,6 +137,28 @@ def test_eval_json_with_the_papers_weights_on_both_envs():
         assert out["steps"] > 3 * 3 * 30 and out["reference_env"] == bool(extra)
 
 
+def test_a_seeded_episode_is_the_same_on_our_env_and_the_authors():
+    runs = [
+        json.loads(
+            flappy_dist(
+                "eval",
+                "--checkpoint",
+                "paper:LIDAR_AVG_16steps_30px",
+                "--episodes",
+                "1",
+                "--score-limit",
+                "100",
+                "--seed",
+                "7002",
+                "--json",
+                *extra,
+            ).stdout
+        )["per_episode"]
+        for extra in ([], ["--reference"])
+    ]
+    assert runs[0] == runs[1] == [{"score": 3, "steps": 139, "cause": "upper_pipe"}]
+
+
 def test_eval_counts_crashes_by_cause(tmp_path):
     import torch
 
