@@ -15,6 +15,7 @@ MINUTES    ?= 10
 RUN_DIR    ?= runs/learner
 CHECKPOINT ?= paper:LIDAR_AVG_16steps_15px
 EPISODES   ?= 20
+SCORE_LIMIT ?= 100
 
 .PHONY: install test test-fast lint proto bench-env clean run server actor learner stats eval play
 
@@ -59,8 +60,8 @@ learner: install       ## the learner, training from SERVER into RUN_DIR (resume
 stats: install         ## the server's tables, limiter, params and actors' scores
 	$(FD) stats --server $(SERVER)
 
-eval: install          ## greedy episodes with CHECKPOINT (default: the paper's best weights)
-	$(FD) eval --checkpoint $(CHECKPOINT) --episodes $(EPISODES)
+eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the paper's best weights)
+	$(FD) eval --checkpoint $(CHECKPOINT) --episodes $(EPISODES) --score-limit $(SCORE_LIMIT)
 
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
