@@ -198,6 +198,19 @@ def test_import_keras_writes_a_model_that_plays_like_the_original(tmp_path):
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
 
 
+def test_bench_learner_json_gives_bare_served_and_their_ratio():
+    result = flappy_dist(
+        "bench", "learner", "--configs", "tests/tiny.yaml", "--seconds", "1", "--json"
+    )
+    assert result.returncode == 0, result.stderr
+    (figures,) = json.loads(result.stdout).values()
+    assert figures["bare_updates_per_s"] > 0 and figures["served_updates_per_s"] > 0
+    assert figures["ratio"] == pytest.approx(
+        figures["served_updates_per_s"] / figures["bare_updates_per_s"], abs=0.002
+    )
+    assert set(figures["actor_env_steps_per_s"]) == {"1", "16", "64"}
+
+
 def test_bench_replay_json_prints_the_figures_of_three_processes():
     result = flappy_dist(
         "bench", "replay", "--json", "--envs", "2", "--steps", "300", "--sample-seconds", "0.5"

@@ -151,22 +151,23 @@ def test_an_actor_rides_out_a_server_restart(tmp_path):
         assert server.wait(30) == 0
 
 
+def run_argv(run_dir, *args) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "flappy_dist",
+        "run",
+        "--config",
+        CONFIG,
+        "--run-dir",
+        str(run_dir),
+        *args,
+    ]
+
+
 def run_command(tmp_path, *args, timeout=240):
     return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "flappy_dist",
-            "run",
-            "--config",
-            CONFIG,
-            "--run-dir",
-            str(tmp_path / "run"),
-            *args,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
+        run_argv(tmp_path / "run", *args), capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -216,20 +217,7 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
 def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
     run = tmp_path / "run"
     launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "flappy_dist",
-            "run",
-            "--config",
-            CONFIG,
-            "--run-dir",
-            str(run),
-            "--eval-every",
-            "0",
-            "--set",
-            "learner.train_steps=100000",
-        ],
+        run_argv(run, "--eval-every", "0", "--set", "learner.train_steps=100000"),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

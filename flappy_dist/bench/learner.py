@@ -9,8 +9,8 @@ memory, batched inference with the config's model) in env steps/s at 1, 16 and 6
 Everything runs with one torch thread, as the learner and actors do by default.
 """
 
+import itertools
 import pathlib
-import subprocess
 import sys
 import tempfile
 import time
@@ -21,10 +21,9 @@ import torch
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann
-from flappy_dist.bench.replay import CONFIG, record_episodes
+from flappy_dist.bench.replay import record_episodes, server_process
 from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.launch import free_port
 from flappy_dist.learner import Learner
 from flappy_dist.replay.client import ReplayClient
 
@@ -74,42 +73,19 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
     config = load(path)
     batch_size = config.learner.batch_size
     with tempfile.TemporaryDirectory() as tmp:
-        yaml_path = pathlib.Path(tmp) / "replay.yaml"
-        text = CONFIG.format(max_size=200_000).replace("stack: 16", f"stack: {config.model.frames}")
-        yaml_path.write_text(text)
-        port = free_port()
-        address = f"127.0.0.1:{port}"
-        server = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "flappy_dist",
-                "server",
-                "--config",
-                yaml_path,
-                "--port",
-                str(port),
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        try:
-            server.stdout.readline()
+        with server_process(tmp, max_size=200_000, stack=config.model.frames) as (_, address):
             fill(address, data)
             torch.manual_seed(0)
             learner = Learner(config, torch.device("cpu"))
             with ReplayClient(address, timeout=60) as client:
                 sampler = client.sampler("experience", batch_size, config.learner.prefetch)
                 batches = [sampler.next() for _ in range(8)]
-                held = iter(range(1 << 62))
+                held = itertools.cycle(batches)
                 log(f"{path}: bare train steps for {seconds:g} s ...")
-                bare = timed(lambda: learner.train_step(batches[next(held) % 8]), seconds)
+                bare = timed(lambda: learner.train_step(next(held)), seconds)
                 log(f"{path}: served train steps for {seconds:g} s ...")
                 served = timed(lambda: learner.train_step(sampler.next()), seconds)
                 sampler.close()
-        finally:
-            server.terminate()
-            server.wait(30)
     model = learner.ema.eval()
     actor = {}
     for envs in ACTOR_ENVS:

@@ -6,6 +6,7 @@ frames, recorded from FlappyBirdVectorEnv(64) driven by the scripted policy (so 
 compress as real ones do, not as random data). Server memory and CPU are read from /proc.
 """
 
+import contextlib
 import multiprocessing as mp
 import os
 import pathlib
@@ -29,13 +30,42 @@ replay:
       max_size: {max_size}
       rate_limiter: {{min_size_to_sample: 1}}
       signature:
-        stack: 16
+        stack: {stack}
         fields:
           obs: {{dtype: float32, shape: [180]}}
           action: {{dtype: int64}}
           reward: {{dtype: float32}}
           terminal: {{dtype: bool}}
 """
+
+
+@contextlib.contextmanager
+def server_process(folder, max_size: int, stack: int = 16):
+    """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
+    nothing throttles a measurement); yields (the process, its address), stops it after."""
+    config = pathlib.Path(folder) / "replay.yaml"
+    config.write_text(CONFIG.format(max_size=max_size, stack=stack))
+    port = free_port()
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "server",
+            "--config",
+            str(config),
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        server.stdout.readline()  # "listening on ..."
+        yield server, f"127.0.0.1:{port}"
+    finally:
+        server.terminate()
+        server.wait(30)
 
 
 def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -131,26 +161,7 @@ def run(envs: int, steps: int, sample_seconds: float, chunk_length: int, log=sys
         print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
         data_path = os.path.join(tmp, "episodes.npz")
         np.savez(data_path, **record_episodes(envs, steps))
-        config = os.path.join(tmp, "replay.yaml")
-        pathlib.Path(config).write_text(CONFIG.format(max_size=2 * envs * steps + 100_000))
-        port = free_port()
-        address = f"127.0.0.1:{port}"
-        server = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "flappy_dist",
-                "server",
-                "--config",
-                config,
-                "--port",
-                str(port),
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        try:
-            server.stdout.readline()  # "listening on ..."
+        with server_process(tmp, max_size=2 * envs * steps + 100_000) as (server, address):
             results = ctx.Queue()
             from flappy_dist.replay.client import ReplayClient
 
@@ -206,9 +217,6 @@ def run(envs: int, steps: int, sample_seconds: float, chunk_length: int, log=sys
                     t = time.perf_counter()
                     client.get_params(version - 1)
                     pull.append(time.perf_counter() - t)
-        finally:
-            server.terminate()
-            server.wait(30)
     inserts_per_s = fill_items / filled["seconds"]
     samples_per_s = sampled["items"] / sampled["seconds"]
     inserted = info.inserts  # the fill, then the chunks timed one by one

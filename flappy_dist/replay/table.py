@@ -225,6 +225,8 @@ class Table:
         give their last row and are packed without one; every later chunk is packed against
         those rows, which come from many moments of many episodes (the first rows of a game,
         before any pipe is in view, would make a poor dictionary)."""
+        if self._dictionary:  # set once, then only read: no lock needed
+            return self._dictionary
         with self._cond:
             if self._dictionary:
                 return self._dictionary
