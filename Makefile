@@ -13,7 +13,8 @@ N          ?= 16
 ACTORS     ?= 1
 MINUTES    ?= 10
 RUN_DIR    ?= runs/learner
-CHECKPOINT ?= paper:LIDAR_AVG_16steps_15px
+# CHECKPOINT: the shipped model (docs/results.md), or e.g. paper:LIDAR_AVG_16steps_15px
+CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 
@@ -60,7 +61,7 @@ learner: install       ## the learner, training from SERVER into RUN_DIR (resume
 stats: install         ## the server's tables, limiter, params and actors' scores
 	$(FD) stats --server $(SERVER)
 
-eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the paper's best weights)
+eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the shipped model)
 	$(FD) eval --checkpoint $(CHECKPOINT) --episodes $(EPISODES) --score-limit $(SCORE_LIMIT)
 
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)

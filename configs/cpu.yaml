@@ -1,5 +1,5 @@
-# A small motion transformer and budget meant to learn on 2 CPU cores (a starting point: the
-# next step tunes it). 62,275 parameters; about an hour of training.
+# A small motion transformer and budget that learns on 2 CPU cores within the hour
+# (docs/results.md): 62,275 parameters, batch 128 on two torch threads, 32 samples per insert.
 model:
   frames: 8
   embed_dim: 64
@@ -15,20 +15,21 @@ actor:
   warmup_steps: 1000
   temp_init: 0.5
   temp_min: 0.01
-  temp_decay: 0.999987    # 0.5 -> 0.02 in 300k env steps (~17 min at ~290 env steps/s)
+  temp_decay: 0.999975    # 0.5 -> 0.02 in 129k env steps, 0.01 at 156k (~10 min at ~250/s)
   param_pull_steps: 400
   chunk_length: 64
 learner:
-  batch_size: 256
-  train_steps: 120000    # the cosine schedule ends near the hour (~35 updates/s here)
+  batch_size: 128        # twice the updates of 256 for the same samples/s: learnt faster
+  threads: 2             # the actor and the server need little of the second core
+  train_steps: 200000    # the cosine schedule ends before the hour (~60 updates/s here)
   learning_rate: 0.0003
   warmup_steps: 1000
   weight_decay: 0.0001
   global_clipnorm: 1.0
   gamma: 0.99
   tau: 0.005
-  publish_every: 50
-  checkpoint_every: 2000
+  publish_every: 100
+  checkpoint_every: 4000
   log_every: 100
 replay:
   tables:

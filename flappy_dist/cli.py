@@ -2,7 +2,12 @@
 
 import argparse
 import json
+import pathlib
 import sys
+
+# The policy of the 60-minute configs/cpu.yaml run in docs/results.md: what play and eval use
+# when no --checkpoint is given.
+SHIPPED_MODEL = pathlib.Path(__file__).parent / "assets" / "cpu-60min.pt"
 
 
 def positive_int(text: str) -> int:
@@ -64,23 +69,23 @@ def run_eval(args) -> int:
     return 0
 
 
-def import_keras(args) -> int:
+def export_model(args) -> int:
     import torch
 
-    from flappy_dist.agent import load_keras_weights
-    from flappy_dist.agent.keras import KerasWeightsError
+    from flappy_dist.agent import WeightsError, load_model
     from flappy_dist.agent.weights import model_record
 
     try:
-        model = load_keras_weights(args.input)
-    except KerasWeightsError as error:
-        print(f"flappy-dist import-keras: {error}", file=sys.stderr)
+        model = load_model(args.source)
+    except WeightsError as error:
+        print(f"flappy-dist export-model: {error}", file=sys.stderr)
         return 1
     torch.save(model_record(model), args.output)
     c = model.config
+    size = pathlib.Path(args.output).stat().st_size
     print(
         f"wrote {args.output}: T={c.frames}, reduction {c.reduction}, "
-        f"{sum(p.numel() for p in model.parameters()):,} parameters"
+        f"{sum(p.numel() for p in model.parameters()):,} parameters, {size:,} bytes"
     )
     return 0
 
@@ -111,7 +116,6 @@ def run_actor_command(args) -> int:
 
 
 def run_learner_command(args) -> int:
-    import pathlib
     import signal
     import threading
 
@@ -128,7 +132,7 @@ def run_learner_command(args) -> int:
     except ValueError as error:
         print(f"flappy-dist learner: {error}", file=sys.stderr)
         return 2
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(config.learner.threads)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
@@ -150,7 +154,6 @@ def run_learner_command(args) -> int:
 
 
 def run_local(args) -> int:
-    import pathlib
 
     from flappy_dist.launch import launch
 
@@ -177,7 +180,6 @@ def time_stamped_run_dir() -> str:
 
 
 def run_plot(args) -> int:
-    import pathlib
 
     from flappy_dist.plot import plot_curve
 
@@ -191,8 +193,6 @@ def run_plot(args) -> int:
 
 
 def run_play(args) -> int:
-    import pathlib
-
     import torch
 
     from flappy_dist.agent import WeightsError, load_model
@@ -245,7 +245,7 @@ def serve(args) -> int:
         print("flappy-dist server: --checkpoint-every needs --checkpoint-dir", file=sys.stderr)
         return 2
     try:
-        tables = replay_tables(args.config)
+        tables = replay_tables(args.config, args.set)
         server = ReplayServer(
             tables,
             args.host,
@@ -360,11 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the replay server (tables from a config, a parameter table)",
         description="Run the replay server until SIGTERM or SIGINT.",
     )
-    server.add_argument(
-        "--config",
-        default="configs/paper.yaml",
-        help="YAML with a replay section (default configs/paper.yaml)",
-    )
+    add_config_arguments(server, "configs/paper.yaml")  # the server reads its replay section
     server.add_argument(
         "--host",
         default="127.0.0.1",
@@ -460,9 +456,6 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="continue from the newest checkpoint in RUN_DIR/checkpoints",
     )
-    learner.add_argument(
-        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
-    )
     learner.set_defaults(run=run_learner_command)
 
     local = roles.add_parser(
@@ -491,8 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
     local.add_argument(
         "--eval-episodes",
         type=positive_int,
-        default=10,
-        help="greedy episodes per evaluation, score limit 1000 (default 10)",
+        default=20,
+        help="greedy episodes per evaluation, score limit 1000 (default 20: 10 picked a "
+        "poor best.pt)",
     )
     local.set_defaults(run=run_local)
 
@@ -512,7 +506,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Play one greedy episode with a checkpoint and write it as an animated GIF.",
     )
     show_play.add_argument(
-        "--checkpoint", required=True, help="a .pt model or learner checkpoint, .h5, or paper:NAME"
+        "--checkpoint",
+        default=str(SHIPPED_MODEL),
+        help="a .pt model or learner checkpoint, .h5, or paper:NAME (default: the shipped "
+        "model, trained for 60 minutes on 2 CPU cores)",
     )
     show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
     show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
@@ -541,9 +538,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluation.add_argument(
         "--checkpoint",
-        required=True,
+        default=str(SHIPPED_MODEL),
         help="a .pt model or learner checkpoint, a Keras .h5 file, or paper:NAME "
-        "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights)",
+        "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights; default: the shipped "
+        "model, trained for 60 minutes on 2 CPU cores)",
     )
     evaluation.add_argument(
         "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"
@@ -580,15 +578,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_json_argument(evaluation)
     evaluation.set_defaults(run=run_eval)
 
-    keras = roles.add_parser(
-        "import-keras",
-        help="convert the authors' Keras .h5 weights to a flappy-dist .pt model",
-        description="Read a motion-transformer .h5 file (as shipped in flappy-bird-gymnasium "
-        "0.4.0, needs h5py) and write it as a flappy-dist model file.",
+    export = roles.add_parser(
+        "export-model",
+        help="write the policy network of a checkpoint or of the authors' weights as a model file",
+        description="Read SOURCE (a learner checkpoint, a model file, a Keras .h5 file as "
+        "shipped in flappy-bird-gymnasium 0.4.0 (needs h5py), or paper:NAME) and write its "
+        "policy network alone (the EMA network of a learner checkpoint, without the optimizer) "
+        "as a flappy-dist model file that eval, play and actors read.",
     )
-    keras.add_argument("input", metavar="IN.h5", help="the Keras weights file")
-    keras.add_argument("output", metavar="OUT.pt", help="the model file to write")
-    keras.set_defaults(run=import_keras)
+    export.add_argument(
+        "source", metavar="SOURCE", help="checkpoint .pt, model .pt, .h5 or paper:NAME"
+    )
+    export.add_argument("output", metavar="OUT.pt", help="the model file to write")
+    export.set_defaults(run=export_model)
 
     bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
     targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)

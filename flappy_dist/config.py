@@ -155,9 +155,12 @@ def _table(value, where: str) -> TableConfig:
         raise ConfigError(f"{where}: {error}") from None
 
 
-def replay_tables(path) -> list[TableConfig]:
-    """The tables of the ``replay`` section of a config file."""
-    return _tables(load_yaml(path), path)
+def replay_tables(path, overrides: typing.Sequence[str] = ()) -> list[TableConfig]:
+    """The tables of the ``replay`` section of a config file, after ``--set`` overrides."""
+    data = load_yaml(path)
+    for assignment in overrides:
+        _override(data, assignment)
+    return _tables(data, path)
 
 
 def _tables(data: dict, path) -> list[TableConfig]:
@@ -236,11 +239,12 @@ class LearnerConfig:
     checkpoint_every: int = 5000  # updates between checkpoints (and one at the end)
     log_every: int = 100  # updates between TensorBoard points and progress lines
     prefetch: int = 4  # batches the sampler thread keeps ready
+    threads: int = 1  # torch CPU threads for the train step
     table: str = "experience"
 
     def __post_init__(self):
         _positive(self, "batch_size", "train_steps", "publish_every", "checkpoint_every")
-        _positive(self, "log_every", "prefetch")
+        _positive(self, "log_every", "prefetch", "threads")
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)

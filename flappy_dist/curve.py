@@ -4,7 +4,8 @@ Each evaluation is a ``flappy-dist eval --json`` child process (greedy, ``episod
 score limit 1000, private zone 15, seeds from EVAL_SEED up, which no config is tuned on); its
 result is one row of ``RUN_DIR/curve.csv``. The checkpoint under evaluation is copied first
 (the learner rotates its checkpoints); the one with the best mean so far becomes
-``RUN_DIR/best.pt``.
+``RUN_DIR/best.pt``. When the run ends normally, ``finish`` waits for the evaluation under way
+and evaluates the learner's last checkpoint too, with every other process stopped.
 """
 
 import csv
@@ -14,12 +15,14 @@ import pathlib
 import shutil
 import subprocess
 import sys
+import threading
 import time
 
 from flappy_dist.learner import newest_checkpoint
 
 EVAL_SEED = 1_000_000
 SCORE_LIMIT = 1000
+FINISH_TIMEOUT_S = 900.0  # the longest a final evaluation may take (20 x 1000 pipes: ~2 min)
 COLUMNS = ("wall_s", "train_step", "env_steps", "mean_score", "max_score", "episodes", "checkpoint")
 
 
@@ -30,25 +33,56 @@ class Curve:
         self.start = time.monotonic()
         self.next_at = self.start + every_s
         self.best = float("-inf")
+        self.env_steps = 0  # the table's inserts at the last poll
+        self.evaluated: set[str] = set()  # checkpoint names
         self._running = None  # (process, row so far, checkpoint)
         with open(self.path, "w", newline="") as f:
             csv.writer(f).writerow(COLUMNS)
 
     def poll(self, env_steps: int) -> None:
         """Start an evaluation when one is due; record the one that finished."""
+        self.env_steps = env_steps
         if self._running is not None:
-            process, row, checkpoint = self._running
-            if process.poll() is None:
+            if self._running[0].poll() is None:
                 return
-            self._running = None
-            self._record(process, row, checkpoint)
+            self._record(*self._running)
         now = time.monotonic()
         checkpoint = newest_checkpoint(self.run_dir / "checkpoints")
         if now < self.next_at or checkpoint is None:
             return
         self.next_at = now + self.every_s
+        self._start(checkpoint)
+
+    def finish(self, stop: threading.Event) -> None:
+        """The run is over: wait for the evaluation under way, then evaluate the last
+        checkpoint unless that was it. Setting ``stop`` cuts this short."""
+        if self._running is not None:
+            self._wait(stop)
+        checkpoint = newest_checkpoint(self.run_dir / "checkpoints")
+        if checkpoint is not None and checkpoint.name not in self.evaluated and not stop.is_set():
+            self._start(checkpoint)
+            self._wait(stop)
+        self.close()
+
+    def _wait(self, stop: threading.Event) -> None:
+        process, _, checkpoint = self._running
+        deadline = time.monotonic() + FINISH_TIMEOUT_S
+        while process.poll() is None:
+            if stop.wait(0.5):
+                return
+            if time.monotonic() > deadline:
+                self.log(f"evaluation of {checkpoint.name} took over {FINISH_TIMEOUT_S:.0f} s")
+                return
+        self._record(*self._running)
+
+    def _start(self, checkpoint: pathlib.Path) -> None:
         step = int(checkpoint.stem.split("-")[1])
-        row = {"wall_s": round(now - self.start), "train_step": step, "env_steps": env_steps}
+        row = {
+            "wall_s": round(time.monotonic() - self.start),
+            "train_step": step,
+            "env_steps": self.env_steps,
+        }
+        self.evaluated.add(checkpoint.name)
         candidate = self.run_dir / "evaluating.pt"
         shutil.copyfile(checkpoint, candidate)
         process = subprocess.Popen(
@@ -74,6 +108,7 @@ class Curve:
         self._running = (process, row, checkpoint)
 
     def _record(self, process, row: dict, checkpoint: pathlib.Path) -> None:
+        self._running = None
         try:
             result = json.loads(process.stdout.read())
         except json.JSONDecodeError:
@@ -99,4 +134,5 @@ class Curve:
         if self._running is not None:
             self._running[0].kill()
             self._running[0].wait()
+            self._running = None
         (self.run_dir / "evaluating.pt").unlink(missing_ok=True)

@@ -69,7 +69,7 @@ def launch(
     minutes: float | None,
     run_dir,
     eval_every: float = 5.0,
-    eval_episodes: int = 10,
+    eval_episodes: int = 20,
     log=print,
 ) -> int:
     """Run everything; ``eval_every`` minutes (0: never) the newest checkpoint is evaluated
@@ -82,9 +82,10 @@ def launch(
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
     server = Child(
-        "server", ["server", "--config", config, "--port", address.split(":")[1]], log_dir
+        "server", ["server", "--config", config, "--port", address.split(":")[1], *sets], log_dir
     )
     children = [server]
+    curve, outcome = None, None
     try:
         with ReplayClient(address, timeout=30.0) as client:
             learner = Child(
@@ -121,17 +122,19 @@ def launch(
                 )
             log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
             curve = Curve(run_dir, 60 * eval_every, eval_episodes, log) if eval_every else None
-            try:
-                outcome = _watch(client, children, learner, minutes, stop, curve, log)
-            finally:
-                if curve is not None:
-                    curve.close()
+            outcome = _watch(client, children, learner, minutes, stop, curve, log)
             if sys.stdout.isatty():
                 print()  # end the progress line
     except ReplayError as error:
         outcome = f"the replay server did not come up: {error}\n{server.tail()}"
     finally:
         codes = _stop_all(children)
+        if curve is not None:
+            if outcome == "" or outcome == _time_up(minutes):  # not failed, not interrupted
+                log("evaluating the last checkpoint (Ctrl-C skips it)")
+                curve.finish(stop)
+            else:
+                curve.close()
     failed = {name: code for name, code in codes.items() if code != 0}
     if outcome:
         log(f"run stopped: {outcome}")
@@ -160,7 +163,7 @@ def _watch(client, children, learner, minutes, stop, curve, log) -> str:
             if child is not learner and code is not None and (code != 0 or child is children[0]):
                 return f"{child.name} exited ({code}):\n{child.tail()}"
         if deadline is not None and time.monotonic() >= deadline:
-            return f"{minutes:g} minutes are up"
+            return _time_up(minutes)
         try:
             info = client.server_info()
         except ReplayError:
@@ -177,6 +180,10 @@ def _watch(client, children, learner, minutes, stop, curve, log) -> str:
         elif now - last_line >= 30:
             log(line)
             last_line = now
+
+
+def _time_up(minutes: float | None) -> str | None:
+    return None if minutes is None else f"{minutes:g} minutes are up"
 
 
 def _progress_line(info, then: float, before) -> str:

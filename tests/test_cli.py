@@ -30,7 +30,7 @@ def flappy_dist(*args, timeout=300):
         ["learner", "--help"],
         ["run", "--help"],
         ["eval", "--help"],
-        ["import-keras", "--help"],
+        ["export-model", "--help"],
         ["plot", "--help"],
         ["play", "--help"],
         ["bench", "learner", "--help"],
@@ -88,6 +88,7 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
         ("learner", "learner.gamma=high", "learner.gamma: expected float, got 'high'"),
         ("actor", "actor.colour=red", "unknown key(s) ['colour']"),
         ("actor", "model.frames=12", "model.frames (12) must equal the stack"),
+        ("server", "replay.tables=[]", "replay.tables: expected a list of tables, got []"),
     ],
 )
 def test_a_bad_config_value_is_named_at_start(command, override, message):
@@ -177,12 +178,12 @@ def test_eval_counts_crashes_by_cause(tmp_path):
     assert [e["score"] for e in out["per_episode"]] == out["scores"]
 
 
-def test_import_keras_writes_a_model_that_plays_like_the_original(tmp_path):
+def test_export_model_writes_keras_weights_that_play_like_the_original(tmp_path):
     from flappy_dist.agent.keras import paper_weights_path
 
     out = tmp_path / "paper.pt"
     source = paper_weights_path("LIDAR_MAX_12steps")
-    converted = flappy_dist("import-keras", str(source), str(out))
+    converted = flappy_dist("export-model", str(source), str(out))
     assert converted.returncode == 0, converted.stderr
     assert "T=12, reduction max, 1,080,835 parameters" in converted.stdout
     runs = [
@@ -194,7 +195,7 @@ def test_import_keras_writes_a_model_that_plays_like_the_original(tmp_path):
         for spec in (str(out), "paper:LIDAR_MAX_12steps")
     ]
     assert runs[0]["per_episode"] == runs[1]["per_episode"]
-    bad = flappy_dist("import-keras", str(tmp_path / "missing.h5"), str(out))
+    bad = flappy_dist("export-model", str(tmp_path / "missing.h5"), str(out))
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
 
 
@@ -265,3 +266,25 @@ def test_plot_renders_the_curve_and_names_a_missing_one(tmp_path):
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     missing = flappy_dist("plot", str(tmp_path / "nowhere"))
     assert missing.returncode == 1 and "no such file" in missing.stderr
+
+
+def test_make_play_uses_the_shipped_model_which_flies(tmp_path):
+    from PIL import Image
+
+    dry_run = subprocess.run(["make", "-n", "-s", "play"], capture_output=True, text=True)
+    words = dry_run.stdout.split()
+    checkpoint = words[words.index("--checkpoint") + 1]
+    assert checkpoint == "flappy_dist/assets/cpu-60min.pt"
+    out = tmp_path / "play.gif"
+    shown = flappy_dist("play", "--checkpoint", checkpoint, "--out", str(out), "--max-steps", "40")
+    assert shown.returncode == 0, shown.stderr
+    with Image.open(out) as gif:
+        assert gif.size == (288, 512)
+    # eval's default is the same model. Trained, it passes pipes where a random policy dies
+    # at step 50 (SPEC section 1): most of 20 episodes reach the limit of 10 pipes (17 here).
+    played = flappy_dist(
+        "eval", "--episodes", "20", "--score-limit", "10", "--seed", "77", "--json"
+    )
+    assert played.returncode == 0, played.stderr
+    result = json.loads(played.stdout)
+    assert result["crashes"]["limit"] >= 12 and result["mean_score"] >= 7

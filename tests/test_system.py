@@ -198,16 +198,34 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     rows = (run / "curve.csv").read_text().splitlines()
     assert rows[0] == "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint"
     assert len(rows) >= 2 and (run / "best.pt").is_file()
+    assert rows[-1].endswith(",learner-000000600.pt")  # the last checkpoint is evaluated too
     assert not (run / "evaluating.pt").exists()
+
+
+SMALLER_TABLE = (
+    "replay.tables=[{name: experience, max_size: 12345, rate_limiter: {samples_per_insert: 8,"
+    " min_size_to_sample: 100, error_buffer: 400}, signature: {stack: 4, fields: {obs: {dtype:"
+    " float32, shape: [180]}, action: {dtype: int64}, reward: {dtype: float32}, terminal:"
+    " {dtype: bool}}}}]"
+)
 
 
 def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
     # Far more updates than 18 s allow: the minutes end the run, not the learner.
     done = run_command(
-        tmp_path, "--minutes", "0.3", "--eval-every", "0", "--set", "learner.train_steps=100000"
+        tmp_path,
+        "--minutes",
+        "0.3",
+        "--eval-every",
+        "0",
+        "--set",
+        "learner.train_steps=100000",
+        "--set",
+        SMALLER_TABLE,  # reaches the server too
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0.3 minutes are up" in done.stdout
+    assert "experience (max_size 12345)" in (tmp_path / "run" / "logs" / "server.log").read_text()
     learner_log = (tmp_path / "run" / "logs" / "learner.log").read_text()
     assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
     assert newest_checkpoint(tmp_path / "run" / "checkpoints") is not None

@@ -6,7 +6,7 @@ process holding transitions of real LIDAR frames (the scripted policy's, as in b
 the learner's prefetching sampler thread pulling batches over gRPC. The table uses a MinSize
 limiter so that no ratio throttles the measurement. Also the actor's loop (vector env, frame
 memory, batched inference with the config's model) in env steps/s at 1, 16 and 64 envs.
-Everything runs with one torch thread, as the learner and actors do by default.
+The learner uses the config's ``learner.threads`` torch threads, the actor loop one, as in a run.
 """
 
 import itertools
@@ -76,6 +76,7 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
         with server_process(tmp, max_size=200_000, stack=config.model.frames) as (_, address):
             fill(address, data)
             torch.manual_seed(0)
+            torch.set_num_threads(config.learner.threads)
             learner = Learner(config, torch.device("cpu"))
             with ReplayClient(address, timeout=60) as client:
                 sampler = client.sampler("experience", batch_size, config.learner.prefetch)
@@ -86,6 +87,7 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
                 log(f"{path}: served train steps for {seconds:g} s ...")
                 served = timed(lambda: learner.train_step(sampler.next()), seconds)
                 sampler.close()
+    torch.set_num_threads(1)
     model = learner.ema.eval()
     actor = {}
     for envs in ACTOR_ENVS:
@@ -93,6 +95,7 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
         actor[str(envs)] = round(actor_steps_per_s(model, envs, seconds / 3), 1)
     return {
         "batch_size": batch_size,
+        "threads": config.learner.threads,
         "parameters": sum(p.numel() for p in model.parameters()),
         "bare_updates_per_s": round(bare, 2),
         "served_updates_per_s": round(served, 2),
@@ -102,7 +105,6 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
 
 
 def run(configs: list[str], seconds: float, log=lambda line: print(line, file=sys.stderr)):
-    torch.set_num_threads(1)
     log("recording 16 x 1000 scripted LIDAR steps ...")
     data = record_episodes(16, 1000)
     return {pathlib.Path(path).stem: bench_config(path, seconds, data, log) for path in configs}
@@ -113,7 +115,8 @@ def format_table(result: dict) -> str:
     for name, r in result.items():
         actor = ", ".join(f"{n} envs {v:,.0f}" for n, v in r["actor_env_steps_per_s"].items())
         lines += [
-            f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}):",
+            f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}, "
+            f"{r['threads']} torch threads):",
             f"  bare   {r['bare_updates_per_s']:8.2f} updates/s",
             f"  served {r['served_updates_per_s']:8.2f} updates/s   ratio {r['ratio']:.3f}",
             f"  actor env steps/s: {actor}",
