@@ -1,5 +1,5 @@
 # A small motion transformer and budget that learns on 2 CPU cores within the hour
-# (docs/results.md): 62,275 parameters, batch 128 on two torch threads, 32 samples per insert.
+# (docs/results.md): 62,275 parameters, batch 128, 32 samples per insert.
 model:
   frames: 8
   embed_dim: 64
@@ -20,7 +20,7 @@ actor:
   chunk_length: 64
 learner:
   batch_size: 128        # twice the updates of 256 for the same samples/s: learnt faster
-  threads: 2             # the actor and the server need little of the second core
+  threads: 2             # as in the shipped run; served, one does as well (docs/benchmarks.md)
   train_steps: 200000    # the cosine schedule ends before the hour (~60 updates/s here)
   learning_rate: 0.0003
   warmup_steps: 1000
