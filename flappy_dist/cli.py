@@ -154,7 +154,6 @@ def run_learner_command(args) -> int:
 
 
 def run_local(args) -> int:
-
     from flappy_dist.launch import launch
 
     if args.train_steps is not None:
@@ -180,7 +179,6 @@ def time_stamped_run_dir() -> str:
 
 
 def run_plot(args) -> int:
-
     from flappy_dist.plot import plot_curve
 
     try:
@@ -509,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         default=str(SHIPPED_MODEL),
         help="a .pt model or learner checkpoint, .h5, or paper:NAME (default: the shipped "
-        "model, trained for 60 minutes on 2 CPU cores)",
+        "model, from a 60-minute run on 2 CPU cores)",
     )
     show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
     show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
@@ -541,7 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=str(SHIPPED_MODEL),
         help="a .pt model or learner checkpoint, a Keras .h5 file, or paper:NAME "
         "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights; default: the shipped "
-        "model, trained for 60 minutes on 2 CPU cores)",
+        "model, from a 60-minute run on 2 CPU cores)",
     )
     evaluation.add_argument(
         "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"

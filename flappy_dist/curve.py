@@ -59,7 +59,8 @@ class Curve:
         if self._running is not None:
             self._wait(stop)
         checkpoint = newest_checkpoint(self.run_dir / "checkpoints")
-        if checkpoint is not None and checkpoint.name not in self.evaluated and not stop.is_set():
+        done = self._running is not None or stop.is_set()  # cut short, or timed out
+        if not done and checkpoint is not None and checkpoint.name not in self.evaluated:
             self._start(checkpoint)
             self._wait(stop)
         self.close()

@@ -4,7 +4,8 @@
 Everything lands in the run directory: ``logs/`` (one file per process), ``checkpoints/`` and
 ``tensorboard/`` (the learner's). The run ends when the learner has done its train steps (it
 tells the actors to stop), when ``minutes`` have passed, or on Ctrl-C/SIGTERM: then the
-learner is stopped first (it writes a checkpoint), the actors next, the server last.
+learner is stopped first (it writes a checkpoint), the actors next, the server last. Unless
+the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv.
 """
 
 import collections
