@@ -1,10 +1,13 @@
 """The flappy-dist command, run as a user runs it."""
 
 import json
+import pathlib
 import subprocess
 import sys
 
 import pytest
+
+from flappy_dist.cli import SHIPPED_MODEL
 
 
 def flappy_dist(*args, timeout=300):
@@ -275,6 +278,7 @@ def test_make_play_uses_the_shipped_model_which_flies(tmp_path):
     words = dry_run.stdout.split()
     checkpoint = words[words.index("--checkpoint") + 1]
     assert checkpoint == "flappy_dist/assets/cpu-60min.pt"
+    assert SHIPPED_MODEL.resolve() == pathlib.Path(checkpoint).resolve()  # play's, eval's default
     out = tmp_path / "play.gif"
     shown = flappy_dist("play", "--checkpoint", checkpoint, "--out", str(out), "--max-steps", "40")
     assert shown.returncode == 0, shown.stderr
