@@ -1,13 +1,16 @@
 """An actor process: plays a vector env with the newest published weights, writes every step.
 
-Each env has its own replay writer (one insert stream, chunks of ``chunk_length`` steps).
-Inference is batched over the envs. The first ``warmup_steps`` env steps, and every step until
-the learner has published weights, take random actions; then actions are drawn from
-softmax(Q / temperature). Newer weights are looked for every ``param_pull_steps`` env steps.
-Finished episodes are reported to the server in batches (``flappy-dist stats`` shows them).
+All envs share one replay writer: one insert stream per actor, whatever its env count, each
+env's episode sent in chunks of ``chunk_length`` steps. Inference is batched over the envs.
+The first ``warmup_steps`` env steps, and every step until the learner has published weights,
+take random actions; then actions are drawn from softmax(Q / temperature). Newer weights are
+looked for every ``param_pull_steps`` env steps.
+A reporter thread tells the server every few seconds about the actor (name, envs, env steps,
+weights version) and the episodes it finished: ``flappy-dist stats`` shows the fleet.
 
-The actor stops on SIGTERM/SIGINT, or when the published metadata carry ``stop=1`` (a watcher
-thread looks every few seconds, so an actor held back by the rate limiter stops too).
+The actor stops on SIGTERM/SIGINT, or when the published metadata carry ``stop=1`` (the
+reporter reads them from each report's answer, so an actor held back by the rate limiter stops
+too).
 """
 
 import os
@@ -28,9 +31,8 @@ from flappy_dist.config import Config
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.replay.client import ReplayClient, ReplayError, WriterCancelled
 
-STOP_POLL_S = 2.0  # how often the watcher asks the server for the stop flag
 LOG_EVERY_S = 10.0  # progress lines
-REPORT_EVERY_S = 2.0  # finished episodes, to the server
+REPORT_EVERY_S = 2.0  # the actor's status and its finished episodes, to the server
 INSERT_TIMEOUT_S = 600.0  # how long the rate limiter may hold a chunk back before it is an error
 
 
@@ -54,6 +56,8 @@ class Actor:
         self.env_steps = 0
         self.episodes_done = 0
         self.recent_scores: list[int] = []  # of the last batch of episodes reported
+        self._finished: list[dict] = []  # episodes not reported yet
+        self._report_lock = threading.Lock()
 
     def run(self) -> None:
         """Play until stopped; ReplayError if the server is lost for longer than the writers'
@@ -61,25 +65,26 @@ class Actor:
         cfg, n = self.config.actor, self.envs
         rng = np.random.default_rng(self.seed)
         with ReplayClient(self.address, timeout=self.timeout) as client:
-            watcher = threading.Thread(target=self._watch_stop, args=(client,), daemon=True)
-            watcher.start()
-            writers = [
-                client.writer(
-                    cfg.table, cfg.chunk_length, cancel=self.stop, timeout=INSERT_TIMEOUT_S
-                )
-                for _ in range(n)
-            ]
+            reporter = threading.Thread(target=self._report_periodically, args=(client,))
+            reporter.start()
+            writer = client.writer(
+                cfg.table,
+                cfg.chunk_length,
+                max_in_flight=max(8, n),
+                cancel=self.stop,
+                timeout=INSERT_TIMEOUT_S,
+                name=self.name,
+            )
             env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
             obs, _ = env.reset(seed=self.seed)
             memory = FrameMemory(n, self.config.model.frames)
             memory.reset(slice(None), obs)
             for i in range(n):
-                writers[i].begin_episode(obs[i])
+                writer.begin_episode(obs[i], env=i)
             starting = np.zeros(n, dtype=bool)
             lengths = np.zeros(n, dtype=np.int64)
-            finished: list[dict] = []
             next_pull, logged_steps = 0, 0
-            last_log = last_report = time.monotonic()
+            last_log = time.monotonic()
             try:
                 while not self.stop.is_set():
                     if self.env_steps >= next_pull:
@@ -92,40 +97,42 @@ class Actor:
                     ended, playing = terminated | truncated, ~starting
                     for i in range(n):
                         if starting[i]:  # this step reset env i: a new episode begins
-                            writers[i].begin_episode(obs[i])
+                            writer.begin_episode(obs[i], env=i)
                             continue
-                        writers[i].step(actions[i], reward[i], terminated[i], obs[i])
+                        writer.step(actions[i], reward[i], terminated[i], obs[i], env=i)
                         lengths[i] += 1
                         if ended[i]:
-                            writers[i].end_episode()
+                            writer.end_episode(env=i)
                             cause = infos["crash"][i] if terminated[i] else "limit"
-                            finished.append(
-                                {
-                                    "actor": self.name,
-                                    "score": int(infos["score"][i]),
-                                    "steps": int(lengths[i]),
-                                    "cause": cause,
-                                    "param_version": self.version,
-                                }
-                            )
+                            self._finish(int(infos["score"][i]), int(lengths[i]), cause)
                             lengths[i] = 0
                     starting = ended  # autoreset: these envs start anew at the next step
                     self.env_steps += int(playing.sum())
                     now = time.monotonic()
-                    if now - last_report >= REPORT_EVERY_S and self._report(client, finished):
-                        finished, last_report = [], now
                     if now - last_log >= LOG_EVERY_S:
                         self._log_progress((self.env_steps - logged_steps) / (now - last_log))
                         last_log, logged_steps = now, self.env_steps
             except WriterCancelled:
                 pass  # stopped while the rate limiter held a chunk back
-            self._report(client, finished)
-            for writer in writers:  # what is left of each episode, unless the limiter holds it
-                try:
-                    writer.close()
-                except WriterCancelled:
-                    pass
+            try:  # what is left of each episode, unless the limiter holds it
+                writer.close()
+            except WriterCancelled:
+                pass
             self.stop.set()
+            reporter.join()
+            self._report(client)  # the last episodes
+
+    def _finish(self, score: int, steps: int, cause: str) -> None:
+        episode = {
+            "actor": self.name,
+            "score": score,
+            "steps": steps,
+            "cause": cause,
+            "param_version": self.version,
+        }
+        with self._report_lock:
+            self._finished.append(episode)
+            self.episodes_done += 1
 
     def _act(self, memory: FrameMemory, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config.actor
@@ -150,27 +157,36 @@ class Actor:
             self.log(f"actor {self.name}: the learner asked to stop (version {version})")
             self.stop.set()
 
-    def _watch_stop(self, client: ReplayClient) -> None:
-        while not self.stop.wait(STOP_POLL_S):
-            try:
-                if client.server_info().params.metadata.get("stop") == "1":
-                    self.stop.set()
-            except Exception:  # the server restarting: the main loop reconnects or fails
-                continue
+    def _report_periodically(self, client: ReplayClient) -> None:
+        while not self.stop.wait(REPORT_EVERY_S):
+            self._report(client)
 
-    def _report(self, client: ReplayClient, finished: list[dict]) -> bool:
-        """Send finished episodes; False (keep them for later) if the server is unreachable."""
-        if not finished:
-            return True
+    def _report(self, client: ReplayClient) -> None:
+        """Send the actor's status and finished episodes; keep the episodes for the next report
+        if the server is unreachable. The answer carries the learner's stop flag."""
+        with self._report_lock:
+            finished, self._finished = self._finished, []
+            status = {
+                "name": self.name,
+                "envs": self.envs,
+                "env_steps": self.env_steps,
+                "param_version": self.version,
+                "episodes": self.episodes_done,
+            }
         try:
-            client.report_episodes(finished)
+            params = client.report_episodes(finished, status)
         except ReplayError as error:
-            if error.code != grpc.StatusCode.UNAVAILABLE:
-                raise
-            return False
-        self.episodes_done += len(finished)
-        self.recent_scores = [e["score"] for e in finished]
-        return True
+            if error.code == grpc.StatusCode.UNAVAILABLE:
+                with self._report_lock:
+                    self._finished[:0] = finished
+            else:
+                self.log(f"actor {self.name}: {len(finished)} episodes not reported ({error})")
+            return
+        if finished:
+            self.recent_scores = [e["score"] for e in finished]
+        if params.metadata.get("stop") == "1" and not self.stop.is_set():
+            self.log(f"actor {self.name}: the learner asked to stop (version {params.version})")
+            self.stop.set()
 
     def _log_progress(self, rate: float) -> None:
         scores = self.recent_scores

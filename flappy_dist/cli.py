@@ -236,18 +236,20 @@ def serve(args) -> int:
     import signal
     import threading
 
-    from flappy_dist.config import ConfigError, replay_tables
+    from flappy_dist.config import ConfigError, replay_config
     from flappy_dist.replay.server import ReplayServer
 
     if args.checkpoint_every is not None and args.checkpoint_dir is None:
         print("flappy-dist server: --checkpoint-every needs --checkpoint-dir", file=sys.stderr)
         return 2
     try:
-        tables = replay_tables(args.config, args.set)
+        replay = replay_config(args.config, args.set)
+        tables = replay.tables
         server = ReplayServer(
             tables,
             args.host,
             args.port,
+            limits=replay.limits,
             max_message_bytes=args.max_message_mb << 20,
             checkpoint_dir=args.checkpoint_dir,
             checkpoint_every=args.checkpoint_every,

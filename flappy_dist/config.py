@@ -22,6 +22,9 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
               reward: {dtype: float32}
               terminal: {dtype: bool}
 
+``replay`` may also set the server's limits (``ServerLimits``): ``max_streams`` and
+``max_pending_insert_bytes``.
+
 A rate limiter with only ``min_size_to_sample`` is Reverb's MinSize. ``--set section.key=value``
 on the command line overrides one value (parsed as YAML: ``--set learner.batch_size=64``).
 """
@@ -155,16 +158,40 @@ def _table(value, where: str) -> TableConfig:
         raise ConfigError(f"{where}: {error}") from None
 
 
-def replay_tables(path, overrides: typing.Sequence[str] = ()) -> list[TableConfig]:
-    """The tables of the ``replay`` section of a config file, after ``--set`` overrides."""
+@dataclasses.dataclass(frozen=True)
+class ServerLimits:
+    """What one replay server holds at once; past a limit a client gets RESOURCE_EXHAUSTED."""
+
+    max_streams: int = 4096  # insert and sample streams open at once (each costs a few KB)
+    max_pending_insert_bytes: int = 256 << 20  # insert requests received, not yet in a table
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    tables: tuple[TableConfig, ...]
+    limits: ServerLimits
+
+
+def replay_config(path, overrides: typing.Sequence[str] = ()) -> ReplayConfig:
+    """The ``replay`` section of a config file (what a server reads), after ``--set``."""
     data = load_yaml(path)
     for assignment in overrides:
         _override(data, assignment)
-    return _tables(data, path)
+    return ReplayConfig(tuple(_tables(data, path)), _limits(data, path))
+
+
+REPLAY_KEYS = {"tables", "max_streams", "max_pending_insert_bytes"}
+
+
+def _limits(data: dict, path) -> ServerLimits:
+    replay = data.get("replay")
+    where = f"{path}: replay"
+    limits = {k: v for k, v in replay.items() if k != "tables"} if isinstance(replay, dict) else {}
+    return _dataclass_section(ServerLimits, limits, where, minimum=1)
 
 
 def _tables(data: dict, path) -> list[TableConfig]:
-    replay = _mapping(data.get("replay"), f"{path}: replay", {"tables"}, {"tables"})
+    replay = _mapping(data.get("replay"), f"{path}: replay", REPLAY_KEYS, {"tables"})
     tables = replay["tables"]
     if not isinstance(tables, list) or not tables:
         raise ConfigError(f"{path}: replay.tables: expected a list of tables, got {tables!r}")
@@ -260,6 +287,7 @@ class Config:
     actor: ActorConfig
     learner: LearnerConfig
     tables: tuple[TableConfig, ...]
+    limits: ServerLimits
 
 
 def _positive(config, *names) -> None:
@@ -278,7 +306,7 @@ def _between(name, value, low, high) -> None:
         raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}")
 
 
-def _dataclass_section(cls, value, where: str):
+def _dataclass_section(cls, value, where: str, minimum: int = 0):
     """``cls`` from a YAML mapping: unknown keys, wrong types and bad values named."""
     value = {} if value is None else value
     hints = typing.get_type_hints(cls)
@@ -294,8 +322,10 @@ def _dataclass_section(cls, value, where: str):
         elif base is float and isinstance(given, (int, float)) and not isinstance(given, bool):
             kwargs[key] = float(given)
         elif base is int and isinstance(given, int) and not isinstance(given, bool):
-            if given < 0:
-                raise ConfigError(f"{where}.{key}: expected a whole number >= 0, got {given!r}")
+            if given < minimum:
+                raise ConfigError(
+                    f"{where}.{key}: expected a whole number >= {minimum}, got {given!r}"
+                )
             kwargs[key] = given
         elif base is str and isinstance(given, str):
             kwargs[key] = given
@@ -340,6 +370,7 @@ def load(path, overrides: typing.Sequence[str] = ()) -> Config:
         actor=_dataclass_section(ActorConfig, data.get("actor"), f"{path}: actor"),
         learner=_dataclass_section(LearnerConfig, data.get("learner"), f"{path}: learner"),
         tables=tuple(_tables(data, path)),
+        limits=_limits(data, path),
     )
     names = [t.name for t in config.tables]
     for role in ("actor", "learner"):

@@ -88,7 +88,7 @@ class ServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now")
     NAME_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -108,6 +108,8 @@ class TableInfo(_message.Message):
     CHUNKS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     EPISODES_STARTED_FIELD_NUMBER: _ClassVar[int]
+    INSERTABLE_NOW_FIELD_NUMBER: _ClassVar[int]
+    SAMPLEABLE_NOW_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -127,7 +129,9 @@ class TableInfo(_message.Message):
     chunks: int
     episodes: int
     episodes_started: int
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ...) -> None: ...
+    insertable_now: int
+    sampleable_now: int
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")
@@ -149,20 +153,60 @@ class ParamsInfo(_message.Message):
     def __init__(self, version: _Optional[int] = ..., size_bytes: _Optional[int] = ..., age_seconds: _Optional[float] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ServerInfoResponse(_message.Message):
-    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes")
+    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits")
     TABLES_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     WRITERS_FIELD_NUMBER: _ClassVar[int]
     SAMPLERS_FIELD_NUMBER: _ClassVar[int]
     UPTIME_SECONDS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
+    ACTORS_FIELD_NUMBER: _ClassVar[int]
+    LIMITS_FIELD_NUMBER: _ClassVar[int]
     tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
     params: ParamsInfo
     writers: int
     samplers: int
     uptime_seconds: float
     episodes: EpisodesInfo
-    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ...) -> None: ...
+    actors: _containers.RepeatedCompositeFieldContainer[ActorStatus]
+    limits: ServerLimits
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ...) -> None: ...
+
+class ServerLimits(_message.Message):
+    __slots__ = ("max_streams", "max_pending_insert_bytes", "pending_insert_bytes", "refused_streams", "refused_inserts")
+    MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
+    MAX_PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
+    PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
+    REFUSED_STREAMS_FIELD_NUMBER: _ClassVar[int]
+    REFUSED_INSERTS_FIELD_NUMBER: _ClassVar[int]
+    max_streams: int
+    max_pending_insert_bytes: int
+    pending_insert_bytes: int
+    refused_streams: int
+    refused_inserts: int
+    def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ...) -> None: ...
+
+class ActorStatus(_message.Message):
+    __slots__ = ("name", "envs", "env_steps", "param_version", "episodes", "host", "env_steps_per_second", "last_seen_seconds", "streams")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    ENVS_FIELD_NUMBER: _ClassVar[int]
+    ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    PARAM_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    HOST_FIELD_NUMBER: _ClassVar[int]
+    ENV_STEPS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEEN_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    STREAMS_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    envs: int
+    env_steps: int
+    param_version: int
+    episodes: int
+    host: str
+    env_steps_per_second: float
+    last_seen_seconds: float
+    streams: int
+    def __init__(self, name: _Optional[str] = ..., envs: _Optional[int] = ..., env_steps: _Optional[int] = ..., param_version: _Optional[int] = ..., episodes: _Optional[int] = ..., host: _Optional[str] = ..., env_steps_per_second: _Optional[float] = ..., last_seen_seconds: _Optional[float] = ..., streams: _Optional[int] = ...) -> None: ...
 
 class Episode(_message.Message):
     __slots__ = ("actor", "score", "steps", "cause", "param_version")
@@ -189,14 +233,18 @@ class EpisodesInfo(_message.Message):
     def __init__(self, reported: _Optional[int] = ..., actors: _Optional[int] = ..., recent: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ...) -> None: ...
 
 class ReportEpisodesRequest(_message.Message):
-    __slots__ = ("episodes",)
+    __slots__ = ("episodes", "status")
     EPISODES_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
     episodes: _containers.RepeatedCompositeFieldContainer[Episode]
-    def __init__(self, episodes: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ...) -> None: ...
+    status: ActorStatus
+    def __init__(self, episodes: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ..., status: _Optional[_Union[ActorStatus, _Mapping]] = ...) -> None: ...
 
 class ReportEpisodesResponse(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
+    __slots__ = ("params",)
+    PARAMS_FIELD_NUMBER: _ClassVar[int]
+    params: ParamsInfo
+    def __init__(self, params: _Optional[_Union[ParamsInfo, _Mapping]] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("table",)

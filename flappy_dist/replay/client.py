@@ -4,6 +4,7 @@ Every call has a timeout. A server that is not there is reported with the addres
 server's own status codes come back as ``ReplayError`` with its message.
 """
 
+import dataclasses
 import itertools
 import queue
 import threading
@@ -14,7 +15,7 @@ import numpy as np
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.chunk_codec import Field, encode_column
-from flappy_dist.replay.server import MAX_MESSAGE_BYTES, PARAMS_PIECE_BYTES
+from flappy_dist.replay.server import ACTOR_METADATA, MAX_MESSAGE_BYTES, PARAMS_PIECE_BYTES
 from flappy_dist.replay.table import SampledRows, stack
 
 
@@ -31,6 +32,15 @@ class WriterCancelled(RuntimeError):
 
 
 CANCEL_CHECK_S = 0.5  # how often a waiting writer looks at its cancel event
+# A cut link is noticed within keepalive time + timeout (the server allows pings every 5 s),
+# and a lost server is tried again at least every 2 s.
+CHANNEL_OPTIONS = [
+    ("grpc.keepalive_time_ms", 10_000),
+    ("grpc.keepalive_timeout_ms", 5_000),
+    ("grpc.keepalive_permit_without_calls", 1),
+    ("grpc.initial_reconnect_backoff_ms", 250),
+    ("grpc.max_reconnect_backoff_ms", 2_000),
+]
 
 
 def _error(address: str, error: grpc.RpcError) -> ReplayError:
@@ -53,6 +63,7 @@ class ReplayClient:
         options = [
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            *CHANNEL_OPTIONS,
         ]
         self.channel = grpc.insecure_channel(address, options=options)
         try:
@@ -122,12 +133,16 @@ class ReplayClient:
             dict(pieces[0].metadata),
         )
 
-    def report_episodes(self, episodes: list[dict]) -> None:
-        """Tell the server about finished episodes (dicts of the Episode message's fields)."""
+    def report_episodes(
+        self, episodes: list[dict], status: dict | None = None
+    ) -> replay_pb2.ParamsInfo:
+        """Tell the server about finished episodes (dicts of the Episode message's fields) and,
+        from an actor, about itself (ActorStatus fields); returns the newest params' info."""
         request = replay_pb2.ReportEpisodesRequest(
-            episodes=[replay_pb2.Episode(**e) for e in episodes]
+            episodes=[replay_pb2.Episode(**e) for e in episodes],
+            status=replay_pb2.ActorStatus(**(status or {})),
         )
-        self._call(self.stub.ReportEpisodes, request)
+        return self._call(self.stub.ReportEpisodes, request).params
 
     def sampler(self, table: str, batch_size: int, prefetch: int = 4, timeout: float | None = None):
         return Sampler(self, table, batch_size, prefetch, timeout or self.timeout)
@@ -139,8 +154,9 @@ class ReplayClient:
         max_in_flight: int = 8,
         cancel: threading.Event | None = None,
         timeout: float | None = None,
+        name: str = "",
     ):
-        return Writer(self, table, chunk_length, max_in_flight, cancel, timeout)
+        return Writer(self, table, chunk_length, max_in_flight, cancel, timeout, name)
 
 
 class Sampler:
@@ -197,17 +213,29 @@ class Sampler:
         self._thread.join(timeout=5)
 
 
-class Writer:
-    """Writes episodes step by step; sends a chunk of ``chunk_length`` steps at a time.
+@dataclasses.dataclass
+class _Episode:
+    """One env's episode as the writer sends it."""
 
-    ``begin_episode(obs)``, then ``step(action, reward, terminal, next_obs)`` for each
-    transition, then ``end_episode()``. Each step makes one item. At most ``max_in_flight``
-    chunks wait for the server's confirmation: the rate limiter's backpressure reaches the
-    caller as a wait (up to the client's timeout) in ``step``.
+    id: int
+    steps: list  # steps not sent yet; the last one may await its action
+    next_step: int = 0  # first step not sent yet
+    next_item: int = 0  # first transition not created yet
+
+
+class Writer:
+    """Writes the episodes of any number of envs over one insert stream, a chunk of
+    ``chunk_length`` steps of one env at a time.
+
+    For each env: ``begin_episode(obs, env=i)``, then ``step(action, reward, terminal,
+    next_obs, env=i)`` for each transition, then ``end_episode(env=i)``. Each step makes one
+    item. At most ``max_in_flight`` chunks wait for the server's confirmation: the rate
+    limiter's backpressure reaches the caller as a wait (up to the writer's timeout) in
+    ``step``. ``name`` (an actor's) travels with the stream, so the server's fleet counts it.
 
     If the server goes away (or restarts), the writer reconnects with backoff, for up to the
-    client's timeout. The server ended the episode when the stream broke, so what was not
-    confirmed is dropped and the episode goes on as a new one from the steps not yet sent
+    writer's timeout. The server ended the stream's episodes when it broke, so what was not
+    confirmed is dropped and each open episode goes on as a new one from the steps not yet sent
     (``reconnects`` counts these).
     """
 
@@ -221,29 +249,30 @@ class Writer:
         max_in_flight: int,
         cancel: threading.Event | None = None,
         timeout: float | None = None,
+        name: str = "",
     ):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
         self._max_in_flight = max_in_flight
         self._cancel = cancel  # once set, a send waiting for room raises WriterCancelled
+        self._metadata = ((ACTOR_METADATA, name),) if name else None
         # How long a chunk may wait for room (the rate limiter) or a reconnect; the client's.
         self.timeout = client.timeout if timeout is None else timeout
         self._ids = itertools.count(1)
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
         self.reconnects = 0
-        self._steps: list[dict] = []  # steps not sent yet; the last one may await its action
-        self._episode = None
-        self._next_step = 0  # first step not sent yet
-        self._next_item = 0  # first transition not created yet
+        self._episodes: dict[int, _Episode] = {}  # by env
         self._open_stream()
 
     def _open_stream(self) -> None:
         self._requests: queue.Queue = queue.Queue()
         self._in_flight = threading.Semaphore(self._max_in_flight)
         self._error: ReplayError | None = None
-        self._call = self.client.stub.InsertStream(iter(self._requests.get, None))
+        self._call = self.client.stub.InsertStream(
+            iter(self._requests.get, None), metadata=self._metadata
+        )
         self._thread = threading.Thread(target=self._confirmations, daemon=True, name="writer")
         self._thread.start()
 
@@ -278,39 +307,41 @@ class Writer:
                 delay = min(2 * delay, 2.0)
         self._open_stream()
         self.reconnects += 1
-        if self._episode is not None:  # the server ended it: go on as a new episode
-            self._episode = next(self._episode_ids)
-            self._next_step = self._next_item = 0
+        for episode in self._episodes.values():  # the server ended them: go on as new ones
+            episode.id = next(self._episode_ids)
+            episode.next_step = episode.next_item = 0
 
-    def begin_episode(self, obs) -> None:
-        if self._episode is not None:
-            self.end_episode()
-        self._episode = next(self._episode_ids)
-        self._next_step = self._next_item = 0
-        self._steps = [{"obs": np.asarray(obs)}]
+    def begin_episode(self, obs, env: int = 0) -> None:
+        if env in self._episodes:
+            self.end_episode(env)
+        self._episodes[env] = _Episode(next(self._episode_ids), [{"obs": np.asarray(obs)}])
 
-    def step(self, action, reward, terminal, next_obs) -> None:
-        if self._episode is None:
-            raise RuntimeError("step() before begin_episode(): start an episode first")
-        last = self._steps[-1]
+    def step(self, action, reward, terminal, next_obs, env: int = 0) -> None:
+        episode = self._episodes.get(env)
+        if episode is None:
+            raise RuntimeError(f"step() before begin_episode() of env {env}: start one first")
+        last = episode.steps[-1]
         last["action"], last["reward"], last["terminal"] = action, reward, terminal
-        self._steps.append({"obs": np.asarray(next_obs)})
-        if len(self._steps) > self.chunk_length:
-            self._send(self._steps[: self.chunk_length], end=False)
-            self._steps = self._steps[self.chunk_length :]
+        episode.steps.append({"obs": np.asarray(next_obs)})
+        if len(episode.steps) > self.chunk_length:
+            self._send(episode, self.chunk_length, end=False)
 
-    def end_episode(self) -> None:
-        """Send what is left of the episode, its last observation included."""
-        if self._episode is None:
+    def end_episode(self, env: int = 0) -> None:
+        """Send what is left of env's episode, its last observation included."""
+        episode = self._episodes.get(env)
+        if episode is None:
             return
-        last = self._steps[-1]
+        last = episode.steps[-1]
         last.setdefault("action", 0)
         last.setdefault("reward", 0.0)
         last.setdefault("terminal", False)
-        self._send(self._steps, end=True)
-        self._steps, self._episode = [], None
+        self._send(episode, len(episode.steps), end=True)
+        del self._episodes[env]
 
-    def _send(self, steps: list[dict], end: bool) -> None:
+    def _send(self, episode: _Episode, count: int, end: bool) -> None:
+        """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
+        self._acquire()  # may reconnect, which renumbers the episode: build the request after
+        steps = episode.steps[:count]
         columns = []
         for name, dtype in (
             ("obs", np.float32),
@@ -321,20 +352,20 @@ class Writer:
             values = np.asarray([s[name] for s in steps], dtype=dtype)
             field = Field(name, dtype, values.shape[1:])
             columns.append(replay_pb2.Column(name=name, data=encode_column(field, values)))
-        self._acquire()
         request = replay_pb2.InsertRequest(
             table=self.table,
-            episode_id=self._episode,
-            first_step=self._next_step,
+            episode_id=episode.id,
+            first_step=episode.next_step,
             steps=len(steps),
             columns=columns,
-            items=list(range(self._next_item, self._next_step + len(steps) - 1)),
+            items=list(range(episode.next_item, episode.next_step + len(steps) - 1)),
             end_of_episode=end,
             request_id=next(self._ids),
             timeout_s=self.timeout,
         )
-        self._next_step += len(steps)
-        self._next_item = self._next_step - 1  # transitions whose next step is sent are items
+        episode.next_step += len(steps)
+        episode.next_item = episode.next_step - 1  # transitions whose next step is sent
+        episode.steps = episode.steps[count:]
         self._requests.put(request)
 
     def _acquire(self) -> None:
@@ -386,10 +417,11 @@ class Writer:
             self._reconnect()  # what was in flight is lost with the stream
 
     def close(self) -> None:
-        """End the episode, wait for confirmations, close the stream. Cancelled (WriterCancelled),
-        it drops what the server has not confirmed and closes at once."""
+        """End every episode, wait for confirmations, close the stream. Cancelled
+        (WriterCancelled), it drops what the server has not confirmed and closes at once."""
         try:
-            self.end_episode()
+            for env in list(self._episodes):
+                self.end_episode(env)
             self.flush()
         except WriterCancelled:
             self._call.cancel()

@@ -14,6 +14,7 @@ timeout, wake when the other side moves (the owner notifies), and end with ``Can
 the limiter is closed.
 """
 
+import contextlib
 import math
 import sys
 import threading
@@ -133,12 +134,12 @@ class RateLimiter:
         """Block until at least one item may be inserted; return how many may. ``gone``: a
         callable that says the caller went away (Cancelled then); whoever makes it true must
         notify the condition."""
-        self._wait(lambda: self.insertable() > 0, timeout, True, gone)
+        self.wait(lambda: self.insertable() > 0, timeout, True, gone)
         return self.insertable()
 
     def wait_to_sample(self, n: int, timeout: float, gone=None) -> None:
         """Block until ``n`` items may be sampled at once (``gone``: as for wait_to_insert)."""
-        self._wait(lambda: self.can_sample(n), timeout, False, gone)
+        self.wait(lambda: self.can_sample(n), timeout, False, gone)
 
     def record(self, inserts: int = 0, samples: int = 0, deletes: int = 0) -> None:
         """Count what the table did and wake the waiters of the other side."""
@@ -152,31 +153,28 @@ class RateLimiter:
         self.closed = True
         self._condition.notify_all()
 
-    def _wait(self, ready, timeout: float, inserting: bool, gone) -> None:
-        what = "insert" if inserting else "sample"
+    def check_open(self, inserting: bool) -> None:
         if self.closed:
-            raise Cancelled(f"{what} cancelled: the table is closed")
-        if ready():
-            return
+            raise Cancelled(f"{_what(inserting)} cancelled: the table is closed")
+
+    def timed_out(self, inserting: bool, timeout: float) -> DeadlineExceeded:
+        return DeadlineExceeded(
+            f"{_what(inserting)} waited {timeout:g} s for the rate limiter "
+            f"(size {self.size}, inserts {self.inserts}, samples {self.samples})"
+        )
+
+    @contextlib.contextmanager
+    def waiting(self, inserting: bool):
+        """Count one blocked call (``waiting_*`` now, ``blocked_*_seconds`` in all) while the
+        body runs. Callers hold the condition, or run where nothing else changes the counters
+        (the async server's event loop)."""
         start = time.monotonic()
-        deadline = start + timeout
         if inserting:
             self.waiting_inserts += 1
         else:
             self.waiting_samples += 1
         try:
-            while not ready():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise DeadlineExceeded(
-                        f"{what} waited {timeout:g} s for the rate limiter "
-                        f"(size {self.size}, inserts {self.inserts}, samples {self.samples})"
-                    )
-                self._condition.wait(remaining)
-                if self.closed:
-                    raise Cancelled(f"{what} cancelled: the table was closed while it waited")
-                if gone is not None and gone():
-                    raise Cancelled(f"{what} cancelled: the caller went away while it waited")
+            yield
         finally:
             blocked = time.monotonic() - start
             if inserting:
@@ -185,6 +183,31 @@ class RateLimiter:
             else:
                 self.waiting_samples -= 1
                 self.blocked_sample_seconds += blocked
+
+    def wait(self, ready, timeout: float, inserting: bool, gone=None) -> None:
+        """Block, on the condition, until ``ready()`` (called with the condition held)."""
+        self.check_open(inserting)
+        if ready():
+            return
+        deadline = time.monotonic() + timeout
+        with self.waiting(inserting):
+            while not ready():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise self.timed_out(inserting, timeout)
+                self._condition.wait(remaining)
+                if self.closed:
+                    raise Cancelled(
+                        f"{_what(inserting)} cancelled: the table was closed while it waited"
+                    )
+                if gone is not None and gone():
+                    raise Cancelled(
+                        f"{_what(inserting)} cancelled: the caller went away while it waited"
+                    )
+
+
+def _what(inserting: bool) -> str:
+    return "insert" if inserting else "sample"
 
 
 def _largest(guess: int, allowed) -> int:

@@ -1,5 +1,11 @@
 """The replay server: tables and the parameter store behind the gRPC service of replay.proto.
 
+The service runs on one asyncio event loop (``grpc.aio``): an open stream costs a coroutine and
+a few KB, never a thread, so one server holds thousands of actors. Calls that the rate limiter
+holds back await a wake-up from their table; decompressing sampled rows runs in a small thread
+pool. Limits that remain (``ServerLimits``: open streams, insert bytes pending) answer
+RESOURCE_EXHAUSTED naming the limit, and ServerInfo answers whatever the streams are doing.
+
 Every handler turns the table's errors into gRPC status codes and leaves the server running:
 NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
 untouched), DEADLINE_EXCEEDED when the rate limiter held a call past its timeout, CANCELLED
@@ -7,18 +13,23 @@ when the server shuts down. A writer that goes away ends its open episodes: item
 whole, so nothing half-written stays, and what was confirmed stays.
 """
 
+import asyncio
+import concurrent.futures
+import contextlib
 import threading
 import time
-from concurrent import futures
 
 import grpc
 import numpy as np
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import aio as health_aio
 
+from flappy_dist.config import ServerLimits
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError
 from flappy_dist.replay.episodes import EpisodeLog
+from flappy_dist.replay.fleet import Fleet
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
 from flappy_dist.replay.table import InvalidInsert, Table, TableConfig
@@ -28,6 +39,18 @@ MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 
 PARAMS_PIECE_BYTES = 1 << 20
 DEFAULT_TIMEOUT_S = 10.0
 KEEP_CHECKPOINTS = 3
+ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
+ACTIVE_S = 60.0  # an actor that reported within this long counts as active
+SAMPLE_THREADS = 2  # threads that decompress sampled rows (2 cores here)
+# Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
+# cut link frees its streams); clients may ping every 5 s.
+KEEPALIVE_OPTIONS = [
+    ("grpc.keepalive_time_ms", 20_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
+    ("grpc.keepalive_permit_without_calls", 1),
+    ("grpc.http2.min_recv_ping_interval_without_data_ms", 5_000),
+    ("grpc.http2.max_ping_strikes", 0),
+]
 
 
 def fill_tensor(tensor: replay_pb2.Tensor, array: np.ndarray) -> None:
@@ -38,149 +61,263 @@ def fill_tensor(tensor: replay_pb2.Tensor, array: np.ndarray) -> None:
     tensor.shape[:] = array.shape
 
 
+def sample_response(table: Table, plans) -> replay_pb2.SampleResponse:
+    batch = table.assemble(plans)
+    response = replay_pb2.SampleResponse()
+    fill_tensor(response.rows, batch.rows)
+    fill_tensor(response.window, batch.window)
+    for name, values in batch.fields.items():
+        fill_tensor(response.fields[name], values)
+    return response
+
+
+class _Wakeup:
+    """Wakes the coroutines waiting on one table's rate limiter. The table calls ``notify``
+    from whichever thread changed it; the waiters live on the event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self._loop = loop
+        self.event = asyncio.Event()
+        self.waiters = 0
+
+    def notify(self) -> None:
+        if self.waiters:
+            self._loop.call_soon_threadsafe(self._set)
+
+    def _set(self) -> None:
+        self.event.set()
+        self.event = asyncio.Event()
+
+
 class ReplayService(replay_pb2_grpc.ReplayServicer):
-    def __init__(self, tables: dict[str, Table], params: ParamStore, checkpointer=None):
+    """The handlers; every method runs on the server's event loop."""
+
+    def __init__(
+        self,
+        tables: dict[str, Table],
+        params: ParamStore,
+        limits: ServerLimits,
+        loop: asyncio.AbstractEventLoop,
+        checkpointer=None,
+    ):
         self.tables = tables
         self.params = params
+        self.limits = limits
         self.checkpointer = checkpointer  # None: no --checkpoint-dir
         self.started = time.monotonic()
-        self._lock = threading.Lock()
         self.writers = 0
         self.samplers = 0
+        self.pending_insert_bytes = 0
+        self.refused_streams = 0
+        self.refused_inserts = 0
         self.episodes = EpisodeLog()
+        self.fleet = Fleet()
+        self._loop = loop
+        self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
+        self._wakeups = {}
+        for name, table in tables.items():
+            self._wakeups[name] = wakeup = _Wakeup(loop)
+            table.on_change(wakeup.notify)
 
-    def _table(self, name: str, context) -> Table:
+    async def _table(self, name: str, context) -> Table:
         table = self.tables.get(name)
         if table is None:
-            context.abort(
+            await context.abort(
                 grpc.StatusCode.NOT_FOUND,
                 f"no table {name!r} on this server; its tables: {sorted(self.tables)}",
             )
         return table
 
-    def _count(self, attribute: str, delta: int) -> None:
-        with self._lock:
-            setattr(self, attribute, getattr(self, attribute) + delta)
+    @contextlib.asynccontextmanager
+    async def _stream(self, kind: str, context):
+        """Count an open stream of ``kind`` ('writers' or 'samplers'), within max_streams."""
+        if self.writers + self.samplers >= self.limits.max_streams:
+            self.refused_streams += 1
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"this server already holds its limit of {self.limits.max_streams} open streams "
+                "(replay.max_streams in its config): raise it, or run fewer actors per server",
+            )
+        setattr(self, kind, getattr(self, kind) + 1)
+        try:
+            yield
+        finally:
+            setattr(self, kind, getattr(self, kind) - 1)
 
-    def _watch_client(self, context):
-        """A ``gone()`` for the tables' waits: true once the client cancelled or vanished
-        (a killed actor must not hold a server thread in the rate limiter)."""
-        context.add_callback(lambda: [table.wake() for table in self.tables.values()])
-        return lambda: not context.is_active()
+    async def _wait(self, table: Table, ready, timeout: float, inserting: bool) -> None:
+        """Await ``ready()``, a non-blocking attempt, until it succeeds: DeadlineExceeded after
+        ``timeout`` s, Cancelled once the table closes. A client that goes away cancels the
+        handler's task, and with it this wait."""
+        limiter = table.limiter
+        limiter.check_open(inserting)
+        if ready():
+            return
+        wakeup = self._wakeups[table.config.name]
+        deadline = self._loop.time() + timeout
+        wakeup.waiters += 1
+        try:
+            with limiter.waiting(inserting):
+                while True:
+                    event = wakeup.event  # before trying: a change after the try sets it
+                    if ready():
+                        return
+                    limiter.check_open(inserting)
+                    remaining = deadline - self._loop.time()
+                    if remaining <= 0:
+                        raise limiter.timed_out(inserting, timeout)
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await asyncio.wait_for(event.wait(), remaining)
+        finally:
+            wakeup.waiters -= 1
 
-    def InsertStream(self, requests, context):
-        self._count("writers", 1)
-        gone = self._watch_client(context)
+    async def InsertStream(self, requests, context):
+        actor = dict(context.invocation_metadata()).get(ACTOR_METADATA, "")
         open_episodes: set[tuple[str, int]] = set()
-        try:
-            for request in requests:
-                table = self._table(request.table, context)
-                key = (request.table, request.episode_id)
-                open_episodes.add(key)
-                try:
-                    inserted = table.insert(
-                        request.episode_id,
-                        request.first_step,
-                        request.steps,
-                        {column.name: column.data for column in request.columns},
-                        list(request.items),
-                        end_of_episode=request.end_of_episode,
-                        timeout=request.timeout_s or DEFAULT_TIMEOUT_S,
-                        gone=gone,
+        async with self._stream("writers", context):
+            if actor:
+                self.fleet.stream_opened(actor)
+            try:
+                async for request in requests:
+                    table = await self._table(request.table, context)
+                    size = request.ByteSize()
+                    limit = self.limits.max_pending_insert_bytes
+                    if self.pending_insert_bytes + size > limit:
+                        self.refused_inserts += 1
+                        await context.abort(
+                            grpc.StatusCode.RESOURCE_EXHAUSTED,
+                            f"the server holds {self.pending_insert_bytes:,} bytes of inserts "
+                            f"waiting for its tables; this request of {size:,} would pass its "
+                            f"limit of {limit:,} (replay.max_pending_insert_bytes)",
+                        )
+                    self.pending_insert_bytes += size
+                    try:
+                        inserted = await self._insert(table, request, open_episodes, context)
+                    finally:
+                        self.pending_insert_bytes -= size
+                    yield replay_pb2.InsertResponse(
+                        request_id=request.request_id, items_inserted=inserted
                     )
-                except (ChunkError, InvalidInsert) as error:
-                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
-                except DeadlineExceeded as error:
-                    context.abort(
-                        grpc.StatusCode.DEADLINE_EXCEEDED,
-                        f"{error}; {error.inserted} of {len(request.items)} items inserted",
-                    )
-                except Cancelled as error:
-                    context.abort(grpc.StatusCode.CANCELLED, str(error))
-                if request.end_of_episode:
-                    open_episodes.discard(key)
-                yield replay_pb2.InsertResponse(
-                    request_id=request.request_id, items_inserted=inserted
-                )
-        finally:
-            for name, episode_id in open_episodes:
-                self.tables[name].end_episode(episode_id)
-            self._count("writers", -1)
+            finally:
+                for name, episode_id in open_episodes:
+                    self.tables[name].end_episode(episode_id)
+                if actor:
+                    self.fleet.stream_closed(actor)
 
-    def SampleStream(self, request, context):
-        table = self._table(request.table, context)
+    async def _insert(self, table: Table, request, open_episodes: set, context) -> int:
+        key = (request.table, request.episode_id)
+        open_episodes.add(key)
+        try:
+            pending = table.begin_insert(
+                request.episode_id,
+                request.first_step,
+                request.steps,
+                {column.name: column.data for column in request.columns},
+                list(request.items),
+                end_of_episode=request.end_of_episode,
+            )
+        except (ChunkError, InvalidInsert) as error:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        try:
+            if not pending.done:
+                ready = lambda: table.advance(pending)  # noqa: E731
+                await self._wait(table, ready, request.timeout_s or DEFAULT_TIMEOUT_S, True)
+        except DeadlineExceeded as error:
+            await context.abort(
+                grpc.StatusCode.DEADLINE_EXCEEDED,
+                f"{error}; {pending.created} of {len(pending.items)} items inserted",
+            )
+        except Cancelled as error:
+            await context.abort(grpc.StatusCode.CANCELLED, str(error))
+        finally:
+            table.finish(pending)
+        if request.end_of_episode:
+            open_episodes.discard(key)
+        return pending.created
+
+    async def SampleStream(self, request, context):
+        table = await self._table(request.table, context)
         if request.batch_size < 1:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
-        self._count("samplers", 1)
-        gone = self._watch_client(context)
-        try:
-            sent = 0
-            while context.is_active() and (request.batches == 0 or sent < request.batches):
-                try:
-                    batch = table.sample_rows(
-                        request.batch_size, request.timeout_s or DEFAULT_TIMEOUT_S, gone
-                    )
-                except DeadlineExceeded as error:
-                    context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
-                except Cancelled as error:
-                    context.abort(grpc.StatusCode.CANCELLED, str(error))
-                response = replay_pb2.SampleResponse()
-                fill_tensor(response.rows, batch.rows)
-                fill_tensor(response.window, batch.window)
-                for name, values in batch.fields.items():
-                    fill_tensor(response.fields[name], values)
-                yield response
-                sent += 1
-        finally:
-            self._count("samplers", -1)
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
+        async with self._stream("samplers", context):
+            sent, plans = 0, None
 
-    def ServerInfo(self, request, context):
+            def draw() -> bool:
+                nonlocal plans
+                plans = table.try_draw(request.batch_size)
+                return plans is not None
+
+            while request.batches == 0 or sent < request.batches:
+                try:
+                    await self._wait(table, draw, request.timeout_s or DEFAULT_TIMEOUT_S, False)
+                except DeadlineExceeded as error:
+                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
+                except Cancelled as error:
+                    await context.abort(grpc.StatusCode.CANCELLED, str(error))
+                yield await self._loop.run_in_executor(self._pool, sample_response, table, plans)
+                sent += 1
+
+    async def ServerInfo(self, request, context):
         version, size, age, metadata = self.params.info()
-        reported, actors, recent = self.episodes.info()
-        with self._lock:
-            writers, samplers = self.writers, self.samplers
+        reported, recent = self.episodes.info()
         return replay_pb2.ServerInfoResponse(
             tables=[replay_pb2.TableInfo(**t.stats()) for t in self.tables.values()],
             params=replay_pb2.ParamsInfo(
                 version=version, size_bytes=size, age_seconds=age, metadata=metadata
             ),
-            writers=writers,
-            samplers=samplers,
+            writers=self.writers,
+            samplers=self.samplers,
             uptime_seconds=time.monotonic() - self.started,
-            episodes=replay_pb2.EpisodesInfo(reported=reported, actors=actors, recent=recent),
+            episodes=replay_pb2.EpisodesInfo(
+                reported=reported, actors=self.fleet.active(ACTIVE_S), recent=recent
+            ),
+            actors=[replay_pb2.ActorStatus(**a) for a in self.fleet.info()],
+            limits=replay_pb2.ServerLimits(
+                max_streams=self.limits.max_streams,
+                max_pending_insert_bytes=self.limits.max_pending_insert_bytes,
+                pending_insert_bytes=self.pending_insert_bytes,
+                refused_streams=self.refused_streams,
+                refused_inserts=self.refused_inserts,
+            ),
         )
 
-    def Reset(self, request, context):
-        self._table(request.table, context).reset()
+    async def Reset(self, request, context):
+        (await self._table(request.table, context)).reset()
         return replay_pb2.ResetResponse()
 
-    def Checkpoint(self, request, context):
+    async def Checkpoint(self, request, context):
         if self.checkpointer is None:
-            context.abort(
+            await context.abort(
                 grpc.StatusCode.FAILED_PRECONDITION,
                 "this server keeps no checkpoints: start it with --checkpoint-dir",
             )
-        return replay_pb2.CheckpointResponse(path=str(self.checkpointer()))
+        path = await self._loop.run_in_executor(None, self.checkpointer)
+        return replay_pb2.CheckpointResponse(path=str(path))
 
-    def SetParams(self, pieces, context):
+    async def SetParams(self, pieces, context):
         first, data = None, bytearray()
-        for piece in pieces:
+        async for piece in pieces:
             if first is None:
                 first = piece
                 if piece.total_bytes > self.params.max_bytes:
-                    context.abort(
+                    await context.abort(
                         grpc.StatusCode.RESOURCE_EXHAUSTED,
                         f"a parameter blob of {piece.total_bytes} bytes is over this server's "
                         f"limit of {self.params.max_bytes}",
                     )
+            elif piece.version not in (0, first.version):
+                await context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"one SetParams stream carries one version: a piece of version "
+                    f"{piece.version} came after pieces of version {first.version}",
+                )
             data += piece.data
             if len(data) > first.total_bytes:
-                context.abort(
+                await context.abort(
                     grpc.StatusCode.INVALID_ARGUMENT,
                     f"the pieces hold more than the {first.total_bytes} bytes announced",
                 )
         if first is None or len(data) != first.total_bytes:
-            context.abort(
+            await context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
                 f"incomplete parameter blob: {len(data)} of "
                 f"{first.total_bytes if first else '?'} bytes arrived",
@@ -188,7 +325,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self.params.set(first.version, bytes(data), dict(first.metadata))
         return replay_pb2.SetParamsResponse(version=first.version)
 
-    def GetParams(self, request, context):
+    async def GetParams(self, request, context):
         newer = self.params.newer_than(request.newer_than)
         if newer is None:
             return
@@ -201,23 +338,31 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 data=blob[start : start + PARAMS_PIECE_BYTES],
             )
 
-    def ReportEpisodes(self, request, context):
+    async def ReportEpisodes(self, request, context):
         try:
             self.episodes.add(request.episodes)
         except ValueError as error:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
-        return replay_pb2.ReportEpisodesResponse()
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        if request.status.name:
+            self.fleet.report(request.status, context.peer())
+        version, size, age, metadata = self.params.info()
+        return replay_pb2.ReportEpisodesResponse(
+            params=replay_pb2.ParamsInfo(
+                version=version, size_bytes=size, age_seconds=age, metadata=metadata
+            )
+        )
 
 
 class ReplayServer:
-    """The gRPC server with its tables, health service and graceful stop."""
+    """The gRPC server with its tables, health service and graceful stop. Its event loop runs
+    in a thread of its own; the methods here are called from any other thread."""
 
     def __init__(
         self,
         tables: list[TableConfig],
         host: str = "127.0.0.1",
         port: int = 8000,
-        max_workers: int = 64,
+        limits: ServerLimits | None = None,
         max_message_bytes: int = MAX_MESSAGE_BYTES,
         max_params_bytes: int = 1 << 30,
         checkpoint_dir=None,
@@ -233,35 +378,52 @@ class ReplayServer:
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
             self._load_checkpoint()
-        self.service = ReplayService(
-            self.tables, self.params, self.checkpoint if checkpoint_dir is not None else None
-        )
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="replay", daemon=True)
+        self._thread.start()
         options = [
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.so_reuseport", 0),
+            *KEEPALIVE_OPTIONS,
         ]
-        self.grpc_server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers, thread_name_prefix="replay"), options=options
-        )
+        checkpointer = self.checkpoint if checkpoint_dir is not None else None
+        try:
+            self.port = self._run(
+                self._build(host, port, options, limits or ServerLimits(), checkpointer)
+            )
+        except Exception:
+            self._close_loop()
+            raise
+        self.address = f"{host}:{self.port}"
+
+    def _run(self, coroutine):
+        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
+
+    async def _build(self, host, port, options, limits, checkpointer) -> int:
+        self.service = ReplayService(self.tables, self.params, limits, self._loop, checkpointer)
+        self.grpc_server = grpc.aio.server(options=options)
         replay_pb2_grpc.add_ReplayServicer_to_server(self.service, self.grpc_server)
-        self.health = health.HealthServicer()
+        self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
         try:
-            self.port = self.grpc_server.add_insecure_port(f"{host}:{port}")
+            bound = self.grpc_server.add_insecure_port(f"{host}:{port}")
         except RuntimeError:
-            self.port = 0
-        if self.port == 0:
+            bound = 0
+        if bound == 0:
             raise OSError(
                 f"cannot listen on {host}:{port}: the port is taken, "
                 "or the address is not one of this machine's"
             )
-        self.address = f"{host}:{self.port}"
+        return bound
+
+    async def _start(self) -> None:
+        await self.grpc_server.start()
+        for name in ("", SERVICE):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
     def start(self) -> None:
-        self.grpc_server.start()
-        for name in ("", SERVICE):
-            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        self._run(self._start())
         if self.checkpoint_dir is not None and self.checkpoint_every:
             threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
 
@@ -269,12 +431,18 @@ class ReplayServer:
         """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
         let the calls still running finish for ``grace`` s."""
         self._stopping.set()
-        self.health.enter_graceful_shutdown()
+        self._run(self.health.enter_graceful_shutdown())
         for table in self.tables.values():
             table.close()
         if self.checkpoint_dir is not None:
             self.log(f"checkpoint written to {self.checkpoint()}")
-        self.grpc_server.stop(grace).wait()
+        self._run(self.grpc_server.stop(grace))
+        self._close_loop()
+
+    def _close_loop(self) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join()
+        self._loop.close()
 
     def checkpoint(self):
         """Write a checkpoint; keep the newest KEEP_CHECKPOINTS. Returns its path."""
@@ -312,6 +480,3 @@ class ReplayServer:
         self.log(
             f"restored checkpoint {path}: {sizes}; params version {params[0] if params else 0}"
         )
-
-    def wait(self, timeout: float | None = None) -> bool:
-        return self.grpc_server.wait_for_termination(timeout)

@@ -15,7 +15,6 @@ notifies it.
 
 import bisect
 import threading
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -118,7 +117,7 @@ class Table:
     def __init__(self, config: TableConfig, seed: int | None = None):
         self.config = config
         self.signature = config.signature
-        self._cond = threading.Condition()
+        self._cond = _Condition()
         self.limiter = RateLimiter(config.rate_limiter, self._cond)
         self._rng = np.random.default_rng(seed)
         # Items live in a ring in insertion order (FIFO). Items deleted for max_times_sampled
@@ -162,6 +161,30 @@ class Table:
         ``wake()`` when it turns true).
         Returns the number of items created (all of them).
         """
+        pending = self.begin_insert(episode_id, first_step, steps, columns, items, end_of_episode)
+        try:
+            if not pending.done:
+                with self._cond:
+                    self.limiter.wait(lambda: self.advance(pending), timeout, True, gone)
+        except (TimeoutError, RuntimeError) as error:
+            error.inserted = pending.created
+            raise
+        finally:
+            self.finish(pending)
+        return pending.created
+
+    def begin_insert(
+        self,
+        episode_id: int,
+        first_step: int,
+        steps: int,
+        columns: dict[str, bytes],
+        items: list[int],
+        end_of_episode: bool = False,
+    ) -> "PendingInsert":
+        """The first half of ``insert``, which never waits: check and store the chunk. Then
+        ``advance`` creates the items as the rate limiter admits them, and ``finish`` closes
+        the insert, whatever happened in between."""
         chunk = self._check_chunk(columns, steps) if steps else None
         with self._cond:
             episode = self._episodes.get(episode_id)
@@ -173,32 +196,33 @@ class Table:
                     f"episode {episode_id}: chunk starts at step {first_step}, "
                     f"expected step {expected_first}"
                 )
-            stored = expected_first + steps
-            self._check_items(episode_id, episode, items, stored)
+            self._check_items(episode_id, episode, items, expected_first + steps)
             if episode is None:
                 episode = self._open_episode(episode_id)
             if chunk is not None:
                 chunk.first_step = first_step
                 self._store(episode, chunk)
-            created = 0
-            try:
-                deadline = time.monotonic() + timeout
-                while created < len(items):
-                    allowed = self.limiter.wait_to_insert(
-                        max(0.0, deadline - time.monotonic()), gone
-                    )
-                    batch = items[created : created + min(allowed, len(items) - created)]
-                    deleted = sum(self._add_item(episode, t) for t in batch)
-                    created += len(batch)
-                    self.limiter.record(inserts=len(batch), deletes=deleted)
-            except (TimeoutError, RuntimeError) as error:
-                error.inserted = created
-                raise
-            finally:
-                if end_of_episode:
-                    episode.ended = True
-                self._release(episode)
-        return created
+            return PendingInsert(episode, items, end_of_episode)
+
+    def advance(self, pending: "PendingInsert") -> bool:
+        """Create as many of the pending items as the rate limiter admits now, without waiting;
+        True once all of them are created."""
+        with self._cond:
+            remaining = len(pending.items) - pending.created
+            allowed = min(self.limiter.insertable(), remaining)
+            if allowed:
+                batch = pending.items[pending.created : pending.created + allowed]
+                deleted = sum(self._add_item(pending.episode, t) for t in batch)
+                pending.created += allowed
+                self.limiter.record(inserts=allowed, deletes=deleted)
+            return pending.done
+
+    def finish(self, pending: "PendingInsert") -> None:
+        """Close an insert begun with ``begin_insert``, done or not (timed out, cancelled)."""
+        with self._cond:
+            if pending.end_of_episode:
+                pending.episode.ended = True
+            self._release(pending.episode)
 
     def end_episode(self, episode_id: int) -> None:
         """No more steps or items for this episode (its writer finished or went away)."""
@@ -354,10 +378,26 @@ class Table:
     def sample_rows(self, batch_size: int, timeout: float = 10.0, gone=None) -> "SampledRows":
         """A batch as the rows of the stacked field it reads, each row once (what the server
         sends): waits for the rate limiter up to ``timeout`` s."""
+        plans = None
+
+        def draw() -> bool:
+            nonlocal plans
+            plans = self.try_draw(batch_size)
+            return plans is not None
+
+        with self._cond:
+            self.limiter.wait(draw, timeout, False, gone)
+        # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
+        return self.assemble(plans)
+
+    def try_draw(self, batch_size: int) -> list | None:
+        """Draw ``batch_size`` items if the rate limiter admits them now (None if not), as
+        read plans for ``assemble``; never waits."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
-            self.limiter.wait_to_sample(batch_size, timeout, gone)
+            if not self.limiter.can_sample(batch_size):
+                return None
             draws = self._rng.integers(0, self._size, batch_size)
             if self._size == self._slots:  # no dead slots: no need to list the live ones
                 positions = (self._head + draws) % len(self._alive)
@@ -365,8 +405,7 @@ class Table:
                 positions = self._live_positions()[draws]
             plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
             self.limiter.record(samples=batch_size, deletes=self._count_samples(positions))
-        # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
-        return self._assemble(plans)
+            return plans
 
     def _count_samples(self, positions: np.ndarray) -> int:
         """Count the samples of each item; delete those sampled max_times_sampled times."""
@@ -391,7 +430,8 @@ class Table:
             pieces.extend((chunk, b) for b in range(first // BLOCK_STEPS, last // BLOCK_STEPS + 1))
         return t, pieces
 
-    def _assemble(self, plans) -> "SampledRows":
+    def assemble(self, plans) -> "SampledRows":
+        """Decompress the rows that drawn items read (no lock: chunks are immutable)."""
         sig = self.signature
         block_rows: dict[tuple[int, int], int] = {}  # (id(chunk), block) -> its first row
         value_rows: dict[int, int] = {}  # id(chunk) -> the first row of its small fields
@@ -464,6 +504,8 @@ class Table:
                 "chunks": self.chunks_stored,
                 "episodes": len(self._episodes),
                 "episodes_started": self.episodes_started,
+                "insertable_now": rl.insertable(),
+                "sampleable_now": rl.sampleable(),
             }
 
     def reset(self) -> None:
@@ -533,6 +575,11 @@ class Table:
             self.episodes_started = snap["episodes_started"]
             self._cond.notify_all()
 
+    def on_change(self, listener) -> None:
+        """Call ``listener()`` (from whichever thread) whenever waiting calls should look at the
+        rate limiter again: the async server's waiters are woken this way."""
+        self._cond.listeners.append(listener)
+
     def wake(self) -> None:
         """Have waiting inserts and samples look again (at their ``gone``, say)."""
         with self._cond:
@@ -542,6 +589,33 @@ class Table:
         """Cancel every waiting insert and sample; later calls raise Cancelled."""
         with self._cond:
             self.limiter.close()
+
+
+class _Condition(threading.Condition):
+    """A condition that also calls listeners when it notifies all."""
+
+    def __init__(self):
+        super().__init__()
+        self.listeners: list = []
+
+    def notify_all(self) -> None:
+        super().notify_all()
+        for listener in self.listeners:
+            listener()
+
+
+@dataclass(eq=False)
+class PendingInsert:
+    """An insert whose chunk is stored and whose items wait for the rate limiter."""
+
+    episode: _Episode
+    items: list[int]
+    end_of_episode: bool
+    created: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.created == len(self.items)
 
 
 @dataclass
