@@ -225,6 +225,14 @@ def bench_env(args) -> int:
     return 0
 
 
+def port_number(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) < 65536:
+        raise argparse.ArgumentTypeError(
+            f"expected a port from 0 (any free one) to 65535, got {text!r}"
+        )
+    return int(text)
+
+
 def address(text: str) -> str:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -258,14 +266,31 @@ def serve(args) -> int:
     except (ConfigError, OSError) as error:
         print(f"flappy-dist server: {error}", file=sys.stderr)
         return 2
+    metrics = None
+    if args.metrics_port is not None:
+        from flappy_dist.replay.metrics import serve_metrics
+
+        try:
+            metrics = serve_metrics(server.service.info, args.host, args.metrics_port)
+        except OSError as error:
+            server.stop(grace=0)
+            print(
+                f"flappy-dist server: cannot serve metrics on {args.host}:{args.metrics_port}: "
+                f"{error.strerror or error}",
+                file=sys.stderr,
+            )
+            return 2
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     server.start()
     names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in tables)
-    print(f"replay server listening on {server.address}; tables: {names}", flush=True)
+    served = f"; metrics on http://{args.host}:{metrics.server_port}/metrics" if metrics else ""
+    print(f"replay server listening on {server.address}; tables: {names}{served}", flush=True)
     stop.wait()
     print("shutting down: cancelling waiting calls", flush=True)
+    if metrics is not None:
+        metrics.shutdown()
     server.stop(grace=args.grace)
     return 0
 
@@ -366,7 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="127.0.0.1",
         help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)",
     )
-    server.add_argument("--port", type=int, default=8000, help="port to listen on (default 8000)")
+    server.add_argument(
+        "--port",
+        type=port_number,
+        default=8000,
+        help="port to listen on (default 8000; 0: any free port, printed at start)",
+    )
     server.add_argument(
         "--max-message-mb",
         type=positive_int,
@@ -378,6 +408,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=5.0,
         help="seconds calls may finish in at shutdown (default 5)",
+    )
+    server.add_argument(
+        "--metrics-port",
+        type=port_number,
+        metavar="PORT",
+        help="serve Prometheus metrics on http://HOST:PORT/metrics (default: none)",
     )
     server.add_argument(
         "--checkpoint-dir",

@@ -65,6 +65,9 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
             assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
                 tmp_path, "learner"
             )
+            info = client.server_info()
+            assert info.writers == 2  # two actors of 4 envs: one insert stream each
+            assert sorted((a.envs, a.streams) for a in info.actors) == [(4, 1), (4, 1)]
             learner.send_signal(signal.SIGTERM)  # stopped mid-run: a checkpoint, actors go on
             assert learner.wait(60) == 0, log_of(tmp_path, "learner")
             stopped_at = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))["step"]

@@ -257,6 +257,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 sent += 1
 
     async def ServerInfo(self, request, context):
+        return self.info()
+
+    def info(self) -> replay_pb2.ServerInfoResponse:
+        """Everything ServerInfo answers (the metrics read it too, from their thread)."""
         version, size, age, metadata = self.params.info()
         reported, recent = self.episodes.info()
         return replay_pb2.ServerInfoResponse(

@@ -3,6 +3,7 @@
 import json
 import math
 import signal
+import sys
 import threading
 import time
 
@@ -31,10 +32,43 @@ def _json_safe(value):
     return value
 
 
+SILENT_S = 10.0  # an actor that has not reported for this long is shown as silent
+NO_BOUND = sys.maxsize  # what insertable_now / sampleable_now say when nothing limits them
+
+
+def _count(n: int) -> str:
+    return "no bound" if n >= NO_BOUND else f"{n:,}"
+
+
+def format_fleet(actors: list[dict]) -> list[str]:
+    if not actors:
+        return ["actors: none has reported"]
+    silent = sum(a["last_seen_seconds"] > SILENT_S for a in actors)
+    lines = [
+        f"actors: {len(actors)} ({silent} silent for over {SILENT_S:g} s), "
+        f"{sum(a['envs'] for a in actors):,} envs, "
+        f"{sum(a['env_steps_per_second'] for a in actors):,.0f} env steps/s in all",
+        f"  {'name':<28} {'host':<16} {'envs':>5} {'env steps':>12} {'steps/s':>9} "
+        f"{'weights':>8} {'seen':>8} {'streams':>7}",
+    ]
+    for a in actors:
+        seen = a["last_seen_seconds"]
+        lines.append(
+            f"  {a['name'][:28]:<28} {a['host'][:16]:<16} {a['envs']:>5} {a['env_steps']:>12,} "
+            f"{a['env_steps_per_second']:>9,.0f} {'v' + str(a['param_version']):>8} "
+            f"{seen:>6.1f} s {a['streams']:>7}" + ("  SILENT" if seen > SILENT_S else "")
+        )
+    return lines
+
+
 def format_info(info: dict, rates: dict | None = None) -> str:
+    limits = info["limits"]
     lines = [
         f"uptime {info['uptime_seconds']:.0f} s   writers {info['writers']}   "
-        f"samplers {info['samplers']}"
+        f"samplers {info['samplers']}   streams {info['writers'] + info['samplers']} of "
+        f"{limits['max_streams']:,} (refused {limits['refused_streams']:,})   inserts pending "
+        f"{limits['pending_insert_bytes']:,} of {limits['max_pending_insert_bytes']:,} bytes "
+        f"(refused {limits['refused_inserts']:,})"
     ]
     params = info["params"]
     age = params["age_seconds"]
@@ -61,7 +95,9 @@ def format_info(info: dict, rates: dict | None = None) -> str:
             f"  inserts {t['inserts']:,}  samples {t['samples']:,}  "
             f"deletes {t['deletes']:,}  samples/insert {observed:.2f}",
             f"  limiter: spi {t['samples_per_insert']:g}, min_size {t['min_size_to_sample']}, "
-            f"min_diff {t['min_diff']:g}, max_diff {t['max_diff']:g}",
+            f"min_diff {t['min_diff']:g}, max_diff {t['max_diff']:g}; now "
+            f"{_count(t['insertable_now'])} items may go in, "
+            f"{_count(t['sampleable_now'])} be sampled",
             f"  blocked: inserting {t['blocked_insert_seconds']:.1f} s "
             f"({t['waiting_inserts']} now), sampling {t['blocked_sample_seconds']:.1f} s "
             f"({t['waiting_samples']} now)",
@@ -71,6 +107,12 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         if rates and t["name"] in rates:
             r = rates[t["name"]]
             lines.append(f"  rates: {r['inserts']:,.0f} inserts/s, {r['samples']:,.0f} samples/s")
+            if math.isfinite(t["max_diff"]):
+                lines.append(
+                    f"  at {t['samples_per_insert']:g} samples per insert, that sampling admits "
+                    f"{r['samples'] / t['samples_per_insert']:,.0f} env steps/s from all actors"
+                )
+    lines += format_fleet(info["actors"])
     return "\n".join(lines)
 
 

@@ -1,0 +1,88 @@
+"""Prometheus metrics of a replay server (``flappy-dist server --metrics-port N``): the numbers
+of ServerInfo, read afresh at every scrape."""
+
+from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+PREFIX = "flappy_dist_"
+
+
+class ServerCollector:
+    """Turns a ServerInfoResponse (from ``info()``) into metric families."""
+
+    def __init__(self, info):
+        self._info = info
+
+    def collect(self):
+        info = self._info()
+
+        def family(kind, name, doc, labels=()):
+            cls = CounterMetricFamily if kind == "counter" else GaugeMetricFamily
+            return cls(PREFIX + name, doc, labels=list(labels))
+
+        tables = {
+            "table_size": ("gauge", "items in the table", "size"),
+            "table_max_size": ("gauge", "the table's max_size", "max_size"),
+            "table_inserts": ("counter", "items inserted since the table began", "inserts"),
+            "table_samples": ("counter", "items sampled (a batch of 256 counts 256)", "samples"),
+            "table_deletes": ("counter", "items deleted (FIFO or max_times_sampled)", "deletes"),
+            "table_stored_bytes": ("gauge", "compressed bytes of the chunks held", "stored_bytes"),
+            "table_episodes": ("gauge", "episodes with chunks in the table", "episodes"),
+        }
+        for name, (kind, doc, key) in tables.items():
+            metric = family(kind, name, doc, ["table"])
+            for t in info.tables:
+                metric.add_metric([t.name], getattr(t, key))
+            yield metric
+        blocked = family(
+            "counter",
+            "limiter_blocked_seconds",
+            "time calls waited for the rate limiter",
+            ["table", "side"],
+        )
+        waiting = family("gauge", "limiter_waiting", "calls waiting for it now", ["table", "side"])
+        for t in info.tables:
+            blocked.add_metric([t.name, "insert"], t.blocked_insert_seconds)
+            blocked.add_metric([t.name, "sample"], t.blocked_sample_seconds)
+            waiting.add_metric([t.name, "insert"], t.waiting_inserts)
+            waiting.add_metric([t.name, "sample"], t.waiting_samples)
+        yield blocked
+        yield waiting
+        streams = family("gauge", "streams", "open streams: writers and samplers", ["kind"])
+        streams.add_metric(["insert"], info.writers)
+        streams.add_metric(["sample"], info.samplers)
+        yield streams
+        refused = family("counter", "refused", "calls refused at a server limit", ["limit"])
+        refused.add_metric(["max_streams"], info.limits.refused_streams)
+        refused.add_metric(["max_pending_insert_bytes"], info.limits.refused_inserts)
+        yield refused
+        pending = family("gauge", "pending_insert_bytes", "insert requests not yet in a table")
+        pending.add_metric([], info.limits.pending_insert_bytes)
+        yield pending
+        actors = family("gauge", "actors", "actors that reported in the last minute")
+        actors.add_metric([], info.episodes.actors)
+        yield actors
+        rate = family("gauge", "actor_env_steps_per_second", "each actor's env steps/s", ["actor"])
+        for a in info.actors:
+            rate.add_metric([a.name], a.env_steps_per_second)
+        yield rate
+        episodes = family("counter", "episodes_reported", "episodes the actors reported")
+        episodes.add_metric([], info.episodes.reported)
+        yield episodes
+        version = family("gauge", "params_version", "version of the newest parameters")
+        version.add_metric([], info.params.version)
+        yield version
+        size = family("gauge", "params_bytes", "size of the newest parameters")
+        size.add_metric([], info.params.size_bytes)
+        yield size
+        uptime = family("gauge", "uptime_seconds", "since the server started")
+        uptime.add_metric([], info.uptime_seconds)
+        yield uptime
+
+
+def serve_metrics(info, host: str, port: int):
+    """Serve /metrics on host:port from a thread; returns the HTTP server (``shutdown()``)."""
+    registry = CollectorRegistry()
+    registry.register(ServerCollector(info))
+    server, _thread = start_http_server(port, addr=host, registry=registry)
+    return server

@@ -1,0 +1,240 @@
+"""Many clients against one real server process: one stream per actor, a thousand open streams
+that cost no thread, the limits that remain, the fleet in stats, and Prometheus metrics."""
+
+import asyncio
+import json
+import pathlib
+import re
+import subprocess
+import sys
+import time
+import urllib.request
+
+import grpc
+import numpy as np
+import pytest
+from replay_helpers import ServerProcess, free_port, step_obs, wait_until
+
+from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.chunk_codec import Field, encode_column
+from flappy_dist.replay.client import ReplayClient
+
+# spi 1, min_size 10, error_buffer 2: with nothing sampling, inserts block at 12 items.
+BLOCKING = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 2}"
+
+
+def chunk(episode_id: int, steps: int = 3, seed: int = 0) -> replay_pb2.InsertRequest:
+    """A chunk of ``steps`` random steps opening an episode, with its steps - 1 items."""
+    obs = np.random.default_rng(seed).random((steps, 180), dtype=np.float32)
+    values = {
+        "obs": obs,
+        "action": np.zeros(steps, np.int64),
+        "reward": np.zeros(steps, np.float32),
+        "terminal": np.zeros(steps, bool),
+    }
+    columns = [
+        replay_pb2.Column(name=name, data=encode_column(Field(name, v.dtype, v.shape[1:]), v))
+        for name, v in values.items()
+    ]
+    return replay_pb2.InsertRequest(
+        table="experience",
+        episode_id=episode_id,
+        first_step=0,
+        steps=steps,
+        columns=columns,
+        items=list(range(steps - 1)),
+        request_id=episode_id,
+        timeout_s=600,
+    )
+
+
+async def open_streams(address: str, count: int):
+    """``count`` insert streams on one channel, each with one chunk sent; returns the channel
+    and the calls (their answers come when the limiter lets the chunk in)."""
+    channel = grpc.aio.insecure_channel(address)
+    stub = replay_pb2_grpc.ReplayStub(channel)
+    calls = []
+    for i in range(count):
+        call = stub.InsertStream()
+        await call.write(chunk(i + 1))
+        calls.append(call)
+    return channel, calls
+
+
+async def info_of(address: str) -> tuple[replay_pb2.ServerInfoResponse, float]:
+    """ServerInfo and how long it took to answer, in seconds."""
+    async with grpc.aio.insecure_channel(address) as channel:
+        start = time.monotonic()
+        info = await replay_pb2_grpc.ReplayStub(channel).ServerInfo(
+            replay_pb2.ServerInfoRequest(), timeout=5
+        )
+        return info, time.monotonic() - start
+
+
+def test_a_thousand_open_streams_hold_no_thread_and_stats_answers(tmp_path):
+    server = ServerProcess(tmp_path, 10_000, BLOCKING)
+
+    async def scenario():
+        channel, calls = await open_streams(server.address, 1000)
+        try:
+            for _ in range(100):  # every stream reached the server and waits in the limiter
+                info, _ = await info_of(server.address)
+                if info.writers == 1000 and info.tables[0].waiting_inserts >= 990:
+                    break
+                await asyncio.sleep(0.1)
+            latencies = [(await info_of(server.address))[1] for _ in range(20)]
+            return info, latencies
+        finally:
+            await channel.close()
+
+    try:
+        info, latencies = asyncio.run(scenario())
+        (table,) = info.tables
+        assert info.writers == 1000
+        assert table.size == 12 and table.waiting_inserts == 1000 - 6  # 6 chunks of 2 went in
+        assert max(latencies) < 1.0, latencies
+        threads = len(list(pathlib.Path(f"/proc/{server.process.pid}/task").iterdir()))
+        assert threads < 30, f"the server runs {threads} threads for 1000 streams"
+        with ReplayClient(server.address) as client:  # the streams' close freed everything
+            assert wait_until(lambda: client.server_info().writers == 0, timeout=10)
+            assert client.server_info().tables[0].waiting_inserts == 0
+    finally:
+        assert server.stop() == 0
+
+
+def test_past_max_streams_a_stream_is_refused_and_names_the_limit(tmp_path):
+    server = ServerProcess(tmp_path, 10_000, BLOCKING, "--set", "replay.max_streams=20")
+
+    async def scenario():
+        channel, calls = await open_streams(server.address, 20)
+        try:
+            for _ in range(100):
+                info, _ = await info_of(server.address)
+                if info.writers == 20:
+                    break
+                await asyncio.sleep(0.05)
+            extra = replay_pb2_grpc.ReplayStub(channel).InsertStream()
+            await extra.write(chunk(99))
+            with pytest.raises(grpc.aio.AioRpcError) as refused:
+                await extra.read()
+            return refused.value, (await info_of(server.address))[0]
+        finally:
+            await channel.close()
+
+    try:
+        error, info = asyncio.run(scenario())
+        assert error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "limit of 20 open streams (replay.max_streams" in error.details()
+        assert (info.limits.max_streams, info.limits.refused_streams) == (20, 1)
+        assert info.writers == 20  # the ones already open go on
+    finally:
+        assert server.stop() == 0
+
+
+def test_an_insert_past_the_pending_bytes_limit_is_refused(tmp_path):
+    server = ServerProcess(
+        tmp_path, 10_000, BLOCKING, "--set", "replay.max_pending_insert_bytes=5000"
+    )
+    try:
+        with grpc.insecure_channel(server.address) as channel:
+            stub = replay_pb2_grpc.ReplayStub(channel)
+            with pytest.raises(grpc.RpcError) as refused:
+                list(stub.InsertStream(iter([chunk(1, steps=20)]), timeout=10))
+            assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "limit of 5,000 (replay.max_pending_insert_bytes)" in refused.value.details()
+            (answer,) = list(stub.InsertStream(iter([chunk(2, steps=3)]), timeout=10))
+            assert answer.items_inserted == 2  # a small one still goes in
+        with ReplayClient(server.address) as client:
+            info = client.server_info()
+            assert info.limits.refused_inserts == 1 and info.limits.pending_insert_bytes == 0
+            assert info.tables[0].size == 2  # the refused chunk left nothing behind
+    finally:
+        assert server.stop() == 0
+
+
+def test_one_writer_carries_the_episodes_of_many_envs_over_one_stream(tmp_path):
+    server = ServerProcess(tmp_path)
+    try:
+        with ReplayClient(server.address) as client:
+            writer = client.writer("experience", chunk_length=3, name="test-actor:1")
+            lengths = {0: 11, 1: 4, 2: 8}  # env e writes obs 1000 * e + step
+            for env in lengths:
+                writer.begin_episode(step_obs(1000 * env), env=env)
+            for k in range(max(lengths.values())):
+                for env, length in lengths.items():
+                    if k < length:
+                        writer.step(
+                            k % 2, float(k), k == length - 1, step_obs(1000 * env + k + 1), env=env
+                        )
+                        if k == length - 1:
+                            writer.end_episode(env=env)
+                if k == 2:
+                    info = client.server_info()
+                    assert info.writers == 1  # three envs, one stream
+                    assert [(a.name, a.streams) for a in info.actors] == [("test-actor:1", 1)]
+            writer.close()
+            assert writer.items_confirmed == sum(lengths.values())
+            sampler = client.sampler("experience", batch_size=200)
+            batch = sampler.next()
+            sampler.close()
+            (table,) = client.server_info().tables
+            assert table.episodes_started == 3 and table.size == 23
+    finally:
+        assert server.stop() == 0
+    for i in range(200):
+        t = int(batch["reward"][i])
+        env = int(batch["next_obs"][i, -1, 0]) // 1000
+        window = 1000 * env + np.maximum(np.arange(t - 3, t + 2), 0)
+        np.testing.assert_array_equal(batch["obs"][i, :, 0], window[:-1])  # one env's steps
+        np.testing.assert_array_equal(batch["next_obs"][i, :, 0], window[1:])
+        assert batch["terminal"][i] == (t == lengths[env] - 1)
+
+
+def test_stats_shows_each_actor_and_metrics_serve_the_counters(tmp_path):
+    metrics_port = free_port()
+    server = ServerProcess(
+        tmp_path, 10_000, "{min_size_to_sample: 1}", "--metrics-port", str(metrics_port)
+    )
+    actor = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "actor",
+            "--server",
+            server.address,
+            "--config",
+            "tests/tiny.yaml",
+            "--set",
+            "model.frames=4",
+            "--envs",
+            "6",
+        ],
+        stdout=subprocess.DEVNULL,
+    )
+    run = [sys.executable, "-m", "flappy_dist", "stats", "--server", server.address]
+    try:
+        with ReplayClient(server.address) as client:
+            assert wait_until(
+                lambda: any(a.env_steps > 0 for a in client.server_info().actors), timeout=60
+            )
+        shown = subprocess.run(run + ["--json"], capture_output=True, text=True, timeout=30)
+        info = json.loads(shown.stdout)
+        assert info["writers"] == 1  # six envs, one stream
+        (fleet,) = info["actors"]
+        assert fleet["name"].endswith(f":{actor.pid}") and fleet["host"] == "127.0.0.1"
+        assert (fleet["envs"], fleet["streams"]) == (6, 1)
+        assert fleet["env_steps"] > 0 and fleet["last_seen_seconds"] < 5
+        text = subprocess.run(run, capture_output=True, text=True, timeout=30).stdout
+        assert "actors: 1 (0 silent" in text and f":{actor.pid}" in text
+        assert re.search(r"streams 1 of 4,096 \(refused 0\)", text)
+        with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
+            metrics = r.read().decode()
+        size = re.search(r'^flappy_dist_table_size\{table="experience"\} (\S+)$', metrics, re.M)
+        assert size and float(size.group(1)) > 0
+        assert 'flappy_dist_streams{kind="insert"} 1.0' in metrics
+        assert "flappy_dist_table_inserts_total" in metrics and "flappy_dist_actors 1.0" in metrics
+    finally:
+        actor.terminate()
+        assert actor.wait(30) == 0
+        assert server.stop() == 0
