@@ -315,6 +315,16 @@ def bench_replay(args) -> int:
     return 0
 
 
+def bench_scale(args) -> int:
+    from flappy_dist.bench import scale
+
+    result = scale.run(
+        args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
+    )
+    print(json.dumps(result) if args.json else scale.format_table(result))
+    return 0
+
+
 def bench_learner(args) -> int:
     from flappy_dist.bench import learner
     from flappy_dist.config import ConfigError
@@ -687,6 +697,46 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps per chunk the writer sends (default 64)",
     )
     replay.set_defaults(run=bench_replay)
+    grow = targets.add_parser(
+        "scale",
+        help="one server against 1 to 1,024 insert streams, then a fleet of real actors",
+        description="Insert streams at once (from up to 4 processes): inserts/s, chunk round "
+        "trip p50/p99, server memory per stream, ServerInfo latency meanwhile. Then ACTORS "
+        "actor processes and a learner on CONFIG: each actor's env steps/s and longest stall, "
+        "the learner's updates/s.",
+    )
+    add_json_argument(grow)
+    grow.add_argument(
+        "--streams",
+        type=positive_int,
+        nargs="+",
+        default=[1, 16, 64, 256, 1024],
+        help="stream counts to measure (default 1 16 64 256 1024)",
+    )
+    grow.add_argument(
+        "--seconds", type=float, default=5.0, help="seconds per stream count (default 5)"
+    )
+    grow.add_argument(
+        "--config",
+        default="configs/cpu.yaml",
+        help="the fleet's config: model, table, limiter (default configs/cpu.yaml)",
+    )
+    grow.add_argument(
+        "--actors",
+        type=nonnegative_int,
+        default=16,
+        help="actor processes in the fleet (default 16; 0: no fleet)",
+    )
+    grow.add_argument(
+        "--actor-envs", type=positive_int, default=4, help="envs per actor (default 4)"
+    )
+    grow.add_argument(
+        "--fleet-seconds",
+        type=float,
+        default=60.0,
+        help="how long the fleet is measured once every actor plays (default 60)",
+    )
+    grow.set_defaults(run=bench_scale)
     learn = targets.add_parser(
         "learner",
         help="learner updates/s on batches in memory against batches from a real server",

@@ -1,0 +1,290 @@
+"""Actors on other hosts: a server, a learner and 3 actors, each in a network namespace of its
+own, joined by veth pairs to a bridge (in a namespace of its own too), reaching the server by
+its address, for a short training on tests/tiny.yaml.
+
+The kernel here has no netem, so the links are made bad with what there is: actor 1's link is
+slow (tc tbf, 5 Mbit/s), actor 3 reaches the server through tests/delay_proxy.py in its own
+namespace (50 ms each way, 2% of reads stalled 200 ms as a lost segment would be), and then
+actor 3's link is cut (ip link set down) for 15 s and restored. Only addresses inside the
+namespaces this test made are used; they are deleted at the end, also on failure.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+SUBNET = "10.253.{}.{}"
+HOSTS = ("server", "learner", "actor1", "actor2", "actor3")
+PORT = 8000  # inside the server's own namespace nothing else listens
+PROXY_PORT = 9000  # in actor 3's namespace
+CONFIG = "tests/tiny.yaml"
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+
+
+def netns_available() -> bool:
+    if shutil.which("ip") is None or os.geteuid() != 0:
+        return False
+    probe = f"fdprobe{os.getpid()}"
+    if ip("netns", "add", probe, check=False).returncode != 0:
+        return False
+    ip("netns", "del", probe, check=False)
+    return True
+
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not netns_available(), reason="needs root and `ip netns` (network namespaces)"
+    ),
+]
+
+
+class Lab:
+    """Namespaces ``<tag>-<host>`` with eth0 at 10.253.<n>.<i>, and ``<tag>-sw`` with br0."""
+
+    def __init__(self, tag: str, hosts, net: int):
+        self.tag, self.net = tag, net
+        self.switch = f"{tag}-sw"
+        self.namespaces = [self.switch]
+        self.address, self.port_of = {}, {}
+        ip("netns", "add", self.switch)
+        ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
+        ip("-n", self.switch, "link", "set", "br0", "up")
+        for i, host in enumerate(hosts, start=1):
+            ns = self.ns(host)
+            ip("netns", "add", ns)
+            self.namespaces.append(ns)
+            port = f"p{i}"  # the switch's side of host i's link
+            ip(
+                "-n",
+                self.switch,
+                "link",
+                "add",
+                port,
+                "type",
+                "veth",
+                "peer",
+                "name",
+                "eth0",
+                "netns",
+                ns,
+            )
+            ip("-n", self.switch, "link", "set", port, "master", "br0", "up")
+            self.address[host] = SUBNET.format(net, i)
+            self.port_of[host] = port
+            ip("-n", ns, "addr", "add", f"{self.address[host]}/24", "dev", "eth0")
+            ip("-n", ns, "link", "set", "eth0", "up")
+            ip("-n", ns, "link", "set", "lo", "up")
+
+    def ns(self, host: str) -> str:
+        return f"{self.tag}-{host}"
+
+    def run(self, host: str, args: list[str], log) -> subprocess.Popen:
+        return subprocess.Popen(
+            ["ip", "netns", "exec", self.ns(host), *args], stdout=log, stderr=subprocess.STDOUT
+        )
+
+    def link(self, host: str, state: str) -> None:
+        ip("-n", self.switch, "link", "set", self.port_of[host], state)
+
+    def close(self) -> None:
+        for ns in self.namespaces:
+            ip("netns", "del", ns, check=False)
+
+
+@pytest.fixture
+def lab():
+    made = Lab(f"fd{os.getpid() % 100000}", HOSTS, net=os.getpid() % 200 + 20)
+    try:
+        yield made
+    finally:
+        made.close()
+
+
+def stats(lab: Lab, host: str, server: str) -> dict:
+    """``flappy-dist stats --json`` run on ``host`` against ``server``."""
+    shown = subprocess.run(
+        [
+            "ip",
+            "netns",
+            "exec",
+            lab.ns(host),
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "stats",
+            "--server",
+            server,
+            "--json",
+            "--timeout",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert shown.returncode == 0, shown.stderr
+    return json.loads(shown.stdout)
+
+
+def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab, tmp_path):
+    server = f"{lab.address['server']}:{PORT}"
+    processes, logs = [], {}
+
+    def start(host: str, name: str, *args: str) -> subprocess.Popen:
+        logs[name] = tmp_path / f"{name}.log"
+        process = lab.run(host, list(args), open(logs[name], "w"))  # noqa: SIM115
+        processes.append(process)
+        return process
+
+    def log(name: str) -> str:
+        return logs[name].read_text()
+
+    flappy = [sys.executable, "-m", "flappy_dist"]
+    # a slow link: actor 1's, at 5 Mbit/s
+    subprocess.run(
+        [
+            "tc",
+            "-n",
+            lab.ns("actor1"),
+            "qdisc",
+            "add",
+            "dev",
+            "eth0",
+            "root",
+            "tbf",
+            "rate",
+            "5mbit",
+            "burst",
+            "32kbit",
+            "latency",
+            "400ms",
+        ],
+        check=True,
+        timeout=30,
+    )
+    try:
+        start(
+            "server",
+            "server",
+            *flappy,
+            "server",
+            "--config",
+            CONFIG,
+            "--host",
+            lab.address["server"],
+            "--port",
+            str(PORT),
+        )
+        start(
+            "actor3",
+            "proxy",
+            sys.executable,
+            "tests/delay_proxy.py",
+            f"127.0.0.1:{PROXY_PORT}",
+            server,
+            "--delay",
+            "0.05",
+            "--loss",
+            "0.02",
+        )
+        actors = {
+            "actor1": server,
+            "actor2": server,
+            "actor3": f"127.0.0.1:{PROXY_PORT}",  # through the delaying proxy
+        }
+        for i, (host, address) in enumerate(actors.items()):
+            start(
+                host,
+                host,
+                *flappy,
+                "actor",
+                "--server",
+                address,
+                "--config",
+                CONFIG,
+                "--seed",
+                str(100 * i),
+                "--timeout",
+                "60",
+            )
+        learner = start(
+            "learner",
+            "learner",
+            *flappy,
+            "learner",
+            "--server",
+            server,
+            "--config",
+            CONFIG,
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            "learner.train_steps=1000000",
+            "--timeout",
+            "60",
+        )
+
+        def fleet(info) -> dict:
+            return {a["host"]: a for a in info["actors"]}
+
+        def train_step(info) -> int:
+            return int(info["params"]["metadata"].get("train_step", "0"))
+
+        deadline = time.monotonic() + 180
+        while True:
+            info = stats(lab, "learner", server)
+            playing = [a for a in info["actors"] if a["env_steps"] > 0]
+            if len(playing) == 3 and train_step(info) > 20:
+                break
+            assert time.monotonic() < deadline, (info, log("learner"), log("actor3"))
+            time.sleep(2)
+        hosts = fleet(info)
+        assert set(hosts) == {lab.address[h] for h in actors}  # each seen from its own host
+        assert info["writers"] == 3 and info["samplers"] == 1
+
+        cut = lab.address["actor3"]
+        before = hosts[cut]["env_steps"]
+        lab.link("actor3", "down")
+        cut_at, samples = time.monotonic(), []
+        while time.monotonic() - cut_at < 15:
+            samples.append((time.monotonic(), stats(lab, "learner", server)))
+            time.sleep(1)
+        lab.link("actor3", "up")
+        during = samples[-1][1]
+        assert fleet(during)[cut]["last_seen_seconds"] > 10  # stats shows it gone
+        for host in ("actor1", "actor2"):  # the others never stalled
+            seen = [fleet(info)[lab.address[host]] for _, info in samples]
+            assert seen[-1]["env_steps"] > seen[0]["env_steps"], host
+            assert all(s["last_seen_seconds"] < 6 for s in seen), (host, seen)
+        steps = [train_step(info) for _, info in samples]
+        assert steps[-1] > steps[0], steps  # the learner kept training
+
+        deadline = time.monotonic() + 90
+        while True:  # actor 3 comes back by itself
+            info = stats(lab, "learner", server)
+            back = fleet(info)[cut]
+            if back["env_steps"] > before + 100 and back["last_seen_seconds"] < 5:
+                break
+            assert time.monotonic() < deadline, (back, log("actor3"))
+            time.sleep(2)
+        assert back["streams"] == 1 and info["writers"] == 3
+        assert all(p.poll() is None for p in processes), {n: log(n)[-2000:] for n in logs}
+        assert train_step(info) > steps[-1]
+        assert learner.poll() is None
+    finally:
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            try:
+                process.wait(30)
+            except subprocess.TimeoutExpired:
+                process.kill()
