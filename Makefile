@@ -18,7 +18,8 @@ CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 
-.PHONY: install test test-fast lint proto bench-env clean run server actor learner stats eval play
+.PHONY: install test test-fast lint proto bench-env bench-scale clean run server actor learner stats eval play \
+        k8s-render k8s-scale compose-up
 
 install: $(VENV)/.installed
 
@@ -66,6 +67,19 @@ eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the s
 
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
+
+bench-scale: install   ## one server against 1 to 1,024 streams, then 16 actors and a learner
+	$(FD) bench scale
+
+KUSTOMIZE := kubectl kustomize --load-restrictor LoadRestrictionsNone
+k8s-render:            ## the Kubernetes manifests (deploy/k8s; OVERLAY=gpu for a GPU learner)
+	$(KUSTOMIZE) deploy/k8s$(if $(OVERLAY),/overlays/$(OVERLAY))
+
+k8s-scale:             ## ACTORS actor pods in the current kubectl context
+	kubectl scale deployment/flappy-dist-actor --replicas=$(ACTORS)
+
+compose-up:            ## server, learner, ACTORS actors and TensorBoard with Docker Compose
+	docker compose -f deploy/compose.yaml up --build --detach --scale actor=$(ACTORS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -42,13 +42,13 @@ class Actor:
         address: str,
         config: Config,
         envs: int | None = None,
-        seed: int = 0,
+        seed: int | None = None,  # None: drawn at random (and logged)
         timeout: float = 30.0,  # to connect, and for every unary call
         log=print,
     ):
         self.address, self.config, self.timeout, self.log = address, config, timeout, log
         self.envs = envs or config.actor.envs
-        self.seed = seed
+        self.seed = int(np.random.SeedSequence().entropy % 2**31) if seed is None else seed
         self.name = f"{socket.gethostname()}:{os.getpid()}"
         self.stop = threading.Event()
         self.model = MotionTransformer(config.model).eval()
@@ -199,11 +199,14 @@ class Actor:
         )
 
 
-def run_actor(address: str, config: Config, envs: int | None, seed: int, timeout: float) -> int:
+def run_actor(
+    address: str, config: Config, envs: int | None, seed: int | None, timeout: float
+) -> int:
     torch.set_num_threads(1)
     actor = Actor(address, config, envs, seed, timeout, log=lambda line: print(line, flush=True))
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: actor.stop.set())
+    print(f"actor {actor.name}: {actor.envs} envs, seed {actor.seed}, server {address}", flush=True)
     actor.run()
     print(f"actor {actor.name}: stopped after {actor.env_steps:,} env steps", flush=True)
     return 0

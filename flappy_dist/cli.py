@@ -338,6 +338,26 @@ def bench_learner(args) -> int:
     return 0
 
 
+def health(args) -> int:
+    """grpc.health.v1 Check of the replay service: exit 0 when it serves (a container probe)."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from flappy_dist.replay.server import SERVICE
+
+    with grpc.insecure_channel(args.server) as channel:
+        try:
+            answer = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=SERVICE), timeout=args.timeout
+            )
+        except grpc.RpcError as error:
+            print(f"flappy-dist health: {args.server}: {error.code().name}", file=sys.stderr)
+            return 1
+    status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
+    print(f"{args.server}: {status}")
+    return 0 if answer.status == health_pb2.HealthCheckResponse.SERVING else 1
+
+
 def take_checkpoint(args) -> int:
     from flappy_dist.replay.client import ReplayClient, ReplayError
 
@@ -446,6 +466,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_server_arguments(ckpt, timeout=600.0)
     ckpt.set_defaults(run=take_checkpoint)
 
+    probe = roles.add_parser(
+        "health",
+        help="check that a replay server serves (grpc.health.v1): exit 0 if it does",
+        description="One grpc.health.v1 Check of the replay service, for container probes: "
+        "prints the status; exit 0 when SERVING, 1 otherwise.",
+    )
+    add_server_arguments(probe, timeout=5.0)
+    probe.set_defaults(run=health)
+
     show = roles.add_parser(
         "stats",
         help="show a replay server's tables, rate limiters and parameters",
@@ -475,7 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--envs", type=positive_int, help="envs in this actor (default: the config's actor.envs)"
     )
     actor.add_argument(
-        "--seed", type=int, default=0, help="seed of env 0 and of exploration (default 0)"
+        "--seed",
+        type=int,
+        help="seed of env 0 and of exploration (default: drawn at random and printed, so "
+        "that replicas started alike play different games)",
     )
     actor.set_defaults(run=run_actor_command)
 

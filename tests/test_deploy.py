@@ -1,0 +1,137 @@
+"""deploy/: the Kubernetes manifests render and validate against the Kubernetes schemas offline,
+and every container command line in Compose and Kubernetes is one our CLI accepts, with ports,
+probes and addresses that agree. (No container runtime here: nothing is built or run.)"""
+
+import pathlib
+import shutil
+import subprocess
+
+import kubernetes_validate
+import pytest
+import yaml
+
+from flappy_dist.cli import build_parser
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+KUBERNETES = "1.32.0"  # the schemas of the kubectl on these machines
+needs_kubectl = pytest.mark.skipif(shutil.which("kubectl") is None, reason="needs kubectl")
+
+
+def render(path: str) -> list[dict]:
+    shown = subprocess.run(
+        ["kubectl", "kustomize", "--load-restrictor", "LoadRestrictionsNone", str(ROOT / path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert shown.returncode == 0, shown.stderr
+    return [doc for doc in yaml.safe_load_all(shown.stdout) if doc]
+
+
+def flappy_args(command: list[str]) -> list[str]:
+    """The flappy-dist arguments of a container command line, checked by our parser."""
+    assert command[0] == "flappy-dist", command
+    args = command[1:]
+    build_parser().parse_args(args)  # exits (a test failure) on a flag that does not exist
+    return args
+
+
+def flag(args: list[str], name: str) -> str | None:
+    for i, arg in enumerate(args):
+        if arg == name:
+            return args[i + 1]
+        if arg.startswith(name + "="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def containers(docs: list[dict]) -> dict[str, dict]:
+    found = {}
+    for doc in docs:
+        if doc["kind"] in ("Deployment", "StatefulSet"):
+            for container in doc["spec"]["template"]["spec"]["containers"]:
+                found[doc["metadata"]["name"]] = container
+    return found
+
+
+@needs_kubectl
+@pytest.mark.parametrize("path", ["deploy/k8s", "deploy/k8s/overlays/gpu"])
+def test_kubernetes_manifests_render_and_validate(path):
+    docs = render(path)
+    kinds = sorted((d["kind"], d["metadata"]["name"].rsplit("-", 1)[0]) for d in docs)
+    assert ("StatefulSet", "flappy-dist") in kinds and ("Service", "flappy-dist") in kinds
+    for doc in docs:
+        kubernetes_validate.validate(doc, KUBERNETES, strict=True)
+    learner = containers(docs)["flappy-dist-learner"]
+    if path.endswith("gpu"):
+        assert learner["resources"]["limits"] == {"nvidia.com/gpu": 1}
+        assert flag(flappy_args(learner["command"]), "--device") == "cuda"
+        assert learner["image"].endswith(":cuda")
+    else:
+        assert "limits" not in learner["resources"]
+
+
+@needs_kubectl
+def test_kubernetes_commands_ports_probes_and_configs_agree():
+    docs = render("deploy/k8s")
+    (service,) = [d for d in docs if d["kind"] == "Service"]
+    (config_map,) = [d for d in docs if d["kind"] == "ConfigMap"]
+    pods = containers(docs)
+    server = pods["flappy-dist-server"]
+    args = flappy_args(server["command"])
+    ports = {p["name"]: p["containerPort"] for p in server["ports"]}
+    assert ports == {
+        "grpc": int(flag(args, "--port")),
+        "metrics": int(flag(args, "--metrics-port")),
+    }
+    for probe in (server["readinessProbe"], server["livenessProbe"]):
+        assert probe["grpc"]["port"] == ports["grpc"]
+    assert server["readinessProbe"]["grpc"]["service"] == "flappy_dist.v1.Replay"
+    served = {p["name"]: (p["port"], p["targetPort"]) for p in service["spec"]["ports"]}
+    assert served == {"grpc": (ports["grpc"], "grpc"), "metrics": (ports["metrics"], "metrics")}
+    address = f"{service['metadata']['name']}:{served['grpc'][0]}"
+    for name, container in pods.items():
+        args = flappy_args(container["command"])
+        config = flag(args, "--config")
+        assert (
+            config.startswith("/etc/flappy-dist/")
+            and config.rsplit("/", 1)[1] in config_map["data"]
+        )
+        if name != "flappy-dist-server":
+            assert flag(args, "--server") == address, name
+    assert set(config_map["data"]) == {"cpu.yaml", "paper.yaml"}
+    assert config_map["data"]["cpu.yaml"] == (ROOT / "configs/cpu.yaml").read_text()
+
+
+def test_compose_commands_ports_and_health_check_agree():
+    compose = yaml.safe_load((ROOT / "deploy/compose.yaml").read_text())
+    services = compose["services"]
+    server = flappy_args(["flappy-dist", *services["server"]["command"]])
+    port, metrics = flag(server, "--port"), flag(server, "--metrics-port")
+    assert services["server"]["ports"] == [f"{port}:{port}", f"{metrics}:{metrics}"]
+    check = services["server"]["healthcheck"]["test"]
+    assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"127.0.0.1:{port}"
+    for role in ("learner", "actor"):
+        args = flappy_args(["flappy-dist", *services[role]["command"]])
+        assert flag(args, "--server") == f"server:{port}", role
+        assert (ROOT / flag(args, "--config")).is_file()  # in the image at /app/configs
+        assert services[role]["depends_on"]["server"]["condition"] == "service_healthy"
+    assert flag(server, "--checkpoint-dir") == "/data/checkpoints"
+    assert "checkpoints:/data/checkpoints" in services["server"]["volumes"]
+    assert compose["x-flappy"]["build"]["dockerfile"] == "deploy/Dockerfile"
+    assert (ROOT / "deploy/Dockerfile").is_file()
+
+
+def test_makefile_deploy_targets_reach_their_commands():
+    def dry(*args: str) -> str:
+        return subprocess.run(
+            ["make", "-n", *args], cwd=ROOT, capture_output=True, text=True, timeout=30
+        ).stdout
+
+    assert "kubectl scale deployment/flappy-dist-actor --replicas=64" in dry(
+        "k8s-scale", "ACTORS=64"
+    )
+    assert "deploy/compose.yaml up --build --detach --scale actor=8" in dry(
+        "compose-up", "ACTORS=8"
+    )
+    assert dry("k8s-render", "OVERLAY=gpu").strip().endswith("deploy/k8s/overlays/gpu")
