@@ -37,6 +37,8 @@ def flappy_dist(*args, timeout=300):
         ["plot", "--help"],
         ["play", "--help"],
         ["bench", "learner", "--help"],
+        ["bench", "scale", "--help"],
+        ["health", "--help"],
     ],
 )
 def test_help(args):

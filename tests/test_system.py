@@ -4,6 +4,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 from replay_helpers import free_port, wait_until
 
@@ -152,6 +153,27 @@ def test_an_actor_rides_out_a_server_restart(tmp_path):
             actor.kill()
         server.send_signal(signal.SIGTERM)
         assert server.wait(30) == 0
+
+
+def test_an_actor_whose_server_is_gone_stops_at_sigterm(tmp_path):
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    server = start(tmp_path, "server", "server", "--config", CONFIG, "--port", str(port))
+    actor = start(tmp_path, "actor", "actor", "--server", address, "--config", CONFIG)
+    try:
+        with ReplayClient(address, timeout=30) as client:
+            assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60)
+        server.send_signal(signal.SIGKILL)
+        server.wait(10)
+        time.sleep(2)  # the actor's writer is reconnecting now (for up to 600 s)
+        actor.send_signal(signal.SIGTERM)
+        start_wait = time.monotonic()
+        assert actor.wait(30) == 0, log_of(tmp_path, "actor")
+        assert time.monotonic() - start_wait < 3, log_of(tmp_path, "actor")
+    finally:
+        for process in (actor, server):
+            if process.poll() is None:
+                process.kill()
 
 
 def run_argv(run_dir, *args) -> list[str]:

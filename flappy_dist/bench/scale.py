@@ -230,14 +230,15 @@ def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:
                 stop.set()
                 poller.join()
                 (table,) = [t for t in client.server_info().tables if t.name == "experience"]
-        finally:
-            for child in reversed(children):
-                child.terminate()
-            for child in children:
-                try:
-                    child.wait(30)
-                except subprocess.TimeoutExpired:
-                    child.kill()
+        finally:  # the actors and the learner first, while the server is still there
+            for group in (children[1:], children[:1]):
+                for child in group:
+                    child.terminate()
+                for child in group:
+                    try:
+                        child.wait(30)
+                    except subprocess.TimeoutExpired:
+                        child.kill()
     (t0, first, step0), (t1, last, step1) = samples[0], samples[-1]
     rates, stalls = [], []
     for name in first:
@@ -259,7 +260,7 @@ def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:
         "env_steps_per_s": round(sum(rates)),
         "actor_env_steps_per_s_min": round(min(rates), 1),
         "actor_env_steps_per_s_max": round(max(rates), 1),
-        "actor_longest_stall_s": round(max(stalls), 1),
+        "actor_longest_gap_s": round(max(stalls), 1),
         "learner_updates_per_s": round(updates, 1),
         "limiter_admits_env_steps_per_s": round(updates * _batch_size(config) / spi),
         "server_info_p50_ms": _ms(latencies, 0.5),

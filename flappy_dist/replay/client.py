@@ -295,7 +295,7 @@ class Writer:
         delay = 0.05
         while True:
             try:
-                wait = max(0.0, min(delay, deadline - time.monotonic()))
+                wait = min(delay, self._wait_slice(deadline))
                 grpc.channel_ready_future(self.client.channel).result(timeout=wait)
                 break
             except grpc.FutureTimeoutError:
@@ -388,9 +388,11 @@ class Writer:
             )
 
     def _wait_slice(self, deadline: float) -> float:
-        """How long to wait for room before looking again; WriterCancelled once cancelled."""
+        """How long to wait before looking again; WriterCancelled once cancelled."""
         if self._cancel is not None and self._cancel.is_set():
-            raise WriterCancelled("the writer was cancelled while the server held it back")
+            raise WriterCancelled(
+                "the writer was cancelled while the server held it back or was away"
+            )
         return max(0.0, min(deadline - time.monotonic(), CANCEL_CHECK_S))
 
     def flush(self, timeout: float | None = None) -> None:
