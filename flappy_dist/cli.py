@@ -38,6 +38,71 @@ def private_zone(text: str) -> int | None:
     return int(text)
 
 
+# --- flags that several commands share: defined once, here ----------------------------
+
+
+def port_number(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) < 65536:
+        raise argparse.ArgumentTypeError(
+            f"expected a port from 0 (any free one) to 65535, got {text!r}"
+        )
+    return int(text)
+
+
+def address(text: str) -> str:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, like 127.0.0.1:8000, got {text!r}")
+    return text
+
+
+def add_json_argument(parser) -> None:
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
+    )
+
+
+def add_server_arguments(parser, timeout: float) -> None:
+    """--server and --timeout, for the commands that talk to a replay server."""
+    parser.add_argument(
+        "--server",
+        type=address,
+        default="127.0.0.1:8000",
+        help="HOST:PORT of the server (default 127.0.0.1:8000)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=timeout,
+        help=f"seconds to wait for the server (default {timeout:g})",
+    )
+
+
+def add_config_arguments(parser, default: str) -> None:
+    parser.add_argument("--config", default=default, help=f"YAML config (default {default})")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one config value, e.g. --set learner.batch_size=64 (repeatable)",
+    )
+
+
+def load_config(args):
+    """The config of --config with --set overrides, or None after printing why not."""
+    from flappy_dist.config import ConfigError, load
+
+    try:
+        return load(args.config, args.set)
+    except ConfigError as error:
+        print(f"flappy-dist {args.command}: {error}", file=sys.stderr)
+        return None
+
+
+# --- the commands: each one's flags beside its code ----------------------------------------
+
+
 def run_eval(args) -> int:
     import torch
 
@@ -69,6 +134,56 @@ def run_eval(args) -> int:
     return 0
 
 
+def add_eval_parser(roles) -> None:
+    evaluation = roles.add_parser(
+        "eval",
+        help="play greedy episodes with a checkpoint and report pipes per episode",
+        description="Greedy evaluation: per-episode scores (pipes passed), mean, max, steps and "
+        "what ended each episode (upper pipe, lower pipe, ground, or the score limit).",
+    )
+    evaluation.add_argument(
+        "--checkpoint",
+        default=str(SHIPPED_MODEL),
+        help="a .pt model or learner checkpoint, a Keras .h5 file, or paper:NAME "
+        "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights; default: the shipped "
+        "model, from a 60-minute run on 2 CPU cores)",
+    )
+    evaluation.add_argument(
+        "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"
+    )
+    evaluation.add_argument(
+        "--score-limit",
+        type=positive_int,
+        default=1000,
+        help="end an episode at this many pipes (default 1000)",
+    )
+    evaluation.add_argument(
+        "--seed", type=int, default=0, help="seed of the first env; env j gets seed + j (default 0)"
+    )
+    evaluation.add_argument(
+        "--private-zone",
+        type=private_zone,
+        default=15,
+        help="none, 0, 15 or 30 (default 15); changes rewards only, not what the bird sees",
+    )
+    evaluation.add_argument(
+        "--envs",
+        type=positive_int,
+        default=64,
+        help="episodes played side by side in one vector env (default 64)",
+    )
+    evaluation.add_argument(
+        "--reference",
+        action="store_true",
+        help="play on the authors' env (flappy-bird-gymnasium 0.4.0) instead, one at a time",
+    )
+    evaluation.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+    )
+    add_json_argument(evaluation)
+    evaluation.set_defaults(run=run_eval)
+
+
 def export_model(args) -> int:
     import torch
 
@@ -90,15 +205,20 @@ def export_model(args) -> int:
     return 0
 
 
-def load_config(args):
-    """The config of --config with --set overrides, or None after printing why not."""
-    from flappy_dist.config import ConfigError, load
-
-    try:
-        return load(args.config, args.set)
-    except ConfigError as error:
-        print(f"flappy-dist {args.command}: {error}", file=sys.stderr)
-        return None
+def add_export_model_parser(roles) -> None:
+    export = roles.add_parser(
+        "export-model",
+        help="write the policy network of a checkpoint or of the authors' weights as a model file",
+        description="Read SOURCE (a learner checkpoint, a model file, a Keras .h5 file as "
+        "shipped in flappy-bird-gymnasium 0.4.0 (needs h5py), or paper:NAME) and write its "
+        "policy network alone (the EMA network of a learner checkpoint, without the optimizer) "
+        "as a flappy-dist model file that eval, play and actors read.",
+    )
+    export.add_argument(
+        "source", metavar="SOURCE", help="checkpoint .pt, model .pt, .h5 or paper:NAME"
+    )
+    export.add_argument("output", metavar="OUT.pt", help="the model file to write")
+    export.set_defaults(run=export_model)
 
 
 def run_actor_command(args) -> int:
@@ -113,6 +233,28 @@ def run_actor_command(args) -> int:
     except ReplayError as error:
         print(f"flappy-dist actor: {error}", file=sys.stderr)
         return 1
+
+
+def add_actor_parser(roles) -> None:
+    actor = roles.add_parser(
+        "actor",
+        help="play the env with the newest weights and write every step to the replay server",
+        description="An actor process: a vector env, batched inference, Boltzmann exploration, "
+        "chunked writes, weights pulled every actor.param_pull_steps env steps. Stops on "
+        "SIGTERM/SIGINT or when the learner publishes stop=1.",
+    )
+    add_server_arguments(actor, timeout=30.0)
+    add_config_arguments(actor, "configs/cpu.yaml")
+    actor.add_argument(
+        "--envs", type=positive_int, help="envs in this actor (default: the config's actor.envs)"
+    )
+    actor.add_argument(
+        "--seed",
+        type=int,
+        help="seed of env 0 and of exploration (default: drawn at random and printed, so "
+        "that replicas started alike play different games)",
+    )
+    actor.set_defaults(run=run_actor_command)
 
 
 def run_learner_command(args) -> int:
@@ -153,6 +295,33 @@ def run_learner_command(args) -> int:
     return 0
 
 
+def add_learner_parser(roles) -> None:
+    learner = roles.add_parser(
+        "learner",
+        help="train the motion transformer from the replay server and publish its EMA weights",
+        description="The learner process: samples batches, trains, publishes the EMA weights "
+        "every learner.publish_every updates, checkpoints into RUN_DIR/checkpoints and logs "
+        "TensorBoard scalars into RUN_DIR/tensorboard. SIGTERM/SIGINT: checkpoint, then exit.",
+    )
+    add_server_arguments(learner, timeout=30.0)
+    add_config_arguments(learner, "configs/cpu.yaml")
+    learner.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default="auto",
+        help="where to train (default auto: cuda if there is one)",
+    )
+    learner.add_argument(
+        "--run-dir", default="runs/learner", help="checkpoints and TensorBoard logs go here"
+    )
+    learner.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest checkpoint in RUN_DIR/checkpoints",
+    )
+    learner.set_defaults(run=run_learner_command)
+
+
 def run_local(args) -> int:
     from flappy_dist.launch import launch
 
@@ -172,6 +341,40 @@ def run_local(args) -> int:
     )
 
 
+def add_run_parser(roles) -> None:
+    local = roles.add_parser(
+        "run",
+        help="run a server, N actors and a learner on this machine, with one progress line",
+        description="Start the replay server, the actors and the learner as child processes on "
+        "127.0.0.1; stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
+        "TensorBoard logs and every process's log land in the run directory.",
+    )
+    add_config_arguments(local, "configs/cpu.yaml")
+    local.add_argument("--actors", type=positive_int, default=1, help="actor processes (default 1)")
+    budget = local.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--train-steps", type=positive_int, help="stop after this many learner updates"
+    )
+    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
+    local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
+    local.add_argument(
+        "--eval-every",
+        type=float,
+        default=5.0,
+        metavar="MINUTES",
+        help="evaluate the newest checkpoint this often into RUN_DIR/curve.csv and keep the "
+        "best as RUN_DIR/best.pt (default 5; 0: never)",
+    )
+    local.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=20,
+        help="greedy episodes per evaluation, score limit 1000 (default 20: 10 picked a "
+        "poor best.pt)",
+    )
+    local.set_defaults(run=run_local)
+
+
 def time_stamped_run_dir() -> str:
     import time
 
@@ -188,6 +391,18 @@ def run_plot(args) -> int:
         return 1
     print(out)
     return 0
+
+
+def add_plot_parser(roles) -> None:
+    plot = roles.add_parser(
+        "plot",
+        help="render a run's learning curve (RUN_DIR/curve.csv) to a PNG",
+        description="Mean and max greedy score of the run's periodic evaluations against wall "
+        "time and env steps, as RUN_DIR/curve.png (needs matplotlib: the plot extra).",
+    )
+    plot.add_argument("run_dir", metavar="RUN_DIR", help="a directory made by flappy-dist run")
+    plot.add_argument("--out", help="the PNG to write (default RUN_DIR/curve.png)")
+    plot.set_defaults(run=run_plot)
 
 
 def run_play(args) -> int:
@@ -217,6 +432,38 @@ def run_play(args) -> int:
     return 0
 
 
+def add_play_parser(roles) -> None:
+    show_play = roles.add_parser(
+        "play",
+        help="render one greedy episode, rays and private zone drawn, to a GIF",
+        description="Play one greedy episode with a checkpoint and write it as an animated GIF.",
+    )
+    show_play.add_argument(
+        "--checkpoint",
+        default=str(SHIPPED_MODEL),
+        help="a .pt model or learner checkpoint, .h5, or paper:NAME (default: the shipped "
+        "model, from a 60-minute run on 2 CPU cores)",
+    )
+    show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
+    show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
+    show_play.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=900,
+        help="stop after this many steps (default 900)",
+    )
+    show_play.add_argument(
+        "--frame-skip",
+        type=positive_int,
+        default=2,
+        help="keep every Nth frame: 30/N frames per second (default 2)",
+    )
+    show_play.add_argument(
+        "--private-zone", type=private_zone, default=15, help="none, 0, 15 or 30 (default 15)"
+    )
+    show_play.set_defaults(run=run_play)
+
+
 def bench_env(args) -> int:
     from flappy_dist.bench import env
 
@@ -225,19 +472,32 @@ def bench_env(args) -> int:
     return 0
 
 
-def port_number(text: str) -> int:
-    if not text.isdigit() or not 0 <= int(text) < 65536:
-        raise argparse.ArgumentTypeError(
-            f"expected a port from 0 (any free one) to 65535, got {text!r}"
-        )
-    return int(text)
-
-
-def address(text: str) -> str:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, like 127.0.0.1:8000, got {text!r}")
-    return text
+def add_bench_env_parser(targets) -> None:
+    env = targets.add_parser(
+        "env",
+        help="steps/s of our single and vector env against the reference env, on one core",
+        description="Steps/s of FlappyBirdEnv and FlappyBirdVectorEnv against "
+        "flappy-bird-gymnasium 0.4.0, measured side by side in one process pinned to one core, "
+        "all driven by the scripted policy that survives for hundreds of pipes.",
+    )
+    add_json_argument(env)
+    env.add_argument(
+        "--steps",
+        type=positive_int,
+        default=3000,
+        help="env steps for the reference and the single env (default 3000)",
+    )
+    env.add_argument(
+        "--vector-steps",
+        type=positive_int,
+        default=200,
+        help="vector env steps, each stepping every env (default 200)",
+    )
+    env.add_argument(
+        "--num-envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
+    )
+    env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    env.set_defaults(run=bench_env)
 
 
 def serve(args) -> int:
@@ -295,121 +555,7 @@ def serve(args) -> int:
     return 0
 
 
-def stats(args) -> int:
-    from flappy_dist.replay import stats as table_stats
-    from flappy_dist.replay.client import ReplayClient, ReplayError
-
-    try:
-        with ReplayClient(args.server, timeout=args.timeout) as client:
-            return table_stats.show(client, args.json, args.watch)
-    except ReplayError as error:
-        print(f"flappy-dist stats: {error}", file=sys.stderr)
-        return 1
-
-
-def bench_replay(args) -> int:
-    from flappy_dist.bench import replay
-
-    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
-    print(json.dumps(result) if args.json else replay.format_table(result))
-    return 0
-
-
-def bench_scale(args) -> int:
-    from flappy_dist.bench import scale
-
-    result = scale.run(
-        args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
-    )
-    print(json.dumps(result) if args.json else scale.format_table(result))
-    return 0
-
-
-def bench_learner(args) -> int:
-    from flappy_dist.bench import learner
-    from flappy_dist.config import ConfigError
-
-    try:
-        result = learner.run(args.configs, args.seconds)
-    except ConfigError as error:
-        print(f"flappy-dist bench learner: {error}", file=sys.stderr)
-        return 2
-    print(json.dumps(result) if args.json else learner.format_table(result))
-    return 0
-
-
-def health(args) -> int:
-    """grpc.health.v1 Check of the replay service: exit 0 when it serves (a container probe)."""
-    import grpc
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-    from flappy_dist.replay.server import SERVICE
-
-    with grpc.insecure_channel(args.server) as channel:
-        try:
-            answer = health_pb2_grpc.HealthStub(channel).Check(
-                health_pb2.HealthCheckRequest(service=SERVICE), timeout=args.timeout
-            )
-        except grpc.RpcError as error:
-            print(f"flappy-dist health: {args.server}: {error.code().name}", file=sys.stderr)
-            return 1
-    status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
-    print(f"{args.server}: {status}")
-    return 0 if answer.status == health_pb2.HealthCheckResponse.SERVING else 1
-
-
-def take_checkpoint(args) -> int:
-    from flappy_dist.replay.client import ReplayClient, ReplayError
-
-    try:
-        with ReplayClient(args.server, timeout=args.timeout) as client:
-            print(client.checkpoint())
-    except ReplayError as error:
-        print(f"flappy-dist checkpoint: {error}", file=sys.stderr)
-        return 1
-    return 0
-
-
-def add_json_argument(parser) -> None:
-    parser.add_argument(
-        "--json", action="store_true", help="print one JSON object and nothing else on stdout"
-    )
-
-
-def add_server_arguments(parser, timeout: float) -> None:
-    """--server and --timeout, for the commands that talk to a replay server."""
-    parser.add_argument(
-        "--server",
-        type=address,
-        default="127.0.0.1:8000",
-        help="HOST:PORT of the server (default 127.0.0.1:8000)",
-    )
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=timeout,
-        help=f"seconds to wait for the server (default {timeout:g})",
-    )
-
-
-def add_config_arguments(parser, default: str) -> None:
-    parser.add_argument("--config", default=default, help=f"YAML config (default {default})")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one config value, e.g. --set learner.batch_size=64 (repeatable)",
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="flappy-dist",
-        description="Distributed actor-learner DQN that plays Flappy Bird from a 180-ray LIDAR.",
-    )
-    roles = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
+def add_server_parser(roles) -> None:
     server = roles.add_parser(
         "server",
         help="run the replay server (tables from a config, a parameter table)",
@@ -458,23 +604,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     server.set_defaults(run=serve)
 
-    ckpt = roles.add_parser(
-        "checkpoint",
-        help="ask a replay server to write a checkpoint now; prints its path",
-        description="Ask a replay server (started with --checkpoint-dir) to write a checkpoint.",
-    )
-    add_server_arguments(ckpt, timeout=600.0)
-    ckpt.set_defaults(run=take_checkpoint)
 
-    probe = roles.add_parser(
-        "health",
-        help="check that a replay server serves (grpc.health.v1): exit 0 if it does",
-        description="One grpc.health.v1 Check of the replay service, for container probes: "
-        "prints the status; exit 0 when SERVING, 1 otherwise.",
-    )
-    add_server_arguments(probe, timeout=5.0)
-    probe.set_defaults(run=health)
+def stats(args) -> int:
+    from flappy_dist.replay import stats as table_stats
+    from flappy_dist.replay.client import ReplayClient, ReplayError
 
+    try:
+        with ReplayClient(args.server, timeout=args.timeout) as client:
+            return table_stats.show(client, args.json, args.watch)
+    except ReplayError as error:
+        print(f"flappy-dist stats: {error}", file=sys.stderr)
+        return 1
+
+
+def add_stats_parser(roles) -> None:
     show = roles.add_parser(
         "stats",
         help="show a replay server's tables, rate limiters and parameters",
@@ -491,212 +634,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     show.set_defaults(run=stats)
 
-    actor = roles.add_parser(
-        "actor",
-        help="play the env with the newest weights and write every step to the replay server",
-        description="An actor process: a vector env, batched inference, Boltzmann exploration, "
-        "chunked writes, weights pulled every actor.param_pull_steps env steps. Stops on "
-        "SIGTERM/SIGINT or when the learner publishes stop=1.",
-    )
-    add_server_arguments(actor, timeout=30.0)
-    add_config_arguments(actor, "configs/cpu.yaml")
-    actor.add_argument(
-        "--envs", type=positive_int, help="envs in this actor (default: the config's actor.envs)"
-    )
-    actor.add_argument(
-        "--seed",
-        type=int,
-        help="seed of env 0 and of exploration (default: drawn at random and printed, so "
-        "that replicas started alike play different games)",
-    )
-    actor.set_defaults(run=run_actor_command)
 
-    learner = roles.add_parser(
-        "learner",
-        help="train the motion transformer from the replay server and publish its EMA weights",
-        description="The learner process: samples batches, trains, publishes the EMA weights "
-        "every learner.publish_every updates, checkpoints into RUN_DIR/checkpoints and logs "
-        "TensorBoard scalars into RUN_DIR/tensorboard. SIGTERM/SIGINT: checkpoint, then exit.",
-    )
-    add_server_arguments(learner, timeout=30.0)
-    add_config_arguments(learner, "configs/cpu.yaml")
-    learner.add_argument(
-        "--device",
-        choices=["auto", "cpu", "cuda"],
-        default="auto",
-        help="where to train (default auto: cuda if there is one)",
-    )
-    learner.add_argument(
-        "--run-dir", default="runs/learner", help="checkpoints and TensorBoard logs go here"
-    )
-    learner.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from the newest checkpoint in RUN_DIR/checkpoints",
-    )
-    learner.set_defaults(run=run_learner_command)
+def bench_replay(args) -> int:
+    from flappy_dist.bench import replay
 
-    local = roles.add_parser(
-        "run",
-        help="run a server, N actors and a learner on this machine, with one progress line",
-        description="Start the replay server, the actors and the learner as child processes on "
-        "127.0.0.1; stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
-        "TensorBoard logs and every process's log land in the run directory.",
-    )
-    add_config_arguments(local, "configs/cpu.yaml")
-    local.add_argument("--actors", type=positive_int, default=1, help="actor processes (default 1)")
-    budget = local.add_mutually_exclusive_group()
-    budget.add_argument(
-        "--train-steps", type=positive_int, help="stop after this many learner updates"
-    )
-    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
-    local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
-    local.add_argument(
-        "--eval-every",
-        type=float,
-        default=5.0,
-        metavar="MINUTES",
-        help="evaluate the newest checkpoint this often into RUN_DIR/curve.csv and keep the "
-        "best as RUN_DIR/best.pt (default 5; 0: never)",
-    )
-    local.add_argument(
-        "--eval-episodes",
-        type=positive_int,
-        default=20,
-        help="greedy episodes per evaluation, score limit 1000 (default 20: 10 picked a "
-        "poor best.pt)",
-    )
-    local.set_defaults(run=run_local)
+    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
+    print(json.dumps(result) if args.json else replay.format_table(result))
+    return 0
 
-    plot = roles.add_parser(
-        "plot",
-        help="render a run's learning curve (RUN_DIR/curve.csv) to a PNG",
-        description="Mean and max greedy score of the run's periodic evaluations against wall "
-        "time and env steps, as RUN_DIR/curve.png (needs matplotlib: the plot extra).",
-    )
-    plot.add_argument("run_dir", metavar="RUN_DIR", help="a directory made by flappy-dist run")
-    plot.add_argument("--out", help="the PNG to write (default RUN_DIR/curve.png)")
-    plot.set_defaults(run=run_plot)
 
-    show_play = roles.add_parser(
-        "play",
-        help="render one greedy episode, rays and private zone drawn, to a GIF",
-        description="Play one greedy episode with a checkpoint and write it as an animated GIF.",
-    )
-    show_play.add_argument(
-        "--checkpoint",
-        default=str(SHIPPED_MODEL),
-        help="a .pt model or learner checkpoint, .h5, or paper:NAME (default: the shipped "
-        "model, from a 60-minute run on 2 CPU cores)",
-    )
-    show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
-    show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
-    show_play.add_argument(
-        "--max-steps",
-        type=positive_int,
-        default=900,
-        help="stop after this many steps (default 900)",
-    )
-    show_play.add_argument(
-        "--frame-skip",
-        type=positive_int,
-        default=2,
-        help="keep every Nth frame: 30/N frames per second (default 2)",
-    )
-    show_play.add_argument(
-        "--private-zone", type=private_zone, default=15, help="none, 0, 15 or 30 (default 15)"
-    )
-    show_play.set_defaults(run=run_play)
-
-    evaluation = roles.add_parser(
-        "eval",
-        help="play greedy episodes with a checkpoint and report pipes per episode",
-        description="Greedy evaluation: per-episode scores (pipes passed), mean, max, steps and "
-        "what ended each episode (upper pipe, lower pipe, ground, or the score limit).",
-    )
-    evaluation.add_argument(
-        "--checkpoint",
-        default=str(SHIPPED_MODEL),
-        help="a .pt model or learner checkpoint, a Keras .h5 file, or paper:NAME "
-        "(e.g. paper:LIDAR_AVG_16steps_15px, the authors' weights; default: the shipped "
-        "model, from a 60-minute run on 2 CPU cores)",
-    )
-    evaluation.add_argument(
-        "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"
-    )
-    evaluation.add_argument(
-        "--score-limit",
-        type=positive_int,
-        default=1000,
-        help="end an episode at this many pipes (default 1000)",
-    )
-    evaluation.add_argument(
-        "--seed", type=int, default=0, help="seed of the first env; env j gets seed + j (default 0)"
-    )
-    evaluation.add_argument(
-        "--private-zone",
-        type=private_zone,
-        default=15,
-        help="none, 0, 15 or 30 (default 15); changes rewards only, not what the bird sees",
-    )
-    evaluation.add_argument(
-        "--envs",
-        type=positive_int,
-        default=64,
-        help="episodes played side by side in one vector env (default 64)",
-    )
-    evaluation.add_argument(
-        "--reference",
-        action="store_true",
-        help="play on the authors' env (flappy-bird-gymnasium 0.4.0) instead, one at a time",
-    )
-    evaluation.add_argument(
-        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
-    )
-    add_json_argument(evaluation)
-    evaluation.set_defaults(run=run_eval)
-
-    export = roles.add_parser(
-        "export-model",
-        help="write the policy network of a checkpoint or of the authors' weights as a model file",
-        description="Read SOURCE (a learner checkpoint, a model file, a Keras .h5 file as "
-        "shipped in flappy-bird-gymnasium 0.4.0 (needs h5py), or paper:NAME) and write its "
-        "policy network alone (the EMA network of a learner checkpoint, without the optimizer) "
-        "as a flappy-dist model file that eval, play and actors read.",
-    )
-    export.add_argument(
-        "source", metavar="SOURCE", help="checkpoint .pt, model .pt, .h5 or paper:NAME"
-    )
-    export.add_argument("output", metavar="OUT.pt", help="the model file to write")
-    export.set_defaults(run=export_model)
-
-    bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
-    targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)
-    env = targets.add_parser(
-        "env",
-        help="steps/s of our single and vector env against the reference env, on one core",
-        description="Steps/s of FlappyBirdEnv and FlappyBirdVectorEnv against "
-        "flappy-bird-gymnasium 0.4.0, measured side by side in one process pinned to one core, "
-        "all driven by the scripted policy that survives for hundreds of pipes.",
-    )
-    add_json_argument(env)
-    env.add_argument(
-        "--steps",
-        type=positive_int,
-        default=3000,
-        help="env steps for the reference and the single env (default 3000)",
-    )
-    env.add_argument(
-        "--vector-steps",
-        type=positive_int,
-        default=200,
-        help="vector env steps, each stepping every env (default 200)",
-    )
-    env.add_argument(
-        "--num-envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
-    )
-    env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
-    env.set_defaults(run=bench_env)
+def add_bench_replay_parser(targets) -> None:
     replay = targets.add_parser(
         "replay",
         help="replay server speed and memory: server, writer and sampler in three processes",
@@ -729,6 +676,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps per chunk the writer sends (default 64)",
     )
     replay.set_defaults(run=bench_replay)
+
+
+def bench_scale(args) -> int:
+    from flappy_dist.bench import scale
+
+    result = scale.run(
+        args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
+    )
+    print(json.dumps(result) if args.json else scale.format_table(result))
+    return 0
+
+
+def add_bench_scale_parser(targets) -> None:
     grow = targets.add_parser(
         "scale",
         help="one server against 1 to 1,024 insert streams, then a fleet of real actors",
@@ -769,6 +729,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="how long the fleet is measured once every actor plays (default 60)",
     )
     grow.set_defaults(run=bench_scale)
+
+
+def bench_learner(args) -> int:
+    from flappy_dist.bench import learner
+    from flappy_dist.config import ConfigError
+
+    try:
+        result = learner.run(args.configs, args.seconds)
+    except ConfigError as error:
+        print(f"flappy-dist bench learner: {error}", file=sys.stderr)
+        return 2
+    print(json.dumps(result) if args.json else learner.format_table(result))
+    return 0
+
+
+def add_bench_learner_parser(targets) -> None:
     learn = targets.add_parser(
         "learner",
         help="learner updates/s on batches in memory against batches from a real server",
@@ -790,6 +766,84 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds per measurement (bare, served; a third of it per actor size) (default 20)",
     )
     learn.set_defaults(run=bench_learner)
+
+
+def health(args) -> int:
+    """grpc.health.v1 Check of the replay service: exit 0 when it serves (a container probe)."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from flappy_dist.replay.server import SERVICE
+
+    with grpc.insecure_channel(args.server) as channel:
+        try:
+            answer = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=SERVICE), timeout=args.timeout
+            )
+        except grpc.RpcError as error:
+            print(f"flappy-dist health: {args.server}: {error.code().name}", file=sys.stderr)
+            return 1
+    status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
+    print(f"{args.server}: {status}")
+    return 0 if answer.status == health_pb2.HealthCheckResponse.SERVING else 1
+
+
+def add_health_parser(roles) -> None:
+    probe = roles.add_parser(
+        "health",
+        help="check that a replay server serves (grpc.health.v1): exit 0 if it does",
+        description="One grpc.health.v1 Check of the replay service, for container probes: "
+        "prints the status; exit 0 when SERVING, 1 otherwise.",
+    )
+    add_server_arguments(probe, timeout=5.0)
+    probe.set_defaults(run=health)
+
+
+def take_checkpoint(args) -> int:
+    from flappy_dist.replay.client import ReplayClient, ReplayError
+
+    try:
+        with ReplayClient(args.server, timeout=args.timeout) as client:
+            print(client.checkpoint())
+    except ReplayError as error:
+        print(f"flappy-dist checkpoint: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_checkpoint_parser(roles) -> None:
+    ckpt = roles.add_parser(
+        "checkpoint",
+        help="ask a replay server to write a checkpoint now; prints its path",
+        description="Ask a replay server (started with --checkpoint-dir) to write a checkpoint.",
+    )
+    add_server_arguments(ckpt, timeout=600.0)
+    ckpt.set_defaults(run=take_checkpoint)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flappy-dist",
+        description="Distributed actor-learner DQN that plays Flappy Bird from a 180-ray LIDAR.",
+    )
+    roles = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    add_server_parser(roles)
+    add_checkpoint_parser(roles)
+    add_health_parser(roles)
+    add_stats_parser(roles)
+    add_actor_parser(roles)
+    add_learner_parser(roles)
+    add_run_parser(roles)
+    add_plot_parser(roles)
+    add_play_parser(roles)
+    add_eval_parser(roles)
+    add_export_model_parser(roles)
+    bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
+    targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)
+    add_bench_env_parser(targets)
+    add_bench_replay_parser(targets)
+    add_bench_scale_parser(targets)
+    add_bench_learner_parser(targets)
     return parser
 
 

@@ -131,7 +131,10 @@ def streams(levels, seconds: float, log) -> list[dict]:
         with server_process(tmp, max_size=20_000) as (server, address):
             with ReplayClient(address, timeout=30) as client:
                 first_id = 1
-                for level in levels:
+                # Fill the table first (20,000 items, then FIFO), so that the memory growth of
+                # each level is its streams', not its data's; the fill is not a result.
+                for level in (None, *levels):
+                    filling, level = level is None, level or PROCESSES
                     processes = min(PROCESSES, level)
                     shares = [
                         level // processes + (p < level % processes) for p in range(processes)
@@ -173,8 +176,9 @@ def streams(levels, seconds: float, log) -> list[dict]:
                         "server_info_p99_ms": _ms(latencies, 0.99),
                         "server_info_max_ms": _ms(latencies, 1.0),
                     }
-                    print(f"  {row}", file=log, flush=True)
-                    rows.append(row)
+                    if not filling:
+                        print(f"  {row}", file=log, flush=True)
+                        rows.append(row)
     return rows
 
 
