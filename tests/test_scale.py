@@ -19,6 +19,7 @@ from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 # spi 1, min_size 10, error_buffer 2: with nothing sampling, inserts block at 12 items.
 BLOCKING = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 2}"
 
@@ -234,6 +235,9 @@ def test_stats_shows_each_actor_and_metrics_serve_the_counters(tmp_path):
         assert size and float(size.group(1)) > 0
         assert 'flappy_dist_streams{kind="insert"} 1.0' in metrics
         assert "flappy_dist_table_inserts_total" in metrics and "flappy_dist_actors 1.0" in metrics
+        served = set(re.findall(r"^(flappy_dist_\w+)", metrics, re.M))
+        dashboard = (ROOT / "deploy/grafana/replay-dashboard.json").read_text()
+        assert set(re.findall(r"flappy_dist_\w+", dashboard)) <= served  # every panel has data
     finally:
         actor.terminate()
         assert actor.wait(30) == 0

@@ -41,7 +41,7 @@ DEFAULT_TIMEOUT_S = 10.0
 KEEP_CHECKPOINTS = 3
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
-SAMPLE_THREADS = 2  # threads that decompress sampled rows (2 cores here)
+SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
 # Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
 # cut link frees its streams); clients may ping every 5 s.
 KEEPALIVE_OPTIONS = [
@@ -234,27 +234,43 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             open_episodes.discard(key)
         return pending.created
 
+    async def _batch(self, table: Table, request) -> replay_pb2.SampleResponse:
+        """Wait for the rate limiter, draw a batch, and build its response in the pool."""
+        plans = None
+
+        def draw() -> bool:
+            nonlocal plans
+            plans = table.try_draw(request.batch_size)
+            return plans is not None
+
+        await self._wait(table, draw, request.timeout_s or DEFAULT_TIMEOUT_S, False)
+        return await self._loop.run_in_executor(self._pool, sample_response, table, plans)
+
     async def SampleStream(self, request, context):
         table = await self._table(request.table, context)
         if request.batch_size < 1:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
         async with self._stream("samplers", context):
-            sent, plans = 0, None
-
-            def draw() -> bool:
-                nonlocal plans
-                plans = table.try_draw(request.batch_size)
-                return plans is not None
-
-            while request.batches == 0 or sent < request.batches:
-                try:
-                    await self._wait(table, draw, request.timeout_s or DEFAULT_TIMEOUT_S, False)
-                except DeadlineExceeded as error:
-                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
-                except Cancelled as error:
-                    await context.abort(grpc.StatusCode.CANCELLED, str(error))
-                yield await self._loop.run_in_executor(self._pool, sample_response, table, plans)
-                sent += 1
+            # One batch ahead: the next is drawn and built while this one is on its way (a
+            # closed stream leaves one drawn batch unsent, counted by the limiter).
+            sent, pending = 0, asyncio.ensure_future(self._batch(table, request))
+            try:
+                while True:
+                    try:
+                        response = await pending
+                    except DeadlineExceeded as error:
+                        await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
+                    except Cancelled as error:
+                        await context.abort(grpc.StatusCode.CANCELLED, str(error))
+                    sent += 1
+                    more = request.batches == 0 or sent < request.batches
+                    if more:
+                        pending = asyncio.ensure_future(self._batch(table, request))
+                    yield response
+                    if not more:
+                        return
+            finally:
+                pending.cancel()
 
     async def ServerInfo(self, request, context):
         return self.info()
