@@ -56,28 +56,24 @@ class ServerCollector:
         refused.add_metric(["max_streams"], info.limits.refused_streams)
         refused.add_metric(["max_pending_insert_bytes"], info.limits.refused_inserts)
         yield refused
-        pending = family("gauge", "pending_insert_bytes", "insert requests not yet in a table")
-        pending.add_metric([], info.limits.pending_insert_bytes)
-        yield pending
-        actors = family("gauge", "actors", "actors that reported in the last minute")
-        actors.add_metric([], info.episodes.actors)
-        yield actors
         rate = family("gauge", "actor_env_steps_per_second", "each actor's env steps/s", ["actor"])
         for a in info.actors:
             rate.add_metric([a.name], a.env_steps_per_second)
         yield rate
-        episodes = family("counter", "episodes_reported", "episodes the actors reported")
-        episodes.add_metric([], info.episodes.reported)
-        yield episodes
-        version = family("gauge", "params_version", "version of the newest parameters")
-        version.add_metric([], info.params.version)
-        yield version
-        size = family("gauge", "params_bytes", "size of the newest parameters")
-        size.add_metric([], info.params.size_bytes)
-        yield size
-        uptime = family("gauge", "uptime_seconds", "since the server started")
-        uptime.add_metric([], info.uptime_seconds)
-        yield uptime
+        scalars = [
+            ("gauge", "pending_insert_bytes", "insert requests not yet in a table",
+             info.limits.pending_insert_bytes),
+            ("gauge", "actors", "actors that reported in the last minute", info.episodes.actors),
+            ("counter", "episodes_reported", "episodes the actors reported",
+             info.episodes.reported),
+            ("gauge", "params_version", "version of the newest parameters", info.params.version),
+            ("gauge", "params_bytes", "size of the newest parameters", info.params.size_bytes),
+            ("gauge", "uptime_seconds", "since the server started", info.uptime_seconds),
+        ]  # fmt: skip
+        for kind, name, doc, value in scalars:
+            metric = family(kind, name, doc)
+            metric.add_metric([], value)
+            yield metric
 
 
 def serve_metrics(info, host: str, port: int):
