@@ -19,7 +19,7 @@ EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 
 .PHONY: install test test-fast lint proto bench-env bench-scale clean run server actor learner stats eval play \
-        k8s-render k8s-scale compose-up
+        k8s-render k8s-scale compose-up deploy-secrets k8s-secrets
 
 install: $(VENV)/.installed
 
@@ -70,6 +70,20 @@ play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, pr
 
 bench-scale: install   ## one server against 1 to 1,024 streams, then 16 actors and a learner
 	$(FD) bench scale
+
+# deploy-secrets: a CA, the server's certificate for HOSTS, and a token per role, in SECRETS
+SECRETS    ?= deploy/secrets
+HOSTS      ?= server,flappy-dist-server,localhost,127.0.0.1
+deploy-secrets: install  ## TLS files and tokens for compose/k8s (HOSTS: the server's names)
+	$(FD) certs $(SECRETS) --hosts $(HOSTS)
+	rm -f $(SECRETS)/auth.yaml
+	for role in learner actor viewer; do \
+	  $(FD) token new --role $$role --auth-file $(SECRETS)/auth.yaml --out $(SECRETS)/$$role.token; \
+	done
+
+k8s-secrets:           ## the Secret flappy-dist-secrets from SECRETS, in the current context
+	kubectl create secret generic flappy-dist-secrets --from-file=$(SECRETS) \
+	  --dry-run=client -o yaml | kubectl apply -f -
 
 KUSTOMIZE := kubectl kustomize --load-restrictor LoadRestrictionsNone
 k8s-render:            ## the Kubernetes manifests (deploy/k8s; OVERLAY=gpu for a GPU learner)

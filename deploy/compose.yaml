@@ -1,7 +1,10 @@
-# docker compose -f deploy/compose.yaml up --build --scale actor=8     (or: make compose-up ACTORS=8)
-# The server keeps its checkpoints in a volume and comes back from the newest; the learner
-# resumes from its run volume; actors are cattle. TensorBoard on http://localhost:6006,
-# Prometheus metrics on http://localhost:9090/metrics.
+# make deploy-secrets && make compose-up ACTORS=8
+#   (docker compose -f deploy/compose.yaml up --build --detach --scale actor=8)
+# `make deploy-secrets` writes deploy/secrets/: a CA and the server's certificate (for the
+# names server, localhost, 127.0.0.1) and a token per role. Every call but health needs a
+# token; everything travels over TLS. The server keeps its checkpoints in a volume and comes
+# back from the newest; the learner resumes from its run volume; actors are cattle.
+# TensorBoard on http://localhost:6006, Prometheus metrics on http://localhost:9090/metrics.
 name: flappy-dist
 
 x-flappy: &flappy
@@ -20,16 +23,26 @@ services:
       - --config=configs/cpu.yaml
       - --host=0.0.0.0
       - --port=8000
+      - --auth-file=/run/secrets/auth.yaml
+      - --tls-cert=/run/secrets/server.pem
+      - --tls-key=/run/secrets/server.key
       - --checkpoint-dir=/data/checkpoints
       - --checkpoint-every=600
       - --metrics-port=9090
+    secrets: [auth.yaml, server.pem, server.key, ca.pem]
     volumes:
       - checkpoints:/data/checkpoints
     ports:
       - "8000:8000"
       - "9090:9090"
     healthcheck:
-      test: ["CMD", "flappy-dist", "health", "--server=127.0.0.1:8000", "--timeout=3"]
+      test:
+        - CMD
+        - flappy-dist
+        - health
+        - --server=localhost:8000
+        - --tls-ca=/run/secrets/ca.pem
+        - --timeout=3
       interval: 10s
       timeout: 5s
       retries: 3
@@ -40,9 +53,12 @@ services:
     command:
       - learner
       - --server=server:8000
+      - --tls-ca=/run/secrets/ca.pem
+      - --token-file=/run/secrets/learner.token
       - --config=configs/cpu.yaml
       - --run-dir=/data/run
       - --resume
+    secrets: [ca.pem, learner.token]
     volumes:
       - run:/data/run
     depends_on:
@@ -55,7 +71,10 @@ services:
     command:
       - actor
       - --server=server:8000
+      - --tls-ca=/run/secrets/ca.pem
+      - --token-file=/run/secrets/actor.token
       - --config=configs/cpu.yaml
+    secrets: [ca.pem, actor.token]
     depends_on:
       server:
         condition: service_healthy
@@ -68,6 +87,14 @@ services:
       - run:/data/run:ro
     ports:
       - "6006:6006"
+
+secrets:
+  auth.yaml: {file: secrets/auth.yaml}
+  server.pem: {file: secrets/server.pem}
+  server.key: {file: secrets/server.key}
+  ca.pem: {file: secrets/ca.pem}
+  learner.token: {file: secrets/learner.token}
+  actor.token: {file: secrets/actor.token}
 
 volumes:
   checkpoints:

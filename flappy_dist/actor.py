@@ -29,7 +29,7 @@ from flappy_dist.agent.policy import boltzmann, temperature
 from flappy_dist.agent.weights import from_bytes
 from flappy_dist.config import Config
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.replay.client import ReplayClient, ReplayError, WriterCancelled
+from flappy_dist.replay.client import ReplayClient, ReplayError, Security, WriterCancelled
 
 LOG_EVERY_S = 10.0  # progress lines
 REPORT_EVERY_S = 2.0  # the actor's status and its finished episodes, to the server
@@ -45,8 +45,10 @@ class Actor:
         seed: int | None = None,  # None: drawn at random (and logged)
         timeout: float = 30.0,  # to connect, and for every unary call
         log=print,
+        security: Security | None = None,
     ):
         self.address, self.config, self.timeout, self.log = address, config, timeout, log
+        self.security = security
         self.envs = envs or config.actor.envs
         self.seed = int(np.random.SeedSequence().entropy % 2**31) if seed is None else seed
         self.name = f"{socket.gethostname()}:{os.getpid()}"
@@ -64,7 +66,7 @@ class Actor:
         reconnect timeout."""
         cfg, n = self.config.actor, self.envs
         rng = np.random.default_rng(self.seed)
-        with ReplayClient(self.address, timeout=self.timeout) as client:
+        with ReplayClient(self.address, self.timeout, self.security) as client:
             reporter = threading.Thread(target=self._report_periodically, args=(client,))
             reporter.start()
             writer = client.writer(
@@ -200,10 +202,16 @@ class Actor:
 
 
 def run_actor(
-    address: str, config: Config, envs: int | None, seed: int | None, timeout: float
+    address: str,
+    config: Config,
+    envs: int | None,
+    seed: int | None,
+    timeout: float,
+    security: Security | None = None,
 ) -> int:
     torch.set_num_threads(1)
-    actor = Actor(address, config, envs, seed, timeout, log=lambda line: print(line, flush=True))
+    log = lambda line: print(line, flush=True)  # noqa: E731
+    actor = Actor(address, config, envs, seed, timeout, log, security)
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: actor.stop.set())
     print(f"actor {actor.name}: {actor.envs} envs, seed {actor.seed}, server {address}", flush=True)

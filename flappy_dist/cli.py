@@ -63,7 +63,7 @@ def add_json_argument(parser) -> None:
 
 
 def add_server_arguments(parser, timeout: float) -> None:
-    """--server and --timeout, for the commands that talk to a replay server."""
+    """How a client reaches a replay server: its address, the timeout, the token and TLS."""
     parser.add_argument(
         "--server",
         type=address,
@@ -76,6 +76,42 @@ def add_server_arguments(parser, timeout: float) -> None:
         default=timeout,
         help=f"seconds to wait for the server (default {timeout:g})",
     )
+    parser.add_argument(
+        "--token-file",
+        metavar="FILE",
+        help=f"a file holding this client's token (default: ${TOKEN_ENV}, else no token)",
+    )
+    parser.add_argument(
+        "--tls-ca",
+        metavar="PEM",
+        help="connect with TLS, checking the server's certificate against this CA "
+        "(default: plaintext)",
+    )
+    parser.add_argument(
+        "--tls-cert", metavar="PEM", help="this client's certificate, for mutual TLS (default none)"
+    )
+    parser.add_argument("--tls-key", metavar="PEM", help="the key of --tls-cert (default none)")
+
+
+TOKEN_ENV = "FLAPPY_DIST_TOKEN"
+
+
+def client_security(args):
+    """The Security of a client command's flags (the token from --token-file, else the
+    environment); ReplayError names a token file that cannot be read."""
+    import os
+
+    from flappy_dist.replay.client import ReplayError, Security
+
+    token = os.environ.get(TOKEN_ENV) or None
+    if args.token_file:
+        try:
+            token = pathlib.Path(args.token_file).read_text().strip()
+        except OSError as error:
+            raise ReplayError(
+                f"cannot read --token-file {args.token_file}: {error.strerror}"
+            ) from None
+    return Security(token, args.tls_ca, args.tls_cert, args.tls_key)
 
 
 def add_config_arguments(parser, default: str) -> None:
@@ -229,7 +265,8 @@ def run_actor_command(args) -> int:
     if config is None:
         return 2
     try:
-        return run_actor(args.server, config, args.envs, args.seed, args.timeout)
+        security = client_security(args)
+        return run_actor(args.server, config, args.envs, args.seed, args.timeout, security)
     except ReplayError as error:
         print(f"flappy-dist actor: {error}", file=sys.stderr)
         return 1
@@ -288,6 +325,7 @@ def run_learner_command(args) -> int:
             stop,
             args.timeout,
             log=lambda line: print(line, flush=True),
+            security=client_security(args),
         )
     except (ReplayError, TimeoutError) as error:
         print(f"flappy-dist learner: {error}", file=sys.stderr)
@@ -505,10 +543,12 @@ def serve(args) -> int:
     import threading
 
     from flappy_dist.config import ConfigError, replay_config
-    from flappy_dist.replay.server import ReplayServer
+    from flappy_dist.replay.auth import AuthError, Roles
+    from flappy_dist.replay.server import ReplayServer, TlsFiles
 
-    if args.checkpoint_every is not None and args.checkpoint_dir is None:
-        print("flappy-dist server: --checkpoint-every needs --checkpoint-dir", file=sys.stderr)
+    problem = server_flags_problem(args)
+    if problem:
+        print(f"flappy-dist server: {problem}", file=sys.stderr)
         return 2
     try:
         replay = replay_config(args.config, args.set)
@@ -521,9 +561,13 @@ def serve(args) -> int:
             max_message_bytes=args.max_message_mb << 20,
             checkpoint_dir=args.checkpoint_dir,
             checkpoint_every=args.checkpoint_every,
+            roles=Roles.load(args.auth_file) if args.auth_file else None,
+            tls=TlsFiles(args.tls_cert, args.tls_key, args.tls_client_ca)
+            if args.tls_cert
+            else None,
             log=lambda line: print(line, flush=True),
         )
-    except (ConfigError, OSError) as error:
+    except (ConfigError, AuthError, OSError) as error:
         print(f"flappy-dist server: {error}", file=sys.stderr)
         return 2
     metrics = None
@@ -553,6 +597,30 @@ def serve(args) -> int:
         metrics.shutdown()
     server.stop(grace=args.grace)
     return 0
+
+
+def server_flags_problem(args) -> str | None:
+    """What is wrong with a server's flags, or None."""
+    import ipaddress
+
+    if args.checkpoint_every is not None and args.checkpoint_dir is None:
+        return "--checkpoint-every needs --checkpoint-dir"
+    if bool(args.tls_cert) != bool(args.tls_key):
+        return "give --tls-cert and --tls-key together"
+    if args.tls_client_ca and not args.tls_cert:
+        return "--tls-client-ca (mutual TLS) needs --tls-cert and --tls-key"
+    try:
+        loopback = args.host == "localhost" or ipaddress.ip_address(args.host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback and not args.auth_file and not args.insecure:
+        return (
+            f"--host {args.host} opens the server to a network, and without --auth-file anyone "
+            "who reaches its port may insert, sample, publish weights and empty tables. Give "
+            "--auth-file (tokens: `flappy-dist token new --role actor`) and, off a trusted "
+            "network, --tls-cert/--tls-key (`flappy-dist certs`); or --insecure to accept that"
+        )
+    return None
 
 
 def add_server_parser(roles) -> None:
@@ -592,6 +660,27 @@ def add_server_parser(roles) -> None:
         help="serve Prometheus metrics on http://HOST:PORT/metrics (default: none)",
     )
     server.add_argument(
+        "--auth-file",
+        metavar="FILE",
+        help="YAML of role -> token hashes (actor, learner, viewer): every call but health "
+        "needs a token whose role allows it (default: no tokens; loopback only, or --insecure)",
+    )
+    server.add_argument(
+        "--tls-cert", metavar="PEM", help="serve TLS with this certificate (default: plaintext)"
+    )
+    server.add_argument("--tls-key", metavar="PEM", help="the key of --tls-cert")
+    server.add_argument(
+        "--tls-client-ca",
+        metavar="PEM",
+        help="mutual TLS: clients need a certificate signed by this CA (default: not asked)",
+    )
+    server.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen on a non-loopback --host without --auth-file (anyone who reaches the port "
+        "may do anything)",
+    )
+    server.add_argument(
         "--checkpoint-dir",
         help="folder for checkpoints: the newest valid one is loaded at start, "
         "one is written at SIGTERM/SIGINT (default: no checkpoints)",
@@ -610,7 +699,7 @@ def stats(args) -> int:
     from flappy_dist.replay.client import ReplayClient, ReplayError
 
     try:
-        with ReplayClient(args.server, timeout=args.timeout) as client:
+        with ReplayClient(args.server, args.timeout, client_security(args)) as client:
             return table_stats.show(client, args.json, args.watch)
     except ReplayError as error:
         print(f"flappy-dist stats: {error}", file=sys.stderr)
@@ -770,22 +859,16 @@ def add_bench_learner_parser(targets) -> None:
 
 def health(args) -> int:
     """grpc.health.v1 Check of the replay service: exit 0 when it serves (a container probe)."""
-    import grpc
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from flappy_dist.replay.client import ReplayClient, ReplayError
 
-    from flappy_dist.replay.server import SERVICE
-
-    with grpc.insecure_channel(args.server) as channel:
-        try:
-            answer = health_pb2_grpc.HealthStub(channel).Check(
-                health_pb2.HealthCheckRequest(service=SERVICE), timeout=args.timeout
-            )
-        except grpc.RpcError as error:
-            print(f"flappy-dist health: {args.server}: {error.code().name}", file=sys.stderr)
-            return 1
-    status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
+    try:
+        with ReplayClient(args.server, args.timeout, client_security(args)) as client:
+            status = client.health()
+    except ReplayError as error:
+        print(f"flappy-dist health: {error}", file=sys.stderr)
+        return 1
     print(f"{args.server}: {status}")
-    return 0 if answer.status == health_pb2.HealthCheckResponse.SERVING else 1
+    return 0 if status == "SERVING" else 1
 
 
 def add_health_parser(roles) -> None:
@@ -799,11 +882,103 @@ def add_health_parser(roles) -> None:
     probe.set_defaults(run=health)
 
 
+def new_token(args) -> int:
+    import os
+
+    from flappy_dist.replay.auth import AuthError, add_token, new_token, token_hash
+
+    token = new_token()
+    try:
+        if args.auth_file:
+            add_token(args.auth_file, args.role, token_hash(token))
+        if args.out:
+            fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(token + "\n")
+    except (AuthError, OSError) as error:
+        print(f"flappy-dist token: {getattr(error, 'strerror', None) or error}", file=sys.stderr)
+        return 1
+    if not args.out:
+        print(
+            f"token for the {args.role} role (give it to the client with --token-file or "
+            f"${TOKEN_ENV}; it is stored nowhere else):\n{token}"
+        )
+    else:
+        print(f"wrote the {args.role} token to {args.out} (mode 600)")
+    line = f"  - {token_hash(token)}"
+    if args.auth_file:
+        print(f"added under {args.role}: in {args.auth_file}:\n{line}")
+    else:
+        print(f"add this line under `{args.role}:` in the server's --auth-file:\n{line}")
+    return 0
+
+
+def add_new_token_parser(roles) -> None:
+    token = roles.add_parser(
+        "token",
+        help="make a client token for a role, and the line of the server's auth file",
+        description="`token new --role ROLE` prints a new random token and the SHA-256 line "
+        "to add under ROLE in the server's --auth-file (the server keeps hashes only). Roles: "
+        "actor (insert, get params, report episodes), learner (also sample, set params, "
+        "checkpoint, reset, server info), viewer (server info).",
+    )
+    token.add_argument("action", choices=["new"], help="new: make a token")
+    token.add_argument("--role", required=True, choices=["actor", "learner", "viewer"])
+    token.add_argument("--out", metavar="FILE", help="write the token to FILE (mode 600)")
+    token.add_argument(
+        "--auth-file", metavar="FILE", help="also add its hash to this auth file (made if new)"
+    )
+    token.set_defaults(run=new_token)
+
+
+def make_certs(args) -> int:
+    from flappy_dist.replay.tls import make_certs as write_certs
+
+    hosts = [h.strip() for h in args.hosts.split(",") if h.strip()]
+    if not hosts:
+        print("flappy-dist certs: --hosts needs at least one name or address", file=sys.stderr)
+        return 2
+    try:
+        written = write_certs(args.dir, hosts, args.days)
+    except OSError as error:
+        print(f"flappy-dist certs: cannot write to {args.dir}: {error.strerror}", file=sys.stderr)
+        return 1
+    print(f"wrote {', '.join(p.name for p in written.values())} to {args.dir}")
+    print(
+        f"server: --tls-cert {written['server.pem']} --tls-key {written['server.key']} "
+        f"[--tls-client-ca {written['ca.pem']}]\n"
+        f"clients: --tls-ca {written['ca.pem']} "
+        f"[--tls-cert {written['client.pem']} --tls-key {written['client.key']}]"
+    )
+    return 0
+
+
+def add_make_certs_parser(roles) -> None:
+    certs = roles.add_parser(
+        "certs",
+        help="make a CA, a server certificate for --hosts and a client certificate (PEM)",
+        description="Write ca.pem (the CA; its key is not kept), server.pem/server.key (valid "
+        "for every name and IP address of --hosts) and client.pem/client.key (for mutual TLS) "
+        "into DIR.",
+    )
+    certs.add_argument("dir", metavar="DIR", help="folder to write the files into (made if new)")
+    certs.add_argument(
+        "--hosts",
+        required=True,
+        metavar="NAME,IP,...",
+        help="the names and addresses clients reach the server by, comma-separated",
+    )
+    certs.add_argument(
+        "--days", type=positive_int, default=365, help="days the certificates are valid (365)"
+    )
+    certs.set_defaults(run=make_certs)
+
+
 def take_checkpoint(args) -> int:
     from flappy_dist.replay.client import ReplayClient, ReplayError
 
     try:
-        with ReplayClient(args.server, timeout=args.timeout) as client:
+        with ReplayClient(args.server, args.timeout, client_security(args)) as client:
             print(client.checkpoint())
     except ReplayError as error:
         print(f"flappy-dist checkpoint: {error}", file=sys.stderr)
@@ -838,6 +1013,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_play_parser(roles)
     add_eval_parser(roles)
     add_export_model_parser(roles)
+    add_new_token_parser(roles)
+    add_make_certs_parser(roles)
     bench = roles.add_parser("bench", help="measure speed (prints figures, checks nothing)")
     targets = bench.add_subparsers(dest="target", metavar="TARGET", required=True)
     add_bench_env_parser(targets)
@@ -848,6 +1025,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    import os
+
+    # gRPC's C core logs every failed TLS handshake of a peer at INFO: the commands say it.
+    os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)

@@ -22,8 +22,8 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
               reward: {dtype: float32}
               terminal: {dtype: bool}
 
-``replay`` may also set the server's limits (``ServerLimits``): ``max_streams`` and
-``max_pending_insert_bytes``.
+``replay`` may also set the server's limits (``ServerLimits``): ``max_streams``,
+``max_pending_insert_bytes`` and ``max_batch_size``.
 
 A rate limiter with only ``min_size_to_sample`` is Reverb's MinSize. ``--set section.key=value``
 on the command line overrides one value (parsed as YAML: ``--set learner.batch_size=64``).
@@ -164,6 +164,7 @@ class ServerLimits:
 
     max_streams: int = 4096  # insert and sample streams open at once (each costs a few KB)
     max_pending_insert_bytes: int = 256 << 20  # insert requests received, not yet in a table
+    max_batch_size: int = 4096  # items one sample request may ask for in a batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,7 +181,7 @@ def replay_config(path, overrides: typing.Sequence[str] = ()) -> ReplayConfig:
     return ReplayConfig(tuple(_tables(data, path)), _limits(data, path))
 
 
-REPLAY_KEYS = {"tables", "max_streams", "max_pending_insert_bytes"}
+REPLAY_KEYS = {"tables", *(f.name for f in dataclasses.fields(ServerLimits))}
 
 
 def _limits(data: dict, path) -> ServerLimits:

@@ -219,9 +219,11 @@ def train(
     stop,
     timeout: float = 30.0,
     log=print,
+    security=None,
 ) -> Learner:
     """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set;
-    ``timeout`` for connecting and every unary call."""
+    ``timeout`` for connecting and every unary call; ``security`` (a replay.client.Security):
+    the token and TLS files to connect with."""
     from flappy_dist.replay.client import ReplayClient
 
     cfg = config.learner
@@ -234,7 +236,7 @@ def train(
         else:
             learner.load_state(load_checkpoint(path))
             log(f"learner: resumed from {path} at step {learner.step:,}")
-    with ReplayClient(address, timeout=timeout) as client:
+    with ReplayClient(address, timeout, security) as client:
         # Versions must rise past whatever the server holds (a learner started again).
         learner.version = max(learner.version, client.server_info().params.version)
 

@@ -7,6 +7,8 @@ import time
 import numpy as np
 
 from flappy_dist.launch import free_port
+from flappy_dist.proto import replay_pb2
+from flappy_dist.replay.chunk_codec import Field, encode_column
 
 SMALL_CONFIG = """
 replay:
@@ -85,3 +87,28 @@ def wait_until(predicate, timeout=10.0):
             return True
         time.sleep(0.05)
     return False
+
+
+def chunk(episode_id: int, steps: int = 3, seed: int = 0) -> replay_pb2.InsertRequest:
+    """A chunk of ``steps`` random steps opening an episode, with its steps - 1 items."""
+    obs = np.random.default_rng(seed).random((steps, 180), dtype=np.float32)
+    values = {
+        "obs": obs,
+        "action": np.zeros(steps, np.int64),
+        "reward": np.zeros(steps, np.float32),
+        "terminal": np.zeros(steps, bool),
+    }
+    columns = [
+        replay_pb2.Column(name=name, data=encode_column(Field(name, v.dtype, v.shape[1:]), v))
+        for name, v in values.items()
+    ]
+    return replay_pb2.InsertRequest(
+        table="experience",
+        episode_id=episode_id,
+        first_step=0,
+        steps=steps,
+        columns=columns,
+        items=list(range(steps - 1)),
+        request_id=episode_id,
+        timeout_s=600,
+    )

@@ -39,6 +39,8 @@ def flappy_dist(*args, timeout=300):
         ["bench", "learner", "--help"],
         ["bench", "scale", "--help"],
         ["health", "--help"],
+        ["token", "--help"],
+        ["certs", "--help"],
     ],
 )
 def test_help(args):

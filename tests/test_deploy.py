@@ -13,6 +13,7 @@ import yaml
 from flappy_dist.cli import build_parser
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+MOUNT = "/etc/flappy-dist-secrets/"  # where the pods mount the Secret
 KUBERNETES = "1.32.0"  # the schemas of the kubectl on these machines
 needs_kubectl = pytest.mark.skipif(shutil.which("kubectl") is None, reason="needs kubectl")
 
@@ -71,8 +72,30 @@ def test_kubernetes_manifests_render_and_validate(path):
         assert "limits" not in learner["resources"]
 
 
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory) -> set[str]:
+    """The files `make deploy-secrets` writes: what the Secret and Compose hold."""
+    folder = tmp_path_factory.mktemp("secrets")
+    made = subprocess.run(
+        ["make", "-s", "deploy-secrets", f"SECRETS={folder}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert made.returncode == 0, made.stdout + made.stderr
+    names = {p.name for p in folder.iterdir()}
+    assert {"ca.pem", "server.pem", "server.key", "auth.yaml", "actor.token"} <= names
+    assert "ca.key" not in names  # the CA's key is never handed out
+    return names
+
+
+def secret_files(args: list[str], mount: str) -> set[str]:
+    return {a.split("=", 1)[1][len(mount) :] for a in args if "=" + mount in a}
+
+
 @needs_kubectl
-def test_kubernetes_commands_ports_probes_and_configs_agree():
+def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
     docs = render("deploy/k8s")
     (service,) = [d for d in docs if d["kind"] == "Service"]
     (config_map,) = [d for d in docs if d["kind"] == "ConfigMap"]
@@ -85,8 +108,9 @@ def test_kubernetes_commands_ports_probes_and_configs_agree():
         "metrics": int(flag(args, "--metrics-port")),
     }
     for probe in (server["readinessProbe"], server["livenessProbe"]):
-        assert probe["grpc"]["port"] == ports["grpc"]
-    assert server["readinessProbe"]["grpc"]["service"] == "flappy_dist.v1.Replay"
+        check = flappy_args(probe["exec"]["command"])
+        assert check[0] == "health" and flag(check, "--server") == f"localhost:{ports['grpc']}"
+        assert secret_files(check, MOUNT) <= secrets
     served = {p["name"]: (p["port"], p["targetPort"]) for p in service["spec"]["ports"]}
     assert served == {"grpc": (ports["grpc"], "grpc"), "metrics": (ports["metrics"], "metrics")}
     address = f"{service['metadata']['name']}:{served['grpc'][0]}"
@@ -97,25 +121,41 @@ def test_kubernetes_commands_ports_probes_and_configs_agree():
             config.startswith("/etc/flappy-dist/")
             and config.rsplit("/", 1)[1] in config_map["data"]
         )
+        assert secret_files(args, MOUNT) <= secrets, name
         if name != "flappy-dist-server":
             assert flag(args, "--server") == address, name
+            assert flag(args, "--tls-ca") == MOUNT + "ca.pem"
+            assert (
+                flag(args, "--token-file")
+                == MOUNT + ("learner" if "learner" in name else "actor") + ".token"
+            )
+        else:
+            assert flag(args, "--auth-file") == MOUNT + "auth.yaml" and flag(args, "--tls-cert")
     assert set(config_map["data"]) == {"cpu.yaml", "paper.yaml"}
     assert config_map["data"]["cpu.yaml"] == (ROOT / "configs/cpu.yaml").read_text()
 
 
-def test_compose_commands_ports_and_health_check_agree():
+def test_compose_commands_ports_and_health_check_agree(secrets):
     compose = yaml.safe_load((ROOT / "deploy/compose.yaml").read_text())
     services = compose["services"]
     server = flappy_args(["flappy-dist", *services["server"]["command"]])
     port, metrics = flag(server, "--port"), flag(server, "--metrics-port")
     assert services["server"]["ports"] == [f"{port}:{port}", f"{metrics}:{metrics}"]
     check = services["server"]["healthcheck"]["test"]
-    assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"127.0.0.1:{port}"
+    assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"localhost:{port}"
+    assert set(compose["secrets"]) <= secrets
+    for name, secret in compose["secrets"].items():
+        assert secret["file"] == f"secrets/{name}"  # deploy/secrets, made by make deploy-secrets
+    for role, service in services.items():
+        given = secret_files(service.get("command", []), "/run/secrets/")
+        given |= secret_files(service.get("healthcheck", {}).get("test", []), "/run/secrets/")
+        assert given <= set(service.get("secrets", [])), role
     for role in ("learner", "actor"):
         args = flappy_args(["flappy-dist", *services[role]["command"]])
         assert flag(args, "--server") == f"server:{port}", role
         assert (ROOT / flag(args, "--config")).is_file()  # in the image at /app/configs
         assert services[role]["depends_on"]["server"]["condition"] == "service_healthy"
+        assert flag(args, "--token-file") == f"/run/secrets/{role}.token"
     assert flag(server, "--checkpoint-dir") == "/data/checkpoints"
     assert "checkpoints:/data/checkpoints" in services["server"]["volumes"]
     assert compose["x-flappy"]["build"]["dockerfile"] == "deploy/Dockerfile"

@@ -1,6 +1,6 @@
 """Actors on other hosts: a server, a learner and 3 actors, each in a network namespace of its
 own, joined by veth pairs to a bridge (in a namespace of its own too), reaching the server by
-its address, for a short training on tests/tiny.yaml.
+its address over TLS with a token per role, for a short training on tests/tiny.yaml.
 
 The kernel here has no netem, so the links are made bad with what there is: actor 1's link is
 slow (tc tbf, 5 Mbit/s), actor 3 reaches the server through tests/delay_proxy.py in its own
@@ -109,7 +109,7 @@ def lab():
         made.close()
 
 
-def stats(lab: Lab, host: str, server: str) -> dict:
+def stats(lab: Lab, host: str, server: str, secure: list[str]) -> dict:
     """``flappy-dist stats --json`` run on ``host`` against ``server``."""
     shown = subprocess.run(
         [
@@ -126,6 +126,7 @@ def stats(lab: Lab, host: str, server: str) -> dict:
             "--json",
             "--timeout",
             "5",
+            *secure,
         ],
         capture_output=True,
         text=True,
@@ -149,6 +150,17 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
         return logs[name].read_text()
 
     flappy = [sys.executable, "-m", "flappy_dist"]
+    keys = tmp_path / "keys"  # TLS for the server's address (and the proxy's), a token per role
+    hosts = f"{lab.address['server']},127.0.0.1"
+    subprocess.run([*flappy, "certs", str(keys), "--hosts", hosts], check=True, timeout=60)
+    for role in ("learner", "actor", "viewer"):
+        made = [*flappy, "token", "new", "--role", role, "--auth-file", str(keys / "auth.yaml")]
+        made += ["--out", str(keys / f"{role}.token")]
+        subprocess.run(made, check=True, timeout=60, stdout=subprocess.DEVNULL)
+
+    def secure(role: str) -> list[str]:
+        return ["--tls-ca", str(keys / "ca.pem"), "--token-file", str(keys / f"{role}.token")]
+
     # a slow link: actor 1's, at 5 Mbit/s
     subprocess.run(
         [
@@ -183,6 +195,12 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
             lab.address["server"],
             "--port",
             str(PORT),
+            "--auth-file",
+            str(keys / "auth.yaml"),
+            "--tls-cert",
+            str(keys / "server.pem"),
+            "--tls-key",
+            str(keys / "server.key"),
         )
         start(
             "actor3",
@@ -215,6 +233,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
                 str(100 * i),
                 "--timeout",
                 "60",
+                *secure("actor"),
             )
         learner = start(
             "learner",
@@ -231,6 +250,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
             "learner.train_steps=1000000",
             "--timeout",
             "60",
+            *secure("learner"),
         )
 
         def fleet(info) -> dict:
@@ -241,7 +261,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
 
         deadline = time.monotonic() + 180
         while True:
-            info = stats(lab, "learner", server)
+            info = stats(lab, "learner", server, secure("viewer"))
             playing = [a for a in info["actors"] if a["env_steps"] > 0]
             if len(playing) == 3 and train_step(info) > 20:
                 break
@@ -250,13 +270,14 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
         hosts = fleet(info)
         assert set(hosts) == {lab.address[h] for h in actors}  # each seen from its own host
         assert info["writers"] == 3 and info["samplers"] == 1
+        assert info["auth"]["tokens"] and info["auth"]["tls"]
 
         cut = lab.address["actor3"]
         before = hosts[cut]["env_steps"]
         lab.link("actor3", "down")
         cut_at, samples = time.monotonic(), []
         while time.monotonic() - cut_at < 15:
-            samples.append((time.monotonic(), stats(lab, "learner", server)))
+            samples.append((time.monotonic(), stats(lab, "learner", server, secure("viewer"))))
             time.sleep(1)
         lab.link("actor3", "up")
         during = samples[-1][1]
@@ -270,7 +291,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
 
         deadline = time.monotonic() + 90
         while True:  # actor 3 comes back by itself
-            info = stats(lab, "learner", server)
+            info = stats(lab, "learner", server, secure("viewer"))
             back = fleet(info)[cut]
             if back["env_steps"] > before + 100 and back["last_seen_seconds"] < 5:
                 break

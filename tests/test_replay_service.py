@@ -257,6 +257,7 @@ def test_stats_command(server):
     text = subprocess.run(run, capture_output=True, text=True, timeout=30).stdout
     assert "table experience: 12 / 10,000 items" in text and "samples/insert" in text
     assert "episodes: none reported yet" in text
+    assert "security: no tokens, plaintext; refused: 0 unauthenticated" in text
 
 
 def test_stats_of_a_server_that_is_not_there(tmp_path):

@@ -13,40 +13,14 @@ import urllib.request
 import grpc
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, free_port, step_obs, wait_until
+from replay_helpers import ServerProcess, chunk, free_port, step_obs, wait_until
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
-from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # spi 1, min_size 10, error_buffer 2: with nothing sampling, inserts block at 12 items.
 BLOCKING = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 2}"
-
-
-def chunk(episode_id: int, steps: int = 3, seed: int = 0) -> replay_pb2.InsertRequest:
-    """A chunk of ``steps`` random steps opening an episode, with its steps - 1 items."""
-    obs = np.random.default_rng(seed).random((steps, 180), dtype=np.float32)
-    values = {
-        "obs": obs,
-        "action": np.zeros(steps, np.int64),
-        "reward": np.zeros(steps, np.float32),
-        "terminal": np.zeros(steps, bool),
-    }
-    columns = [
-        replay_pb2.Column(name=name, data=encode_column(Field(name, v.dtype, v.shape[1:]), v))
-        for name, v in values.items()
-    ]
-    return replay_pb2.InsertRequest(
-        table="experience",
-        episode_id=episode_id,
-        first_step=0,
-        steps=steps,
-        columns=columns,
-        items=list(range(steps - 1)),
-        request_id=episode_id,
-        timeout_s=600,
-    )
 
 
 async def open_streams(address: str, count: int):

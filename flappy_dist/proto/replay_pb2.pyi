@@ -153,7 +153,7 @@ class ParamsInfo(_message.Message):
     def __init__(self, version: _Optional[int] = ..., size_bytes: _Optional[int] = ..., age_seconds: _Optional[float] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ServerInfoResponse(_message.Message):
-    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits")
+    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits", "auth")
     TABLES_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     WRITERS_FIELD_NUMBER: _ClassVar[int]
@@ -162,6 +162,7 @@ class ServerInfoResponse(_message.Message):
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     ACTORS_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
+    AUTH_FIELD_NUMBER: _ClassVar[int]
     tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
     params: ParamsInfo
     writers: int
@@ -170,21 +171,38 @@ class ServerInfoResponse(_message.Message):
     episodes: EpisodesInfo
     actors: _containers.RepeatedCompositeFieldContainer[ActorStatus]
     limits: ServerLimits
-    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ...) -> None: ...
+    auth: AuthInfo
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ...) -> None: ...
+
+class AuthInfo(_message.Message):
+    __slots__ = ("tokens", "tls", "mutual_tls", "unauthenticated", "permission_denied")
+    TOKENS_FIELD_NUMBER: _ClassVar[int]
+    TLS_FIELD_NUMBER: _ClassVar[int]
+    MUTUAL_TLS_FIELD_NUMBER: _ClassVar[int]
+    UNAUTHENTICATED_FIELD_NUMBER: _ClassVar[int]
+    PERMISSION_DENIED_FIELD_NUMBER: _ClassVar[int]
+    tokens: bool
+    tls: bool
+    mutual_tls: bool
+    unauthenticated: int
+    permission_denied: int
+    def __init__(self, tokens: _Optional[bool] = ..., tls: _Optional[bool] = ..., mutual_tls: _Optional[bool] = ..., unauthenticated: _Optional[int] = ..., permission_denied: _Optional[int] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_streams", "max_pending_insert_bytes", "pending_insert_bytes", "refused_streams", "refused_inserts")
+    __slots__ = ("max_streams", "max_pending_insert_bytes", "pending_insert_bytes", "refused_streams", "refused_inserts", "max_batch_size")
     MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
     MAX_PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
     PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
     REFUSED_STREAMS_FIELD_NUMBER: _ClassVar[int]
     REFUSED_INSERTS_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     max_streams: int
     max_pending_insert_bytes: int
     pending_insert_bytes: int
     refused_streams: int
     refused_inserts: int
-    def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ...) -> None: ...
+    max_batch_size: int
+    def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ..., max_batch_size: _Optional[int] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
     __slots__ = ("name", "envs", "env_steps", "param_version", "episodes", "host", "env_steps_per_second", "last_seen_seconds", "streams")

@@ -6,6 +6,7 @@ server's own status codes come back as ``ReplayError`` with its message.
 
 import dataclasses
 import itertools
+import pathlib
 import queue
 import threading
 import time
@@ -14,9 +15,16 @@ import grpc
 import numpy as np
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.auth import METADATA as TOKEN_METADATA
 from flappy_dist.replay.chunk_codec import Field, encode_column
-from flappy_dist.replay.server import ACTOR_METADATA, MAX_MESSAGE_BYTES, PARAMS_PIECE_BYTES
+from flappy_dist.replay.server import (
+    ACTOR_METADATA,
+    MAX_MESSAGE_BYTES,
+    PARAMS_PIECE_BYTES,
+    SERVICE,
+)
 from flappy_dist.replay.table import SampledRows, stack
+from flappy_dist.replay.tls import diagnose
 
 
 class ReplayError(RuntimeError):
@@ -54,27 +62,89 @@ def from_tensor(tensor: replay_pb2.Tensor) -> np.ndarray:
     return np.frombuffer(tensor.data, dtype=np.dtype(tensor.dtype)).reshape(tuple(tensor.shape))
 
 
+@dataclasses.dataclass(frozen=True)
+class Security:
+    """How a client proves who it is and checks the server: a bearer token, and TLS files
+    (PEM): the CA that signed the server's certificate, and the client's own certificate and
+    key for mutual TLS. All optional: nothing set is plaintext without a token (loopback)."""
+
+    token: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    def credentials(self) -> grpc.ChannelCredentials | None:
+        if self.tls_ca is None:
+            if self.tls_cert or self.tls_key:
+                raise ReplayError("a client certificate (--tls-cert/--tls-key) needs --tls-ca")
+            return None
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ReplayError("give --tls-cert and --tls-key together (mutual TLS), or neither")
+        return grpc.ssl_channel_credentials(
+            root_certificates=_read(self.tls_ca, "--tls-ca"),
+            private_key=_read(self.tls_key, "--tls-key") if self.tls_key else None,
+            certificate_chain=_read(self.tls_cert, "--tls-cert") if self.tls_cert else None,
+        )
+
+
+def _read(path: str, flag: str) -> bytes:
+    try:
+        return pathlib.Path(path).read_bytes()
+    except OSError as error:
+        raise ReplayError(f"cannot read {flag} {path}: {error.strerror}") from None
+
+
+class _Token(
+    grpc.UnaryUnaryClientInterceptor,
+    grpc.UnaryStreamClientInterceptor,
+    grpc.StreamUnaryClientInterceptor,
+    grpc.StreamStreamClientInterceptor,
+):
+    """Adds ``authorization: Bearer <token>`` to every call of a channel."""
+
+    def __init__(self, token: str):
+        self._metadata = ((TOKEN_METADATA, f"Bearer {token}"),)
+
+    def _details(self, details):
+        return details._replace(metadata=(*(details.metadata or ()), *self._metadata))
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._details(details), request)
+
+    intercept_unary_stream = intercept_unary_unary
+    intercept_stream_unary = intercept_unary_unary
+    intercept_stream_stream = intercept_unary_unary
+
+
 class ReplayClient:
     """A channel to one replay server."""
 
-    def __init__(self, address: str, timeout: float = 10.0):
+    def __init__(self, address: str, timeout: float = 10.0, security: Security | None = None):
         self.address = address
         self.timeout = timeout
+        security = security or Security()
         options = [
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             *CHANNEL_OPTIONS,
         ]
-        self.channel = grpc.insecure_channel(address, options=options)
+        credentials = security.credentials()
+        if credentials is None:
+            self.channel = grpc.insecure_channel(address, options=options)
+        else:
+            self.channel = grpc.secure_channel(address, credentials, options=options)
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout)
         except grpc.FutureTimeoutError:
             self.channel.close()
             raise ReplayError(
                 f"no replay server answered at {address} within {timeout:g} s: "
-                "is `flappy-dist server` running there, on that port?"
+                + diagnose(address, security, timeout)
             ) from None
-        self.stub = replay_pb2_grpc.ReplayStub(self.channel)
+        calls = self.channel
+        if security.token:
+            calls = grpc.intercept_channel(self.channel, _Token(security.token))
+        self.stub = replay_pb2_grpc.ReplayStub(calls)
 
     def close(self) -> None:
         self.channel.close()
@@ -90,6 +160,14 @@ class ReplayClient:
             return method(request, timeout=self.timeout)
         except grpc.RpcError as error:
             raise _error(self.address, error) from None
+
+    def health(self) -> str:
+        """The grpc.health.v1 status of the replay service (SERVING, NOT_SERVING, ...)."""
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        request = health_pb2.HealthCheckRequest(service=SERVICE)
+        answer = self._call(health_pb2_grpc.HealthStub(self.channel).Check, request)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
 
     def server_info(self) -> replay_pb2.ServerInfoResponse:
         return self._call(self.stub.ServerInfo, replay_pb2.ServerInfoRequest())

@@ -16,6 +16,9 @@ whole, so nothing half-written stays, and what was confirmed stays.
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
+import math
+import pathlib
 import threading
 import time
 
@@ -27,8 +30,9 @@ from grpc_health.v1.health import aio as health_aio
 from flappy_dist.config import ServerLimits
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay import checkpoint
+from flappy_dist.replay.auth import Roles
 from flappy_dist.replay.chunk_codec import ChunkError
-from flappy_dist.replay.episodes import EpisodeLog
+from flappy_dist.replay.episodes import MAX_TEXT, EpisodeLog
 from flappy_dist.replay.fleet import Fleet
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
@@ -38,12 +42,16 @@ SERVICE = "flappy_dist.v1.Replay"
 MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
 PARAMS_PIECE_BYTES = 1 << 20
 DEFAULT_TIMEOUT_S = 10.0
+MAX_TIMEOUT_S = 3600.0  # the longest a call may ask to wait for the rate limiter
 KEEP_CHECKPOINTS = 3
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
 SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
 # Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
 # cut link frees its streams); clients may ping every 5 s.
+MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
+MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
+MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
 KEEPALIVE_OPTIONS = [
     ("grpc.keepalive_time_ms", 20_000),
     ("grpc.keepalive_timeout_ms", 10_000),
@@ -51,6 +59,14 @@ KEEPALIVE_OPTIONS = [
     ("grpc.http2.min_recv_ping_interval_without_data_ms", 5_000),
     ("grpc.http2.max_ping_strikes", 0),
 ]
+
+
+def wait_limit(timeout_s: float) -> float:
+    """The wait a request asked for: DEFAULT_TIMEOUT_S if it gave none (or no number),
+    at most MAX_TIMEOUT_S."""
+    if not math.isfinite(timeout_s) or timeout_s <= 0:
+        return DEFAULT_TIMEOUT_S
+    return min(timeout_s, MAX_TIMEOUT_S)
 
 
 def fill_tensor(tensor: replay_pb2.Tensor, array: np.ndarray) -> None:
@@ -89,6 +105,64 @@ class _Wakeup:
         self.event = asyncio.Event()
 
 
+_HANDLERS = {
+    (False, False): grpc.unary_unary_rpc_method_handler,
+    (False, True): grpc.unary_stream_rpc_method_handler,
+    (True, False): grpc.stream_unary_rpc_method_handler,
+    (True, True): grpc.stream_stream_rpc_method_handler,
+}
+LOGGED_REFUSALS = 100  # refusals logged one by one; after that, one in every 1,000
+
+
+class AuthInterceptor(grpc.aio.ServerInterceptor):
+    """Lets a call through only if its token's role allows its method (health is open);
+    counts the refusals in ``auth`` (an AuthInfo) and logs them with the peer's address."""
+
+    def __init__(self, roles: Roles, auth: replay_pb2.AuthInfo, log):
+        self.roles, self.auth, self.log = roles, auth, log
+
+    async def intercept_service(self, continuation, details):
+        handler = await continuation(details)
+        verdict = self.roles.check(details.method, details.invocation_metadata or ())
+        if verdict.code is None or handler is None:
+            return handler
+        field = verdict.code.lower()
+        setattr(self.auth, field, getattr(self.auth, field) + 1)
+        refused = self.auth.unauthenticated + self.auth.permission_denied
+        code = getattr(grpc.StatusCode, verdict.code)
+
+        async def refuse(request, context):
+            if refused <= LOGGED_REFUSALS or refused % 1000 == 0:
+                self.log(f"refused {verdict.code} from {context.peer()}: {verdict.message}")
+            await context.abort(code, verdict.message)
+
+        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
+        return make(refuse, handler.request_deserializer, handler.response_serializer)
+
+
+@dataclasses.dataclass(frozen=True)
+class TlsFiles:
+    """The server's certificate and key (PEM), and the CA its clients' certificates must be
+    signed by (mutual TLS) or None."""
+
+    cert: str
+    key: str
+    client_ca: str | None = None
+
+    def credentials(self) -> grpc.ServerCredentials:
+        def read(path: str, flag: str) -> bytes:
+            try:
+                return pathlib.Path(path).read_bytes()
+            except OSError as error:
+                raise OSError(f"cannot read {flag} {path}: {error.strerror}") from None
+
+        return grpc.ssl_server_credentials(
+            [(read(self.key, "--tls-key"), read(self.cert, "--tls-cert"))],
+            root_certificates=read(self.client_ca, "--tls-client-ca") if self.client_ca else None,
+            require_client_auth=self.client_ca is not None,
+        )
+
+
 class ReplayService(replay_pb2_grpc.ReplayServicer):
     """The handlers; every method runs on the server's event loop."""
 
@@ -99,10 +173,14 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         limits: ServerLimits,
         loop: asyncio.AbstractEventLoop,
         checkpointer=None,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+        auth: replay_pb2.AuthInfo | None = None,
     ):
         self.tables = tables
         self.params = params
         self.limits = limits
+        self.max_message_bytes = max_message_bytes
+        self.auth = auth or replay_pb2.AuthInfo()  # the interceptor counts refusals in it
         self.checkpointer = checkpointer  # None: no --checkpoint-dir
         self.started = time.monotonic()
         self.writers = 0
@@ -124,7 +202,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         if table is None:
             await context.abort(
                 grpc.StatusCode.NOT_FOUND,
-                f"no table {name!r} on this server; its tables: {sorted(self.tables)}",
+                f"no table {name[:MAX_TEXT]!r} on this server; its tables: {sorted(self.tables)}",
             )
         return table
 
@@ -204,6 +282,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                     self.fleet.stream_closed(actor)
 
     async def _insert(self, table: Table, request, open_episodes: set, context) -> int:
+        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + 1:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and one item more "
+                f"than its steps; this one: {request.steps} steps, {len(request.items)} items",
+            )
         key = (request.table, request.episode_id)
         open_episodes.add(key)
         try:
@@ -220,7 +304,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         try:
             if not pending.done:
                 ready = lambda: table.advance(pending)  # noqa: E731
-                await self._wait(table, ready, request.timeout_s or DEFAULT_TIMEOUT_S, True)
+                await self._wait(table, ready, wait_limit(request.timeout_s), True)
         except DeadlineExceeded as error:
             await context.abort(
                 grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -243,13 +327,25 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             plans = table.try_draw(request.batch_size)
             return plans is not None
 
-        await self._wait(table, draw, request.timeout_s or DEFAULT_TIMEOUT_S, False)
+        await self._wait(table, draw, wait_limit(request.timeout_s), False)
         return await self._loop.run_in_executor(self._pool, sample_response, table, plans)
 
     async def SampleStream(self, request, context):
         table = await self._table(request.table, context)
-        if request.batch_size < 1:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "batch_size must be >= 1")
+        if not 1 <= request.batch_size <= self.limits.max_batch_size:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"batch_size must be from 1 to {self.limits.max_batch_size} "
+                f"(replay.max_batch_size), got {request.batch_size}",
+            )
+        size = request.batch_size * table.max_item_bytes
+        if size > self.max_message_bytes:
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"a batch of {request.batch_size} items may take {size:,} bytes, over this "
+                f"server's message limit of {self.max_message_bytes:,} (--max-message-mb): "
+                f"ask for at most {self.max_message_bytes // table.max_item_bytes} items",
+            )
         async with self._stream("samplers", context):
             # One batch ahead: the next is drawn and built while this one is on its way (a
             # closed stream leaves one drawn batch unsent, counted by the limiter).
@@ -297,7 +393,9 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 pending_insert_bytes=self.pending_insert_bytes,
                 refused_streams=self.refused_streams,
                 refused_inserts=self.refused_inserts,
+                max_batch_size=self.limits.max_batch_size,
             ),
+            auth=self.auth,
         )
 
     async def Reset(self, request, context):
@@ -323,6 +421,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                         grpc.StatusCode.RESOURCE_EXHAUSTED,
                         f"a parameter blob of {piece.total_bytes} bytes is over this server's "
                         f"limit of {self.params.max_bytes}",
+                    )
+                texts = [*piece.metadata.keys(), *piece.metadata.values()]
+                if len(piece.metadata) > MAX_METADATA or max(map(len, texts), default=0) > MAX_TEXT:
+                    await context.abort(
+                        grpc.StatusCode.INVALID_ARGUMENT,
+                        f"parameter metadata may hold {MAX_METADATA} entries of at most "
+                        f"{MAX_TEXT} characters each",
                     )
             elif piece.version not in (0, first.version):
                 await context.abort(
@@ -359,6 +464,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             )
 
     async def ReportEpisodes(self, request, context):
+        if len(request.episodes) > MAX_REPORT_EPISODES or len(request.status.name) > MAX_TEXT:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"a report carries at most {MAX_REPORT_EPISODES} episodes and an actor name of "
+                f"at most {MAX_TEXT} characters",
+            )
         try:
             self.episodes.add(request.episodes)
         except ValueError as error:
@@ -387,6 +498,8 @@ class ReplayServer:
         max_params_bytes: int = 1 << 30,
         checkpoint_dir=None,
         checkpoint_every: float | None = None,
+        roles: Roles | None = None,
+        tls: TlsFiles | None = None,
         log=print,
     ):
         self.tables = {config.name: Table(config) for config in tables}
@@ -408,9 +521,15 @@ class ReplayServer:
             *KEEPALIVE_OPTIONS,
         ]
         checkpointer = self.checkpoint if checkpoint_dir is not None else None
+        auth = replay_pb2.AuthInfo(
+            tokens=roles is not None, tls=tls is not None, mutual_tls=bool(tls and tls.client_ca)
+        )
+        limits = limits or ServerLimits()
         try:
             self.port = self._run(
-                self._build(host, port, options, limits or ServerLimits(), checkpointer)
+                self._build(
+                    host, port, options, limits, checkpointer, max_message_bytes, auth, roles, tls
+                )
             )
         except Exception:
             self._close_loop()
@@ -420,14 +539,22 @@ class ReplayServer:
     def _run(self, coroutine):
         return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
 
-    async def _build(self, host, port, options, limits, checkpointer) -> int:
-        self.service = ReplayService(self.tables, self.params, limits, self._loop, checkpointer)
-        self.grpc_server = grpc.aio.server(options=options)
+    async def _build(
+        self, host, port, options, limits, checkpointer, max_message_bytes, auth, roles, tls
+    ) -> int:
+        self.service = ReplayService(
+            self.tables, self.params, limits, self._loop, checkpointer, max_message_bytes, auth
+        )
+        interceptors = [AuthInterceptor(roles, auth, self.log)] if roles is not None else []
+        self.grpc_server = grpc.aio.server(options=options, interceptors=interceptors)
         replay_pb2_grpc.add_ReplayServicer_to_server(self.service, self.grpc_server)
         self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
         try:
-            bound = self.grpc_server.add_insecure_port(f"{host}:{port}")
+            if tls is None:
+                bound = self.grpc_server.add_insecure_port(f"{host}:{port}")
+            else:
+                bound = self.grpc_server.add_secure_port(f"{host}:{port}", tls.credentials())
         except RuntimeError:
             bound = 0
         if bound == 0:

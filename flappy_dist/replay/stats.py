@@ -70,6 +70,14 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         f"{limits['pending_insert_bytes']:,} of {limits['max_pending_insert_bytes']:,} bytes "
         f"(refused {limits['refused_inserts']:,})"
     ]
+    auth = info["auth"]
+    lines.append(
+        "security: "
+        + ("tokens with roles" if auth["tokens"] else "no tokens")
+        + (", mutual TLS" if auth["mutual_tls"] else ", TLS" if auth["tls"] else ", plaintext")
+        + f"; refused: {auth['unauthenticated']:,} unauthenticated, "
+        f"{auth['permission_denied']:,} not allowed by their role"
+    )
     params = info["params"]
     age = params["age_seconds"]
     lines.append(

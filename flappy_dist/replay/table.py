@@ -480,6 +480,14 @@ class Table:
     def size(self) -> int:
         return self._size
 
+    @property
+    def max_item_bytes(self) -> int:
+        """The most one sampled item adds to a response: its stack + 1 rows (when no other
+        item shares them), their indices, and its other fields."""
+        sig = self.signature
+        rows = (sig.stack + 1) * (sig.field(sig.stacked).nbytes(1) + 4)
+        return rows + sum(f.nbytes(1) for f in sig.fields if f.name != sig.stacked)
+
     def stats(self) -> dict:
         """Counters that explain the table's behaviour, as plain numbers."""
         with self._cond:

@@ -24,13 +24,21 @@ spec:
             - flappy-dist
             - actor
             - --server=flappy-dist-server:8000
+            - --tls-ca=/etc/flappy-dist-secrets/ca.pem
+            - --token-file=/etc/flappy-dist-secrets/actor.token
             - --config=/etc/flappy-dist/cpu.yaml
           resources:
             requests: {cpu: "1", memory: 1Gi}
           volumeMounts:
             - name: configs
               mountPath: /etc/flappy-dist
+            - name: secrets
+              mountPath: /etc/flappy-dist-secrets
+              readOnly: true
       volumes:
         - name: configs
           configMap:
             name: flappy-dist-configs
+        - name: secrets
+          secret:
+            secretName: flappy-dist-secrets

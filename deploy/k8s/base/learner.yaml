@@ -36,6 +36,8 @@ spec:
             - flappy-dist
             - learner
             - --server=flappy-dist-server:8000
+            - --tls-ca=/etc/flappy-dist-secrets/ca.pem
+            - --token-file=/etc/flappy-dist-secrets/learner.token
             - --config=/etc/flappy-dist/cpu.yaml
             - --run-dir=/data/run
             - --resume
@@ -46,6 +48,9 @@ spec:
               mountPath: /data/run
             - name: configs
               mountPath: /etc/flappy-dist
+            - name: secrets
+              mountPath: /etc/flappy-dist-secrets
+              readOnly: true
       volumes:
         - name: run
           persistentVolumeClaim:
@@ -53,3 +58,6 @@ spec:
         - name: configs
           configMap:
             name: flappy-dist-configs
+        - name: secrets
+          secret:
+            secretName: flappy-dist-secrets

@@ -1,5 +1,6 @@
 # The replay server: the one stateful process. Its checkpoints live on a PersistentVolumeClaim;
-# a restarted pod loads the newest. Probes use the standard grpc.health.v1 service.
+# a restarted pod loads the newest. Tokens and TLS come from the Secret flappy-dist-secrets
+# (make deploy-secrets k8s-secrets); probes use the standard grpc.health.v1 service.
 apiVersion: v1
 kind: Service
 metadata:
@@ -46,6 +47,9 @@ spec:
             - --config=/etc/flappy-dist/cpu.yaml
             - --host=0.0.0.0
             - --port=8000
+            - --auth-file=/etc/flappy-dist-secrets/auth.yaml
+            - --tls-cert=/etc/flappy-dist-secrets/server.pem
+            - --tls-key=/etc/flappy-dist-secrets/server.key
             - --checkpoint-dir=/data/checkpoints
             - --checkpoint-every=600
             - --metrics-port=9090
@@ -54,16 +58,23 @@ spec:
               containerPort: 8000
             - name: metrics
               containerPort: 9090
+          # grpc.health.v1 over TLS (Kubernetes' own gRPC probes speak plaintext only)
           readinessProbe:
-            grpc:
-              port: 8000
-              service: flappy_dist.v1.Replay
-            periodSeconds: 5
-          livenessProbe:
-            grpc:
-              port: 8000
-            initialDelaySeconds: 30
+            exec:
+              command: &health
+                - flappy-dist
+                - health
+                - --server=localhost:8000
+                - --tls-ca=/etc/flappy-dist-secrets/ca.pem
+                - --timeout=3
             periodSeconds: 10
+            timeoutSeconds: 5
+          livenessProbe:
+            exec:
+              command: *health
+            initialDelaySeconds: 30
+            periodSeconds: 20
+            timeoutSeconds: 5
             failureThreshold: 6
           resources:
             requests: {cpu: "2", memory: 2Gi}
@@ -73,10 +84,16 @@ spec:
               mountPath: /data/checkpoints
             - name: configs
               mountPath: /etc/flappy-dist
+            - name: secrets
+              mountPath: /etc/flappy-dist-secrets
+              readOnly: true
       volumes:
         - name: configs
           configMap:
             name: flappy-dist-configs
+        - name: secrets
+          secret:
+            secretName: flappy-dist-secrets  # make deploy-secrets k8s-secrets
   volumeClaimTemplates:
     - metadata:
         name: checkpoints

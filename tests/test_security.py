@@ -1,0 +1,507 @@
+"""The locked server, as a real process: tokens with roles on every RPC, TLS and mutual TLS,
+requests built to hurt it, and random and mutated requests of every RPC."""
+
+import os
+import subprocess
+import sys
+import time
+
+import grpc
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from replay_helpers import ServerProcess, chunk, free_port, step_obs, write_episode
+
+from flappy_dist.bench.replay import proc_rss_bytes
+from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.client import ReplayClient, ReplayError, Security
+
+ROLES = ("actor", "learner", "viewer")
+# Who may call what: the contract of the auth issue, written out (not read from the code).
+ALLOWED = {
+    "InsertStream": {"actor", "learner"},
+    "GetParams": {"actor", "learner"},
+    "ReportEpisodes": {"actor", "learner"},
+    "SampleStream": {"learner"},
+    "SetParams": {"learner"},
+    "Checkpoint": {"learner"},
+    "Reset": {"learner"},
+    "ServerInfo": {"learner", "viewer"},
+}
+REFUSED = (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED)
+
+
+def flappy_dist(*args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "flappy_dist", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory):
+    """An auth file with one token per role, and two sets of TLS files."""
+    folder = tmp_path_factory.mktemp("keys")
+    tokens = {}
+    for role in ROLES:
+        made = flappy_dist(
+            "token",
+            "new",
+            "--role",
+            role,
+            "--auth-file",
+            str(folder / "auth.yaml"),
+            "--out",
+            str(folder / f"{role}.token"),
+        )
+        assert made.returncode == 0, made.stderr
+        assert "sha256:" in made.stdout and "Traceback" not in made.stderr
+        tokens[role] = (folder / f"{role}.token").read_text().strip()
+        assert tokens[role] not in made.stdout  # written to the file, not shown
+    for name in ("tls", "other"):
+        made = flappy_dist("certs", str(folder / name), "--hosts", "localhost,127.0.0.1")
+        assert made.returncode == 0, made.stderr
+    return folder, tokens
+
+
+def tls_args(folder, mutual=False) -> list[str]:
+    args = [
+        "--tls-cert",
+        str(folder / "tls/server.pem"),
+        "--tls-key",
+        str(folder / "tls/server.key"),
+    ]
+    return args + (["--tls-client-ca", str(folder / "tls/ca.pem")] if mutual else [])
+
+
+@pytest.fixture(scope="module")
+def locked(keys, tmp_path_factory):
+    folder, tokens = keys
+    server = ServerProcess(
+        tmp_path_factory.mktemp("locked"),
+        10_000,
+        "{min_size_to_sample: 1}",
+        "--auth-file",
+        str(folder / "auth.yaml"),
+    )
+    with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
+        writer = client.writer("experience")
+        write_episode(writer, 30)
+        writer.close()
+    yield server, tokens
+    assert server.stop() == 0
+
+
+def call(channel, method: str, token: str | None):
+    """One call of ``method`` with a small valid request; returns its status code."""
+    stub = replay_pb2_grpc.ReplayStub(channel)
+    metadata = [("authorization", f"Bearer {token}")] if token else []
+    requests = {
+        "InsertStream": lambda: list(
+            stub.InsertStream(iter([chunk(77)]), metadata=metadata, timeout=10)
+        ),
+        "GetParams": lambda: list(
+            stub.GetParams(replay_pb2.GetParamsRequest(), metadata=metadata, timeout=10)
+        ),
+        "ReportEpisodes": lambda: stub.ReportEpisodes(
+            replay_pb2.ReportEpisodesRequest(), metadata=metadata, timeout=10
+        ),
+        "SampleStream": lambda: list(
+            stub.SampleStream(
+                replay_pb2.SampleRequest(table="experience", batch_size=2, batches=1),
+                metadata=metadata,
+                timeout=10,
+            )
+        ),
+        "SetParams": lambda: stub.SetParams(
+            iter([replay_pb2.ParamsPiece(version=1, total_bytes=1, data=b"x")]),
+            metadata=metadata,
+            timeout=10,
+        ),
+        "Checkpoint": lambda: stub.Checkpoint(
+            replay_pb2.CheckpointRequest(), metadata=metadata, timeout=10
+        ),
+        "Reset": lambda: stub.Reset(
+            replay_pb2.ResetRequest(table="no-such-table"), metadata=metadata, timeout=10
+        ),
+        "ServerInfo": lambda: stub.ServerInfo(
+            replay_pb2.ServerInfoRequest(), metadata=metadata, timeout=10
+        ),
+    }
+    try:
+        requests[method]()
+    except grpc.RpcError as error:
+        return error.code(), error.details()
+    return grpc.StatusCode.OK, ""
+
+
+def test_each_role_may_make_exactly_its_calls(locked):
+    server, tokens = locked
+    with grpc.insecure_channel(server.address) as channel:
+        for method, allowed in ALLOWED.items():
+            for role in ROLES:
+                code, details = call(channel, method, tokens[role])
+                if role in allowed:
+                    assert code not in REFUSED, (method, role, details)
+                else:
+                    assert code == grpc.StatusCode.PERMISSION_DENIED, (method, role, code)
+                    assert f"{method}: the {role} role may not call it" in details
+            code, details = call(channel, method, None)
+            assert code == grpc.StatusCode.UNAUTHENTICATED and "no token" in details, method
+            code, details = call(channel, method, "not-a-token")
+            assert code == grpc.StatusCode.UNAUTHENTICATED and "unknown token" in details
+    with ReplayClient(server.address, security=Security(token=tokens["viewer"])) as client:
+        assert client.health() == "SERVING"
+        auth = client.server_info().auth
+    shown = flappy_dist(
+        "stats",
+        "--server",
+        server.address,
+        env={**os.environ, "FLAPPY_DIST_TOKEN": tokens["viewer"]},
+    )
+    assert "security: tokens with roles, plaintext; refused: " in shown.stdout, shown.stderr
+    denied = sum(len(ROLES) - len(allowed) for allowed in ALLOWED.values())
+    assert auth.tokens and not auth.tls
+    assert (auth.unauthenticated, auth.permission_denied) == (2 * len(ALLOWED), denied)
+    with grpc.insecure_channel(server.address) as channel:  # probes need no token
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        answer = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(), timeout=5
+        )
+        assert answer.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_refusals_are_logged_with_the_peer_and_never_the_token(keys, tmp_path):
+    folder, tokens = keys
+    server = ServerProcess(
+        tmp_path, 100, "{min_size_to_sample: 1}", "--auth-file", str(folder / "auth.yaml")
+    )
+    with grpc.insecure_channel(server.address) as channel:
+        assert call(channel, "Reset", tokens["actor"])[0] == grpc.StatusCode.PERMISSION_DENIED
+        assert call(channel, "Reset", tokens["actor"] + "x")[0] == grpc.StatusCode.UNAUTHENTICATED
+    assert server.stop() == 0
+    log = server.process.stdout.read()
+    assert (
+        "refused PERMISSION_DENIED from ipv4:127.0.0.1:" in log and "Reset: the actor role" in log
+    )
+    assert "refused UNAUTHENTICATED from ipv4:127.0.0.1:" in log
+    assert tokens["actor"] not in log
+
+
+def test_actors_and_a_learner_train_with_tokens_over_tls(keys, tmp_path):
+    folder, tokens = keys
+    port = free_port()
+    server_args = ["--config", "tests/tiny.yaml", "--port", str(port)]
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "server",
+            *server_args,
+            "--auth-file",
+            str(folder / "auth.yaml"),
+            *tls_args(folder),
+        ],
+        stdout=subprocess.DEVNULL,
+    )
+    client_args = [
+        "--server",
+        f"127.0.0.1:{port}",
+        "--tls-ca",
+        str(folder / "tls/ca.pem"),
+        "--config",
+        "tests/tiny.yaml",
+    ]
+    actor = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flappy_dist",
+            "actor",
+            *client_args,
+            "--token-file",
+            str(folder / "actor.token"),
+        ],
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        learned = flappy_dist(
+            "learner",
+            *client_args,
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            "learner.train_steps=60",
+            env={**os.environ, "FLAPPY_DIST_TOKEN": tokens["learner"]},
+        )
+        assert learned.returncode == 0, learned.stdout[-2000:] + learned.stderr
+        assert "finished at step 60" in learned.stdout
+        assert actor.wait(60) == 0  # the learner's last publication told it to stop
+    finally:
+        for process in (actor, server):
+            if process.poll() is None:
+                process.terminate()
+                process.wait(30)
+
+
+def test_tls_and_mutual_tls_say_what_is_wrong(keys, tmp_path):
+    folder, tokens = keys
+    ca, other = str(folder / "tls/ca.pem"), str(folder / "other/ca.pem")
+    client_cert = {
+        "tls_cert": str(folder / "tls/client.pem"),
+        "tls_key": str(folder / "tls/client.key"),
+    }
+    for name in ("plain", "tls", "mutual"):
+        (tmp_path / name).mkdir()
+    plain = ServerProcess(tmp_path / "plain", 100, "{min_size_to_sample: 1}")
+    tls = ServerProcess(tmp_path / "tls", 100, "{min_size_to_sample: 1}", *tls_args(folder))
+    mutual = ServerProcess(
+        tmp_path / "mutual", 100, "{min_size_to_sample: 1}", *tls_args(folder, mutual=True)
+    )
+    try:
+
+        def connect(server, **security):
+            return ReplayClient(server.address, timeout=3, security=Security(**security))
+
+        with connect(tls, tls_ca=ca) as client:
+            assert client.server_info().auth.tls
+        with pytest.raises(ReplayError, match="uses TLS and this client does not: give --tls-ca"):
+            connect(tls)
+        with pytest.raises(ReplayError, match="does not check against --tls-ca"):
+            connect(tls, tls_ca=other)
+        with pytest.raises(ReplayError, match="speaks plaintext, not TLS: drop --tls-ca"):
+            connect(plain, tls_ca=ca)
+        with pytest.raises(ReplayError, match="requires a client certificate"):
+            connect(mutual, tls_ca=ca)
+        with connect(mutual, tls_ca=ca, **client_cert) as client:
+            assert client.server_info().auth.mutual_tls
+        shown = flappy_dist("stats", "--server", tls.address, "--timeout", "2")
+        assert (
+            shown.returncode == 1
+            and "Traceback" not in shown.stderr
+            and "I1216" not in shown.stderr
+        )
+        assert "uses TLS" in shown.stderr
+    finally:
+        for server in (plain, tls, mutual):
+            assert server.stop() == 0
+
+
+def test_a_server_on_a_network_address_wants_tokens_or_insecure(tmp_path):
+    refused = flappy_dist(
+        "server", "--config", "tests/tiny.yaml", "--host", "0.0.0.0", "--port", "0"
+    )
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "--auth-file" in refused.stderr and "--insecure" in refused.stderr
+    odd = flappy_dist("server", "--config", "tests/tiny.yaml", "--tls-cert", "x.pem")
+    assert odd.returncode == 2 and "give --tls-cert and --tls-key together" in odd.stderr
+
+
+def test_requests_built_to_hurt_are_refused_at_once_and_change_nothing(locked):
+    server, tokens = locked
+    metadata = [("authorization", f"Bearer {tokens['learner']}")]
+    with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
+        before = client.server_info()
+        client.set_params(b"weights", version=5)
+    rss = proc_rss_bytes(server.process.pid)
+    hostile = [
+        (
+            "SampleStream",
+            replay_pb2.SampleRequest(table="experience", batch_size=2**31 - 1),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "replay.max_batch_size",
+        ),
+        (
+            "SampleStream",
+            replay_pb2.SampleRequest(table="experience", batch_size=4096, timeout_s=float("nan")),
+            None,
+            None,
+        ),
+        (
+            "SetParams",
+            [replay_pb2.ParamsPiece(version=9, total_bytes=2**62, data=b"x")],
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "over this server's limit",
+        ),
+        (
+            "SetParams",
+            [
+                replay_pb2.ParamsPiece(version=7, total_bytes=20, data=b"a" * 10),
+                replay_pb2.ParamsPiece(version=8, data=b"b" * 10),
+            ],
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "one SetParams stream carries one version",
+        ),
+        (
+            "SetParams",
+            [
+                replay_pb2.ParamsPiece(
+                    version=9, total_bytes=1, data=b"x", metadata={str(i): "v" for i in range(100)}
+                )
+            ],
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "metadata may hold 64 entries",
+        ),
+        (
+            "ReportEpisodes",
+            replay_pb2.ReportEpisodesRequest(episodes=[replay_pb2.Episode()] * 20_000),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "at most 10000 episodes",
+        ),
+        (
+            "ReportEpisodes",
+            replay_pb2.ReportEpisodesRequest(status=replay_pb2.ActorStatus(name="x" * 10_000)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "actor name",
+        ),
+        (
+            "InsertStream",
+            [replay_pb2.InsertRequest(table="experience", episode_id=1, steps=2**30)],
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "at most 65536 steps",
+        ),
+        (
+            "InsertStream",
+            [
+                replay_pb2.InsertRequest(
+                    table="experience", episode_id=1, steps=1, items=list(range(100_000))
+                )
+            ],
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "100000 items",
+        ),
+        (
+            "Reset",
+            replay_pb2.ResetRequest(table="x" * 1_000_000),
+            grpc.StatusCode.NOT_FOUND,
+            "no table",
+        ),
+    ]
+    with grpc.insecure_channel(
+        server.address, options=[("grpc.max_send_message_length", -1)]
+    ) as channel:
+        stub = replay_pb2_grpc.ReplayStub(channel)
+        for method, request, code, message in hostile:
+            start = time.monotonic()
+            try:
+                answer = getattr(stub, method)(
+                    iter(request) if isinstance(request, list) else request,
+                    metadata=metadata,
+                    timeout=10,
+                )
+                if method in ("SampleStream", "InsertStream"):
+                    answer = next(iter(answer))
+                got, details = grpc.StatusCode.OK, ""
+            except grpc.RpcError as error:
+                got, details = error.code(), error.details()
+            assert time.monotonic() - start < 1.0, method
+            if code is None:  # a NaN timeout is taken as none: the batch comes
+                assert got == grpc.StatusCode.OK, details
+                continue
+            assert got == code and message in details, (method, got, details)
+            assert len(details) < 1000
+    with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
+        after = client.server_info()
+        assert client.get_params(0)[:2] == (5, b"weights")  # the params as they were
+    assert (after.tables[0].size, after.tables[0].inserts) == (
+        before.tables[0].size,
+        before.tables[0].inserts,
+    )
+    assert proc_rss_bytes(server.process.pid) - rss < 50 << 20
+
+
+RPCS = {
+    "InsertStream": (True, True),
+    "SampleStream": (False, True),
+    "ServerInfo": (False, False),
+    "Reset": (False, False),
+    "Checkpoint": (False, False),
+    "SetParams": (True, False),
+    "GetParams": (False, True),
+    "ReportEpisodes": (False, False),
+}
+VALID = {
+    "InsertStream": chunk(5).SerializeToString(),
+    "SampleStream": replay_pb2.SampleRequest(
+        table="experience", batch_size=4, batches=2
+    ).SerializeToString(),
+    "ServerInfo": b"",
+    "Reset": replay_pb2.ResetRequest(table="nope").SerializeToString(),
+    "Checkpoint": b"",
+    "SetParams": replay_pb2.ParamsPiece(version=3, total_bytes=2, data=b"ab").SerializeToString(),
+    "GetParams": replay_pb2.GetParamsRequest(newer_than=1).SerializeToString(),
+    "ReportEpisodes": replay_pb2.ReportEpisodesRequest(
+        episodes=[replay_pb2.Episode(actor="a", score=3)]
+    ).SerializeToString(),
+}
+
+
+def mutated(data: st.DataObject, method: str) -> bytes:
+    valid = bytearray(VALID[method])
+    if not valid or data.draw(st.booleans()):
+        return data.draw(st.binary(max_size=512))
+    for _ in range(data.draw(st.integers(1, 8))):
+        i = data.draw(st.integers(0, len(valid) - 1))
+        valid[i] = data.draw(st.integers(0, 255))
+    return bytes(valid)
+
+
+@pytest.mark.slow
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_random_and_mutated_requests_always_get_a_status_and_the_server_stays_up(locked, data):
+    server, tokens = locked
+    method = data.draw(st.sampled_from(sorted(RPCS)))
+    streaming_in, streaming_out = RPCS[method]
+    messages = [
+        mutated(data, method) for _ in range(data.draw(st.integers(1, 3)) if streaming_in else 1)
+    ]
+    metadata = [("authorization", f"Bearer {tokens['learner']}")]
+    channel = _fuzz_channel(server.address)
+    path = f"/flappy_dist.v1.Replay/{method}"
+    kind = {
+        (False, False): channel.unary_unary,
+        (False, True): channel.unary_stream,
+        (True, False): channel.stream_unary,
+        (True, True): channel.stream_stream,
+    }[RPCS[method]]
+    rpc = kind(path, request_serializer=None, response_deserializer=None)
+    try:
+        answer = rpc(iter(messages) if streaming_in else messages[0], metadata=metadata, timeout=15)
+        if streaming_out:
+            for _, _ in zip(range(3), answer, strict=False):
+                pass
+            answer.cancel()
+    except grpc.RpcError as error:
+        assert error.code() not in (
+            grpc.StatusCode.UNAVAILABLE,
+            grpc.StatusCode.DEADLINE_EXCEEDED,
+        ), (method, error.code(), error.details())
+    assert server.process.poll() is None
+
+
+_CHANNELS = {}
+
+
+def _fuzz_channel(address: str) -> grpc.Channel:
+    if address not in _CHANNELS:
+        _CHANNELS[address] = grpc.insecure_channel(address)
+    return _CHANNELS[address]
+
+
+def test_the_fuzzed_server_still_serves(locked):
+    """After everything above (in this module's order), the server answers as before."""
+    server, tokens = locked
+    with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
+        assert client.health() == "SERVING"
+        assert client.server_info().tables[0].name == "experience"
+        writer = client.writer("experience")
+        writer.begin_episode(step_obs(0))
+        writer.step(0, 0.0, True, step_obs(1))
+        writer.close()
+        assert writer.items_confirmed == 1
