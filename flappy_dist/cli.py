@@ -727,7 +727,7 @@ def add_stats_parser(roles) -> None:
 def bench_replay(args) -> int:
     from flappy_dist.bench import replay
 
-    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length)
+    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length, args.tls)
     print(json.dumps(result) if args.json else replay.format_table(result))
     return 0
 
@@ -763,6 +763,11 @@ def add_bench_replay_parser(targets) -> None:
         type=positive_int,
         default=64,
         help="steps per chunk the writer sends (default 64)",
+    )
+    replay.add_argument(
+        "--tls",
+        action="store_true",
+        help="measure again over TLS with a token, and print both and their ratios",
     )
     replay.set_defaults(run=bench_replay)
 

@@ -40,9 +40,10 @@ replay:
 
 
 @contextlib.contextmanager
-def server_process(folder, max_size: int, stack: int = 16):
+def server_process(folder, max_size: int, stack: int = 16, args: tuple = ()):
     """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
-    nothing throttles a measurement); yields (the process, its address), stops it after."""
+    nothing throttles a measurement) and ``args``; yields (the process, its address), stops
+    it after."""
     config = pathlib.Path(folder) / "replay.yaml"
     config.write_text(CONFIG.format(max_size=max_size, stack=stack))
     port = free_port()
@@ -56,6 +57,7 @@ def server_process(folder, max_size: int, stack: int = 16):
             str(config),
             "--port",
             str(port),
+            *args,
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -101,7 +103,7 @@ def proc_cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def write_all(address: str, data_path: str, chunk_length: int, results, start_env: int = 0):
+def write_all(address: str, data_path: str, chunk_length: int, results, security=None):
     """Writer process: every recorded game as an episode; reports items/s and flush latency."""
     from flappy_dist.replay.client import ReplayClient
 
@@ -112,10 +114,10 @@ def write_all(address: str, data_path: str, chunk_length: int, results, start_en
         data["rewards"],
         data["terminals"],
     )
-    with ReplayClient(address, timeout=30) as client:
+    with ReplayClient(address, 30, security) as client:
         writer = client.writer("experience", chunk_length=chunk_length)
         start = time.perf_counter()
-        for e in range(start_env, len(frames)):
+        for e in range(len(frames)):
             writer.begin_episode(frames[e, 0])
             for k in range(actions.shape[1]):
                 writer.step(actions[e, k], rewards[e, k], terminals[e, k], frames[e, k + 1])
@@ -138,11 +140,11 @@ def write_all(address: str, data_path: str, chunk_length: int, results, start_en
     )
 
 
-def sample_for(address: str, seconds: float, batch_size: int, results):
+def sample_for(address: str, seconds: float, batch_size: int, results, security=None):
     """Sampler process: batches for ``seconds``; reports sampled items per second."""
     from flappy_dist.replay.client import ReplayClient
 
-    with ReplayClient(address, timeout=30) as client:
+    with ReplayClient(address, 30, security) as client:
         sampler = client.sampler("experience", batch_size, prefetch=4)
         sampler.next()  # the stream is open and the table has items
         start, batches = time.perf_counter(), 0
@@ -155,68 +157,65 @@ def sample_for(address: str, seconds: float, batch_size: int, results):
     results.put({"items": batches * batch_size, "seconds": elapsed})
 
 
-def run(envs: int, steps: int, sample_seconds: float, chunk_length: int, log=sys.stderr) -> dict:
+def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security, log) -> dict:
+    """The figures of one server (started with ``args``) and clients (with ``security``)."""
     ctx = mp.get_context("spawn")
-    with tempfile.TemporaryDirectory() as tmp:
-        print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
-        data_path = os.path.join(tmp, "episodes.npz")
-        np.savez(data_path, **record_episodes(envs, steps))
-        with server_process(tmp, max_size=2 * envs * steps + 100_000) as (server, address):
-            results = ctx.Queue()
-            from flappy_dist.replay.client import ReplayClient
+    with server_process(tmp, 2 * items + 100_000, args=args) as (server, address):
+        results = ctx.Queue()
+        from flappy_dist.replay.client import ReplayClient
 
-            with ReplayClient(address, timeout=30) as client:
-                rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
-                print("filling the table ...", file=log, flush=True)
-                writer = ctx.Process(
-                    target=write_all, args=(address, data_path, chunk_length, results)
-                )
-                writer.start()
-                filled = results.get(timeout=600)
-                writer.join()
-                info = client.server_info().tables[0]
-                rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
-                fill_items = filled["items"]
-                print(
-                    f"  {fill_items / filled['seconds']:,.0f} inserts/s; sampling ...",
-                    file=log,
-                    flush=True,
-                )
-                sampler = ctx.Process(
-                    target=sample_for, args=(address, sample_seconds, 256, results)
-                )
-                sampler.start()
-                sampled = results.get(timeout=600)
-                sampler.join()
-                cpu2 = proc_cpu_seconds(server.pid)
-                print(
-                    f"  {sampled['items'] / sampled['seconds']:,.0f} samples/s; mixed ...",
-                    file=log,
-                    flush=True,
-                )
-                mixed_writer = ctx.Process(
-                    target=write_all, args=(address, data_path, chunk_length, results)
-                )
-                mixed_sampler = ctx.Process(
-                    target=sample_for, args=(address, sample_seconds, 256, results)
-                )
-                mixed_writer.start()
-                mixed_sampler.start()
-                mixed = [results.get(timeout=600), results.get(timeout=600)]
-                mixed_writer.join()
-                mixed_sampler.join()
-                mixed_w = next(m for m in mixed if "flush_p50_us" in m)
-                mixed_s = next(m for m in mixed if "flush_p50_us" not in m)
-                blob = np.random.default_rng(0).bytes(4_300_000)  # the paper model's size
-                push = []
-                pull = []
-                for version in range(1, 21):
-                    t = time.perf_counter()
-                    client.set_params(blob, version)
-                    push.append(time.perf_counter() - t)
-                    t = time.perf_counter()
-                    client.get_params(version - 1)
-                    pull.append(time.perf_counter() - t)
+        with ReplayClient(address, 30, security) as client:
+            rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+            print("filling the table ...", file=log, flush=True)
+            writer = ctx.Process(
+                target=write_all, args=(address, data_path, chunk_length, results, security)
+            )
+            writer.start()
+            filled = results.get(timeout=600)
+            writer.join()
+            info = client.server_info().tables[0]
+            rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+            fill_items = filled["items"]
+            print(
+                f"  {fill_items / filled['seconds']:,.0f} inserts/s; sampling ...",
+                file=log,
+                flush=True,
+            )
+            sampler = ctx.Process(
+                target=sample_for, args=(address, sample_seconds, 256, results, security)
+            )
+            sampler.start()
+            sampled = results.get(timeout=600)
+            sampler.join()
+            cpu2 = proc_cpu_seconds(server.pid)
+            print(
+                f"  {sampled['items'] / sampled['seconds']:,.0f} samples/s; mixed ...",
+                file=log,
+                flush=True,
+            )
+            mixed_writer = ctx.Process(
+                target=write_all, args=(address, data_path, chunk_length, results, security)
+            )
+            mixed_sampler = ctx.Process(
+                target=sample_for, args=(address, sample_seconds, 256, results, security)
+            )
+            mixed_writer.start()
+            mixed_sampler.start()
+            mixed = [results.get(timeout=600), results.get(timeout=600)]
+            mixed_writer.join()
+            mixed_sampler.join()
+            mixed_w = next(m for m in mixed if "flush_p50_us" in m)
+            mixed_s = next(m for m in mixed if "flush_p50_us" not in m)
+            blob = np.random.default_rng(0).bytes(4_300_000)  # the paper model's size
+            push = []
+            pull = []
+            for version in range(1, 21):
+                t = time.perf_counter()
+                client.set_params(blob, version)
+                push.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                client.get_params(version - 1)
+                pull.append(time.perf_counter() - t)
     inserts_per_s = fill_items / filled["seconds"]
     samples_per_s = sampled["items"] / sampled["seconds"]
     inserted = info.inserts  # the fill, then the chunks timed one by one
@@ -241,5 +240,42 @@ def run(envs: int, steps: int, sample_seconds: float, chunk_length: int, log=sys
     }
 
 
+RATIOS = ("inserts_per_s", "samples_per_s", "mixed_inserts_per_s", "mixed_samples_per_s")
+
+
+def secure(folder) -> tuple[tuple, object]:
+    """TLS files and a learner token in ``folder``: the server's flags and the clients'
+    Security."""
+    from flappy_dist.replay.auth import add_token, new_token, token_hash
+    from flappy_dist.replay.client import Security
+    from flappy_dist.replay.tls import make_certs
+
+    files = make_certs(pathlib.Path(folder) / "tls", ["127.0.0.1"])
+    token = new_token()
+    auth = pathlib.Path(folder) / "auth.yaml"
+    add_token(auth, "learner", token_hash(token))
+    args = ("--auth-file", str(auth), "--tls-cert", str(files["server.pem"]))
+    args += ("--tls-key", str(files["server.key"]))
+    return args, Security(token=token, tls_ca=str(files["ca.pem"]))
+
+
+def run(envs, steps, sample_seconds, chunk_length, tls=False, log=sys.stderr) -> dict:
+    """The figures on plaintext; with ``tls``, also over TLS with a token, side by side."""
+    with tempfile.TemporaryDirectory() as tmp:
+        print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
+        data_path = os.path.join(tmp, "episodes.npz")
+        np.savez(data_path, **record_episodes(envs, steps))
+        figures = (tmp, data_path, envs * steps, sample_seconds, chunk_length)
+        plain = measure(*figures, (), None, log)
+        if not tls:
+            return plain
+        print("the same over TLS, with a token ...", file=log, flush=True)
+        secured = measure(*figures, *secure(tmp), log)
+    ratios = {key: round(secured[key] / plain[key], 3) for key in RATIOS}
+    return {"plaintext": plain, "tls_with_token": secured, "tls_vs_plaintext": ratios}
+
+
 def format_table(result: dict) -> str:
+    if "plaintext" in result:
+        return "\n\n".join(f"{name}:\n{format_table(part)}" for name, part in result.items())
     return "\n".join(f"{key:28s} {value:>14,}" for key, value in result.items())
