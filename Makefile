@@ -4,24 +4,28 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 FD     := $(VENV)/bin/flappy-dist
 
-# Knobs of the run targets:  make actor SERVER=10.0.0.5:8000 N=16
-CONFIG     ?= configs/cpu.yaml
-SERVER     ?= 127.0.0.1:8000
+# Knobs of the run targets:  make actor SERVER=10.0.0.5:8000 N=16   (make help lists targets)
+CONFIG     ?= cpu
 HOST       ?= 127.0.0.1
 PORT       ?= 8000
-N          ?= 16
+SERVER     ?= $(HOST):$(PORT)
+N          ?=
 ACTORS     ?= 1
 MINUTES    ?= 10
-RUN_DIR    ?= runs/learner
+RUN_DIR    ?=
 # CHECKPOINT: the shipped model (docs/results.md), or e.g. paper:LIDAR_AVG_16steps_15px
 CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 
-.PHONY: install test test-fast lint proto bench-env bench-scale clean run server actor learner stats eval play \
+.PHONY: help install test test-fast lint proto bench-env bench-replay bench-learner bench-scale clean \
+        run server actor learner stats eval play plot tensorboard \
         k8s-render k8s-scale compose-up deploy-secrets k8s-secrets
 
-install: $(VENV)/.installed
+help:                  ## this list
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | expand -t 16
+
+install: $(VENV)/.installed  ## make .venv/ with everything the tests need
 
 # torch first, pinned to the CPU build on this disk: a looser range would pull a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -37,7 +41,7 @@ test: install          ## every test, slow ones included (what CI runs)
 test-fast: install     ## skip the tests marked slow
 	$(PY) -m pytest -q -m "not slow"
 
-lint: install
+lint: install          ## ruff check and format --check
 	$(VENV)/bin/ruff check flappy_dist tests protos
 	$(VENV)/bin/ruff format --check flappy_dist tests protos
 
@@ -47,17 +51,18 @@ proto: install         ## regenerate flappy_dist/proto/ from protos/
 bench-env: install     ## env speed against the reference, on one core
 	$(VENV)/bin/flappy-dist bench env
 
-run: install           ## server, ACTORS actors and a learner here, for MINUTES minutes
-	$(FD) run --config $(CONFIG) --actors $(ACTORS) --minutes $(MINUTES)
+run: install           ## server (on PORT), ACTORS actors and a learner here, for MINUTES minutes
+	$(FD) run --config $(CONFIG) --actors $(ACTORS) --minutes $(MINUTES) --port $(PORT) \
+	  $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
 server: install        ## the replay server on HOST:PORT
 	$(FD) server --config $(CONFIG) --host $(HOST) --port $(PORT)
 
-actor: install         ## one actor with N envs, writing to SERVER
-	$(FD) actor --server $(SERVER) --config $(CONFIG) --envs $(N)
+actor: install         ## one actor (N envs; default: the config's), writing to SERVER
+	$(FD) actor --server $(SERVER) --config $(CONFIG) $(if $(N),--envs $(N))
 
-learner: install       ## the learner, training from SERVER into RUN_DIR (resumes if it can)
-	$(FD) learner --server $(SERVER) --config $(CONFIG) --run-dir $(RUN_DIR) --resume
+learner: install       ## the learner, from SERVER into RUN_DIR (default runs/learner), resuming
+	$(FD) learner --server $(SERVER) --config $(CONFIG) --run-dir $(or $(RUN_DIR),runs/learner) --resume
 
 stats: install         ## the server's tables, limiter, params and actors' scores
 	$(FD) stats --server $(SERVER)
@@ -68,8 +73,20 @@ eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the s
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
 
+bench-replay: install  ## the replay server's speed and memory (--tls: also over TLS)
+	$(FD) bench replay
+
+bench-learner: install ## learner updates/s on batches in memory and from a server
+	$(FD) bench learner
+
 bench-scale: install   ## one server against 1 to 1,024 streams, then 16 actors and a learner
 	$(FD) bench scale
+
+plot: install          ## RUN_DIR/curve.csv as RUN_DIR/curve.png
+	$(FD) plot $(RUN_DIR)
+
+tensorboard: install   ## TensorBoard over runs/ on http://localhost:6006
+	$(VENV)/bin/tensorboard --logdir runs
 
 # deploy-secrets: a CA, the server's certificate for HOSTS, and a token per role, in SECRETS
 SECRETS    ?= deploy/secrets

@@ -33,6 +33,7 @@ from flappy_dist.replay.client import ReplayClient, ReplayError, Security, Write
 
 LOG_EVERY_S = 10.0  # progress lines
 REPORT_EVERY_S = 2.0  # the actor's status and its finished episodes, to the server
+WAIT_SAY_S = 5.0  # an actor held back this long says so, and again every WAIT_SAY_S
 INSERT_TIMEOUT_S = 600.0  # how long the rate limiter may hold a chunk back before it is an error
 
 
@@ -59,6 +60,7 @@ class Actor:
         self.episodes_done = 0
         self.recent_scores: list[int] = []  # of the last batch of episodes reported
         self._finished: list[dict] = []  # episodes not reported yet
+        self.writer = None  # the replay writer, once open
         self._report_lock = threading.Lock()
 
     def run(self) -> None:
@@ -69,7 +71,7 @@ class Actor:
         with ReplayClient(self.address, self.timeout, self.security) as client:
             reporter = threading.Thread(target=self._report_periodically, args=(client,))
             reporter.start()
-            writer = client.writer(
+            self.writer = writer = client.writer(
                 cfg.table,
                 cfg.chunk_length,
                 max_in_flight=max(8, n),
@@ -160,8 +162,18 @@ class Actor:
             self.stop.set()
 
     def _report_periodically(self, client: ReplayClient) -> None:
+        said = 0.0
+        self._report(client)  # at once: the fleet knows the actor from its first second
         while not self.stop.wait(REPORT_EVERY_S):
             self._report(client)
+            waiting = self.writer.waiting if self.writer is not None else None
+            now = time.monotonic()
+            if waiting and now - waiting[1] >= WAIT_SAY_S and now - said >= WAIT_SAY_S:
+                self.log(
+                    f"actor {self.name}: waiting for {waiting[0]} for {now - waiting[1]:.0f} s "
+                    f"({self.env_steps:,} env steps so far)"
+                )
+                said = now
 
     def _report(self, client: ReplayClient) -> None:
         """Send the actor's status and finished episodes; keep the episodes for the next report

@@ -114,8 +114,15 @@ def client_security(args):
     return Security(token, args.tls_ca, args.tls_cert, args.tls_key)
 
 
-def add_config_arguments(parser, default: str) -> None:
-    parser.add_argument("--config", default=default, help=f"YAML config (default {default})")
+def add_config_arguments(parser) -> None:
+    from flappy_dist.config import DEFAULT
+
+    parser.add_argument(
+        "--config",
+        default=DEFAULT,
+        help=f"a YAML config, or the name of one in configs/: cpu, paper (default {DEFAULT}: "
+        "configs/cpu.yaml, the same for every command)",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -134,6 +141,18 @@ def load_config(args):
     except ConfigError as error:
         print(f"flappy-dist {args.command}: {error}", file=sys.stderr)
         return None
+
+
+def output_problem(path_text: str) -> str | None:
+    """Why a file could not be written at ``path_text`` (checked before any work), or None."""
+    import os
+
+    folder = pathlib.Path(path_text).resolve().parent
+    if not folder.is_dir():
+        return f"cannot write {path_text}: the folder {folder} does not exist"
+    if not os.access(folder, os.W_OK):
+        return f"cannot write {path_text}: the folder {folder} is not writable"
+    return None
 
 
 # --- the commands: each one's flags beside its code ----------------------------------------
@@ -226,6 +245,10 @@ def export_model(args) -> int:
     from flappy_dist.agent import WeightsError, load_model
     from flappy_dist.agent.weights import model_record
 
+    problem = output_problem(args.output)
+    if problem:
+        print(f"flappy-dist export-model: {problem}", file=sys.stderr)
+        return 2
     try:
         model = load_model(args.source)
     except WeightsError as error:
@@ -281,7 +304,7 @@ def add_actor_parser(roles) -> None:
         "SIGTERM/SIGINT or when the learner publishes stop=1.",
     )
     add_server_arguments(actor, timeout=30.0)
-    add_config_arguments(actor, "configs/cpu.yaml")
+    add_config_arguments(actor)
     actor.add_argument(
         "--envs", type=positive_int, help="envs in this actor (default: the config's actor.envs)"
     )
@@ -300,7 +323,7 @@ def run_learner_command(args) -> int:
 
     import torch
 
-    from flappy_dist.learner import pick_device, train
+    from flappy_dist.learner import RunDirInUse, TableMismatch, pick_device, train
     from flappy_dist.replay.client import ReplayError
 
     config = load_config(args)
@@ -327,6 +350,9 @@ def run_learner_command(args) -> int:
             log=lambda line: print(line, flush=True),
             security=client_security(args),
         )
+    except (RunDirInUse, TableMismatch) as error:
+        print(f"flappy-dist learner: {error}", file=sys.stderr)
+        return 2
     except (ReplayError, TimeoutError) as error:
         print(f"flappy-dist learner: {error}", file=sys.stderr)
         return 1
@@ -342,7 +368,7 @@ def add_learner_parser(roles) -> None:
         "TensorBoard scalars into RUN_DIR/tensorboard. SIGTERM/SIGINT: checkpoint, then exit.",
     )
     add_server_arguments(learner, timeout=30.0)
-    add_config_arguments(learner, "configs/cpu.yaml")
+    add_config_arguments(learner)
     learner.add_argument(
         "--device",
         choices=["auto", "cpu", "cuda"],
@@ -368,6 +394,14 @@ def run_local(args) -> int:
     if load_config(args) is None:  # checked here, with every override, before any child starts
         return 2
     run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
+    if (run_dir / "config.yaml").exists() or any((run_dir / "checkpoints").glob("learner-*.pt")):
+        print(
+            f"flappy-dist run: {run_dir} holds an earlier run (its config.yaml or checkpoints): "
+            "give a fresh --run-dir, or none for runs/<date>-<time>; a learner continues a "
+            "stopped run with `flappy-dist learner --run-dir DIR --resume`",
+            file=sys.stderr,
+        )
+        return 2
     return launch(
         args.config,
         args.set,
@@ -376,6 +410,7 @@ def run_local(args) -> int:
         run_dir,
         args.eval_every,
         args.eval_episodes,
+        args.port,
     )
 
 
@@ -387,8 +422,15 @@ def add_run_parser(roles) -> None:
         "127.0.0.1; stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
         "TensorBoard logs and every process's log land in the run directory.",
     )
-    add_config_arguments(local, "configs/cpu.yaml")
+    add_config_arguments(local)
     local.add_argument("--actors", type=positive_int, default=1, help="actor processes (default 1)")
+    local.add_argument(
+        "--port",
+        type=port_number,
+        default=8000,
+        help="the server's port on 127.0.0.1, where `stats` looks by default (default 8000; "
+        "0: any free port)",
+    )
     budget = local.add_mutually_exclusive_group()
     budget.add_argument(
         "--train-steps", type=positive_int, help="stop after this many learner updates"
@@ -450,6 +492,10 @@ def run_play(args) -> int:
     from flappy_dist.play import play
 
     torch.set_num_threads(1)
+    problem = output_problem(args.out)
+    if problem:
+        print(f"flappy-dist play: {problem}", file=sys.stderr)
+        return 2
     try:
         model = load_model(args.checkpoint)
         result = play(
@@ -629,7 +675,7 @@ def add_server_parser(roles) -> None:
         help="run the replay server (tables from a config, a parameter table)",
         description="Run the replay server until SIGTERM or SIGINT.",
     )
-    add_config_arguments(server, "configs/paper.yaml")  # the server reads its replay section
+    add_config_arguments(server)
     server.add_argument(
         "--host",
         default="127.0.0.1",
@@ -1001,11 +1047,22 @@ def add_checkpoint_parser(roles) -> None:
     ckpt.set_defaults(run=take_checkpoint)
 
 
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("flappy-dist")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flappy-dist",
         description="Distributed actor-learner DQN that plays Flappy Bird from a 180-ray LIDAR.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     roles = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_server_parser(roles)
     add_checkpoint_parser(roles)

@@ -26,7 +26,8 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
 ``max_pending_insert_bytes`` and ``max_batch_size``.
 
 A rate limiter with only ``min_size_to_sample`` is Reverb's MinSize. ``--set section.key=value``
-on the command line overrides one value (parsed as YAML: ``--set learner.batch_size=64``).
+on the command line overrides one value (parsed as YAML: ``--set learner.batch_size=64``; a
+number indexes a list: ``--set replay.tables.0.max_size=50000``), and is checked like the file.
 """
 
 import dataclasses
@@ -45,12 +46,36 @@ class ConfigError(ValueError):
     """A config file that cannot be read, or a value in it that is not allowed."""
 
 
+CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"  # the repository's configs/
+DEFAULT = "cpu"  # every command's default --config: configs/cpu.yaml
+
+
+def find(name) -> pathlib.Path:
+    """A config by path, or by name (``cpu`` is configs/cpu.yaml), or by a path relative to
+    the repository (``configs/cpu.yaml`` from any folder)."""
+    path = pathlib.Path(name)
+    if path.exists():
+        return path
+    for candidate in (CONFIGS / f"{name}.yaml", CONFIGS.parent / path):
+        if not path.is_absolute() and candidate.exists():
+            return candidate
+    return path
+
+
+def names() -> list[str]:
+    """The configs that can be given by name."""
+    return sorted(p.stem for p in CONFIGS.glob("*.yaml"))
+
+
 def load_yaml(path) -> dict:
-    path = pathlib.Path(path)
+    path = find(path)
     try:
         data = yaml.safe_load(path.read_text())
     except OSError as error:
-        raise ConfigError(f"cannot read config {path}: {error.strerror}") from None
+        raise ConfigError(
+            f"cannot read config {path}: {error.strerror}; give a path, or a name of "
+            f"{CONFIGS}: {', '.join(names())}"
+        ) from None
     except yaml.YAMLError as error:
         raise ConfigError(f"config {path} is not valid YAML: {error}") from None
     if not isinstance(data, dict):
@@ -174,10 +199,11 @@ class ReplayConfig:
 
 
 def replay_config(path, overrides: typing.Sequence[str] = ()) -> ReplayConfig:
-    """The ``replay`` section of a config file (what a server reads), after ``--set``."""
-    data = load_yaml(path)
-    for assignment in overrides:
-        _override(data, assignment)
+    """The ``replay`` section of a config file (what a server reads), after ``--set``; the
+    other sections present are checked too (a bad value is an error wherever it is)."""
+    data = _data(path, overrides)
+    if set(data) - {"replay"}:  # a whole config: every value and how they fit together
+        _config(data, path)
     return ReplayConfig(tuple(_tables(data, path)), _limits(data, path))
 
 
@@ -340,9 +366,11 @@ def _dataclass_section(cls, value, where: str, minimum: int = 0):
 
 
 def _override(data: dict, assignment: str) -> None:
+    """Apply ``a.b.c=value`` (YAML value) to the config's data; a number indexes a list
+    (``replay.tables.0.max_size=50000``). The result is validated afterwards, like the file."""
     key, sep, text = assignment.partition("=")
     path = key.split(".")
-    if not sep or len(path) != 2 or not all(path):
+    if not sep or len(path) < 2 or not all(path):
         raise ConfigError(
             f"--set {assignment!r}: expected section.key=value, like learner.tau=0.01"
         )
@@ -350,22 +378,58 @@ def _override(data: dict, assignment: str) -> None:
         value = yaml.safe_load(text)
     except yaml.YAMLError as error:
         raise ConfigError(f"--set {assignment!r}: the value is not valid YAML ({error})") from None
-    section = data.setdefault(path[0], {})
-    if not isinstance(section, dict):
-        raise ConfigError(f"--set {assignment!r}: {path[0]} is not a mapping")
-    section[path[1]] = value
+    node = data
+    for depth, part in enumerate(path):
+        last = depth == len(path) - 1
+        where = ".".join(path[: depth + 1])
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ConfigError(
+                    f"--set {assignment!r}: {where}: expected an index below {len(node)}"
+                )
+            part = int(part)
+        elif not isinstance(node, dict):
+            raise ConfigError(f"--set {assignment!r}: {'.'.join(path[:depth])} is not a mapping")
+        if last:
+            node[part] = value
+        else:
+            if isinstance(node, dict) and node.get(part) is None:
+                node[part] = {}
+            node = node[part]
+
+
+SECTIONS = ("model", "actor", "learner", "replay")
+
+
+def _data(path, overrides) -> dict:
+    """The file's data with ``--set`` overrides applied, its sections checked."""
+    data = load_yaml(path)
+    for assignment in overrides:
+        _override(data, assignment)
+    unknown = set(data) - set(SECTIONS)
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown section(s) {sorted(unknown)}; allowed: {', '.join(SECTIONS)}"
+        )
+    return data
+
+
+def resolved_yaml(path, overrides: typing.Sequence[str] = ()) -> str:
+    """The config file with its ``--set`` overrides applied and checked, as YAML: what a run
+    directory keeps, so that the run can be repeated."""
+    data = _data(path, overrides)
+    _config(data, path)
+    return f"# {find(path)} with --set {' '.join(overrides) or '(none)'}\n" + yaml.safe_dump(
+        data, sort_keys=False
+    )
 
 
 def load(path, overrides: typing.Sequence[str] = ()) -> Config:
     """The whole config of a file, with ``section.key=value`` overrides applied."""
-    data = load_yaml(path)
-    unknown = set(data) - {"model", "actor", "learner", "replay"}
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown section(s) {sorted(unknown)}; allowed: actor, learner, model, replay"
-        )
-    for assignment in overrides:
-        _override(data, assignment)
+    return _config(_data(path, overrides), path)
+
+
+def _config(data: dict, path) -> Config:
     config = Config(
         model=_dataclass_section(ModelConfig, data.get("model"), f"{path}: model"),
         actor=_dataclass_section(ActorConfig, data.get("actor"), f"{path}: actor"),

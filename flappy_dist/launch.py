@@ -1,7 +1,8 @@
 """``flappy-dist run``: the replay server, N actors and the learner as child processes on
 127.0.0.1, one progress line, and a clean stop of every child at the end or on Ctrl-C.
 
-Everything lands in the run directory: ``logs/`` (one file per process), ``checkpoints/`` and
+Everything lands in the run directory: ``config.yaml`` (the config with its ``--set``
+overrides, which every child reads), ``logs/`` (one file per process), ``checkpoints/`` and
 ``tensorboard/`` (the learner's). The run ends when the learner has done its train steps (it
 tells the actors to stop), when ``minutes`` have passed, or on Ctrl-C/SIGTERM: then the
 learner is stopped first (it writes a checkpoint), the actors next, the server last. Unless
@@ -16,6 +17,7 @@ import sys
 import threading
 import time
 
+from flappy_dist.config import resolved_yaml
 from flappy_dist.curve import Curve
 from flappy_dist.replay.client import ReplayClient, ReplayError
 
@@ -71,19 +73,24 @@ def launch(
     run_dir,
     eval_every: float = 5.0,
     eval_episodes: int = 20,
+    port: int = 8000,
     log=print,
 ) -> int:
     """Run everything; ``eval_every`` minutes (0: never) the newest checkpoint is evaluated
-    on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py)."""
+    on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py). The server listens on
+    127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats`` finds it by default."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    sets = [a for o in overrides for a in ("--set", o)]
-    address = f"127.0.0.1:{free_port()}"
+    # Every child reads the one resolved config that the run directory keeps.
+    resolved = run_dir / "config.yaml"
+    resolved.write_text(resolved_yaml(config, overrides))
+    config = str(resolved)
+    address = f"127.0.0.1:{port or free_port()}"
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
     server = Child(
-        "server", ["server", "--config", config, "--port", address.split(":")[1], *sets], log_dir
+        "server", ["server", "--config", config, "--port", address.split(":")[1]], log_dir
     )
     children = [server]
     curve, outcome = None, None
@@ -99,7 +106,6 @@ def launch(
                     config,
                     "--run-dir",
                     str(run_dir),
-                    *sets,
                 ],
                 log_dir,
             )
@@ -116,7 +122,6 @@ def launch(
                             config,
                             "--seed",
                             str(1000 * i),
-                            *sets,
                         ],
                         log_dir,
                     )

@@ -29,6 +29,16 @@ from flappy_dist.agent.weights import model_record, to_bytes
 from flappy_dist.config import Config
 
 CHECKPOINT_GLOB = "learner-*.pt"
+
+
+class RunDirInUse(RuntimeError):
+    """A new run was pointed at the run directory of another."""
+
+
+class TableMismatch(RuntimeError):
+    """The server's table does not hold what the learner's config trains on."""
+
+
 KEEP_CHECKPOINTS = 3
 SAMPLE_TIMEOUT_S = 600.0  # the rate limiter may hold sampling back this long (actors warming up)
 POLL_S = 0.5  # how often a waiting learner looks at its stop flag
@@ -210,6 +220,29 @@ def _duration(seconds: float) -> str:
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
 
 
+def check_table(info, config: Config, address: str) -> None:
+    """The server's table must be the config's: the stack the model reads, the same fields."""
+    name = config.learner.table
+    mine = next(t for t in config.tables if t.name == name).signature
+    theirs = next((t for t in info.tables if t.name == name), None)
+    if theirs is None:
+        raise TableMismatch(
+            f"the server at {address} has no table {name!r} (its tables: "
+            f"{[t.name for t in info.tables]}): start it with the learner's config"
+        )
+    if (theirs.stack, theirs.stacked, dict(theirs.fields)) != (
+        mine.stack,
+        mine.stacked,
+        mine.described(),
+    ):
+        raise TableMismatch(
+            f"table {name!r} at {address} stacks {theirs.stack} steps of {theirs.stacked!r} with "
+            f"fields {dict(theirs.fields)}; this learner's config has {mine.stack} of "
+            f"{mine.stacked!r} (model.frames {config.model.frames}) with {mine.described()}: "
+            "give the server and the learner the same --config"
+        )
+
+
 def train(
     address: str,
     config: Config,
@@ -229,16 +262,22 @@ def train(
     cfg = config.learner
     learner = Learner(config, device)
     folder = run_dir / "checkpoints"
-    if resume:
-        path = newest_checkpoint(folder)
-        if path is None:
-            log(f"learner: --resume, but no checkpoint in {folder}: starting afresh")
-        else:
-            learner.load_state(load_checkpoint(path))
-            log(f"learner: resumed from {path} at step {learner.step:,}")
+    path = newest_checkpoint(folder)
+    if resume and path is None:
+        log(f"learner: --resume, but no checkpoint in {folder}: starting afresh")
+    elif resume:
+        learner.load_state(load_checkpoint(path))
+        log(f"learner: resumed from {path} at step {learner.step:,}")
+    elif path is not None:  # its checkpoints would be mixed with, and pruned with, ours
+        raise RunDirInUse(
+            f"{folder} holds the checkpoints of an earlier run (the newest: {path.name}): give "
+            "--resume to continue that run, or a fresh --run-dir"
+        )
     with ReplayClient(address, timeout, security) as client:
+        info = client.server_info()
+        check_table(info, config, address)
         # Versions must rise past whatever the server holds (a learner started again).
-        learner.version = max(learner.version, client.server_info().params.version)
+        learner.version = max(learner.version, info.params.version)
 
         def publish(stopping: bool = False) -> None:
             learner.version += 1

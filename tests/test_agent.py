@@ -120,7 +120,7 @@ def test_model_bytes_round_trip_exactly():
     assert again.config == model.config
     for a, b in zip(model.state_dict().values(), again.state_dict().values(), strict=True):
         assert torch.equal(a, b)
-    with pytest.raises(WeightsError, match="cannot read weights"):
+    with pytest.raises(WeightsError, match="not a flappy-dist model or learner checkpoint"):
         from_bytes(b"not a model")
 
 

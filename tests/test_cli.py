@@ -6,16 +6,18 @@ import subprocess
 import sys
 
 import pytest
+from replay_helpers import ServerProcess
 
 from flappy_dist.cli import SHIPPED_MODEL
 
 
-def flappy_dist(*args, timeout=300):
+def flappy_dist(*args, timeout=300, cwd=None):
     return subprocess.run(
         [sys.executable, "-m", "flappy_dist", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
+        cwd=cwd,
     )
 
 
@@ -96,6 +98,11 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
         ("actor", "actor.colour=red", "unknown key(s) ['colour']"),
         ("actor", "model.frames=12", "model.frames (12) must equal the stack"),
         ("server", "replay.tables=[]", "replay.tables: expected a list of tables, got []"),
+        ("learner", "lerner.batch_size=64", "unknown section(s) ['lerner']"),
+        ("server", "lerner.batch_size=64", "unknown section(s) ['lerner']"),
+        ("server", "model.frames=99", "model.frames (99) must equal the stack"),
+        ("server", "replay.tables.3.max_size=5", "replay.tables.3: expected an index below 1"),
+        ("server", "replay.tables.0.max_size=0", "max_size: expected a whole number >= 1"),
     ],
 )
 def test_a_bad_config_value_is_named_at_start(command, override, message):
@@ -104,9 +111,55 @@ def test_a_bad_config_value_is_named_at_start(command, override, message):
     assert message in result.stderr
 
 
+def test_a_config_is_found_by_name_from_any_folder_and_a_missing_one_is_named(tmp_path):
+    found = flappy_dist(
+        "learner",
+        "--config",
+        "cpu",
+        "--server",
+        "127.0.0.1:1",
+        "--timeout",
+        "0.5",
+        "--run-dir",
+        str(tmp_path / "run"),
+        cwd=tmp_path,
+    )
+    assert found.returncode == 1 and "no replay server answered" in found.stderr
+    also = flappy_dist(
+        "learner",
+        "--config",
+        "configs/cpu.yaml",
+        "--server",
+        "127.0.0.1:1",
+        "--timeout",
+        "0.5",
+        cwd=tmp_path,
+    )
+    assert also.returncode == 1 and "no replay server answered" in also.stderr
+    missing = flappy_dist("server", "--config", "cpuu", cwd=tmp_path)
+    assert missing.returncode == 2 and "cannot read config cpuu" in missing.stderr
+    assert "cpu, paper" in missing.stderr and "Traceback" not in missing.stderr
+
+
+def test_a_learner_refuses_the_run_directory_of_another_run(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "learner-000200000.pt").write_bytes(b"an earlier run")
+    refused = flappy_dist("learner", "--run-dir", str(tmp_path), "--server", "127.0.0.1:1")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "learner-000200000.pt" in refused.stderr and "--resume" in refused.stderr
+
+
 def test_run_checks_its_step_budget_against_the_config_before_starting_anything(tmp_path):
     result = flappy_dist(
-        "run", "--config", "configs/cpu.yaml", "--train-steps", "500", "--run-dir", str(tmp_path)
+        "run",
+        "--config",
+        "configs/cpu.yaml",
+        "--train-steps",
+        "500",
+        "--run-dir",
+        str(tmp_path),
+        "--port",
+        "0",
     )
     assert result.returncode == 2 and "warmup_steps (1000) must be < train_steps (500)" in (
         result.stderr
@@ -296,3 +349,67 @@ def test_make_play_uses_the_shipped_model_which_flies(tmp_path):
     assert played.returncode == 0, played.stderr
     result = json.loads(played.stdout)
     assert result["crashes"]["limit"] >= 12 and result["mean_score"] >= 7
+
+
+def test_a_learner_whose_config_does_not_match_the_servers_table_names_both(tmp_path):
+    server = ServerProcess(tmp_path)  # stack 4
+    try:
+        refused = flappy_dist(
+            "learner",
+            "--config",
+            "cpu",
+            "--server",
+            server.address,
+            "--run-dir",
+            str(tmp_path / "run"),
+        )
+    finally:
+        assert server.stop() == 0
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "stacks 4 steps of 'obs'" in refused.stderr
+    assert "this learner's config has 8 of 'obs' (model.frames 8)" in refused.stderr
+
+
+def test_makefile_knobs_reach_their_commands_and_make_help_lists_the_targets():
+    def dry(*args: str) -> str:
+        root = pathlib.Path(__file__).resolve().parent.parent
+        done = subprocess.run(
+            ["make", "--no-print-directory", "-n", *args], cwd=root, capture_output=True, text=True
+        )
+        return done.stdout.replace("\\\n", " ")
+
+    assert "actor --server 127.0.0.1:9000 --config cpu" in dry("actor", "PORT=9000")
+    assert "--envs" not in dry("actor") and "--envs 4" in dry("actor", "N=4")
+    assert "--port 8000" in dry("run") and "stats --server 127.0.0.1:8000" in dry("stats")
+    assert "--run-dir x" in dry("run", "RUN_DIR=x") and "--actors 3" in dry("run", "ACTORS=3")
+    assert "--config paper" in dry("learner", "CONFIG=paper")
+    listed = subprocess.run(
+        ["make", "--no-print-directory", "-s", "help"], capture_output=True, text=True
+    ).stdout
+    for target in ("run", "stats", "bench-replay", "tensorboard", "k8s-render", "plot"):
+        assert f"\n{target} " in "\n" + listed, target
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["export-model", str(SHIPPED_MODEL), "no-such-dir/x.pt"], "no-such-dir"),
+        (["play", "--out", "no-such-dir/x.gif", "--max-steps", "5"], "does not exist"),
+        (
+            ["eval", "--checkpoint", "configs/cpu.yaml", "--episodes", "1"],
+            "not a flappy-dist model",
+        ),
+    ],
+)
+def test_a_wrong_path_is_a_message_not_a_traceback(args, message):
+    result = flappy_dist(*args, timeout=120)
+    assert result.returncode in (1, 2) and "Traceback" not in result.stderr
+    assert message in result.stderr and "weights_only" not in result.stderr
+
+
+def test_eval_takes_a_run_directory_and_plays_its_best_checkpoint(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "best.pt").write_bytes(SHIPPED_MODEL.read_bytes())
+    shown = flappy_dist("eval", "--checkpoint", str(tmp_path), "--episodes", "2", "--json")
+    assert shown.returncode == 0, shown.stderr
+    assert len(json.loads(shown.stdout)["scores"]) == 2

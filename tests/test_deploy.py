@@ -77,7 +77,7 @@ def secrets(tmp_path_factory) -> set[str]:
     """The files `make deploy-secrets` writes: what the Secret and Compose hold."""
     folder = tmp_path_factory.mktemp("secrets")
     made = subprocess.run(
-        ["make", "-s", "deploy-secrets", f"SECRETS={folder}"],
+        ["make", "--no-print-directory", "-s", "deploy-secrets", f"SECRETS={folder}"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -165,7 +165,11 @@ def test_compose_commands_ports_and_health_check_agree(secrets):
 def test_makefile_deploy_targets_reach_their_commands():
     def dry(*args: str) -> str:
         return subprocess.run(
-            ["make", "-n", *args], cwd=ROOT, capture_output=True, text=True, timeout=30
+            ["make", "--no-print-directory", "-n", *args],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
         ).stdout
 
     assert "kubectl scale deployment/flappy-dist-actor --replicas=64" in dry(

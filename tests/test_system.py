@@ -66,9 +66,12 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
             assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
                 tmp_path, "learner"
             )
-            info = client.server_info()
-            assert info.writers == 2  # two actors of 4 envs: one insert stream each
-            assert sorted((a.envs, a.streams) for a in info.actors) == [(4, 1), (4, 1)]
+
+            def fleet():
+                return sorted((a.envs, a.streams) for a in client.server_info().actors)
+
+            assert wait_until(lambda: fleet() == [(4, 1), (4, 1)], timeout=10), fleet()
+            assert client.server_info().writers == 2  # two actors of 4 envs: a stream each
             learner.send_signal(signal.SIGTERM)  # stopped mid-run: a checkpoint, actors go on
             assert learner.wait(60) == 0, log_of(tmp_path, "learner")
             stopped_at = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))["step"]
@@ -138,6 +141,8 @@ def test_an_actor_rides_out_a_server_restart(tmp_path):
             actor = start(tmp_path, "actor", "actor", "--server", address, "--config", CONFIG)
             # No learner: the limiter lets 150 items in (8 x 150 = max_diff 1200), then holds.
             assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60)
+            held = "waiting for the table's rate limiter for"  # said every 5 s, not silent
+            assert wait_until(lambda: held in log_of(tmp_path, "actor"), timeout=30)
         server.send_signal(signal.SIGKILL)
         server.wait(10)
         server = start(tmp_path, "server-again", *server_args)
@@ -165,7 +170,8 @@ def test_an_actor_whose_server_is_gone_stops_at_sigterm(tmp_path):
             assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60)
         server.send_signal(signal.SIGKILL)
         server.wait(10)
-        time.sleep(2)  # the actor's writer is reconnecting now (for up to 600 s)
+        lost = "waiting for the lost server for"  # the writer reconnects (for up to 600 s)
+        assert wait_until(lambda: lost in log_of(tmp_path, "actor"), timeout=30)
         actor.send_signal(signal.SIGTERM)
         start_wait = time.monotonic()
         assert actor.wait(30) == 0, log_of(tmp_path, "actor")
@@ -186,6 +192,8 @@ def run_argv(run_dir, *args) -> list[str]:
         CONFIG,
         "--run-dir",
         str(run_dir),
+        "--port",
+        "0",  # never 8000 in tests
         *args,
     ]
 
@@ -227,14 +235,6 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert not (run / "evaluating.pt").exists()
 
 
-SMALLER_TABLE = (
-    "replay.tables=[{name: experience, max_size: 12345, rate_limiter: {samples_per_insert: 8,"
-    " min_size_to_sample: 100, error_buffer: 400}, signature: {stack: 4, fields: {obs: {dtype:"
-    " float32, shape: [180]}, action: {dtype: int64}, reward: {dtype: float32}, terminal:"
-    " {dtype: bool}}}}]"
-)
-
-
 def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
     # Far more updates than 18 s allow: the minutes end the run, not the learner.
     done = run_command(
@@ -246,11 +246,16 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
         "--set",
         "learner.train_steps=100000",
         "--set",
-        SMALLER_TABLE,  # reaches the server too
+        "replay.tables.0.max_size=12345",  # a list item's value; it reaches the server too
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0.3 minutes are up" in done.stdout
     assert "experience (max_size 12345)" in (tmp_path / "run" / "logs" / "server.log").read_text()
+    kept = (tmp_path / "run" / "config.yaml").read_text()  # the run's config, as resolved
+    assert "max_size: 12345" in kept and "train_steps: 100000" in kept
+    again = run_command(tmp_path, "--minutes", "0.1")  # the directory belongs to that run
+    assert again.returncode == 2 and "holds an earlier run" in again.stderr
+    assert "Traceback" not in again.stderr
     learner_log = (tmp_path / "run" / "logs" / "learner.log").read_text()
     assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
     assert newest_checkpoint(tmp_path / "run" / "checkpoints") is not None

@@ -43,20 +43,32 @@ def from_bytes(blob: bytes, where: str = "published weights") -> MotionTransform
     try:
         record = torch.load(io.BytesIO(blob), weights_only=True)
     except Exception as error:  # torch raises many kinds on a bad pickle
-        raise WeightsError(f"{where}: cannot read weights ({error})") from None
+        raise WeightsError(  # torch's own message is advice about unpickling, not for users
+            f"{where}: not a flappy-dist model or learner checkpoint (torch.load: "
+            f"{type(error).__name__})"
+        ) from None
     return model_from_record(record, where)
 
 
 def load_model(spec: str) -> MotionTransformer:
-    """The model of ``paper:NAME``, a Keras ``.h5`` file, or one of our ``.pt`` files."""
+    """The model of ``paper:NAME``, a Keras ``.h5`` file, one of our ``.pt`` files, or a run
+    directory (its best.pt, else its newest checkpoint)."""
     try:
         if spec.startswith("paper:"):
             return load_keras_weights(paper_weights_path(spec.removeprefix("paper:")))
         path = pathlib.Path(spec)
+        if path.is_dir():  # a run directory: its best, else its newest checkpoint
+            found = [path / "best.pt", *sorted((path / "checkpoints").glob("learner-*.pt"))[-1:]]
+            found = [f for f in found if f.is_file()]
+            if not found:
+                raise WeightsError(
+                    f"checkpoint {spec}: a folder without best.pt or checkpoints/learner-*.pt"
+                )
+            path = found[0]
         if not path.is_file():
             raise WeightsError(f"checkpoint {spec}: no such file (or use paper:NAME)")
         if path.suffix == ".h5":
             return load_keras_weights(path)
-        return from_bytes(path.read_bytes(), spec)
+        return from_bytes(path.read_bytes(), str(path))
     except (KerasWeightsError, ConfigError) as error:
         raise WeightsError(str(error)) from None

@@ -88,7 +88,14 @@ class ServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -110,6 +117,9 @@ class TableInfo(_message.Message):
     EPISODES_STARTED_FIELD_NUMBER: _ClassVar[int]
     INSERTABLE_NOW_FIELD_NUMBER: _ClassVar[int]
     SAMPLEABLE_NOW_FIELD_NUMBER: _ClassVar[int]
+    STACK_FIELD_NUMBER: _ClassVar[int]
+    STACKED_FIELD_NUMBER: _ClassVar[int]
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -131,7 +141,10 @@ class TableInfo(_message.Message):
     episodes_started: int
     insertable_now: int
     sampleable_now: int
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ...) -> None: ...
+    stack: int
+    stacked: str
+    fields: _containers.ScalarMap[str, str]
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")

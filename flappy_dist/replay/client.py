@@ -341,6 +341,7 @@ class Writer:
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
         self.reconnects = 0
+        self.waiting: tuple[str, float] | None = None  # (for what, since when) a send waits
         self._episodes: dict[int, _Episode] = {}  # by env
         self._open_stream()
 
@@ -449,21 +450,27 @@ class Writer:
     def _acquire(self) -> None:
         """Wait for room in flight; reconnect if the stream broke, raise on other errors."""
         deadline = time.monotonic() + self.timeout
-        while True:
-            if self._error is not None:
-                if self._error.code not in self.RECONNECT:
-                    raise self._error
-                self._reconnect()
-            if self._in_flight.acquire(timeout=self._wait_slice(deadline)):
-                if self._error is None:
-                    return
-                continue  # woken by a broken stream
-            if time.monotonic() < deadline:
-                continue
-            raise ReplayError(
-                f"replay server {self.client.address} confirmed nothing for "
-                f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
-            )
+        try:
+            while True:
+                if self._error is not None:
+                    if self._error.code not in self.RECONNECT:
+                        raise self._error
+                    self.waiting = ("the lost server", time.monotonic())
+                    self._reconnect()
+                if self._in_flight.acquire(timeout=self._wait_slice(deadline)):
+                    if self._error is None:
+                        return
+                    continue  # woken by a broken stream
+                if self.waiting is None:
+                    self.waiting = ("the table's rate limiter", time.monotonic())
+                if time.monotonic() < deadline:
+                    continue
+                raise ReplayError(
+                    f"replay server {self.client.address} confirmed nothing for "
+                    f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
+                )
+        finally:
+            self.waiting = None
 
     def _wait_slice(self, deadline: float) -> float:
         """How long to wait before looking again; WriterCancelled once cancelled."""

@@ -2,9 +2,12 @@
 
 The service runs on one asyncio event loop (``grpc.aio``): an open stream costs a coroutine and
 a few KB, never a thread, so one server holds thousands of actors. Calls that the rate limiter
-holds back await a wake-up from their table; decompressing sampled rows runs in a small thread
-pool. Limits that remain (``ServerLimits``: open streams, insert bytes pending) answer
-RESOURCE_EXHAUSTED naming the limit, and ServerInfo answers whatever the streams are doing.
+holds back await a wake-up from their table; building sampled batches (decompressing their
+rows) runs in a thread of its own, one batch ahead of each sample stream. Requests are checked
+against what they may cost before any work, and with ``--auth-file`` every call but health needs
+a token whose role allows it (``AuthInfo`` counts the refusals). Limits that remain
+(``ServerLimits``: open streams, insert bytes pending) answer RESOURCE_EXHAUSTED naming the
+limit, and ServerInfo answers whatever the streams are doing.
 
 Every handler turns the table's errors into gRPC status codes and leaves the server running:
 NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
@@ -47,11 +50,11 @@ KEEP_CHECKPOINTS = 3
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
 SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
-# Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
-# cut link frees its streams); clients may ping every 5 s.
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
+# Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
+# cut link frees its streams); clients may ping every 5 s.
 KEEPALIVE_OPTIONS = [
     ("grpc.keepalive_time_ms", 20_000),
     ("grpc.keepalive_timeout_ms", 10_000),

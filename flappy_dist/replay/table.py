@@ -49,6 +49,10 @@ class Signature:
     def field(self, name: str) -> Field:
         return next(f for f in self.fields if f.name == name)
 
+    def described(self) -> dict[str, str]:
+        """Each field as 'dtype[shape]', e.g. {'obs': 'float32[180]', 'action': 'int64[]'}."""
+        return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
+
 
 @dataclass(frozen=True)
 class TableConfig:
@@ -514,6 +518,9 @@ class Table:
                 "episodes_started": self.episodes_started,
                 "insertable_now": rl.insertable(),
                 "sampleable_now": rl.sampleable(),
+                "stack": self.signature.stack,
+                "stacked": self.signature.stacked,
+                "fields": self.signature.described(),
             }
 
     def reset(self) -> None:
