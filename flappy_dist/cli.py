@@ -176,7 +176,14 @@ def run_eval(args) -> int:
     except (WeightsError, RuntimeError) as error:
         print(f"flappy-dist eval: {error}", file=sys.stderr)
         return 1
-    result = {"checkpoint": args.checkpoint, "reference_env": args.reference, **result}
+    result = {
+        "checkpoint": args.checkpoint,
+        "reference_env": args.reference,
+        "seed": args.seed,
+        "score_limit": args.score_limit,
+        "private_zone": args.private_zone,
+        **result,
+    }
     if args.json:
         print(json.dumps(result))
     else:
@@ -376,7 +383,9 @@ def add_learner_parser(roles) -> None:
         help="where to train (default auto: cuda if there is one)",
     )
     learner.add_argument(
-        "--run-dir", default="runs/learner", help="checkpoints and TensorBoard logs go here"
+        "--run-dir",
+        default="runs/learner",
+        help="checkpoints and TensorBoard logs go here (default runs/learner)",
     )
     learner.add_argument(
         "--resume",
@@ -433,9 +442,13 @@ def add_run_parser(roles) -> None:
     )
     budget = local.add_mutually_exclusive_group()
     budget.add_argument(
-        "--train-steps", type=positive_int, help="stop after this many learner updates"
+        "--train-steps",
+        type=positive_int,
+        help="stop after this many learner updates (default: the config's learner.train_steps)",
     )
-    budget.add_argument("--minutes", type=float, help="stop after this many minutes")
+    budget.add_argument(
+        "--minutes", type=float, help="stop after this many minutes (default: no time limit)"
+    )
     local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
     local.add_argument(
         "--eval-every",
@@ -765,7 +778,7 @@ def add_stats_parser(roles) -> None:
         "--watch",
         type=float,
         metavar="SECONDS",
-        help="refresh every SECONDS with rates per second, until Ctrl-C",
+        help="refresh every SECONDS with rates per second, until Ctrl-C (default: show once)",
     )
     show.set_defaults(run=stats)
 

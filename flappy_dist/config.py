@@ -294,6 +294,7 @@ class LearnerConfig:
     log_every: int = 100  # updates between TensorBoard points and progress lines
     prefetch: int = 4  # batches the sampler thread keeps ready
     threads: int = 1  # torch CPU threads for the train step
+    seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch
     table: str = "experience"
 
     def __post_init__(self):

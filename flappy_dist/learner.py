@@ -71,6 +71,8 @@ class Learner:
     def __init__(self, config: Config, device: torch.device):
         self.config, self.device = config, device
         cfg = config.learner
+        if cfg.seed is not None:
+            torch.manual_seed(cfg.seed)
         self.model = MotionTransformer(config.model).to(device)
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
         decayed, kept = self.model.decay_groups()
@@ -266,7 +268,20 @@ def train(
     if resume and path is None:
         log(f"learner: --resume, but no checkpoint in {folder}: starting afresh")
     elif resume:
-        learner.load_state(load_checkpoint(path))
+        state = load_checkpoint(path)
+        if state["model_config"] != dataclasses.asdict(config.model):
+            raise RunDirInUse(
+                f"{path} was trained with model {state['model_config']}, this config has "
+                f"{dataclasses.asdict(config.model)}: resume with the run's own config "
+                "(RUN_DIR/config.yaml after `flappy-dist run`), or use a fresh --run-dir"
+            )
+        if state["step"] >= cfg.train_steps:
+            raise RunDirInUse(
+                f"the run in {run_dir} finished at step {state['step']:,} (learner.train_steps "
+                f"{cfg.train_steps:,}): raise it (--set learner.train_steps=N) to train on, or "
+                "use a fresh --run-dir"
+            )
+        learner.load_state(state)
         log(f"learner: resumed from {path} at step {learner.step:,}")
     elif path is not None:  # its checkpoints would be mixed with, and pruned with, ours
         raise RunDirInUse(

@@ -196,6 +196,7 @@ def test_eval_json_with_the_papers_weights_on_both_envs():
         assert out["scores"] == [3, 3, 3] and out["mean_score"] == 3 and out["max_score"] == 3
         assert out["crashes"] == {"upper_pipe": 0, "lower_pipe": 0, "ground": 0, "limit": 3}
         assert out["steps"] > 3 * 3 * 30 and out["reference_env"] == bool(extra)
+        assert (out["seed"], out["score_limit"], out["private_zone"]) == (7, 3, 15)
 
 
 def test_a_seeded_episode_is_the_same_on_our_env_and_the_authors():

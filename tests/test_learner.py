@@ -1,6 +1,8 @@
 """The learner's train step and checkpoints: the loss, the schedule, an exact resume."""
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -102,3 +104,46 @@ def test_only_the_newest_three_checkpoints_are_kept(tmp_path):
     assert [p.name for p in sorted(tmp_path.glob("learner-*.pt"))] == [
         f"learner-{s:09d}.pt" for s in (2, 3, 4)
     ]
+
+
+def test_resume_refuses_another_model_or_a_finished_run_with_a_message(tmp_path):
+    config = load("tests/tiny.yaml")
+    learner = Learner(config, torch.device("cpu"))
+    learner.step = config.learner.train_steps  # a finished run
+    learner.save(tmp_path / "checkpoints")
+
+    def resume(*args):
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "flappy_dist",
+                "learner",
+                "--resume",
+                "--run-dir",
+                str(tmp_path),
+                "--server",
+                "127.0.0.1:1",
+                *args,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+
+    other = resume("--config", "cpu")
+    assert other.returncode == 2 and "Traceback" not in other.stderr
+    assert "was trained with model" in other.stderr and "size mismatch" not in other.stderr
+    finished = resume("--config", "tests/tiny.yaml")
+    assert finished.returncode == 2 and "finished at step 150" in finished.stderr
+    assert "learner.train_steps" in finished.stderr
+
+
+def test_learner_seed_makes_the_initial_networks_the_same():
+    def weights(seed: int) -> list[torch.Tensor]:
+        config = load("tests/tiny.yaml", [f"learner.seed={seed}"])
+        return list(Learner(config, torch.device("cpu")).model.state_dict().values())
+
+    first, second, other = weights(7), weights(7), weights(8)
+    assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+    assert not all(torch.equal(a, c) for a, c in zip(first, other, strict=True))
