@@ -28,9 +28,9 @@ learner:
   global_clipnorm: 1.0
   gamma: 0.99
   tau: 0.005
-  publish_every: 100
-  checkpoint_every: 4000
-  log_every: 100
+  publish_every_updates: 100
+  checkpoint_every_updates: 4000
+  log_every_updates: 100
 replay:
   tables:
     - name: experience

@@ -27,7 +27,7 @@ services:
       - --tls-cert=/run/secrets/server.pem
       - --tls-key=/run/secrets/server.key
       - --checkpoint-dir=/data/checkpoints
-      - --checkpoint-every=600
+      - --checkpoint-every-seconds=600
       - --metrics-port=9090
     secrets: [auth.yaml, server.pem, server.key, ca.pem]
     volumes:

@@ -371,7 +371,7 @@ def add_learner_parser(roles) -> None:
         "learner",
         help="train the motion transformer from the replay server and publish its EMA weights",
         description="The learner process: samples batches, trains, publishes the EMA weights "
-        "every learner.publish_every updates, checkpoints into RUN_DIR/checkpoints and logs "
+        "every learner.publish_every_updates, checkpoints into RUN_DIR/checkpoints and logs "
         "TensorBoard scalars into RUN_DIR/tensorboard. SIGTERM/SIGINT: checkpoint, then exit.",
     )
     add_server_arguments(learner, timeout=30.0)
@@ -417,7 +417,7 @@ def run_local(args) -> int:
         args.actors,
         args.minutes,
         run_dir,
-        args.eval_every,
+        args.eval_every_minutes,
         args.eval_episodes,
         args.port,
     )
@@ -451,7 +451,7 @@ def add_run_parser(roles) -> None:
     )
     local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
     local.add_argument(
-        "--eval-every",
+        "--eval-every-minutes",
         type=float,
         default=5.0,
         metavar="MINUTES",
@@ -619,7 +619,7 @@ def serve(args) -> int:
             limits=replay.limits,
             max_message_bytes=args.max_message_mb << 20,
             checkpoint_dir=args.checkpoint_dir,
-            checkpoint_every=args.checkpoint_every,
+            checkpoint_every_s=args.checkpoint_every_seconds,
             roles=Roles.load(args.auth_file) if args.auth_file else None,
             tls=TlsFiles(args.tls_cert, args.tls_key, args.tls_client_ca)
             if args.tls_cert
@@ -662,8 +662,8 @@ def server_flags_problem(args) -> str | None:
     """What is wrong with a server's flags, or None."""
     import ipaddress
 
-    if args.checkpoint_every is not None and args.checkpoint_dir is None:
-        return "--checkpoint-every needs --checkpoint-dir"
+    if args.checkpoint_every_seconds is not None and args.checkpoint_dir is None:
+        return "--checkpoint-every-seconds needs --checkpoint-dir"
     if bool(args.tls_cert) != bool(args.tls_key):
         return "give --tls-cert and --tls-key together"
     if args.tls_client_ca and not args.tls_cert:
@@ -745,7 +745,7 @@ def add_server_parser(roles) -> None:
         "one is written at SIGTERM/SIGINT (default: no checkpoints)",
     )
     server.add_argument(
-        "--checkpoint-every",
+        "--checkpoint-every-seconds",
         type=float,
         metavar="SECONDS",
         help="also write a checkpoint every SECONDS (needs --checkpoint-dir)",

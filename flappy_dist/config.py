@@ -289,17 +289,19 @@ class LearnerConfig:
     global_clipnorm: float = 1.0
     gamma: float = 0.99
     tau: float = 0.005  # EMA (target network) step after every update
-    publish_every: int = 100  # updates between publications of the EMA weights
-    checkpoint_every: int = 5000  # updates between checkpoints (and one at the end)
-    log_every: int = 100  # updates between TensorBoard points and progress lines
+    publish_every_updates: int = 100  # updates between publications of the EMA weights
+    checkpoint_every_updates: int = 5000  # updates between checkpoints (and one at the end)
+    log_every_updates: int = 100  # updates between TensorBoard points and progress lines
     prefetch: int = 4  # batches the sampler thread keeps ready
     threads: int = 1  # torch CPU threads for the train step
     seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch
     table: str = "experience"
 
     def __post_init__(self):
-        _positive(self, "batch_size", "train_steps", "publish_every", "checkpoint_every")
-        _positive(self, "log_every", "prefetch", "threads")
+        _positive(
+            self, "batch_size", "train_steps", "publish_every_updates", "checkpoint_every_updates"
+        )
+        _positive(self, "log_every_updates", "prefetch", "threads")
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)

@@ -71,12 +71,12 @@ def launch(
     actors: int,
     minutes: float | None,
     run_dir,
-    eval_every: float = 5.0,
+    eval_every_minutes: float = 5.0,
     eval_episodes: int = 20,
     port: int = 8000,
     log=print,
 ) -> int:
-    """Run everything; ``eval_every`` minutes (0: never) the newest checkpoint is evaluated
+    """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is evaluated
     on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py). The server listens on
     127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats`` finds it by default."""
     log_dir = run_dir / "logs"
@@ -127,7 +127,11 @@ def launch(
                     )
                 )
             log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
-            curve = Curve(run_dir, 60 * eval_every, eval_episodes, log) if eval_every else None
+            curve = (
+                Curve(run_dir, 60 * eval_every_minutes, eval_episodes, log)
+                if eval_every_minutes
+                else None
+            )
             outcome = _watch(client, children, learner, minutes, stop, curve, log)
             if sys.stdout.isatty():
                 print()  # end the progress line

@@ -5,7 +5,7 @@ r + gamma (1 - terminal) max_a' Q_ema(s', a'), LogCosh loss, AdamW (no weight de
 LayerNorm or the position embedding), global gradient-norm clip, linear warm-up then cosine
 decay to 0 at ``train_steps``; after every step the EMA network moves ``tau`` towards the
 online one. The EMA network is what actors play with: it is published every
-``publish_every`` updates, with metadata ``train_step`` and, once ``train_steps`` are done,
+``publish_every_updates``, with metadata ``train_step`` and, once ``train_steps`` are done,
 ``stop=1``.
 
 A checkpoint holds both networks, the optimizer, the scheduler, the step and torch's RNG
@@ -164,7 +164,7 @@ def load_checkpoint(path: pathlib.Path) -> dict:
 
 
 class Progress:
-    """Console line and TensorBoard scalars every ``log_every`` updates."""
+    """Console line and TensorBoard scalars every ``log_every_updates``."""
 
     def __init__(self, run_dir: pathlib.Path, total: int, table: str, log):
         from torch.utils.tensorboard import SummaryWriter
@@ -316,11 +316,11 @@ def train(
                     continue
                 waited = 0.0
                 metrics = learner.train_step(batch)
-                if learner.step % cfg.publish_every == 0:
+                if learner.step % cfg.publish_every_updates == 0:
                     publish()
-                if learner.step % cfg.checkpoint_every == 0:
+                if learner.step % cfg.checkpoint_every_updates == 0:
                     learner.save(folder)
-                if learner.step % cfg.log_every == 0 or learner.step == 1:
+                if learner.step % cfg.log_every_updates == 0 or learner.step == 1:
                     info = client.server_info()
                     progress.update(learner.step, metrics, info, cfg.batch_size, learner.version)
         finally:

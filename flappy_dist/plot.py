@@ -15,7 +15,9 @@ def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathli
         raise RuntimeError("plotting needs matplotlib: pip install 'flappy-dist[plot]'") from None
     path = run_dir / "curve.csv"
     if not path.is_file():
-        raise RuntimeError(f"{path}: no such file (flappy-dist run writes it, --eval-every)")
+        raise RuntimeError(
+            f"{path}: no such file (flappy-dist run writes it, --eval-every-minutes)"
+        )
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:

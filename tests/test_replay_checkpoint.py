@@ -115,7 +115,7 @@ def test_periodic_checkpoints_keep_the_newest_three(tmp_path):
         "{min_size_to_sample: 1}",
         "--checkpoint-dir",
         str(folder),
-        "--checkpoint-every",
+        "--checkpoint-every-seconds",
         "0.2",
     )
     try:

@@ -211,7 +211,7 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
         "2",
         "--train-steps",
         "600",
-        "--eval-every",
+        "--eval-every-minutes",
         "0.05",
         "--eval-episodes",
         "2",
@@ -241,7 +241,7 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
         tmp_path,
         "--minutes",
         "0.3",
-        "--eval-every",
+        "--eval-every-minutes",
         "0",
         "--set",
         "learner.train_steps=100000",
@@ -265,7 +265,7 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
 def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
     run = tmp_path / "run"
     launcher = subprocess.Popen(
-        run_argv(run, "--eval-every", "0", "--set", "learner.train_steps=100000"),
+        run_argv(run, "--eval-every-minutes", "0", "--set", "learner.train_steps=100000"),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

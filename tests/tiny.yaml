@@ -5,9 +5,9 @@ learner:
   batch_size: 32
   train_steps: 150
   warmup_steps: 10
-  publish_every: 10
-  checkpoint_every: 50
-  log_every: 10
+  publish_every_updates: 10
+  checkpoint_every_updates: 50
+  log_every_updates: 10
 replay:
   tables:
     - name: experience

@@ -500,7 +500,7 @@ class ReplayServer:
         max_message_bytes: int = MAX_MESSAGE_BYTES,
         max_params_bytes: int = 1 << 30,
         checkpoint_dir=None,
-        checkpoint_every: float | None = None,
+        checkpoint_every_s: float | None = None,
         roles: Roles | None = None,
         tls: TlsFiles | None = None,
         log=print,
@@ -508,7 +508,7 @@ class ReplayServer:
         self.tables = {config.name: Table(config) for config in tables}
         self.params = ParamStore(max_params_bytes)
         self.checkpoint_dir = checkpoint_dir
-        self.checkpoint_every = checkpoint_every
+        self.checkpoint_every_s = checkpoint_every_s
         self.log = log
         self._stopping = threading.Event()
         self._checkpoint_lock = threading.Lock()
@@ -574,7 +574,7 @@ class ReplayServer:
 
     def start(self) -> None:
         self._run(self._start())
-        if self.checkpoint_dir is not None and self.checkpoint_every:
+        if self.checkpoint_dir is not None and self.checkpoint_every_s:
             threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
 
     def stop(self, grace: float = 5.0) -> None:
@@ -606,7 +606,7 @@ class ReplayServer:
             return path
 
     def _checkpoint_periodically(self) -> None:
-        while not self._stopping.wait(self.checkpoint_every):
+        while not self._stopping.wait(self.checkpoint_every_s):
             try:
                 self.log(f"checkpoint written to {self.checkpoint()}")
             except OSError as error:

@@ -51,7 +51,7 @@ spec:
             - --tls-cert=/etc/flappy-dist-secrets/server.pem
             - --tls-key=/etc/flappy-dist-secrets/server.key
             - --checkpoint-dir=/data/checkpoints
-            - --checkpoint-every=600
+            - --checkpoint-every-seconds=600
             - --metrics-port=9090
           ports:
             - name: grpc
