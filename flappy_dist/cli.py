@@ -564,7 +564,7 @@ def add_play_parser(roles) -> None:
 def bench_env(args) -> int:
     from flappy_dist.bench import env
 
-    result = env.run(args.steps, args.vector_steps, args.num_envs, args.seed)
+    result = env.run(args.steps, args.vector_steps, args.envs, args.seed)
     print(json.dumps(result) if args.json else env.format_table(result))
     return 0
 
@@ -591,7 +591,7 @@ def add_bench_env_parser(targets) -> None:
         help="vector env steps, each stepping every env (default 200)",
     )
     env.add_argument(
-        "--num-envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
+        "--envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
     )
     env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     env.set_defaults(run=bench_env)
@@ -786,7 +786,7 @@ def add_stats_parser(roles) -> None:
 def bench_replay(args) -> int:
     from flappy_dist.bench import replay
 
-    result = replay.run(args.envs, args.steps, args.sample_seconds, args.chunk_length, args.tls)
+    result = replay.run(args.games, args.steps, args.sample_seconds, args.chunk_length, args.tls)
     print(json.dumps(result) if args.json else replay.format_table(result))
     return 0
 
@@ -800,7 +800,7 @@ def add_bench_replay_parser(targets) -> None:
     )
     add_json_argument(replay)
     replay.add_argument(
-        "--envs",
+        "--games",
         type=positive_int,
         default=64,
         help="recorded games, one episode each (default 64)",

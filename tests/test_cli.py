@@ -52,13 +52,13 @@ def test_help(args):
 
 def test_bench_env_help_explains_every_flag():
     out = flappy_dist("bench", "env", "--help").stdout
-    for flag in ("--json", "--steps", "--vector-steps", "--num-envs", "--seed"):
+    for flag in ("--json", "--steps", "--vector-steps", "--envs", "--seed"):
         assert flag in out
 
 
 def test_bench_env_json_prints_one_object_with_the_figures():
     result = flappy_dist(
-        "bench", "env", "--json", "--steps", "300", "--vector-steps", "20", "--num-envs", "8"
+        "bench", "env", "--json", "--steps", "300", "--vector-steps", "20", "--envs", "8"
     )
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)  # stdout holds the JSON object and nothing else
@@ -77,7 +77,7 @@ def test_bench_env_json_prints_one_object_with_the_figures():
 @pytest.mark.parametrize(
     "args",
     [
-        ["bench", "env", "--num-envs", "0"],
+        ["bench", "env", "--envs", "0"],
         ["bench", "env", "--steps", "many"],
         ["eval", "--checkpoint", "paper:LIDAR_AVG_16steps", "--private-zone", "10"],
     ],
