@@ -66,65 +66,70 @@ class Actor:
     def run(self) -> None:
         """Play until stopped; ReplayError if the server is lost for longer than the writers'
         reconnect timeout."""
-        cfg, n = self.config.actor, self.envs
-        rng = np.random.default_rng(self.seed)
         with ReplayClient(self.address, self.timeout, self.security) as client:
             reporter = threading.Thread(target=self._report_periodically, args=(client,))
             reporter.start()
-            self.writer = writer = client.writer(
-                cfg.table,
-                cfg.chunk_length,
-                max_in_flight=max(8, n),
-                cancel=self.stop,
-                timeout=INSERT_TIMEOUT_S,
-                name=self.name,
-            )
-            env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
-            obs, _ = env.reset(seed=self.seed)
-            memory = FrameMemory(n, self.config.model.frames)
-            memory.reset(slice(None), obs)
-            for i in range(n):
-                writer.begin_episode(obs[i], env=i)
-            starting = np.zeros(n, dtype=bool)
-            lengths = np.zeros(n, dtype=np.int64)
-            next_pull, logged_steps = 0, 0
-            last_log = time.monotonic()
             try:
-                while not self.stop.is_set():
-                    if self.env_steps >= next_pull:
-                        self._pull(client)
-                        next_pull = self.env_steps + cfg.param_pull_steps
-                    actions = self._act(memory, rng)
-                    obs, reward, terminated, truncated, infos = env.step(actions)
-                    memory.push(obs)
-                    memory.reset(starting, obs[starting])
-                    ended, playing = terminated | truncated, ~starting
-                    for i in range(n):
-                        if starting[i]:  # this step reset env i: a new episode begins
-                            writer.begin_episode(obs[i], env=i)
-                            continue
-                        writer.step(actions[i], reward[i], terminated[i], obs[i], env=i)
-                        lengths[i] += 1
-                        if ended[i]:
-                            writer.end_episode(env=i)
-                            cause = infos["crash"][i] if terminated[i] else "limit"
-                            self._finish(int(infos["score"][i]), int(lengths[i]), cause)
-                            lengths[i] = 0
-                    starting = ended  # autoreset: these envs start anew at the next step
-                    self.env_steps += int(playing.sum())
-                    now = time.monotonic()
-                    if now - last_log >= LOG_EVERY_S:
-                        self._log_progress((self.env_steps - logged_steps) / (now - last_log))
-                        last_log, logged_steps = now, self.env_steps
-            except WriterCancelled:
-                pass  # stopped while the rate limiter held a chunk back
-            try:  # what is left of each episode, unless the limiter holds it
-                writer.close()
-            except WriterCancelled:
-                pass
-            self.stop.set()
-            reporter.join()
+                self._play(client)
+            finally:  # whatever ended the play, the reporter ends with it
+                self.stop.set()
+                reporter.join()
             self._report(client)  # the last episodes
+
+    def _play(self, client: ReplayClient) -> None:
+        cfg, n = self.config.actor, self.envs
+        rng = np.random.default_rng(self.seed)
+        self.writer = writer = client.writer(
+            cfg.table,
+            cfg.chunk_length,
+            max_in_flight=max(8, n),
+            cancel=self.stop,
+            timeout=INSERT_TIMEOUT_S,
+            name=self.name,
+        )
+        env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
+        obs, _ = env.reset(seed=self.seed)
+        memory = FrameMemory(n, self.config.model.frames)
+        memory.reset(slice(None), obs)
+        for i in range(n):
+            writer.begin_episode(obs[i], env=i)
+        starting = np.zeros(n, dtype=bool)
+        lengths = np.zeros(n, dtype=np.int64)
+        next_pull, logged_steps = 0, 0
+        last_log = time.monotonic()
+        try:
+            while not self.stop.is_set():
+                if self.env_steps >= next_pull:
+                    self._pull(client)
+                    next_pull = self.env_steps + cfg.param_pull_steps
+                actions = self._act(memory, rng)
+                obs, reward, terminated, truncated, infos = env.step(actions)
+                memory.push(obs)
+                memory.reset(starting, obs[starting])
+                ended, playing = terminated | truncated, ~starting
+                for i in range(n):
+                    if starting[i]:  # this step reset env i: a new episode begins
+                        writer.begin_episode(obs[i], env=i)
+                        continue
+                    writer.step(actions[i], reward[i], terminated[i], obs[i], env=i)
+                    lengths[i] += 1
+                    if ended[i]:
+                        writer.end_episode(env=i)
+                        cause = infos["crash"][i] if terminated[i] else "limit"
+                        self._finish(int(infos["score"][i]), int(lengths[i]), cause)
+                        lengths[i] = 0
+                starting = ended  # autoreset: these envs start anew at the next step
+                self.env_steps += int(playing.sum())
+                now = time.monotonic()
+                if now - last_log >= LOG_EVERY_S:
+                    self._log_progress((self.env_steps - logged_steps) / (now - last_log))
+                    last_log, logged_steps = now, self.env_steps
+        except WriterCancelled:
+            pass  # stopped while the rate limiter held a chunk back
+        try:  # what is left of each episode, unless the limiter holds it
+            writer.close()
+        except WriterCancelled:
+            pass
 
     def _finish(self, score: int, steps: int, cause: str) -> None:
         episode = {

@@ -505,3 +505,17 @@ def test_the_fuzzed_server_still_serves(locked):
         writer.step(0, 0.0, True, step_obs(1))
         writer.close()
         assert writer.items_confirmed == 1
+
+
+def test_an_actor_with_an_unknown_token_stops_with_the_reason(locked):
+    server, tokens = locked
+    actor = flappy_dist(
+        "actor",
+        "--server",
+        server.address,
+        "--config",
+        "tests/tiny.yaml",
+        env={**os.environ, "FLAPPY_DIST_TOKEN": tokens["actor"] + "-not-mine"},
+    )
+    assert actor.returncode == 1 and "Traceback" not in actor.stderr
+    assert "UNAUTHENTICATED: InsertStream: unknown token" in actor.stderr
