@@ -56,9 +56,11 @@ def find(name) -> pathlib.Path:
     path = pathlib.Path(name)
     if path.exists():
         return path
-    for candidate in (CONFIGS / f"{name}.yaml", CONFIGS.parent / path):
-        if not path.is_absolute() and candidate.exists():
-            return candidate
+    # the repository's configs/ (a clone, an editable install), then ./configs (the image)
+    for folder in (CONFIGS, pathlib.Path("configs")):
+        for candidate in (folder / f"{name}.yaml", folder.parent / path):
+            if not path.is_absolute() and candidate.exists():
+                return candidate
     return path
 
 

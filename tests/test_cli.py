@@ -277,7 +277,7 @@ def test_bench_learner_json_gives_bare_served_and_their_ratio():
 
 def test_bench_replay_json_prints_the_figures_of_three_processes():
     result = flappy_dist(
-        "bench", "replay", "--json", "--envs", "2", "--steps", "300", "--sample-seconds", "0.5"
+        "bench", "replay", "--json", "--games", "2", "--steps", "300", "--sample-seconds", "0.5"
     )
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
