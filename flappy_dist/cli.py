@@ -833,7 +833,13 @@ def add_bench_replay_parser(targets) -> None:
 
 def bench_scale(args) -> int:
     from flappy_dist.bench import scale
+    from flappy_dist.config import ConfigError, load
 
+    try:
+        load(args.config)  # before any process starts
+    except ConfigError as error:
+        print(f"flappy-dist bench scale: {error}", file=sys.stderr)
+        return 2
     result = scale.run(
         args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
     )

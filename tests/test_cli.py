@@ -138,9 +138,10 @@ def test_a_config_is_found_by_name_from_any_folder_and_a_missing_one_is_named(tm
         cwd=tmp_path,
     )
     assert also.returncode == 1 and "no replay server answered" in also.stderr
-    missing = flappy_dist("server", "--config", "cpuu", cwd=tmp_path)
-    assert missing.returncode == 2 and "cannot read config cpuu" in missing.stderr
-    assert "cpu, paper" in missing.stderr and "Traceback" not in missing.stderr
+    for command in (["server"], ["bench", "scale"]):
+        missing = flappy_dist(*command, "--config", "cpuu", cwd=tmp_path)
+        assert missing.returncode == 2 and "cannot read config cpuu" in missing.stderr
+        assert "cpu, paper" in missing.stderr and "Traceback" not in missing.stderr
 
 
 def test_a_learner_refuses_the_run_directory_of_another_run(tmp_path):
