@@ -150,7 +150,10 @@ def launch(
         log(f"run stopped: {outcome}")
     if failed:
         log(f"exit codes: {failed} (see {log_dir})")
-    log(f"run directory: {run_dir} (checkpoints/, tensorboard/, logs/, curve.csv, best.pt)")
+    log(
+        f"run directory: {run_dir} (config.yaml, checkpoints/, tensorboard/, logs/, curve.csv, "
+        "best.pt)"
+    )
     return 1 if failed or outcome.startswith("the replay server") else 0
 
 
