@@ -38,6 +38,7 @@ class Fleet:
     def __init__(self):
         self._lock = threading.Lock()
         self._actors: dict[str, _Actor] = {}
+        self._forgot_at = 0.0  # the silent are looked for every RATE_WINDOW_S, not per report
 
     def _get(self, name: str, now: float) -> _Actor:
         actor = self._actors.get(name)
@@ -61,7 +62,9 @@ class Fleet:
             elif now - actor.mark[0] >= RATE_WINDOW_S:
                 actor.rate = (status.env_steps - actor.mark[1]) / (now - actor.mark[0])
                 actor.mark = (now, status.env_steps)
-            self._forget(now)
+            if now - self._forgot_at >= RATE_WINDOW_S:
+                self._forget(now)
+                self._forgot_at = now
 
     def stream_opened(self, name: str) -> None:
         with self._lock:
