@@ -130,16 +130,14 @@ class RateLimiter:
             return False
         return self.inserts * c.samples_per_insert - self.samples - n >= c.min_diff
 
-    def wait_to_insert(self, timeout: float, gone=None) -> int:
-        """Block until at least one item may be inserted; return how many may. ``gone``: a
-        callable that says the caller went away (Cancelled then); whoever makes it true must
-        notify the condition."""
-        self.wait(lambda: self.insertable() > 0, timeout, True, gone)
+    def wait_to_insert(self, timeout: float) -> int:
+        """Block until at least one item may be inserted; return how many may."""
+        self.wait(lambda: self.insertable() > 0, timeout, True)
         return self.insertable()
 
-    def wait_to_sample(self, n: int, timeout: float, gone=None) -> None:
-        """Block until ``n`` items may be sampled at once (``gone``: as for wait_to_insert)."""
-        self.wait(lambda: self.can_sample(n), timeout, False, gone)
+    def wait_to_sample(self, n: int, timeout: float) -> None:
+        """Block until ``n`` items may be sampled at once."""
+        self.wait(lambda: self.can_sample(n), timeout, False)
 
     def record(self, inserts: int = 0, samples: int = 0, deletes: int = 0) -> None:
         """Count what the table did and wake the waiters of the other side."""
@@ -184,7 +182,7 @@ class RateLimiter:
                 self.waiting_samples -= 1
                 self.blocked_sample_seconds += blocked
 
-    def wait(self, ready, timeout: float, inserting: bool, gone=None) -> None:
+    def wait(self, ready, timeout: float, inserting: bool) -> None:
         """Block, on the condition, until ``ready()`` (called with the condition held)."""
         self.check_open(inserting)
         if ready():
@@ -199,10 +197,6 @@ class RateLimiter:
                 if self.closed:
                     raise Cancelled(
                         f"{_what(inserting)} cancelled: the table was closed while it waited"
-                    )
-                if gone is not None and gone():
-                    raise Cancelled(
-                        f"{_what(inserting)} cancelled: the caller went away while it waited"
                     )
 
 

@@ -154,22 +154,19 @@ class Table:
         items: list[int],
         end_of_episode: bool = False,
         timeout: float = 10.0,
-        gone=None,
     ) -> int:
         """Store ``steps`` steps of an episode, then create ``items`` (transition steps).
 
         Raises ChunkError or InvalidInsert, leaving the table untouched, if the data do not fit
         the signature or the episode. Items wait for the rate limiter up to ``timeout`` s in
         total; on DeadlineExceeded or Cancelled, ``error.inserted`` tells how many were created.
-        ``gone()`` true means the caller went away: a waiting insert is Cancelled (call
-        ``wake()`` when it turns true).
         Returns the number of items created (all of them).
         """
         pending = self.begin_insert(episode_id, first_step, steps, columns, items, end_of_episode)
         try:
             if not pending.done:
                 with self._cond:
-                    self.limiter.wait(lambda: self.advance(pending), timeout, True, gone)
+                    self.limiter.wait(lambda: self.advance(pending), timeout, True)
         except (TimeoutError, RuntimeError) as error:
             error.inserted = pending.created
             raise
@@ -379,7 +376,7 @@ class Table:
         """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``)."""
         return stack(self.sample_rows(batch_size, timeout), self.signature.stacked)
 
-    def sample_rows(self, batch_size: int, timeout: float = 10.0, gone=None) -> "SampledRows":
+    def sample_rows(self, batch_size: int, timeout: float = 10.0) -> "SampledRows":
         """A batch as the rows of the stacked field it reads, each row once (what the server
         sends): waits for the rate limiter up to ``timeout`` s."""
         plans = None
@@ -390,7 +387,7 @@ class Table:
             return plans is not None
 
         with self._cond:
-            self.limiter.wait(draw, timeout, False, gone)
+            self.limiter.wait(draw, timeout, False)
         # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
         return self.assemble(plans)
 
@@ -594,11 +591,6 @@ class Table:
         """Call ``listener()`` (from whichever thread) whenever waiting calls should look at the
         rate limiter again: the async server's waiters are woken this way."""
         self._cond.listeners.append(listener)
-
-    def wake(self) -> None:
-        """Have waiting inserts and samples look again (at their ``gone``, say)."""
-        with self._cond:
-            self._cond.notify_all()
 
     def close(self) -> None:
         """Cancel every waiting insert and sample; later calls raise Cancelled."""
