@@ -16,7 +16,8 @@ COPY pyproject.toml README.md ./
 COPY flappy_dist ./flappy_dist
 COPY protos ./protos
 RUN pip install .
-# Relative config paths (configs/cpu.yaml) resolve here; Kubernetes mounts its own.
+# Configs ship in the package (--config cpu); this copy lets paths such as configs/cpu.yaml
+# resolve too. Kubernetes mounts its own.
 COPY configs ./configs
 RUN useradd --uid 1000 --create-home flappy && mkdir -p /data && chown flappy /data
 USER flappy

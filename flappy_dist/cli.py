@@ -869,8 +869,8 @@ def add_bench_scale_parser(targets) -> None:
     )
     grow.add_argument(
         "--config",
-        default="configs/cpu.yaml",
-        help="the fleet's config: model, table, limiter (default configs/cpu.yaml)",
+        default="cpu",
+        help="the fleet's config: model, table, limiter (default cpu)",
     )
     grow.add_argument(
         "--actors",
@@ -915,8 +915,8 @@ def add_bench_learner_parser(targets) -> None:
     learn.add_argument(
         "--configs",
         nargs="+",
-        default=["configs/cpu.yaml", "configs/paper.yaml"],
-        help="configs to measure (default configs/cpu.yaml configs/paper.yaml)",
+        default=["cpu", "paper"],
+        help="configs to measure, by name or path (default: cpu paper)",
     )
     learn.add_argument(
         "--seconds",

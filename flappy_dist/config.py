@@ -46,7 +46,9 @@ class ConfigError(ValueError):
     """A config file that cannot be read, or a value in it that is not allowed."""
 
 
-CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"  # the repository's configs/
+_HERE = pathlib.Path(__file__).resolve().parent
+# configs/ as a wheel installs it (package data: flappy_dist/configs), else the repository's
+CONFIGS = _HERE / "configs" if (_HERE / "configs").is_dir() else _HERE.parent / "configs"
 DEFAULT = "cpu"  # every command's default --config: configs/cpu.yaml
 
 
@@ -56,7 +58,7 @@ def find(name) -> pathlib.Path:
     path = pathlib.Path(name)
     if path.exists():
         return path
-    # the repository's configs/ (a clone, an editable install), then ./configs (the image)
+    # the package's configs/ (a wheel, a clone), then ./configs (a folder mounted there)
     for folder in (CONFIGS, pathlib.Path("configs")):
         for candidate in (folder / f"{name}.yaml", folder.parent / path):
             if not path.is_absolute() and candidate.exists():

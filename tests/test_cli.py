@@ -144,6 +144,41 @@ def test_a_config_is_found_by_name_from_any_folder_and_a_missing_one_is_named(tm
         assert "cpu, paper" in missing.stderr and "Traceback" not in missing.stderr
 
 
+def test_a_built_wheel_carries_the_configs_and_the_shipped_model(tmp_path):
+    """Installed from a wheel (no clone beside it), ``--config cpu`` and the default model
+    are found: both are package data."""
+    import zipfile
+
+    repo = pathlib.Path(__file__).resolve().parent.parent
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q"]
+        + ["-w", str(tmp_path), str(repo)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    (wheel,) = tmp_path.glob("flappy_dist-*.whl")
+    installed = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(installed)
+    code = (
+        "from flappy_dist import config, cli; "
+        "print(config.load('cpu').model.frames, config.load('paper').model.frames, "
+        "cli.SHIPPED_MODEL.exists(), config.CONFIGS)"
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=elsewhere,
+        env={"PYTHONPATH": str(installed), "PATH": "/usr/bin:/bin"},
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["8", "16", "True", str(installed / "flappy_dist/configs")]
+
+
 def test_a_learner_refuses_the_run_directory_of_another_run(tmp_path):
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "learner-000200000.pt").write_bytes(b"an earlier run")
