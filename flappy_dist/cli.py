@@ -619,7 +619,7 @@ def serve(args) -> int:
             limits=replay.limits,
             max_message_bytes=args.max_message_mb << 20,
             checkpoint_dir=args.checkpoint_dir,
-            checkpoint_every_s=args.checkpoint_every_seconds,
+            checkpoint_every_s=args.checkpoint_every_seconds or replay.limits.checkpoint_every_s,
             roles=Roles.load(args.auth_file) if args.auth_file else None,
             tls=TlsFiles(args.tls_cert, args.tls_key, args.tls_client_ca)
             if args.tls_cert
@@ -748,7 +748,8 @@ def add_server_parser(roles) -> None:
         "--checkpoint-every-seconds",
         type=float,
         metavar="SECONDS",
-        help="also write a checkpoint every SECONDS (needs --checkpoint-dir)",
+        help="also write a checkpoint every SECONDS (needs --checkpoint-dir; default: the "
+        "config's replay.checkpoint_every_s, null in the shipped configs: none)",
     )
     server.set_defaults(run=serve)
 

@@ -189,11 +189,24 @@ def _table(value, where: str) -> TableConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ServerLimits:
-    """What one replay server holds at once; past a limit a client gets RESOURCE_EXHAUSTED."""
+    """What one replay server holds at once (past a limit a client gets RESOURCE_EXHAUSTED),
+    how long it keeps a gone writer's episodes, and how often it checkpoints."""
 
     max_streams: int = 4096  # insert and sample streams open at once (each costs a few KB)
     max_pending_insert_bytes: int = 256 << 20  # insert requests received, not yet in a table
     max_batch_size: int = 4096  # items one sample request may ask for in a batch
+    # A writer whose stream broke may come back and go on with its open episodes this long
+    # (seconds); then they end. An actor's writer tries to reconnect for 600 s.
+    writer_grace_s: float = 600.0
+    # With --checkpoint-dir: write a checkpoint this often (seconds); null: only at a stop and
+    # on request. `server --checkpoint-every-seconds` overrides it.
+    checkpoint_every_s: float | None = None
+
+    def __post_init__(self):
+        if not self.writer_grace_s > 0:
+            raise ValueError(f"writer_grace_s must be > 0, got {self.writer_grace_s}")
+        if self.checkpoint_every_s is not None and not self.checkpoint_every_s > 0:
+            raise ValueError(f"checkpoint_every_s must be > 0 or null, got {self.checkpoint_every_s}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,14 @@ import pytest
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
-from flappy_dist.replay.table import DICTIONARY_ROWS, InvalidInsert, Signature, Table, TableConfig
+from flappy_dist.replay.table import (
+    DICTIONARY_ROWS,
+    EpisodeLost,
+    InvalidInsert,
+    Signature,
+    Table,
+    TableConfig,
+)
 
 STACK = 4
 SIGNATURE = Signature(
@@ -152,7 +159,6 @@ def test_a_bad_chunk_leaves_the_table_untouched(change, error, message):
 @pytest.mark.parametrize(
     "first, items, message",
     [
-        (7, [6], "chunk starts at step 7, expected step 6"),
         (6, [3], "item 3 comes after item 4"),
         (6, [5, 5], "item 5 comes after item 5"),
         (6, [8], r"item 8 needs steps 8 and 9, only steps 0..8 are stored"),
@@ -170,8 +176,47 @@ def test_items_and_steps_must_follow_the_episode(first, items, message):
 def test_an_ended_episode_takes_nothing_more():
     table = make_table()
     insert_episode(table, 1, 5, chunk=3)
-    with pytest.raises(InvalidInsert, match="episode 1 has ended"):
+    with pytest.raises(InvalidInsert, match="episode 1 has ended") as caught:
         table.insert(1, 6, 1, columns(steps_of(1, 6, 1, 20)), items=[5], timeout=1)
+    assert not isinstance(caught.value, EpisodeLost)
+
+
+def test_a_resent_chunk_is_stored_once_and_creates_only_its_missing_items():
+    table = make_table()
+    insert_episode(table, 1, 8, chunk=3, end=False)  # steps 0..8, items 0..7
+    before = stats_without_time(table)
+    # steps 3..5 again, as a writer resends after a reconnect: nothing new
+    assert table.insert(1, 3, 3, columns(steps_of(1, 3, 3, 20)), [2, 3, 4], timeout=1) == 0
+    after = stats_without_time(table)
+    assert (after["duplicate_chunks"], after["duplicate_items"]) == (1, 3)
+    for key in ("size", "inserts", "chunks", "stored_bytes"):
+        assert after[key] == before[key]
+    # a chunk stored whose items were cut short: only the missing one is created
+    table.insert(1, 9, 3, columns(steps_of(1, 9, 3, 20)), [], timeout=1)
+    assert table.insert(1, 9, 3, columns(steps_of(1, 9, 3, 20)), [8, 9, 10], timeout=1) == 3
+    assert table.size == 11 and table.stats()["duplicate_items"] == 3
+    with pytest.raises(InvalidInsert, match="overlaps the stored steps 0..11"):
+        table.insert(1, 10, 3, columns(steps_of(1, 10, 3, 20)), [], timeout=1)
+    check_batch(table.sample(200, timeout=1), {1: 8})
+
+
+def test_a_chunk_past_a_gap_or_of_an_abandoned_episode_is_lost():
+    """What a writer meets after the server restarted from an older checkpoint, or stayed
+    away past the server's grace: EpisodeLost, the table untouched but for the count."""
+    table = make_table()
+    insert_episode(table, 1, 5, chunk=3, end=False)  # steps 0..5 stored
+    before = stats_without_time(table)
+    with pytest.raises(EpisodeLost, match="starts at step 9, but this table holds steps 0..5"):
+        table.insert(1, 9, 3, columns(steps_of(1, 9, 3, 20)), [8, 9, 10], timeout=1)
+    with pytest.raises(EpisodeLost, match="starts at step 3, but this table holds steps 0..-1"):
+        table.insert(2, 3, 3, columns(steps_of(2, 3, 3, 20)), [3, 4], timeout=1)  # unknown
+    assert table.open_episodes() == [1]
+    table.end_episode(1)  # its writer went away for good
+    with pytest.raises(EpisodeLost, match="ended when its writer went away"):
+        table.insert(1, 6, 3, columns(steps_of(1, 6, 3, 20)), [5, 6, 7], timeout=1)
+    after = stats_without_time(table)
+    assert after.pop("episodes_lost") == 3 and before.pop("episodes_lost") == 0
+    assert after == before and table.open_episodes() == []
 
 
 def test_the_paper_limiter_stops_an_unsampled_table_at_1100_items():

@@ -37,12 +37,14 @@ class InsertRequest(_message.Message):
     def __init__(self, table: _Optional[str] = ..., episode_id: _Optional[int] = ..., first_step: _Optional[int] = ..., steps: _Optional[int] = ..., columns: _Optional[_Iterable[_Union[Column, _Mapping]]] = ..., items: _Optional[_Iterable[int]] = ..., end_of_episode: _Optional[bool] = ..., request_id: _Optional[int] = ..., timeout_s: _Optional[float] = ...) -> None: ...
 
 class InsertResponse(_message.Message):
-    __slots__ = ("request_id", "items_inserted")
+    __slots__ = ("request_id", "items_inserted", "episode_lost")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     ITEMS_INSERTED_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_LOST_FIELD_NUMBER: _ClassVar[int]
     request_id: int
     items_inserted: int
-    def __init__(self, request_id: _Optional[int] = ..., items_inserted: _Optional[int] = ...) -> None: ...
+    episode_lost: bool
+    def __init__(self, request_id: _Optional[int] = ..., items_inserted: _Optional[int] = ..., episode_lost: _Optional[bool] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
     __slots__ = ("table", "batch_size", "timeout_s", "batches")
@@ -88,7 +90,7 @@ class ServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -120,6 +122,9 @@ class TableInfo(_message.Message):
     STACK_FIELD_NUMBER: _ClassVar[int]
     STACKED_FIELD_NUMBER: _ClassVar[int]
     FIELDS_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_ITEMS_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_LOST_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -144,7 +149,10 @@ class TableInfo(_message.Message):
     stack: int
     stacked: str
     fields: _containers.ScalarMap[str, str]
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    duplicate_chunks: int
+    duplicate_items: int
+    episodes_lost: int
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")
@@ -202,20 +210,26 @@ class AuthInfo(_message.Message):
     def __init__(self, tokens: _Optional[bool] = ..., tls: _Optional[bool] = ..., mutual_tls: _Optional[bool] = ..., unauthenticated: _Optional[int] = ..., permission_denied: _Optional[int] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_streams", "max_pending_insert_bytes", "pending_insert_bytes", "refused_streams", "refused_inserts", "max_batch_size")
+    __slots__ = ("max_streams", "max_pending_insert_bytes", "pending_insert_bytes", "refused_streams", "refused_inserts", "max_batch_size", "writer_grace_s", "episodes_awaiting_writer", "episodes_abandoned")
     MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
     MAX_PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
     PENDING_INSERT_BYTES_FIELD_NUMBER: _ClassVar[int]
     REFUSED_STREAMS_FIELD_NUMBER: _ClassVar[int]
     REFUSED_INSERTS_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    WRITER_GRACE_S_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_AWAITING_WRITER_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_ABANDONED_FIELD_NUMBER: _ClassVar[int]
     max_streams: int
     max_pending_insert_bytes: int
     pending_insert_bytes: int
     refused_streams: int
     refused_inserts: int
     max_batch_size: int
-    def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ..., max_batch_size: _Optional[int] = ...) -> None: ...
+    writer_grace_s: float
+    episodes_awaiting_writer: int
+    episodes_abandoned: int
+    def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., writer_grace_s: _Optional[float] = ..., episodes_awaiting_writer: _Optional[int] = ..., episodes_abandoned: _Optional[int] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
     __slots__ = ("name", "envs", "env_steps", "param_version", "episodes", "host", "env_steps_per_second", "last_seen_seconds", "streams")

@@ -4,6 +4,7 @@ Every call has a timeout. A server that is not there is reported with the addres
 server's own status codes come back as ``ReplayError`` with its message.
 """
 
+import collections
 import dataclasses
 import itertools
 import pathlib
@@ -311,10 +312,13 @@ class Writer:
     limiter's backpressure reaches the caller as a wait (up to the writer's timeout) in
     ``step``. ``name`` (an actor's) travels with the stream, so the server's fleet counts it.
 
-    If the server goes away (or restarts), the writer reconnects with backoff, for up to the
-    writer's timeout. The server ended the stream's episodes when it broke, so what was not
-    confirmed is dropped and each open episode goes on as a new one from the steps not yet sent
-    (``reconnects`` counts these).
+    Nothing is lost, nothing doubled: every chunk is kept until the server confirms it. If the
+    server goes away (or restarts), the writer reconnects with backoff, for up to the writer's
+    timeout, and sends again what was not confirmed (``reconnects``, ``resent`` count it); the
+    server stores nothing twice. Where the server cannot continue an episode (it restarted from
+    a checkpoint without the episode's latest steps) it says so, and the writer sends that
+    episode's unconfirmed chunks again as a new episode, which then goes on
+    (``episodes_lost``): no item's window ever mixes two episodes.
     """
 
     RECONNECT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
@@ -341,13 +345,17 @@ class Writer:
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
         self.reconnects = 0
+        self.resent = 0  # chunks sent again after a reconnect
+        self.episodes_lost = 0  # episodes the server could not continue: begun anew
         self.waiting: tuple[str, float] | None = None  # (for what, since when) a send waits
         self._episodes: dict[int, _Episode] = {}  # by env
+        self._lock = threading.Condition()  # guards what the confirmation thread changes:
+        self._unconfirmed: collections.deque = collections.deque()  # requests sent, in order
+        self._lost: list = []  # requests answered episode_lost, in order
         self._open_stream()
 
     def _open_stream(self) -> None:
         self._requests: queue.Queue = queue.Queue()
-        self._in_flight = threading.Semaphore(self._max_in_flight)
         self._error: ReplayError | None = None
         self._call = self.client.stub.InsertStream(
             iter(self._requests.get, None), metadata=self._metadata
@@ -356,18 +364,23 @@ class Writer:
         self._thread.start()
 
     def _confirmations(self) -> None:
-        call, in_flight = self._call, self._in_flight
+        call = self._call
         try:
             for response in call:
-                self.items_confirmed += response.items_inserted
-                in_flight.release()
+                with self._lock:
+                    request = self._unconfirmed.popleft()  # answers come in request order
+                    self.items_confirmed += response.items_inserted
+                    if response.episode_lost:
+                        self._lost.append(request)
+                    self._lock.notify_all()
         except grpc.RpcError as error:
-            if call is self._call:
-                self._error = _error(self.client.address, error)
-            for _ in range(self._max_in_flight):
-                in_flight.release()  # wake a blocked sender to see the error
+            with self._lock:
+                if call is self._call:
+                    self._error = _error(self.client.address, error)
+                self._lock.notify_all()  # wake a waiting sender to see the error
 
     def _reconnect(self) -> None:
+        """Open a new stream once the server answers again; send what was not confirmed."""
         self._requests.put(None)
         self._call.cancel()
         deadline = time.monotonic() + self.timeout
@@ -386,9 +399,9 @@ class Writer:
                 delay = min(2 * delay, 2.0)
         self._open_stream()
         self.reconnects += 1
-        for episode in self._episodes.values():  # the server ended them: go on as new ones
-            episode.id = next(self._episode_ids)
-            episode.next_step = episode.next_item = 0
+        for request in list(self._unconfirmed):  # the old stream's thread has ended
+            self._requests.put(request)
+            self.resent += 1
 
     def begin_episode(self, obs, env: int = 0) -> None:
         if env in self._episodes:
@@ -419,7 +432,13 @@ class Writer:
 
     def _send(self, episode: _Episode, count: int, end: bool) -> None:
         """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
-        self._acquire()  # may reconnect, which renumbers the episode: build the request after
+        self._wait_until(
+            lambda: len(self._unconfirmed) < self._max_in_flight,
+            lambda: f"replay server {self.client.address} confirmed nothing for "
+            f"{self.timeout:g} s: the table's rate limiter is holding inserts back",
+        )
+        if self._lost:
+            self._begin_lost_episodes_anew()
         steps = episode.steps[:count]
         columns = []
         for name, dtype in (
@@ -445,11 +464,47 @@ class Writer:
         episode.next_step += len(steps)
         episode.next_item = episode.next_step - 1  # transitions whose next step is sent
         episode.steps = episode.steps[count:]
+        self._put(request)
+
+    def _put(self, request) -> None:
+        with self._lock:
+            self._unconfirmed.append(request)
         self._requests.put(request)
 
-    def _acquire(self) -> None:
-        """Wait for room in flight; reconnect if the stream broke, raise on other errors."""
-        deadline = time.monotonic() + self.timeout
+    def _begin_lost_episodes_anew(self) -> None:
+        """Send the chunks the server answered episode_lost again, each lost episode as a new
+        one from its first chunk not stored, and go on with the new ids."""
+        ids = {request.episode_id for request in self._lost}
+        self._wait_until(  # every answer for those episodes in: they are in self._lost now
+            lambda: not any(r.episode_id in ids for r in self._unconfirmed),
+            lambda: f"replay server {self.client.address} did not answer for {self.timeout:g} s",
+        )
+        with self._lock:
+            lost, self._lost = self._lost, []
+        renamed: dict[int, tuple[int, int]] = {}  # old id -> (new id, its first step's old)
+        for request in lost:
+            if request.episode_id not in renamed:
+                renamed[request.episode_id] = (next(self._episode_ids), request.first_step)
+                self.episodes_lost += 1
+            new_id, offset = renamed[request.episode_id]
+            again = replay_pb2.InsertRequest()
+            again.CopyFrom(request)
+            again.episode_id, again.first_step = new_id, request.first_step - offset
+            again.request_id = next(self._ids)
+            del again.items[:]
+            again.items.extend(t - offset for t in request.items if t >= offset)
+            self._put(again)
+        for episode in self._episodes.values():
+            if episode.id in renamed:
+                episode.id, offset = renamed[episode.id]
+                episode.next_step -= offset
+                episode.next_item = max(0, episode.next_item - offset)
+
+    def _wait_until(self, done, timed_out, timeout: float | None = None) -> None:
+        """Wait until ``done()`` (looked at under the lock), for up to ``timeout`` s (the
+        writer's); reconnect while the stream is broken, raise on the server's other errors,
+        ReplayError(``timed_out()``) at the end. ``waiting`` says meanwhile for what."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         try:
             while True:
                 if self._error is not None:
@@ -457,18 +512,17 @@ class Writer:
                         raise self._error
                     self.waiting = ("the lost server", time.monotonic())
                     self._reconnect()
-                if self._in_flight.acquire(timeout=self._wait_slice(deadline)):
-                    if self._error is None:
+                    self.waiting = None
+                with self._lock:
+                    if done():
                         return
-                    continue  # woken by a broken stream
-                if self.waiting is None:
-                    self.waiting = ("the table's rate limiter", time.monotonic())
-                if time.monotonic() < deadline:
-                    continue
-                raise ReplayError(
-                    f"replay server {self.client.address} confirmed nothing for "
-                    f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
-                )
+                    if self._error is not None:
+                        continue
+                    if self.waiting is None:
+                        self.waiting = ("the table's rate limiter", time.monotonic())
+                    if time.monotonic() >= deadline:
+                        raise ReplayError(timed_out())
+                    self._lock.wait(self._wait_slice(deadline))
         finally:
             self.waiting = None
 
@@ -481,27 +535,18 @@ class Writer:
         return max(0.0, min(deadline - time.monotonic(), CANCEL_CHECK_S))
 
     def flush(self, timeout: float | None = None) -> None:
-        """Wait until every chunk sent so far is confirmed."""
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        taken = 0
-        try:
-            for _ in range(self._max_in_flight):
-                while not self._in_flight.acquire(timeout=self._wait_slice(deadline)):
-                    if time.monotonic() >= deadline:
-                        raise ReplayError(
-                            f"chunks sent to {self.client.address} unconfirmed after "
-                            f"{self.timeout if timeout is None else timeout:g} s"
-                        )
-                taken += 1
-                if self._error is not None:
-                    break
-        finally:
-            for _ in range(taken):
-                self._in_flight.release()
-        if self._error is not None:
-            if self._error.code not in self.RECONNECT:
-                raise self._error
-            self._reconnect()  # what was in flight is lost with the stream
+        """Wait until every chunk sent so far is confirmed (sent again after a reconnect)."""
+        wait = self.timeout if timeout is None else timeout
+        while True:
+            self._wait_until(
+                lambda: not self._unconfirmed,
+                lambda: f"{len(self._unconfirmed)} chunks sent to {self.client.address} "
+                f"unconfirmed after {wait:g} s",
+                wait,
+            )
+            if not self._lost:
+                return
+            self._begin_lost_episodes_anew()
 
     def close(self) -> None:
         """End every episode, wait for confirmations, close the stream. Cancelled

@@ -12,8 +12,10 @@ limit, and ServerInfo answers whatever the streams are doing.
 Every handler turns the table's errors into gRPC status codes and leaves the server running:
 NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
 untouched), DEADLINE_EXCEEDED when the rate limiter held a call past its timeout, CANCELLED
-when the server shuts down. A writer that goes away ends its open episodes: items are created
-whole, so nothing half-written stays, and what was confirmed stays.
+when the server shuts down. Items are created whole, so nothing half-written stays. A writer
+that goes away leaves its open episodes waiting for it ``writer_grace_s``: it reconnects and
+resends what was not confirmed (the table stores nothing twice) and its episodes go on; after
+the grace they end. An episode the table cannot continue is answered ``episode_lost``.
 """
 
 import asyncio
@@ -39,7 +41,7 @@ from flappy_dist.replay.episodes import MAX_TEXT, EpisodeLog
 from flappy_dist.replay.fleet import Fleet
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
-from flappy_dist.replay.table import InvalidInsert, Table, TableConfig
+from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table, TableConfig
 
 SERVICE = "flappy_dist.v1.Replay"
 MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
@@ -50,6 +52,7 @@ KEEP_CHECKPOINTS = 3
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
 SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
+EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
@@ -193,6 +196,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self.refused_inserts = 0
         self.episodes = EpisodeLog()
         self.fleet = Fleet()
+        # (table, episode id) -> loop time its writer's stream broke: the episode waits for it
+        self.awaiting_writer: dict[tuple[str, int], float] = {
+            (name, episode): loop.time()  # a restored table's open episodes, too
+            for name, table in tables.items()
+            for episode in table.open_episodes()
+        }
+        self.episodes_abandoned = 0
         self._loop = loop
         self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
         self._wakeups = {}
@@ -272,19 +282,19 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                         )
                     self.pending_insert_bytes += size
                     try:
-                        inserted = await self._insert(table, request, open_episodes, context)
+                        yield await self._insert(table, request, open_episodes, context)
                     finally:
                         self.pending_insert_bytes -= size
-                    yield replay_pb2.InsertResponse(
-                        request_id=request.request_id, items_inserted=inserted
-                    )
             finally:
-                for name, episode_id in open_episodes:
-                    self.tables[name].end_episode(episode_id)
+                broke = self._loop.time()
+                for key in open_episodes:  # they wait for the writer to come back
+                    self.awaiting_writer[key] = broke
                 if actor:
                     self.fleet.stream_closed(actor)
 
-    async def _insert(self, table: Table, request, open_episodes: set, context) -> int:
+    async def _insert(
+        self, table: Table, request, open_episodes: set, context
+    ) -> replay_pb2.InsertResponse:
         if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + 1:
             await context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
@@ -292,6 +302,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 f"than its steps; this one: {request.steps} steps, {len(request.items)} items",
             )
         key = (request.table, request.episode_id)
+        self.awaiting_writer.pop(key, None)  # its writer is back
         open_episodes.add(key)
         try:
             pending = table.begin_insert(
@@ -302,6 +313,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 list(request.items),
                 end_of_episode=request.end_of_episode,
             )
+        except EpisodeLost:
+            open_episodes.discard(key)
+            table.end_episode(request.episode_id)  # what it holds stays; it takes no more
+            return replay_pb2.InsertResponse(request_id=request.request_id, episode_lost=True)
         except (ChunkError, InvalidInsert) as error:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
         try:
@@ -319,7 +334,20 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             table.finish(pending)
         if request.end_of_episode:
             open_episodes.discard(key)
-        return pending.created
+        return replay_pb2.InsertResponse(
+            request_id=request.request_id, items_inserted=pending.created
+        )
+
+    async def expire_awaiting_writers(self) -> None:
+        """End the episodes whose writer has been gone longer than writer_grace_s."""
+        while True:
+            await asyncio.sleep(EXPIRE_EVERY_S)
+            too_old = self._loop.time() - self.limits.writer_grace_s
+            for key, since in list(self.awaiting_writer.items()):
+                if since < too_old:
+                    del self.awaiting_writer[key]
+                    self.tables[key[0]].end_episode(key[1])
+                    self.episodes_abandoned += 1
 
     async def _batch(self, table: Table, request) -> replay_pb2.SampleResponse:
         """Wait for the rate limiter, draw a batch, and build its response in the pool."""
@@ -397,6 +425,9 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 refused_streams=self.refused_streams,
                 refused_inserts=self.refused_inserts,
                 max_batch_size=self.limits.max_batch_size,
+                writer_grace_s=self.limits.writer_grace_s,
+                episodes_awaiting_writer=len(self.awaiting_writer),
+                episodes_abandoned=self.episodes_abandoned,
             ),
             auth=self.auth,
         )
@@ -569,6 +600,7 @@ class ReplayServer:
 
     async def _start(self) -> None:
         await self.grpc_server.start()
+        self._expiry = asyncio.ensure_future(self.service.expire_awaiting_writers())
         for name in ("", SERVICE):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
@@ -587,7 +619,13 @@ class ReplayServer:
         if self.checkpoint_dir is not None:
             self.log(f"checkpoint written to {self.checkpoint()}")
         self._run(self.grpc_server.stop(grace))
+        self._run(self._stop_expiry())
         self._close_loop()
+
+    async def _stop_expiry(self) -> None:
+        self._expiry.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._expiry
 
     def _close_loop(self) -> None:
         self._loop.call_soon_threadsafe(self._loop.stop)

@@ -8,12 +8,19 @@ the episode's first step repeat step 0, as the actor's frame memory does, so no 
 skipped. Each step's observation is stored once, however many items see it.
 
 A chunk counts the items that reference it and is freed once none do and no later item of its
-episode can (items of an episode are created in step order). The table uses one
+episode can (items of an episode are created in step order).
+
+Inserts are idempotent, so that a writer may resend whatever the server has not confirmed: a
+chunk whose steps are stored already is not stored again, and of its items only those not yet
+created are (``duplicate_chunks``, ``duplicate_items`` count the rest). An episode that cannot go
+on where the writer is (the server restarted from a checkpoint without its latest steps, or
+ended it when its writer stayed away) raises ``EpisodeLost``: the writer begins a new episode. The table uses one
 ``threading.Condition``: the rate limiter waits on it, and every insert, sample and delete
 notifies it.
 """
 
 import bisect
+import hashlib
 import threading
 from dataclasses import dataclass, field
 
@@ -27,6 +34,11 @@ DICTIONARY_ROWS = 64  # the lz4 dictionary: the last row of each of the first 64
 
 class InvalidInsert(ValueError):
     """An insert that does not fit the table: wrong fields, steps out of order, unknown items."""
+
+
+class EpisodeLost(InvalidInsert):
+    """The table lacks the steps before this chunk, or ended the episode for a writer that went
+    away: nothing was stored; the writer should begin a new episode."""
 
 
 @dataclass(frozen=True)
@@ -109,6 +121,7 @@ class _Episode:
     next_step: int = 0  # steps stored so far
     next_item: int = 0  # items (transitions) must come in step order, from here on
     ended: bool = False
+    abandoned: bool = False  # ended by the server: its writer went away and did not come back
 
     def chunk_range(self, lo: int, hi: int) -> range:
         """Indices of the chunks that hold steps lo..hi (inclusive)."""
@@ -139,6 +152,9 @@ class Table:
         self._dictionary = b""  # made from the first chunks' rows, then kept for good
         self._dictionary_rows: list[np.ndarray] = []
         self.episodes_started = 0
+        self.duplicate_chunks = 0  # resent chunks whose steps were stored already
+        self.duplicate_items = 0  # resent items that existed already
+        self.episodes_lost = 0  # chunks refused with EpisodeLost
         self.chunks_stored = 0
         self.stored_bytes = 0  # compressed bytes of the chunks held now
         self.raw_bytes = 0  # what those chunks hold once decompressed
@@ -157,8 +173,9 @@ class Table:
     ) -> int:
         """Store ``steps`` steps of an episode, then create ``items`` (transition steps).
 
-        Raises ChunkError or InvalidInsert, leaving the table untouched, if the data do not fit
-        the signature or the episode. Items wait for the rate limiter up to ``timeout`` s in
+        Raises ChunkError or InvalidInsert (EpisodeLost: begin a new episode), leaving the table
+        untouched, if the data do not fit the signature or the episode. A chunk sent again
+        stores nothing and creates only its items not created yet. Items wait for the rate limiter up to ``timeout`` s in
         total; on DeadlineExceeded or Cancelled, ``error.inserted`` tells how many were created.
         Returns the number of items created (all of them).
         """
@@ -189,18 +206,36 @@ class Table:
         chunk = self._check_chunk(columns, steps) if steps else None
         with self._cond:
             episode = self._episodes.get(episode_id)
-            expected_first = episode.next_step if episode else 0
-            if episode is not None and episode.ended:
-                raise InvalidInsert(f"episode {episode_id} has ended: start a new episode id")
-            if steps and first_step != expected_first:
+            stored = episode.next_step if episode else 0
+            resent = steps > 0 and first_step < stored
+            if resent and first_step + steps > stored:
                 raise InvalidInsert(
-                    f"episode {episode_id}: chunk starts at step {first_step}, "
-                    f"expected step {expected_first}"
+                    f"episode {episode_id}: chunk of steps {first_step}..{first_step + steps - 1}"
+                    f" overlaps the stored steps 0..{stored - 1}: resend chunks as they were"
                 )
-            self._check_items(episode_id, episode, items, expected_first + steps)
+            if resent:
+                self.duplicate_chunks += 1
+                kept = [t for t in items if t >= episode.next_item]
+                self.duplicate_items += len(items) - len(kept)
+                items = kept
+            elif steps and first_step != stored:
+                self.episodes_lost += 1
+                raise EpisodeLost(
+                    f"episode {episode_id}: chunk starts at step {first_step}, but this table "
+                    f"holds steps 0..{stored - 1} of it: begin a new episode"
+                )
+            if episode is not None and episode.ended and (items or not resent):
+                if episode.abandoned:
+                    self.episodes_lost += 1
+                    raise EpisodeLost(
+                        f"episode {episode_id} was ended when its writer went away: "
+                        "begin a new episode"
+                    )
+                raise InvalidInsert(f"episode {episode_id} has ended: start a new episode id")
+            self._check_items(episode_id, episode, items, stored if resent else stored + steps)
             if episode is None:
                 episode = self._open_episode(episode_id)
-            if chunk is not None:
+            if chunk is not None and not resent:
                 chunk.first_step = first_step
                 self._store(episode, chunk)
             return PendingInsert(episode, items, end_of_episode)
@@ -219,18 +254,25 @@ class Table:
             return pending.done
 
     def finish(self, pending: "PendingInsert") -> None:
-        """Close an insert begun with ``begin_insert``, done or not (timed out, cancelled)."""
+        """Close an insert begun with ``begin_insert``, done or not (timed out, cancelled).
+        The episode ends with the last of its items: one cut short stays open for a resend."""
         with self._cond:
-            if pending.end_of_episode:
+            if pending.end_of_episode and pending.done:
                 pending.episode.ended = True
             self._release(pending.episode)
 
     def end_episode(self, episode_id: int) -> None:
-        """No more steps or items for this episode (its writer finished or went away)."""
+        """No more steps or items for this episode: its writer went away for good."""
         with self._cond:
             episode = self._episodes.get(episode_id)
-            if episode is not None:
-                self._end(episode)
+            if episode is not None and not episode.ended:
+                episode.ended = episode.abandoned = True
+                self._release(episode)
+
+    def open_episodes(self) -> list[int]:
+        """Ids of the episodes that may still grow (a restored table's await their writers)."""
+        with self._cond:
+            return [e.id for e in self._episodes.values() if not e.ended]
 
     def _check_chunk(self, columns: dict[str, bytes], steps: int) -> _Chunk:
         names = {f.name for f in self.signature.fields}
@@ -349,10 +391,6 @@ class Table:
         self._item_episode[len(live) :] = None
         self._alive[len(live) :] = False
         self._head, self._slots = 0, len(live)
-
-    def _end(self, episode: _Episode) -> None:
-        episode.ended = True
-        self._release(episode)
 
     def _release(self, episode: _Episode) -> None:
         """Free the leading chunks that no item references and no future item can."""
@@ -475,6 +513,25 @@ class Table:
         }
         return SampledRows(frames[used], inverse.reshape(rows.shape).astype(np.int32), fields)
 
+    def digests(self, batch: int = 4096) -> list[tuple[int, int, bytes]]:
+        """(episode id, step t, digest of what a sample of it holds) for every live item,
+        oldest first: what a checkpoint audit compares. The digest covers the item's stack + 1
+        rows and its other fields at t."""
+        with self._cond:
+            positions = self._live_positions()
+            keys = [(self._item_episode[p].id, int(self._item_step[p])) for p in positions]
+            plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
+        found = []
+        for start in range(0, len(plans), batch):
+            rows = self.assemble(plans[start : start + batch])
+            frames = rows.rows[rows.window]
+            for i, (episode, t) in enumerate(keys[start : start + batch]):
+                digest = hashlib.blake2b(frames[i].tobytes(), digest_size=16)
+                for name in sorted(rows.fields):
+                    digest.update(rows.fields[name][i].tobytes())
+                found.append((episode, t, digest.digest()))
+        return found
+
     # --- the rest ----------------------------------------------------------------------------
 
     @property
@@ -513,6 +570,9 @@ class Table:
                 "chunks": self.chunks_stored,
                 "episodes": len(self._episodes),
                 "episodes_started": self.episodes_started,
+                "duplicate_chunks": self.duplicate_chunks,
+                "duplicate_items": self.duplicate_items,
+                "episodes_lost": self.episodes_lost,
                 "insertable_now": rl.insertable(),
                 "sampleable_now": rl.sampleable(),
                 "stack": self.signature.stack,
@@ -551,6 +611,7 @@ class Table:
                         "next_step": e.next_step,
                         "next_item": e.next_item,
                         "ended": e.ended,
+                        "abandoned": e.abandoned,
                         "chunks": [
                             (c.first_step, c.steps, c.blocks, bool(c.dictionary), c.values)
                             for c in e.chunks
@@ -582,6 +643,7 @@ class Table:
                 episode = self._episodes[saved["id"]]
                 episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]
                 episode.ended = saved["ended"]
+                episode.abandoned = saved.get("abandoned", False)  # older checkpoints lack it
             rl = self.limiter
             rl.inserts, rl.samples, rl.deletes = snap["inserts"], snap["samples"], snap["deletes"]
             self.episodes_started = snap["episodes_started"]

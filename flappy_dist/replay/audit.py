@@ -1,0 +1,76 @@
+"""What survived a fault: two checkpoints of one server's tables, compared item by item.
+
+An item is known by (episode id, step t) and a digest of what a sample of it holds (its stack
+of rows and its fields). Between an earlier checkpoint and a later one of the same tables:
+
+- every item of the earlier one is in the later one with the same digest, but for the oldest
+  ones that FIFO deleted meanwhile (no more than the table counts as deleted);
+- no item is there twice;
+- each table's counters add up: inserts - deletes = size.
+"""
+
+import collections
+import dataclasses
+
+from flappy_dist.replay import checkpoint
+from flappy_dist.replay.table import Table, TableConfig
+
+
+@dataclasses.dataclass
+class TableItems:
+    name: str
+    items: list[tuple[int, int, bytes]]  # oldest first
+    inserts: int
+    deletes: int
+
+
+@dataclasses.dataclass
+class Finding:
+    """What one table's comparison found: all zero but ``kept``/``evicted`` is a pass."""
+
+    table: str
+    kept: int  # items of the earlier checkpoint found unchanged
+    evicted: int  # oldest items of the earlier checkpoint deleted by FIFO since
+    lost: int  # items of the earlier checkpoint missing, though FIFO cannot explain it
+    changed: int  # items whose content differs
+    duplicated: int  # extra copies of an item in the later checkpoint
+    counters_off: int  # |inserts - deletes - size| of the later checkpoint
+
+    @property
+    def ok(self) -> bool:
+        return not (self.lost or self.changed or self.duplicated or self.counters_off)
+
+
+def read_items(path, tables: list[TableConfig]) -> dict[str, TableItems]:
+    """The items of each table in a checkpoint file, by table name."""
+    snapshots, _ = checkpoint.read(path)
+    configs = {t.name: t for t in tables}
+    found = {}
+    for snap in snapshots:
+        table = Table(configs[snap["name"]])
+        table.restore(snap)
+        found[snap["name"]] = TableItems(
+            snap["name"], table.digests(), snap["inserts"], snap["deletes"]
+        )
+    return found
+
+
+def compare(before: TableItems, after: TableItems) -> Finding:
+    later = collections.Counter((e, t) for e, t, _ in after.items)
+    digest_after = {(e, t): d for e, t, d in after.items}
+    missing = [i for i, (e, t, _) in enumerate(before.items) if (e, t) not in digest_after]
+    # FIFO deletes the oldest first: missing items may be the earliest, as many as were deleted
+    evictable = min(after.deletes - before.deletes, len(before.items))
+    evicted = sum(1 for i in missing if i < evictable)
+    changed = sum(
+        1 for e, t, d in before.items if (e, t) in digest_after and digest_after[e, t] != d
+    )
+    return Finding(
+        table=before.name,
+        kept=len(before.items) - len(missing) - changed,
+        evicted=evicted,
+        lost=len(missing) - evicted,
+        changed=changed,
+        duplicated=sum(n - 1 for n in later.values()),
+        counters_off=abs(after.inserts - after.deletes - len(after.items)),
+    )

@@ -1,0 +1,149 @@
+"""Faults: a broken stream, a server killed and restarted from a checkpoint. Whatever the server
+confirmed and checkpointed is there afterwards, once; no item's window mixes two episodes."""
+
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from replay_helpers import ServerProcess, free_port, step_obs, wait_until
+
+from flappy_dist.config import replay_config
+from flappy_dist.replay import audit
+from flappy_dist.replay.client import ReplayClient
+
+STACK = 4  # SMALL_CONFIG's
+
+
+def proxy(listen_port: int, upstream: str) -> subprocess.Popen:
+    """A TCP proxy without delay: killing it cuts every connection through it."""
+    process = subprocess.Popen(
+        [sys.executable, "tests/delay_proxy.py", f"127.0.0.1:{listen_port}", upstream]
+        + ["--delay", "0"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert "listening" in process.stdout.readline()
+    return process
+
+
+def assert_windows_are_whole(batch) -> None:
+    """Observations hold their step number: a window is consecutive steps of one episode,
+    padded at its start by repeats of the episode's first step."""
+    for window in batch["obs"][:, :, 0]:
+        steps = np.diff(window)
+        assert set(steps.tolist()) <= {0.0, 1.0}, window
+        padded = int(np.argmax(steps == 1.0)) if (steps == 1.0).any() else len(steps)
+        assert (steps[:padded] == 0).all() and (steps[padded:] == 1).all(), window
+
+
+def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path):
+    """The limiter holds chunks unconfirmed when the link breaks; the writer reconnects and
+    resends them; the server keeps the episode open for it and creates only missing items."""
+    server = ServerProcess(
+        tmp_path, 10_000, "{samples_per_insert: 1, min_size_to_sample: 1, error_buffer: 10}"
+    )
+    port = free_port()
+    link = proxy(port, server.address)
+    direct = ReplayClient(server.address, timeout=20)
+    client = ReplayClient(f"127.0.0.1:{port}", timeout=20)
+    try:
+        writer = client.writer("experience", chunk_length=4, max_in_flight=4)
+        done = threading.Event()
+
+        def play():
+            writer.begin_episode(step_obs(0))
+            for k in range(60):
+                writer.step(0, float(k), k == 59, step_obs(k + 1))
+            writer.end_episode()
+            writer.flush()
+            done.set()
+
+        player = threading.Thread(target=play)
+        player.start()
+        (info,) = direct.server_info().tables
+        assert wait_until(lambda: direct.server_info().tables[0].waiting_inserts == 1)
+        link.kill()  # mid-insert: chunks unconfirmed, one with its items cut short
+        link.wait()
+        assert wait_until(lambda: direct.server_info().limits.episodes_awaiting_writer == 1)
+        link = proxy(port, server.address)
+        sampler = direct.sampler("experience", batch_size=1, timeout=30)
+        while not done.is_set():  # sampling lets the limiter admit the rest
+            sampler.next()
+        sampler.close()
+        player.join(5)
+        (info,) = direct.server_info().tables
+        assert writer.reconnects >= 1 and writer.resent >= 1 and writer.episodes_lost == 0
+        assert info.inserts == 60 and info.size == 60  # each transition once
+        assert info.episodes_started == 1 and info.duplicate_chunks >= 1
+        assert direct.server_info().limits.episodes_awaiting_writer == 0
+    finally:
+        client.close()
+        direct.close()
+        link.kill()
+        assert server.stop() == 0
+
+
+def test_after_a_kill_the_checkpointed_items_are_back_and_the_episode_goes_on_anew(tmp_path):
+    """kill -9 after a checkpoint: what the checkpoint held comes back unchanged; the steps
+    confirmed after it are gone, so the server answers episode_lost and the writer sends the
+    episode on as a new one: no window mixes the two."""
+    ckpt = tmp_path / "ckpt"
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", ckpt)
+    client = ReplayClient(server.address, timeout=20)
+    try:
+        writer = client.writer("experience", chunk_length=4)
+        writer.begin_episode(step_obs(0))
+        for k in range(20):
+            writer.step(0, float(k), False, step_obs(k + 1))
+        writer.flush()
+        saved = client.checkpoint()
+        for k in range(20, 40):
+            writer.step(0, float(k), False, step_obs(k + 1))
+        writer.flush()
+        server.process.kill()
+        server.process.wait()
+        server = ServerProcess(
+            tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", ckpt, port=server.port
+        )
+        for k in range(40, 60):
+            writer.step(0, float(k), k == 59, step_obs(k + 1))
+        writer.close()
+        assert writer.reconnects == 1 and writer.episodes_lost == 1
+        (info,) = client.server_info().tables
+        assert info.episodes_lost >= 1 and info.episodes_started == 2
+        sampler = client.sampler("experience", batch_size=512)
+        assert_windows_are_whole(sampler.next())
+        sampler.close()
+        tables = replay_config(tmp_path / "replay.yaml").tables
+        before = audit.read_items(saved, tables)["experience"]
+        after = audit.read_items(client.checkpoint(), tables)["experience"]
+        finding = audit.compare(before, after)
+        assert finding.ok and finding.kept == len(before.items) == 19, finding
+    finally:
+        client.close()
+        assert server.stop() == 0
+
+
+def test_an_episode_whose_writer_stays_away_ends_after_the_grace(tmp_path):
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}")
+    server.stop()
+    server = ServerProcess(
+        tmp_path, 10_000, "{min_size_to_sample: 1}", "--set", "replay.writer_grace_s=1.5"
+    )
+    try:
+        with ReplayClient(server.address, timeout=20) as client:
+            assert client.server_info().limits.writer_grace_s == 1.5
+            writer = client.writer("experience", chunk_length=4)
+            writer.begin_episode(step_obs(0))
+            for k in range(10):
+                writer.step(0, float(k), False, step_obs(k + 1))
+            writer.flush()
+            writer._call.cancel()  # the stream breaks; the writer does not come back
+            assert wait_until(lambda: client.server_info().limits.episodes_awaiting_writer == 1)
+            assert wait_until(lambda: client.server_info().limits.episodes_abandoned == 1, 5)
+            (info,) = client.server_info().tables
+            assert info.size == 7 and info.chunks == 2  # its items stay; the chunk they need
+    finally:
+        assert server.stop() == 0
