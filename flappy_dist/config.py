@@ -206,7 +206,9 @@ class ServerLimits:
         if not self.writer_grace_s > 0:
             raise ValueError(f"writer_grace_s must be > 0, got {self.writer_grace_s}")
         if self.checkpoint_every_s is not None and not self.checkpoint_every_s > 0:
-            raise ValueError(f"checkpoint_every_s must be > 0 or null, got {self.checkpoint_every_s}")
+            raise ValueError(
+                f"checkpoint_every_s must be > 0 or null, got {self.checkpoint_every_s}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,6 @@ import sys
 import threading
 
 import numpy as np
-import pytest
 from replay_helpers import ServerProcess, free_port, step_obs, wait_until
 
 from flappy_dist.config import replay_config

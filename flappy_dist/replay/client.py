@@ -434,8 +434,10 @@ class Writer:
         """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
         self._wait_until(
             lambda: len(self._unconfirmed) < self._max_in_flight,
-            lambda: f"replay server {self.client.address} confirmed nothing for "
-            f"{self.timeout:g} s: the table's rate limiter is holding inserts back",
+            lambda: (
+                f"replay server {self.client.address} confirmed nothing for "
+                f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
+            ),
         )
         if self._lost:
             self._begin_lost_episodes_anew()
@@ -540,8 +542,10 @@ class Writer:
         while True:
             self._wait_until(
                 lambda: not self._unconfirmed,
-                lambda: f"{len(self._unconfirmed)} chunks sent to {self.client.address} "
-                f"unconfirmed after {wait:g} s",
+                lambda: (
+                    f"{len(self._unconfirmed)} chunks sent to {self.client.address} "
+                    f"unconfirmed after {wait:g} s"
+                ),
                 wait,
             )
             if not self._lost:

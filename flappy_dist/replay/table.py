@@ -14,9 +14,10 @@ Inserts are idempotent, so that a writer may resend whatever the server has not 
 chunk whose steps are stored already is not stored again, and of its items only those not yet
 created are (``duplicate_chunks``, ``duplicate_items`` count the rest). An episode that cannot go
 on where the writer is (the server restarted from a checkpoint without its latest steps, or
-ended it when its writer stayed away) raises ``EpisodeLost``: the writer begins a new episode. The table uses one
-``threading.Condition``: the rate limiter waits on it, and every insert, sample and delete
-notifies it.
+ended it when its writer stayed away) raises ``EpisodeLost``: the writer begins a new episode.
+
+The table uses one ``threading.Condition``: the rate limiter waits on it, and every insert,
+sample and delete notifies it.
 """
 
 import bisect
@@ -175,9 +176,10 @@ class Table:
 
         Raises ChunkError or InvalidInsert (EpisodeLost: begin a new episode), leaving the table
         untouched, if the data do not fit the signature or the episode. A chunk sent again
-        stores nothing and creates only its items not created yet. Items wait for the rate limiter up to ``timeout`` s in
-        total; on DeadlineExceeded or Cancelled, ``error.inserted`` tells how many were created.
-        Returns the number of items created (all of them).
+        stores nothing and creates only its items not created yet. Items wait for the rate
+        limiter up to ``timeout`` s in total; on DeadlineExceeded or Cancelled,
+        ``error.inserted`` tells how many were created. Returns the number of items created
+        (all of them).
         """
         pending = self.begin_insert(episode_id, first_step, steps, columns, items, end_of_episode)
         try:
