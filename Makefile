@@ -13,6 +13,7 @@ N          ?=
 ACTORS     ?= 1
 MINUTES    ?= 10
 RUN_DIR    ?=
+RESUME     ?=
 # CHECKPOINT: the shipped model (docs/results.md), or e.g. paper:LIDAR_AVG_16steps_15px
 CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
@@ -51,9 +52,9 @@ proto: install         ## regenerate flappy_dist/proto/ from protos/
 bench-env: install     ## env speed against the reference, on one core
 	$(VENV)/bin/flappy-dist bench env
 
-run: install           ## server (on PORT), ACTORS actors and a learner here, for MINUTES minutes
-	$(FD) run --config $(CONFIG) --actors $(ACTORS) --minutes $(MINUTES) --port $(PORT) \
-	  $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+run: install           ## server (on PORT), ACTORS actors and a learner here, for MINUTES minutes (RESUME=RUN_DIR: go on with that run)
+	$(FD) run $(if $(RESUME),--resume $(RESUME),--config $(CONFIG)) --actors $(ACTORS) \
+	  --minutes $(MINUTES) --port $(PORT) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
 server: install        ## the replay server on HOST:PORT
 	$(FD) server --config $(CONFIG) --host $(HOST) --port $(PORT)

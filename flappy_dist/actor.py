@@ -34,7 +34,6 @@ from flappy_dist.replay.client import ReplayClient, ReplayError, Security, Write
 LOG_EVERY_S = 10.0  # progress lines
 REPORT_EVERY_S = 2.0  # the actor's status and its finished episodes, to the server
 WAIT_SAY_S = 5.0  # an actor held back this long says so, and again every WAIT_SAY_S
-INSERT_TIMEOUT_S = 600.0  # how long the rate limiter may hold a chunk back before it is an error
 
 
 class Actor:
@@ -64,8 +63,8 @@ class Actor:
         self._report_lock = threading.Lock()
 
     def run(self) -> None:
-        """Play until stopped; ReplayError if the server is lost for longer than the writers'
-        reconnect timeout."""
+        """Play until stopped; ReplayError if the server is lost, or its limiter holds the
+        writer back, for longer than actor.reconnect_timeout_s."""
         with ReplayClient(self.address, self.timeout, self.security) as client:
             reporter = threading.Thread(target=self._report_periodically, args=(client,))
             reporter.start()
@@ -84,7 +83,7 @@ class Actor:
             cfg.chunk_length,
             max_in_flight=max(8, n),
             cancel=self.stop,
-            timeout=INSERT_TIMEOUT_S,
+            timeout=cfg.reconnect_timeout_s,
             name=self.name,
         )
         env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
@@ -211,10 +210,17 @@ class Actor:
         scores = self.recent_scores
         recent = f"mean score {np.mean(scores):.1f}, max {max(scores)}" if scores else "none"
         temp = temperature(self.env_steps, self.config.actor)
+        writer = self.writer
+        faults = (
+            f"; {writer.reconnects} reconnects, {writer.resent} chunks resent, "
+            f"{writer.episodes_lost} episodes begun anew"
+            if writer.reconnects
+            else ""
+        )
         self.log(
             f"actor {self.name}: {self.env_steps:,} env steps, {rate:,.0f}/s; "
             f"episodes {self.episodes_done:,} (last reported: {recent}); "
-            f"weights v{self.version}, temperature {temp:.3f}"
+            f"weights v{self.version}, temperature {temp:.3f}{faults}"
         )
 
 

@@ -396,20 +396,40 @@ def add_learner_parser(roles) -> None:
 
 
 def run_local(args) -> int:
+    from flappy_dist.config import DEFAULT
     from flappy_dist.launch import launch
 
     if args.train_steps is not None:
         args.set.append(f"learner.train_steps={args.train_steps}")
-    if load_config(args) is None:  # checked here, with every override, before any child starts
-        return 2
-    run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
-    if (run_dir / "config.yaml").exists() or any((run_dir / "checkpoints").glob("learner-*.pt")):
-        print(
-            f"flappy-dist run: {run_dir} holds an earlier run (its config.yaml or checkpoints): "
-            "give a fresh --run-dir, or none for runs/<date>-<time>; a learner continues a "
-            "stopped run with `flappy-dist learner --run-dir DIR --resume`",
-            file=sys.stderr,
+    if args.resume:
+        run_dir = pathlib.Path(args.resume)
+        problem = (
+            "give --resume RUN_DIR alone: the run's own config.yaml is its config (add --set "
+            "to change a value)"
+            if args.config is not None or args.run_dir is not None
+            else None
+            if (run_dir / "config.yaml").is_file()
+            else f"{run_dir} holds no run to resume (no config.yaml): give a directory made by "
+            "`flappy-dist run`"
         )
+        if problem:
+            print(f"flappy-dist run: {problem}", file=sys.stderr)
+            return 2
+        args.config = str(run_dir / "config.yaml")
+    else:
+        args.config = args.config or DEFAULT
+        run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir())
+        if (run_dir / "config.yaml").exists() or any(
+            (run_dir / "checkpoints").glob("learner-*.pt")
+        ):
+            print(
+                f"flappy-dist run: {run_dir} holds an earlier run (its config.yaml or "
+                "checkpoints): give a fresh --run-dir, or none for runs/<date>-<time>; or "
+                f"continue that run with `flappy-dist run --resume {run_dir}`",
+                file=sys.stderr,
+            )
+            return 2
+    if load_config(args) is None:  # checked here, with every override, before any child starts
         return 2
     return launch(
         args.config,
@@ -420,6 +440,7 @@ def run_local(args) -> int:
         args.eval_every_minutes,
         args.eval_episodes,
         args.port,
+        resume=bool(args.resume),
     )
 
 
@@ -428,10 +449,12 @@ def add_run_parser(roles) -> None:
         "run",
         help="run a server, N actors and a learner on this machine, with one progress line",
         description="Start the replay server, the actors and the learner as child processes on "
-        "127.0.0.1; stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
+        "127.0.0.1, and start again any that dies (the server from its checkpoint, the learner "
+        "resuming); stop them all at the end, after --minutes, or on Ctrl-C. Checkpoints, "
         "TensorBoard logs and every process's log land in the run directory.",
     )
     add_config_arguments(local)
+    local.set_defaults(config=None)  # cpu, unless --resume: then the run's config.yaml
     local.add_argument("--actors", type=positive_int, default=1, help="actor processes (default 1)")
     local.add_argument(
         "--port",
@@ -450,6 +473,12 @@ def add_run_parser(roles) -> None:
         "--minutes", type=float, help="stop after this many minutes (default: no time limit)"
     )
     local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
+    local.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue the stopped run in RUN_DIR: its config.yaml, the server's replay "
+        "checkpoint, the learner's newest checkpoint, its curve.csv (default: a new run)",
+    )
     local.add_argument(
         "--eval-every-minutes",
         type=float,
@@ -1057,6 +1086,92 @@ def take_checkpoint(args) -> int:
     return 0
 
 
+def run_chaos_command(args) -> int:
+    from flappy_dist import chaos
+    from flappy_dist.replay.client import ReplayError
+
+    if load_config(args) is None:
+        return 2
+    run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir() + "-chaos")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        print(f"flappy-dist chaos: {run_dir} is not empty: give a fresh --run-dir", file=sys.stderr)
+        return 2
+    kinds = tuple(args.kinds.split(","))
+    unknown = set(kinds) - set(chaos.KINDS)
+    if unknown:
+        print(
+            f"flappy-dist chaos: unknown fault kinds {sorted(unknown)}; known: "
+            f"{','.join(chaos.KINDS)}",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        report = chaos.run_chaos(
+            args.config,
+            args.set,
+            args.actors,
+            args.faults,
+            args.seed,
+            run_dir,
+            (args.min_gap_seconds, args.max_gap_seconds),
+            args.stall_seconds,
+            kinds,
+            60 * args.finish_minutes,
+        )
+    except (RuntimeError, ReplayError) as error:
+        print(f"flappy-dist chaos: {error}", file=sys.stderr)
+        return 1
+    chaos.print_report(report)
+    if args.json:
+        chaos.to_json(report, args.json)
+    run = report["run"]
+    good = report["all_survived"] and run["exit_code"] == 0 and run["finished"]
+    return 0 if good and not run["errors"] else 1
+
+
+def add_chaos_parser(roles) -> None:
+    chaos = roles.add_parser(
+        "chaos",
+        help="a training run hit by seeded faults (kill -9 of each process, a stalled server); "
+        "checks what survived",
+        description="Start `flappy-dist run`, then at random moments (seeded: --seed replays a "
+        "failure) kill -9 the server, the learner or an actor, or stall the server; after each "
+        "fault check that every item checkpointed before it is back unchanged, none twice, the "
+        "table's counters add up, the learner did not go back past its checkpoint, and how "
+        "long training took to resume. Then let the run finish its train steps. Samples every "
+        "process's memory each minute (with --faults 0: a soak). Exit 0 if all held.",
+    )
+    add_config_arguments(chaos)
+    chaos.add_argument("--actors", type=positive_int, default=2, help="actors (default 2)")
+    chaos.add_argument(
+        "--faults", type=int, default=8, help="faults to inject (default 8; 0: a soak)"
+    )
+    chaos.add_argument("--seed", type=int, default=0, help="seeds the faults' order and moments")
+    chaos.add_argument(
+        "--kinds",
+        default="server,learner,actor,stall",
+        help="fault kinds, in turn in a seeded order (default server,learner,actor,stall)",
+    )
+    chaos.add_argument(
+        "--min-gap-seconds", type=float, default=5.0, help="least time between faults (default 5)"
+    )
+    chaos.add_argument(
+        "--max-gap-seconds", type=float, default=15.0, help="most time between faults (default 15)"
+    )
+    chaos.add_argument(
+        "--stall-seconds", type=float, default=15.0, help="how long a stall lasts (default 15)"
+    )
+    chaos.add_argument(
+        "--finish-minutes",
+        type=float,
+        default=30.0,
+        help="after the faults, how long the run may take to finish its train steps (default 30)",
+    )
+    chaos.add_argument("--run-dir", help="the run's directory (default runs/DATE-TIME-chaos)")
+    chaos.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    chaos.set_defaults(run=run_chaos_command)
+
+
 def add_checkpoint_parser(roles) -> None:
     ckpt = roles.add_parser(
         "checkpoint",
@@ -1086,6 +1201,7 @@ def build_parser() -> argparse.ArgumentParser:
     roles = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_server_parser(roles)
     add_checkpoint_parser(roles)
+    add_chaos_parser(roles)
     add_health_parser(roles)
     add_stats_parser(roles)
     add_actor_parser(roles)

@@ -284,10 +284,13 @@ class ActorConfig:
     temp_decay: float = 0.999999  # temperature factor per env step
     param_pull_steps: int = 400  # env steps between checks for newer weights
     chunk_length: int = 64  # steps per chunk sent to the replay server
+    # Give up (exit 1, naming the server) once the server has been away, or its rate limiter
+    # has held a chunk back, this long (seconds); until then reconnect and resend.
+    reconnect_timeout_s: float = 600.0
     table: str = "experience"
 
     def __post_init__(self):
-        _positive(self, "envs", "param_pull_steps", "chunk_length")
+        _positive(self, "envs", "param_pull_steps", "chunk_length", "reconnect_timeout_s")
         _one_of("private_zone", self.private_zone, PRIVATE_ZONES)
         _between("temp_decay", self.temp_decay, 0.0, 1.0)
         if not 0 < self.temp_min <= self.temp_init:
@@ -314,12 +317,16 @@ class LearnerConfig:
     prefetch: int = 4  # batches the sampler thread keeps ready
     threads: int = 1  # torch CPU threads for the train step
     seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch
+    # Give up (checkpoint, exit 1, naming the server) once the server has been away this long
+    # (seconds); until then retry with backoff and go on where it was.
+    reconnect_timeout_s: float = 600.0
     table: str = "experience"
 
     def __post_init__(self):
         _positive(
             self, "batch_size", "train_steps", "publish_every_updates", "checkpoint_every_updates"
         )
+        _positive(self, "reconnect_timeout_s")
         _positive(self, "log_every_updates", "prefetch", "threads")
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)

@@ -4,8 +4,9 @@ Each evaluation is a ``flappy-dist eval --json`` child process (greedy, ``episod
 score limit 1000, private zone 15, seeds from EVAL_SEED up, which no config is tuned on); its
 result is one row of ``RUN_DIR/curve.csv``. The checkpoint under evaluation is copied first
 (the learner rotates its checkpoints); the one with the best mean so far becomes
-``RUN_DIR/best.pt``. When the run ends normally, ``finish`` waits for the evaluation under way
-and evaluates the learner's last checkpoint too, with every other process stopped.
+``RUN_DIR/best.pt``; a resumed run appends to the curve. When the run ends normally,
+``finish`` waits for the evaluation under way and evaluates the learner's last checkpoint too,
+with every other process stopped.
 """
 
 import csv
@@ -36,8 +37,16 @@ class Curve:
         self.env_steps = 0  # the table's inserts at the last poll
         self.evaluated: set[str] = set()  # checkpoint names
         self._running = None  # (process, row so far, checkpoint)
-        with open(self.path, "w", newline="") as f:
-            csv.writer(f).writerow(COLUMNS)
+        if self.path.exists():  # a resumed run: go on with its curve, its clock and its best
+            with open(self.path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            if rows:
+                self.start -= float(rows[-1]["wall_s"])
+                self.best = max(float(r["mean_score"]) for r in rows)
+                self.evaluated = {r["checkpoint"] for r in rows}
+        else:
+            with open(self.path, "w", newline="") as f:
+                csv.writer(f).writerow(COLUMNS)
 
     def poll(self, env_steps: int) -> None:
         """Start an evaluation when one is due; record the one that finished."""

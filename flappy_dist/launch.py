@@ -1,12 +1,23 @@
 """``flappy-dist run``: the replay server, N actors and the learner as child processes on
-127.0.0.1, one progress line, and a clean stop of every child at the end or on Ctrl-C.
+127.0.0.1, supervised, one progress line, and a clean stop of every child at the end or on
+Ctrl-C.
 
 Everything lands in the run directory: ``config.yaml`` (the config with its ``--set``
-overrides, which every child reads), ``logs/`` (one file per process), ``checkpoints/`` and
-``tensorboard/`` (the learner's). The run ends when the learner has done its train steps (it
-tells the actors to stop), when ``minutes`` have passed, or on Ctrl-C/SIGTERM: then the
-learner is stopped first (it writes a checkpoint), the actors next, the server last. Unless
-the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv.
+overrides, which every child reads), ``logs/`` (one file per process, and ``run.log``, this
+launcher's lines), ``replay/`` (the server's checkpoints, every ``replay.checkpoint_every_s``),
+``checkpoints/`` and ``tensorboard/`` (the learner's).
+
+A child that dies is started again, after a backoff that doubles with each death in a row:
+the server from its newest checkpoint (the actors and the learner reconnect and go on), the
+learner with ``--resume``, an actor afresh with a new seed. One that dies MAX_RESTARTS times in
+a row (none running STABLE_S between), or exits 2 (a usage or config error), stops the run.
+``resume=True`` continues a stopped run from its directory: its config, the server's and the
+learner's checkpoints, its curve.
+
+The run ends when the learner has done its train steps (it tells the actors to stop), when
+``minutes`` have passed, or on Ctrl-C/SIGTERM: then the learner is stopped first (it writes a
+checkpoint), the actors next, the server last (it writes one too). Unless the run failed or
+was interrupted, the last checkpoint is then evaluated for curve.csv.
 """
 
 import collections
@@ -17,13 +28,19 @@ import sys
 import threading
 import time
 
-from flappy_dist.config import resolved_yaml
+from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
 from flappy_dist.replay.client import ReplayClient, ReplayError
 
 STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
-POLL_S = 2.0
+TICK_S = 0.5  # how often the children are looked at
+POLL_S = 2.0  # how often the server is asked for progress
 RATE_WINDOW_S = 20.0  # rates on the progress line are averages over this long
+MAX_RESTARTS = 5  # deaths in a row of one child that stop the run
+STABLE_S = 60.0  # a child running this long since its start has recovered: its count resets
+MAX_BACKOFF_S = 30.0
+USAGE_ERROR = 2  # a child that exits with it would fail again: not restarted
+SERVER_CHECKPOINT_EVERY_S = 60.0  # when the config sets no replay.checkpoint_every_s
 
 
 def free_port() -> int:
@@ -33,16 +50,36 @@ def free_port() -> int:
 
 
 class Child:
-    def __init__(self, name: str, args: list[str], log_dir):
+    """A child process, its log file and its restarts."""
+
+    def __init__(self, name: str, args: list[str], log_dir, resumed: bool = False):
         self.name = name
+        self.args, self.again = args, args  # the arguments to start it, and again
         self.log_path = log_dir / f"{name}.log"
-        self.log_file = open(self.log_path, "w")  # noqa: SIM115 (closed in stop)
+        self.restarts = 0
+        self.in_a_row = 0  # deaths since it last ran STABLE_S
+        self.due: float | None = None  # when a dead child starts again
+        self._start(self.args, "--- flappy-dist run --resume ---" if resumed else None)
+
+    def _start(self, args: list[str], header: str | None) -> None:
+        """Start it, its output appended to its log after ``header`` (None: a new log)."""
+        self.log_file = open(self.log_path, "a" if header else "w")  # noqa: SIM115 (see stop)
+        if header:
+            self.log_file.write(f"\n{header}\n")
+            self.log_file.flush()
         self.process = subprocess.Popen(
             [sys.executable, "-m", "flappy_dist", *args],
             stdout=self.log_file,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # Ctrl-C reaches only the launcher, which stops in order
         )
+        self.started = time.monotonic()
+
+    def restart(self) -> None:
+        self.log_file.close()
+        self.restarts += 1
+        self.due = None
+        self._start(self.again, f"--- flappy-dist run: restart {self.restarts} ---")
 
     def stop(self, wait_first: float = 0.0) -> int:
         """Give it ``wait_first`` s to exit by itself, then SIGTERM, then SIGKILL."""
@@ -75,58 +112,44 @@ def launch(
     eval_episodes: int = 20,
     port: int = 8000,
     log=print,
+    resume: bool = False,
 ) -> int:
     """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is evaluated
     on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py). The server listens on
-    127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats`` finds it by default."""
+    127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats`` finds it by default.
+    ``resume``: continue the run of ``run_dir`` (``config`` is then its config.yaml)."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    log = _also_into(log_dir / "run.log", log)
     # Every child reads the one resolved config that the run directory keeps.
     resolved = run_dir / "config.yaml"
     resolved.write_text(resolved_yaml(config, overrides))
     config = str(resolved)
+    every_s = load(config).limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
     address = f"127.0.0.1:{port or free_port()}"
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    server = Child(
-        "server", ["server", "--config", config, "--port", address.split(":")[1]], log_dir
-    )
+    server_args = ["server", "--config", config, "--port", address.split(":")[1]]
+    server_args += ["--checkpoint-dir", str(run_dir / "replay")]
+    server_args += ["--checkpoint-every-seconds", f"{every_s:g}"]
+    server = Child("server", server_args, log_dir, resume)
     children = [server]
     curve, outcome = None, None
     try:
         with ReplayClient(address, timeout=30.0) as client:
-            learner = Child(
-                "learner",
-                [
-                    "learner",
-                    "--server",
-                    address,
-                    "--config",
-                    config,
-                    "--run-dir",
-                    str(run_dir),
-                ],
-                log_dir,
-            )
+            learn = ["learner", "--server", address, "--config", config, "--run-dir", str(run_dir)]
+            learner = Child("learner", learn + (["--resume"] if resume else []), log_dir, resume)
+            learner.again = learn + ["--resume"]
             children.append(learner)
             for i in range(actors):
-                children.append(
-                    Child(
-                        f"actor-{i}",
-                        [
-                            "actor",
-                            "--server",
-                            address,
-                            "--config",
-                            config,
-                            "--seed",
-                            str(1000 * i),
-                        ],
-                        log_dir,
-                    )
-                )
-            log(f"run {run_dir}: server {address}, {actors} actors, learner; logs in {log_dir}")
+                act = ["actor", "--server", address, "--config", config, "--seed"]
+                actor = Child(f"actor-{i}", [*act, str(1000 * i)], log_dir, resume)
+                children.append(actor)
+            log(
+                f"run {run_dir}{' resumed' if resume else ''}: server {address}, {actors} actors, "
+                f"learner; logs in {log_dir}"
+            )
             curve = (
                 Curve(run_dir, 60 * eval_every_minutes, eval_episodes, log)
                 if eval_every_minutes
@@ -150,49 +173,106 @@ def launch(
         log(f"run stopped: {outcome}")
     if failed:
         log(f"exit codes: {failed} (see {log_dir})")
+    restarts = _restarts(children)
+    if restarts:
+        log(f"restarts: {restarts}")
     log(
-        f"run directory: {run_dir} (config.yaml, checkpoints/, tensorboard/, logs/, curve.csv, "
-        "best.pt)"
+        f"run directory: {run_dir} (config.yaml, checkpoints/, replay/, tensorboard/, logs/, "
+        f"curve.csv, best.pt); continue it with `flappy-dist run --resume {run_dir}`"
     )
-    return 1 if failed or outcome.startswith("the replay server") else 0
+    return 1 if failed or outcome.startswith(("the replay server", "gave up")) else 0
+
+
+def _also_into(path, log):
+    """``log``, which also appends each line to ``path``."""
+    file = open(path, "a")  # noqa: SIM115 (open for the launcher's life)
+
+    def both(line: str) -> None:
+        log(line)
+        file.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}\n")
+        file.flush()
+
+    return both
 
 
 def _watch(client, children, learner, minutes, stop, curve, log) -> str:
-    """Show progress until the run should end; say why it ended ("" if the learner finished)."""
+    """Supervise and show progress until the run should end; say why it ended ("" if the
+    learner finished)."""
     deadline = None if minutes is None else time.monotonic() + 60 * minutes
     history: collections.deque = collections.deque()  # (time, info) of the last RATE_WINDOW_S
     interactive = sys.stdout.isatty()
-    last_line = 0.0
+    last_line = last_poll = 0.0
     while True:
-        if stop.wait(POLL_S):
+        if stop.wait(TICK_S):
             return "interrupted"
-        if learner.process.poll() is not None:
-            if learner.process.returncode == 0:
-                return ""
-            return f"the learner failed:\n{learner.tail()}"
-        for child in children:
-            code = child.process.poll()
-            # An actor exits 0 when the learner tells it to stop; anything else is a failure.
-            if child is not learner and code is not None and (code != 0 or child is children[0]):
-                return f"{child.name} exited ({code}):\n{child.tail()}"
-        if deadline is not None and time.monotonic() >= deadline:
+        if learner.process.poll() == 0:
+            return ""
+        problem = _supervise(children, log)
+        if problem:
+            return problem
+        now = time.monotonic()
+        if deadline is not None and now >= deadline:
             return _time_up(minutes)
+        if now - last_poll < POLL_S:
+            continue
+        last_poll = now
         try:
             info = client.server_info()
         except ReplayError:
-            continue
+            continue  # the server is away: the supervisor brings it back
         if curve is not None:
             curve.poll(info.tables[0].inserts)
-        now = time.monotonic()
         history.append((now, info))
         while now - history[0][0] > RATE_WINDOW_S:
             history.popleft()
         line = _progress_line(info, *history[0])
+        restarts = _restarts(children)
+        if restarts:
+            line += f" | restarts: {restarts}"
         if interactive:
-            print("\r" + line.ljust(120)[:160], end="", flush=True)
+            print("\r" + line.ljust(120)[:200], end="", flush=True)
         elif now - last_line >= 30:
             log(line)
             last_line = now
+
+
+def _supervise(children, log) -> str:
+    """Start again the children that died, each after its backoff; why the run must stop
+    instead, or ""."""
+    now = time.monotonic()
+    for child in children:
+        code = child.process.poll()
+        if code is None:
+            if child.in_a_row and now - child.started >= STABLE_S:
+                child.in_a_row = 0
+            continue
+        if code == 0 and child.name.startswith("actor"):
+            continue  # the learner told it to stop
+        if child.due is None:  # just died
+            if code == USAGE_ERROR:
+                return f"{child.name} exited ({code}): it would fail again\n{child.tail()}"
+            child.in_a_row += 1
+            if child.in_a_row > MAX_RESTARTS:
+                return (
+                    f"gave up: {child.name} died {child.in_a_row} times in a row (exit {code}); "
+                    f"see {child.log_path}:\n{child.tail()}"
+                )
+            delay = min(2.0 ** (child.in_a_row - 1), MAX_BACKOFF_S)
+            child.due = now + delay
+            log(
+                f"{child.name} exited ({code}); starting it again in {delay:g} s "
+                f"(restart {child.restarts + 1}); its log: {child.log_path}"
+            )
+        elif now >= child.due:
+            if child.name.startswith("actor"):  # afresh: other games than the ones it played
+                child.again = [*child.args[:-1], str(int(child.args[-1]) + child.restarts + 1)]
+            child.restart()
+    return ""
+
+
+def _restarts(children) -> str:
+    """``server 1, learner 2`` for the children restarted so far."""
+    return ", ".join(f"{c.name} {c.restarts}" for c in children if c.restarts)
 
 
 def _time_up(minutes: float | None) -> str | None:
@@ -220,6 +300,7 @@ def _stop_all(children) -> dict[str, int]:
     finished by itself told the actors to stop: they get time to do so (one still starting,
     its signal handlers not yet in place, would die of a SIGTERM)."""
     codes = {}
+    children = [c for c in children if c.due is None]  # not those dead, awaiting a restart
     learner = [c for c in children if c.name == "learner"]
     finished = bool(learner) and learner[0].process.poll() == 0
     for child in learner:

@@ -174,7 +174,9 @@ class Progress:
         self.start_time, self.start_step = time.monotonic(), None
         self.last_time, self.last_step, self.last_reported = time.monotonic(), 0, 0
 
-    def update(self, step: int, metrics: dict, info, batch_size: int, version: int) -> None:
+    def update(
+        self, step: int, metrics: dict, info, batch_size: int, version: int, retries: int = 0
+    ) -> None:
         now = time.monotonic()
         if self.start_step is None:
             self.start_time, self.start_step = now, step
@@ -188,6 +190,7 @@ class Progress:
             "updates_per_s": rate,
             "samples_per_s": rate * batch_size,
             "param_version": version,
+            "server_retries": retries,  # calls retried while the replay server was away
         }
         episodes = info.episodes
         new = min(episodes.reported - self.last_reported, len(episodes.recent))
@@ -208,6 +211,7 @@ class Progress:
             f"{rate:,.1f} updates/s, loss {metrics['loss']:.4f}, mean Q {metrics['q_mean']:.3f}, "
             f"lr {metrics['learning_rate']:.2e}, table {table.size:,} items, "
             f"env steps {table.inserts:,}, actors' mean score {score}, ETA {_duration(eta)}"
+            + (f", {retries} calls retried while the server was away" if retries else "")
         )
 
     def close(self) -> None:
@@ -258,8 +262,10 @@ def train(
 ) -> Learner:
     """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set;
     ``timeout`` for connecting and every unary call; ``security`` (a replay.client.Security):
-    the token and TLS files to connect with."""
-    from flappy_dist.replay.client import ReplayClient
+    the token and TLS files to connect with. While the server is away (restarting, a cut link)
+    every call is retried and the sample stream reopened, for up to
+    ``learner.reconnect_timeout_s``; then a checkpoint, and ReplayError."""
+    from flappy_dist.replay.client import ReplayClient, ReplayError, Retry
 
     cfg = config.learner
     learner = Learner(config, device)
@@ -289,7 +295,8 @@ def train(
             "--resume to continue that run, or a fresh --run-dir"
         )
     with ReplayClient(address, timeout, security) as client:
-        info = client.server_info()
+        retry = Retry(address, cfg.reconnect_timeout_s, lambda line: log(f"learner: {line}"), stop)
+        info = retry.call(client.server_info, what="ServerInfo")
         check_table(info, config, address)
         # Versions must rise past whatever the server holds (a learner started again).
         learner.version = max(learner.version, info.params.version)
@@ -297,15 +304,25 @@ def train(
         def publish(stopping: bool = False) -> None:
             learner.version += 1
             metadata = {"train_step": str(learner.step), "stop": "1" if stopping else "0"}
-            client.set_params(learner.published_weights(), learner.version, metadata)
+            blob = learner.published_weights()
+            retry.call(client.set_params, blob, learner.version, metadata, what="publishing")
+
+        def open_sampler():
+            return client.sampler(cfg.table, cfg.batch_size, cfg.prefetch, SAMPLE_TIMEOUT_S)
 
         publish()
         progress = Progress(run_dir, cfg.train_steps, cfg.table, log)
-        sampler = client.sampler(cfg.table, cfg.batch_size, cfg.prefetch, SAMPLE_TIMEOUT_S)
+        sampler = open_sampler()
         waited = 0.0
         try:
             while learner.step < cfg.train_steps and not stop.is_set():
-                batch = sampler.poll(POLL_S)
+                try:
+                    batch = sampler.poll(POLL_S)
+                except ReplayError as error:  # the stream broke: open another once back
+                    sampler.close()
+                    retry.failed(error, "sampling")
+                    sampler = open_sampler()
+                    continue
                 if batch is None:
                     waited += POLL_S
                     if waited >= SAMPLE_TIMEOUT_S:
@@ -315,14 +332,20 @@ def train(
                         )
                     continue
                 waited = 0.0
+                retry.succeeded()
                 metrics = learner.train_step(batch)
                 if learner.step % cfg.publish_every_updates == 0:
                     publish()
                 if learner.step % cfg.checkpoint_every_updates == 0:
                     learner.save(folder)
                 if learner.step % cfg.log_every_updates == 0 or learner.step == 1:
-                    info = client.server_info()
-                    progress.update(learner.step, metrics, info, cfg.batch_size, learner.version)
+                    info = retry.call(client.server_info, what="ServerInfo")
+                    progress.update(
+                        learner.step, metrics, info, cfg.batch_size, learner.version, retry.retries
+                    )
+        except ReplayError:  # the server stayed away: keep what was learnt
+            log(f"learner: checkpoint {learner.save(folder)} before giving up")
+            raise
         finally:
             sampler.close()
             progress.close()

@@ -1,11 +1,14 @@
 """Faults: a broken stream, a server killed and restarted from a checkpoint. Whatever the server
 confirmed and checkpointed is there afterwards, once; no item's window mixes two episodes."""
 
+import json
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
+import pytest
 from replay_helpers import ServerProcess, free_port, step_obs, wait_until
 
 from flappy_dist.config import replay_config
@@ -146,3 +149,82 @@ def test_an_episode_whose_writer_stays_away_ends_after_the_grace(tmp_path):
             assert info.size == 7 and info.chunks == 2  # its items stay; the chunk they need
     finally:
         assert server.stop() == 0
+
+
+FLOOD = """
+import sys, threading, time
+import numpy as np
+from flappy_dist.replay.client import ReplayClient
+client = ReplayClient(sys.argv[1], timeout=60)
+writers = [client.writer("experience", chunk_length=64, name=f"flood-{i}") for i in range(64)]
+def flood(writer):
+    rng = np.random.default_rng()
+    while True:
+        writer.begin_episode(rng.random(180, dtype=np.float32))
+        for _ in range(1000):
+            writer.step(0, 0.0, False, rng.random(180, dtype=np.float32))
+for writer in writers:
+    threading.Thread(target=flood, args=(writer,), daemon=True).start()
+time.sleep(float(sys.argv[2]))
+waiting = [w.waiting[0] if w.waiting else "-" for w in writers]
+print(sum(what == "the table's rate limiter" for what in waiting), flush=True)
+time.sleep(600)
+"""
+
+
+def resident_kb(pid: int) -> int:
+    status = open(f"/proc/{pid}/status").read()
+    return int(status.split("VmRSS:")[1].split()[0])
+
+
+def test_an_insert_flood_with_nothing_sampling_leaves_the_servers_memory_bounded(tmp_path):
+    """64 writers insert as fast as they can; nothing samples. The limiter holds them, each
+    stream keeps a bounded few chunks, and each writer knows it waits for the limiter."""
+    blocking = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 2}"
+    server = ServerProcess(tmp_path, 10_000, blocking)
+    flood = None
+    try:
+        idle = resident_kb(server.process.pid)
+        flood = subprocess.Popen(
+            [sys.executable, "-c", FLOOD, server.address, "8"], stdout=subprocess.PIPE, text=True
+        )
+        with ReplayClient(server.address, timeout=20) as client:
+            assert wait_until(lambda: client.server_info().writers == 64, timeout=30)
+            time.sleep(3)
+            early = resident_kb(server.process.pid)
+            assert flood.stdout.readline().strip() == "64"  # every writer: "the rate limiter"
+            late = resident_kb(server.process.pid)
+            info = client.server_info()
+        (table,) = info.tables
+        assert table.size == 12 and table.waiting_inserts == 64
+        # a chunk of 64 steps is ~47 KB: one waiting per stream, a few more in transit
+        assert info.limits.pending_insert_bytes <= 64 * 2 * 64 * 800
+        assert late - early < 8 * 1024, (idle, early, late)  # KB: not growing
+        assert late - idle < 150 * 1024, (idle, early, late)
+    finally:
+        if flood is not None:
+            flood.kill()
+        assert server.stop() == 0
+
+
+@pytest.mark.slow
+def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
+    """The chaos suite's short version: one fault of each kind, seeded."""
+    report = tmp_path / "chaos.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "chaos", "--config", "tests/tiny.yaml"]
+        + ["--set", "learner.train_steps=3000", "--faults", "4", "--seed", "1"]
+        + ["--min-gap-seconds", "3", "--max-gap-seconds", "6", "--stall-seconds", "8"]
+        + ["--run-dir", str(tmp_path / "run"), "--json", str(report)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    result = json.loads(report.read_text())
+    assert sorted(result["faults"]) == ["actor", "learner", "server", "stall"]
+    for kind, row in result["faults"].items():
+        assert row["injected"] == row["survived"] == 1, (kind, row)
+        assert row["items_checked"] > 0 and row["items_lost"] == row["items_duplicated"] == 0
+    assert result["run"]["finished"] and result["run"]["errors"] == 0
+    assert result["run"]["restarts"].startswith("server 1, learner 1, actor-")

@@ -193,6 +193,7 @@ def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_
     # spi 1, min_size 10, error_buffer 10: inserts block at 20 items until something samples.
     limiter = "{samples_per_insert: 1, min_size_to_sample: 10, error_buffer: 10}"
     server = ServerProcess(tmp_path, 1000, limiter)
+    writers = []
     try:
         with ReplayClient(server.address) as client:
             writers = [
@@ -208,6 +209,8 @@ def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_
             assert wait_until(lambda: client.server_info().writers == 0, timeout=5)
             assert table_info(client).size == 20  # what was confirmed stays
     finally:
+        for writer in writers:
+            writer.kill()
         assert server.stop() == 0
 
 

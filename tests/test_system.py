@@ -223,6 +223,7 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
         "actor-0.log",
         "actor-1.log",
         "learner.log",
+        "run.log",
         "server.log",
     ]
     assert "finished at step 600" in (run / "logs" / "learner.log").read_text()
@@ -256,10 +257,29 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
     again = run_command(tmp_path, "--minutes", "0.1")  # the directory belongs to that run
     assert again.returncode == 2 and "holds an earlier run" in again.stderr
     assert "Traceback" not in again.stderr
-    learner_log = (tmp_path / "run" / "logs" / "learner.log").read_text()
+    logs = tmp_path / "run" / "logs"
+    learner_log = (logs / "learner.log").read_text()
     assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
-    assert newest_checkpoint(tmp_path / "run" / "checkpoints") is not None
-    assert "stopped after" in (tmp_path / "run" / "logs" / "actor-0.log").read_text()
+    stopped_at = load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))["step"]
+    assert "stopped after" in (logs / "actor-0.log").read_text()
+    assert "checkpoint written to" in (logs / "server.log").read_text()  # at its SIGTERM
+    # the whole run goes on: the server's table from its checkpoint, the learner from its own
+    resumed = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "run", "--resume", str(tmp_path / "run")]
+        + ["--port", "0", "--minutes", "0.2", "--eval-every-minutes", "0"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert (
+        f"resumed from {newest_checkpoint(tmp_path / 'run' / 'checkpoints').parent}"
+        in (logs / "learner.log").read_text()
+    )
+    assert f"at step {stopped_at:,}" in (logs / "learner.log").read_text()
+    assert "restored checkpoint" in (logs / "server.log").read_text()
+    assert "max_size: 12345" in (tmp_path / "run" / "config.yaml").read_text()  # its config
+    assert "stopped at step" in (logs / "learner.log").read_text().split("--resume ---")[0]
 
 
 def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):

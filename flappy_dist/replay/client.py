@@ -117,6 +117,68 @@ class _Token(
     intercept_stream_stream = intercept_unary_unary
 
 
+class Retry:
+    """Calls again, with backoff, what failed because the server is away (restarting, a cut
+    link), until it has been away ``timeout`` s in a row; then ReplayError naming the server.
+    ``retries`` counts the calls that failed; ``log`` hears when the server goes and returns."""
+
+    AWAY = (
+        grpc.StatusCode.UNAVAILABLE,
+        grpc.StatusCode.CANCELLED,
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+    )
+    MAX_DELAY_S = 8.0
+
+    def __init__(
+        self, address: str, timeout: float, log=print, stop: threading.Event | None = None
+    ):
+        self.address, self.timeout, self.log = address, timeout, log
+        self.stop = stop or threading.Event()  # once set, a wait ends at once
+        self.retries = 0
+        self.away_since: float | None = None
+        self._delay = 0.25
+
+    def call(self, method, *args, what: str = "a call"):
+        """``method(*args)``, retried while the server is away."""
+        while True:
+            try:
+                result = method(*args)
+            except ReplayError as error:
+                self.failed(error, what)
+                continue
+            self.succeeded()
+            return result
+
+    def failed(self, error: ReplayError, what: str) -> None:
+        """After a failure: raise it unless the server is away, else wait before the retry."""
+        if error.code not in self.AWAY or self.stop.is_set():
+            raise error
+        now = time.monotonic()
+        if self.away_since is None:
+            self.away_since = now
+            self.log(
+                f"replay server {self.address} is away ({what}: {error}); retrying for up to "
+                f"{self.timeout:g} s"
+            )
+        if now - self.away_since >= self.timeout:
+            raise ReplayError(
+                f"replay server {self.address} has been away for {self.timeout:g} s ({what}): "
+                "giving up; start it again, or check the address and the link",
+                error.code,
+            ) from None
+        self.retries += 1
+        self.stop.wait(self._delay)
+        self._delay = min(2 * self._delay, self.MAX_DELAY_S)
+
+    def succeeded(self) -> None:
+        if self.away_since is not None:
+            self.log(
+                f"replay server {self.address} is back after "
+                f"{time.monotonic() - self.away_since:.1f} s"
+            )
+        self.away_since, self._delay = None, 0.25
+
+
 class ReplayClient:
     """A channel to one replay server."""
 

@@ -1,0 +1,384 @@
+"""``flappy-dist chaos``: a training run (``flappy-dist run``) whose processes are hit by faults
+at random moments, seeded, and what survived each fault, checked.
+
+Faults (``KINDS``): kill -9 of the server, of the learner, of an actor; ``stall``: the server
+stopped (SIGSTOP) for ``stall_s`` s and let go, which its clients meet as a cut link does (no
+answer, keepalive and deadlines expire). Before each fault the server writes a checkpoint;
+after it, once training goes on, another; the two are compared item by item
+(replay/audit.py): every item of the first is in the second unchanged (but for the oldest ones
+FIFO deleted meanwhile), no item is there twice, and the table's counters add up. A killed
+learner must come back at its last checkpoint's step or later. The time to recover is from the
+fault until the learner publishes a step past the one before the fault (for the learner:
+past the step it resumed at).
+
+Every minute the resident memory of each process of the run is sampled; the report gives
+each one's slope (MB per hour, least squares, after a warm-up). With no faults this is the
+soak; with faults a restarted process starts low again, so its slope means little.
+"""
+
+import dataclasses
+import json
+import os
+import pathlib
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import time
+
+from flappy_dist.config import load
+from flappy_dist.launch import free_port
+from flappy_dist.learner import newest_checkpoint
+from flappy_dist.replay import audit
+from flappy_dist.replay.client import ReplayClient, ReplayError
+
+KINDS = ("server", "learner", "actor", "stall")
+RECOVER_TIMEOUT_S = 180.0
+START_TIMEOUT_S = 300.0
+POLL_S = 0.2
+MEMORY_EVERY_S = 60.0
+WARM_UP_S = 120.0  # memory samples left out of a process's slope
+
+
+@dataclasses.dataclass
+class FaultResult:
+    kind: str
+    at_s: float  # since the run started
+    train_step: int  # published before the fault
+    recovered: bool
+    recover_s: float | None
+    items_checked: int = 0  # items of the checkpoint before the fault
+    items_lost: int = 0
+    items_changed: int = 0
+    items_duplicated: int = 0
+    counters_off: int = 0
+    evicted: int = 0  # FIFO deletes meanwhile: not losses
+    learner_went_back: bool = False  # a learner that came back before its last checkpoint
+    note: str = ""
+
+    @property
+    def survived(self) -> bool:
+        return self.recovered and not (
+            self.items_lost
+            or self.items_changed
+            or self.items_duplicated
+            or self.counters_off
+            or self.learner_went_back
+        )
+
+
+def children(pid: int) -> dict[str, int]:
+    """The run's child processes by name (server, learner, actor-I), from /proc."""
+    found = {}
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) != pid:
+                continue
+            argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile
+        argv = [a.decode() for a in argv if a]
+        if "flappy_dist" not in argv:
+            continue
+        role = argv[argv.index("flappy_dist") + 1]
+        if role == "actor":
+            role = f"actor-{int(argv[argv.index('--seed') + 1]) // 1000}"
+        found[role] = int(stat.parent.name)
+    return found
+
+
+def resident_mb(pid: int) -> float | None:
+    try:
+        for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def slope_per_hour(points: list[tuple[float, float]]) -> float | None:
+    """Least-squares slope of (seconds, MB) points, in MB per hour, after the first
+    WARM_UP_S of the process's samples (imports, buffers filling); None with < 3 points."""
+    points = [p for p in points if p[0] >= points[0][0] + WARM_UP_S]
+    if len(points) < 3:
+        return None
+    xs, ys = zip(*points, strict=True)
+    return statistics.linear_regression(xs, ys).slope * 3600
+
+
+class Chaos:
+    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, log=print):
+        self.config, self.run_dir, self.log = load(config, overrides), run_dir, log
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        command = [sys.executable, "-m", "flappy_dist", "run", "--config", str(config)]
+        command += [arg for o in overrides for arg in ("--set", o)]
+        command += ["--actors", str(actors), "--run-dir", str(run_dir)]
+        command += ["--port", str(self.port), "--eval-every-minutes", "0"]
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        self.started = time.monotonic()
+        self.run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.memory: dict[str, list[tuple[float, float]]] = {}
+        self._memory_at = 0.0
+        self.client = self._connect()
+
+    def _connect(self) -> ReplayClient:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            if self.run.poll() is not None:
+                raise RuntimeError(f"the run exited ({self.run.returncode}) before it served")
+            try:
+                return ReplayClient(self.address, timeout=5.0)
+            except ReplayError:
+                if time.monotonic() > deadline:
+                    raise
+                self._sample_memory()
+
+    def info(self):
+        """ServerInfo, or None while the server is away."""
+        self._sample_memory()
+        try:
+            return self.client.server_info()
+        except ReplayError:
+            return None
+
+    def train_step(self) -> int | None:
+        return self.published()[0]
+
+    def published(self) -> tuple[int | None, int]:
+        """(train step, version) of the weights the server holds; (None, 0) while it is away."""
+        info = self.info()
+        if info is None:
+            return None, 0
+        return int(info.params.metadata.get("train_step", "0")), info.params.version
+
+    def _sample_memory(self) -> None:
+        now = time.monotonic()
+        if now - self._memory_at < MEMORY_EVERY_S:
+            return
+        self._memory_at = now
+        for name, pid in children(self.run.pid).items():
+            mb = resident_mb(pid)
+            if mb is not None:
+                self.memory.setdefault(name, []).append((now - self.started, mb))
+
+    def wait_for(self, predicate, timeout: float) -> float | None:
+        """Seconds until ``predicate()`` held, or None after ``timeout`` s."""
+        start = time.monotonic()
+        while time.monotonic() - start < timeout:
+            if self.run.poll() is not None:
+                return None
+            if predicate():
+                return time.monotonic() - start
+            time.sleep(POLL_S)
+        return None
+
+    def items(self) -> audit.TableItems | None:
+        """The table's items, through a checkpoint the server writes now."""
+        try:
+            path = self.client.checkpoint()
+        except ReplayError:
+            return None
+        name = self.config.learner.table
+        return audit.read_items(path, list(self.config.tables))[name]
+
+    def fault(self, kind: str, rng: random.Random, stall_s: float) -> FaultResult:
+        before_items = self.items()
+        step_before, version_before = self.published()
+        step_before = step_before or 0
+        saved = newest_checkpoint(self.run_dir / "checkpoints")
+        saved_step = int(saved.stem.split("-")[1]) if saved else 0
+        names = children(self.run.pid)
+        target = {
+            "server": "server",
+            "stall": "server",
+            "learner": "learner",
+            "actor": rng.choice(sorted(n for n in names if n.startswith("actor")) or ["-"]),
+        }[kind]
+        result = FaultResult(kind, time.monotonic() - self.started, step_before, False, None)
+        if target not in names or before_items is None:
+            result.note = f"{target} was not running"
+            return result
+        pid = names[target]
+        hit = time.monotonic()
+        if kind == "stall":
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(stall_s)
+            os.kill(pid, signal.SIGCONT)
+        else:
+            os.kill(pid, signal.SIGKILL)
+        lowest = [None]  # the lowest step the new learner published
+
+        def resumed() -> bool:
+            step, version = self.published()
+            if step is None:
+                return False
+            if kind == "learner":  # the new learner's first publication is where it resumed
+                if version <= version_before:
+                    return False
+                if lowest[0] is None or step < lowest[0]:
+                    lowest[0] = step
+                return step > lowest[0]
+            return step > step_before
+
+        waited = self.wait_for(resumed, RECOVER_TIMEOUT_S)
+        result.recovered = waited is not None
+        result.recover_s = None if waited is None else time.monotonic() - hit
+        if kind == "learner" and lowest[0] is not None:
+            result.learner_went_back = lowest[0] < saved_step
+        after_items = self.items() if result.recovered else None
+        if after_items is None:
+            result.recovered = False
+            result.note = result.note or "training did not resume"
+            return result
+        finding = audit.compare(before_items, after_items)
+        result.items_checked = len(before_items.items)
+        result.items_lost, result.items_changed = finding.lost, finding.changed
+        result.items_duplicated, result.counters_off = finding.duplicated, finding.counters_off
+        result.evicted = finding.evicted
+        return result
+
+    def finish(self, timeout: float) -> tuple[int | None, str]:
+        """Wait for the run to end by itself (its learner done); its exit code and run.log."""
+        deadline = time.monotonic() + timeout
+        while self.run.poll() is None and time.monotonic() < deadline:
+            self._sample_memory()
+            time.sleep(1.0)
+        if self.run.poll() is None:
+            self.run.send_signal(signal.SIGINT)
+            self.run.wait(300)
+            code = None
+        else:
+            code = self.run.returncode
+        self.client.close()
+        return code, (self.run_dir / "logs" / "run.log").read_text()
+
+
+def run_chaos(
+    config,
+    overrides: list[str],
+    actors: int,
+    faults: int,
+    seed: int,
+    run_dir: pathlib.Path,
+    gap_s: tuple[float, float] = (5.0, 15.0),
+    stall_s: float = 15.0,
+    kinds: tuple[str, ...] = KINDS,
+    finish_timeout_s: float = 1800.0,
+    log=print,
+) -> dict:
+    """Run, inject ``faults`` faults (kinds in turn, in a seeded order, at seeded moments),
+    let the run finish its train steps; the report as a dict (see ``summary``)."""
+    rng = random.Random(seed)
+    chaos = Chaos(config, overrides, actors, run_dir, log)
+    results: list[FaultResult] = []
+    try:
+        if chaos.wait_for(lambda: (chaos.train_step() or 0) > 0, START_TIMEOUT_S) is None:
+            raise RuntimeError("training did not start: see " + str(run_dir / "logs"))
+        log(f"chaos: training started; {faults} faults, seed {seed}")
+        order = []
+        while len(order) < faults:
+            order += rng.sample(kinds, len(kinds))
+        total = chaos.config.learner.train_steps
+        for i, kind in enumerate(order[:faults]):
+            time.sleep(rng.uniform(*gap_s))
+            if (chaos.train_step() or 0) >= 0.9 * total:
+                log("chaos: the run is near its end: no more faults")
+                break
+            result = chaos.fault(kind, rng, stall_s)
+            results.append(result)
+            log(
+                f"chaos: fault {i + 1} {kind}: "
+                + (
+                    f"recovered in {result.recover_s:.1f} s, {result.items_checked} items "
+                    f"checked, lost {result.items_lost}, duplicated {result.items_duplicated}"
+                    if result.recovered
+                    else f"NOT recovered ({result.note})"
+                )
+            )
+            if not result.recovered:
+                break
+    finally:
+        code, run_log = chaos.finish(finish_timeout_s)
+    report = summary(results, chaos.memory)
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    report["run"] = {
+        "exit_code": code,
+        "finished": f"finished at step {total:,}" in learner_log,
+        "restarts": _last_restarts(run_log),
+        "errors": sum(log_text.count("Traceback") for log_text in _logs(run_dir)),
+    }
+    report["seed"], report["faults_planned"] = seed, faults
+    return report
+
+
+def _last_restarts(run_log: str) -> str:
+    """What the run's last line on restarts says ("server 1, learner 2"), or ""."""
+    lines = [line for line in run_log.splitlines() if " restarts: " in line]
+    return lines[-1].rsplit("restarts: ", 1)[1] if lines else ""
+
+
+def _logs(run_dir: pathlib.Path):
+    for path in sorted((run_dir / "logs").glob("*.log")):
+        yield path.read_text(errors="replace")
+
+
+def summary(results: list[FaultResult], memory: dict) -> dict:
+    by_kind = {}
+    for kind in sorted({r.kind for r in results}):
+        rows = [r for r in results if r.kind == kind]
+        times = sorted(r.recover_s for r in rows if r.recover_s is not None)
+        by_kind[kind] = {
+            "injected": len(rows),
+            "survived": sum(r.survived for r in rows),
+            "items_checked": sum(r.items_checked for r in rows),
+            "items_lost": sum(r.items_lost + r.items_changed for r in rows),
+            "items_duplicated": sum(r.items_duplicated for r in rows),
+            "recover_p50_s": round(statistics.median(times), 1) if times else None,
+            "recover_max_s": round(times[-1], 1) if times else None,
+        }
+    return {
+        "faults": by_kind,
+        "all_survived": all(r.survived for r in results),
+        "memory_mb_per_hour": {
+            role: None if slope_per_hour(points) is None else round(slope_per_hour(points), 1)
+            for role, points in sorted(memory.items())
+        },
+        "memory_mb_last": {role: round(points[-1][1]) for role, points in sorted(memory.items())},
+        "details": [dataclasses.asdict(r) for r in results],
+    }
+
+
+def print_report(report: dict, out=sys.stdout) -> None:
+    print(
+        f"{'fault':8} {'injected':>8} {'survived':>8} {'checked':>8} {'lost':>5} "
+        f"{'doubled':>7} {'recover p50':>11} {'max':>6}",
+        file=out,
+    )
+    for kind, row in report["faults"].items():
+        p50 = "-" if row["recover_p50_s"] is None else f"{row['recover_p50_s']:.1f} s"
+        top = "-" if row["recover_max_s"] is None else f"{row['recover_max_s']:.1f} s"
+        print(
+            f"{kind:8} {row['injected']:>8} {row['survived']:>8} {row['items_checked']:>8} "
+            f"{row['items_lost']:>5} {row['items_duplicated']:>7} {p50:>11} {top:>6}",
+            file=out,
+        )
+    run = report["run"]
+    finished = "finished its training" if run["finished"] else "NOT finished"
+    print(
+        f"run: exit {run['exit_code']}, {finished}, restarts: {run['restarts'] or 'none'}, "
+        f"tracebacks in logs: {run['errors']}",
+        file=out,
+    )
+    slopes = ", ".join(
+        f"{role} {slope if slope is not None else '?'} MB/h ({report['memory_mb_last'][role]} MB)"
+        for role, slope in report["memory_mb_per_hour"].items()
+    )
+    print(f"resident memory: {slopes or 'not sampled (run shorter than a minute)'}", file=out)
+
+
+def to_json(report: dict, path) -> None:
+    pathlib.Path(path).write_text(json.dumps(report, indent=2) + "\n")
