@@ -18,9 +18,11 @@ RESUME     ?=
 CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
+FAULTS     ?= 40
+SEED       ?= 0
 
 .PHONY: help install test test-fast lint proto bench-env bench-replay bench-learner bench-scale clean \
-        run server actor learner stats eval play plot tensorboard \
+        run server actor learner stats eval play plot tensorboard chaos soak \
         k8s-render k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -73,6 +75,13 @@ eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the s
 
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
+
+chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training run: what survived each (docs/reliability.md)
+	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=40000 --faults $(FAULTS) \
+	  --seed $(SEED) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+
+soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG): memory slopes, errors
+	$(FD) chaos --config $(CONFIG) --actors 4 --faults 0 --minutes 30 $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
 bench-replay: install  ## the replay server's speed and memory (--tls: also over TLS)
 	$(FD) bench replay

@@ -32,6 +32,9 @@ learner:
   checkpoint_every_updates: 4000
   log_every_updates: 100
 replay:
+  # with --checkpoint-dir (flappy-dist run gives one): a checkpoint this often, in seconds
+  # (a 200k-item table: ~60 MB, well under a second)
+  checkpoint_every_s: 60
   tables:
     - name: experience
       max_size: 200000

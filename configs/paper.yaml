@@ -30,6 +30,9 @@ learner:
   checkpoint_every_updates: 10000
   log_every_updates: 100
 replay:
+  # with --checkpoint-dir (flappy-dist run gives one): a checkpoint this often, in seconds
+  # (1M items: ~340 MB, a few seconds each)
+  checkpoint_every_s: 300
   tables:
     - name: experience
       max_size: 1000000

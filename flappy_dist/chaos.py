@@ -110,7 +110,7 @@ def slope_per_hour(points: list[tuple[float, float]]) -> float | None:
 
 
 class Chaos:
-    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, log=print):
+    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, minutes=None, log=print):
         self.config, self.run_dir, self.log = load(config, overrides), run_dir, log
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
@@ -118,6 +118,7 @@ class Chaos:
         command += [arg for o in overrides for arg in ("--set", o)]
         command += ["--actors", str(actors), "--run-dir", str(run_dir)]
         command += ["--port", str(self.port), "--eval-every-minutes", "0"]
+        command += ["--minutes", f"{minutes:g}"] if minutes else []
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         self.started = time.monotonic()
         self.run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -268,12 +269,14 @@ def run_chaos(
     stall_s: float = 15.0,
     kinds: tuple[str, ...] = KINDS,
     finish_timeout_s: float = 1800.0,
+    minutes: float | None = None,
     log=print,
 ) -> dict:
     """Run, inject ``faults`` faults (kinds in turn, in a seeded order, at seeded moments),
-    let the run finish its train steps; the report as a dict (see ``summary``)."""
+    let the run finish its train steps (or its ``minutes``); the report as a dict (see
+    ``summary``)."""
     rng = random.Random(seed)
-    chaos = Chaos(config, overrides, actors, run_dir, log)
+    chaos = Chaos(config, overrides, actors, run_dir, minutes, log)
     results: list[FaultResult] = []
     try:
         if chaos.wait_for(lambda: (chaos.train_step() or 0) > 0, START_TIMEOUT_S) is None:
@@ -307,7 +310,8 @@ def run_chaos(
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     report["run"] = {
         "exit_code": code,
-        "finished": f"finished at step {total:,}" in learner_log,
+        "finished": f"finished at step {total:,}" in learner_log
+        or (minutes is not None and f"{minutes:g} minutes are up" in run_log),
         "restarts": _last_restarts(run_log),
         "errors": sum(log_text.count("Traceback") for log_text in _logs(run_dir)),
     }

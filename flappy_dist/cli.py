@@ -778,7 +778,7 @@ def add_server_parser(roles) -> None:
         type=float,
         metavar="SECONDS",
         help="also write a checkpoint every SECONDS (needs --checkpoint-dir; default: the "
-        "config's replay.checkpoint_every_s, null in the shipped configs: none)",
+        "config's replay.checkpoint_every_s: 60 in cpu, 300 in paper)",
     )
     server.set_defaults(run=serve)
 
@@ -1117,6 +1117,7 @@ def run_chaos_command(args) -> int:
             args.stall_seconds,
             kinds,
             60 * args.finish_minutes,
+            args.minutes,
         )
     except (RuntimeError, ReplayError) as error:
         print(f"flappy-dist chaos: {error}", file=sys.stderr)
@@ -1166,6 +1167,11 @@ def add_chaos_parser(roles) -> None:
         type=float,
         default=30.0,
         help="after the faults, how long the run may take to finish its train steps (default 30)",
+    )
+    chaos.add_argument(
+        "--minutes",
+        type=float,
+        help="end the run after this many minutes (a soak) rather than at its train steps",
     )
     chaos.add_argument("--run-dir", help="the run's directory (default runs/DATE-TIME-chaos)")
     chaos.add_argument("--json", metavar="FILE", help="also write the report as JSON")

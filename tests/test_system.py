@@ -130,47 +130,23 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
         assert server.wait(30) == 0
 
 
-def test_an_actor_rides_out_a_server_restart(tmp_path):
-    port = free_port()
-    address = f"127.0.0.1:{port}"
-    server_args = ("server", "--config", CONFIG, "--port", str(port))
-    server = start(tmp_path, "server", *server_args)
-    actor = None
-    try:
-        with ReplayClient(address, timeout=30) as client:
-            actor = start(tmp_path, "actor", "actor", "--server", address, "--config", CONFIG)
-            # No learner: the limiter lets 150 items in (8 x 150 = max_diff 1200), then holds.
-            assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60)
-            held = "waiting for the table's rate limiter for"  # said every 5 s, not silent
-            assert wait_until(lambda: held in log_of(tmp_path, "actor"), timeout=30)
-        server.send_signal(signal.SIGKILL)
-        server.wait(10)
-        server = start(tmp_path, "server-again", *server_args)
-        with ReplayClient(address, timeout=30) as client:
-            assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60), (
-                log_of(tmp_path, "actor")
-            )
-        assert actor.poll() is None
-        actor.send_signal(signal.SIGTERM)  # held back by the limiter, it still stops at once
-        assert actor.wait(30) == 0, log_of(tmp_path, "actor")
-    finally:
-        if actor is not None and actor.poll() is None:
-            actor.kill()
-        server.send_signal(signal.SIGTERM)
-        assert server.wait(30) == 0
-
-
-def test_an_actor_whose_server_is_gone_stops_at_sigterm(tmp_path):
+def test_an_actor_says_what_holds_it_back_and_stops_at_sigterm_whatever_it_waits_for(tmp_path):
+    """Held by the rate limiter it says so; with its server gone it says that (its writer
+    reconnects for actor.reconnect_timeout_s); SIGTERM ends it at once. (Riding out a server
+    restart: the chaos suite, tests/test_faults.py.)"""
     port = free_port()
     address = f"127.0.0.1:{port}"
     server = start(tmp_path, "server", "server", "--config", CONFIG, "--port", str(port))
     actor = start(tmp_path, "actor", "actor", "--server", address, "--config", CONFIG)
     try:
         with ReplayClient(address, timeout=30) as client:
+            # No learner: the limiter lets 150 items in (8 x 150 = max_diff 1200), then holds.
             assert wait_until(lambda: client.server_info().tables[0].size == 150, timeout=60)
+        held = "waiting for the table's rate limiter for"  # said every 5 s, not silent
+        assert wait_until(lambda: held in log_of(tmp_path, "actor"), timeout=30)
         server.send_signal(signal.SIGKILL)
         server.wait(10)
-        lost = "waiting for the lost server for"  # the writer reconnects (for up to 600 s)
+        lost = "waiting for the lost server for"
         assert wait_until(lambda: lost in log_of(tmp_path, "actor"), timeout=30)
         actor.send_signal(signal.SIGTERM)
         start_wait = time.monotonic()

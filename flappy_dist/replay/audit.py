@@ -7,6 +7,9 @@ of rows and its fields). Between an earlier checkpoint and a later one of the sa
   ones that FIFO deleted meanwhile (no more than the table counts as deleted);
 - no item is there twice;
 - each table's counters add up: inserts - deletes = size.
+
+Deletions are taken to be FIFO's: a table with ``max_times_sampled`` deletes sampled items out
+of order, and its missing items would count as lost.
 """
 
 import collections

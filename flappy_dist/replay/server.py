@@ -203,6 +203,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             for episode in table.open_episodes()
         }
         self.episodes_abandoned = 0
+        # (table, episode id) -> the open-episode set of the stream that wrote it last: a
+        # stream that breaks leaves only its own episodes awaiting (not one a writer that
+        # reconnected goes on with on a new stream while the old one lingers)
+        self._writing: dict[tuple[str, int], set] = {}
         self._loop = loop
         self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
         self._wakeups = {}
@@ -288,7 +292,9 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             finally:
                 broke = self._loop.time()
                 for key in open_episodes:  # they wait for the writer to come back
-                    self.awaiting_writer[key] = broke
+                    if self._writing.get(key) is open_episodes:
+                        del self._writing[key]
+                        self.awaiting_writer[key] = broke
                 if actor:
                     self.fleet.stream_closed(actor)
 
@@ -304,6 +310,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         key = (request.table, request.episode_id)
         self.awaiting_writer.pop(key, None)  # its writer is back
         open_episodes.add(key)
+        self._writing[key] = open_episodes
         try:
             pending = table.begin_insert(
                 request.episode_id,
@@ -315,6 +322,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             )
         except EpisodeLost:
             open_episodes.discard(key)
+            self._writing.pop(key, None)
             table.end_episode(request.episode_id)  # what it holds stays; it takes no more
             return replay_pb2.InsertResponse(request_id=request.request_id, episode_lost=True)
         except (ChunkError, InvalidInsert) as error:
@@ -334,6 +342,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             table.finish(pending)
         if request.end_of_episode:
             open_episodes.discard(key)
+            self._writing.pop(key, None)
         return replay_pb2.InsertResponse(
             request_id=request.request_id, items_inserted=pending.created
         )
