@@ -243,7 +243,8 @@ class Chaos:
         return result
 
     def finish(self, timeout: float) -> tuple[int | None, str]:
-        """Wait for the run to end by itself (its learner done); its exit code and run.log."""
+        """Wait for the run to end by itself (its learner done), for up to ``timeout`` s (0:
+        stop it now, as Ctrl-C does); its exit code (None: stopped) and run.log."""
         deadline = time.monotonic() + timeout
         while self.run.poll() is None and time.monotonic() < deadline:
             self._sample_memory()
@@ -278,6 +279,7 @@ def run_chaos(
     rng = random.Random(seed)
     chaos = Chaos(config, overrides, actors, run_dir, minutes, log)
     results: list[FaultResult] = []
+    interrupted = False
     try:
         if chaos.wait_for(lambda: (chaos.train_step() or 0) > 0, START_TIMEOUT_S) is None:
             raise RuntimeError("training did not start: see " + str(run_dir / "logs"))
@@ -304,8 +306,11 @@ def run_chaos(
             )
             if not result.recovered:
                 break
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
     finally:
-        code, run_log = chaos.finish(finish_timeout_s)
+        code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
     report = summary(results, chaos.memory)
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     report["run"] = {

@@ -1122,6 +1122,9 @@ def run_chaos_command(args) -> int:
     except (RuntimeError, ReplayError) as error:
         print(f"flappy-dist chaos: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"flappy-dist chaos: interrupted; the run stopped, its files: {run_dir}")
+        return 130
     chaos.print_report(report)
     if args.json:
         chaos.to_json(report, args.json)

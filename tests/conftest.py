@@ -2,9 +2,20 @@ import os
 
 import numpy as np
 import pytest
+from replay_helpers import ServerProcess
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+@pytest.fixture(autouse=True)
+def no_server_outlives_its_test():
+    yield
+    while ServerProcess.started:
+        process = ServerProcess.started.pop().process
+        if process.poll() is None:
+            process.kill()
+            process.wait()
 
 
 @pytest.fixture

@@ -27,7 +27,10 @@ replay:
 
 
 class ServerProcess:
-    """``flappy-dist server`` in its own process, on a free port of 127.0.0.1."""
+    """``flappy-dist server`` in its own process, on a free port of 127.0.0.1. One that a
+    failed test left running is killed after it (conftest.py)."""
+
+    started: list["ServerProcess"] = []
 
     def __init__(
         self, tmp_path, max_size=10_000, rate_limiter="{min_size_to_sample: 1}", *args, port=None
@@ -54,6 +57,7 @@ class ServerProcess:
             stderr=subprocess.STDOUT,
             text=True,
         )
+        ServerProcess.started.append(self)
         self.log = []  # what the server printed before it listened (checkpoint loading)
         for line in self.process.stdout:
             self.log.append(line)

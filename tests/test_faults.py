@@ -228,3 +228,30 @@ def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
         assert row["items_checked"] > 0 and row["items_lost"] == row["items_duplicated"] == 0
     assert result["run"]["finished"] and result["run"]["errors"] == 0
     assert result["run"]["restarts"].startswith("server 1, learner 1, actor-")
+
+
+def test_the_audit_tells_fifo_evictions_from_losses_changes_and_doubles():
+    def items(keys, inserts, deletes, changed=()):
+        return audit.TableItems(
+            "experience",
+            [(e, t, b"other" if (e, t) in changed else b"same") for e, t in keys],
+            inserts,
+            deletes,
+        )
+
+    before = items([(1, 0), (1, 1), (1, 2), (2, 0)], inserts=4, deletes=0)
+    # the two oldest deleted by FIFO (two deletes counted), two new items
+    fine = audit.compare(before, items([(1, 2), (2, 0), (2, 1), (3, 0)], 6, 2))
+    assert fine.ok and (fine.kept, fine.evicted) == (2, 2)
+    # an item missing that FIFO cannot explain (one delete counted, the 2nd oldest missing)
+    lost = audit.compare(before, items([(1, 0), (1, 2), (2, 0), (2, 1)], 5, 1))
+    assert (lost.lost, lost.evicted) == (1, 0) and not lost.ok
+    # as many deletes as missing items, but not the oldest ones: not FIFO's doing
+    skipped = audit.compare(before, items([(1, 0), (2, 0)], 4, 2))
+    assert (skipped.lost, skipped.evicted) == (2, 0)
+    changed = audit.compare(before, items([(1, 0), (1, 1), (1, 2), (2, 0)], 4, 0, {(1, 1)}))
+    assert changed.changed == 1 and not changed.ok
+    doubled = audit.compare(before, items([(1, 0), (1, 1), (1, 2), (2, 0), (2, 0)], 5, 0))
+    assert doubled.duplicated == 1 and not doubled.ok
+    off = audit.compare(before, items([(1, 0), (1, 1), (1, 2), (2, 0)], 7, 0))
+    assert off.counters_off == 3 and not off.ok

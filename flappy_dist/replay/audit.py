@@ -62,9 +62,12 @@ def compare(before: TableItems, after: TableItems) -> Finding:
     later = collections.Counter((e, t) for e, t, _ in after.items)
     digest_after = {(e, t): d for e, t, d in after.items}
     missing = [i for i, (e, t, _) in enumerate(before.items) if (e, t) not in digest_after]
-    # FIFO deletes the oldest first: missing items may be the earliest, as many as were deleted
+    # FIFO deletes the oldest first: the missing items may be the earliest ones, no more of them
+    # than were deleted meanwhile
     evictable = min(after.deletes - before.deletes, len(before.items))
-    evicted = sum(1 for i in missing if i < evictable)
+    evicted = 0
+    while evicted < len(missing) and missing[evicted] == evicted < evictable:
+        evicted += 1
     changed = sum(
         1 for e, t, d in before.items if (e, t) in digest_after and digest_after[e, t] != d
     )

@@ -28,6 +28,16 @@ class ServerCollector:
             "table_deletes": ("counter", "items deleted (FIFO or max_times_sampled)", "deletes"),
             "table_stored_bytes": ("gauge", "compressed bytes of the chunks held", "stored_bytes"),
             "table_episodes": ("gauge", "episodes with chunks in the table", "episodes"),
+            "table_duplicate_chunks": (
+                "counter",
+                "resent chunks the table had already",
+                "duplicate_chunks",
+            ),
+            "table_episodes_lost": (
+                "counter",
+                "chunks of episodes the table could not continue",
+                "episodes_lost",
+            ),
         }
         for name, (kind, doc, key) in tables.items():
             metric = family(kind, name, doc, ["table"])
@@ -64,6 +74,10 @@ class ServerCollector:
             ("gauge", "pending_insert_bytes", "insert requests not yet in a table",
              info.limits.pending_insert_bytes),
             ("gauge", "actors", "actors that reported in the last minute", info.episodes.actors),
+            ("gauge", "episodes_awaiting_writer", "open episodes whose stream broke",
+             info.limits.episodes_awaiting_writer),
+            ("counter", "episodes_abandoned", "episodes ended when their writer did not return",
+             info.limits.episodes_abandoned),
             ("counter", "episodes_reported", "episodes the actors reported",
              info.episodes.reported),
             ("gauge", "params_version", "version of the newest parameters", info.params.version),

@@ -68,7 +68,9 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         f"samplers {info['samplers']}   streams {info['writers'] + info['samplers']} of "
         f"{limits['max_streams']:,} (refused {limits['refused_streams']:,})   inserts pending "
         f"{limits['pending_insert_bytes']:,} of {limits['max_pending_insert_bytes']:,} bytes "
-        f"(refused {limits['refused_inserts']:,})"
+        f"(refused {limits['refused_inserts']:,})",
+        f"episodes of gone writers: {limits['episodes_awaiting_writer']:,} awaiting them "
+        f"(for {limits['writer_grace_s']:g} s), {limits['episodes_abandoned']:,} ended unclaimed",
     ]
     auth = info["auth"]
     lines.append(
@@ -111,6 +113,9 @@ def format_info(info: dict, rates: dict | None = None) -> str:
             f"({t['waiting_samples']} now)",
             f"  stored {stored:,} bytes ({stored / max(1, size):.0f} per item), "
             f"raw {raw:,} ({raw / max(1, stored):.2f}x)",
+            f"  resent by writers that reconnected: {t['duplicate_chunks']:,} chunks "
+            f"({t['duplicate_items']:,} items) it had already; {t['episodes_lost']:,} chunks "
+            "of episodes it could not continue (sent on as new episodes)",
         ]
         if rates and t["name"] in rates:
             r = rates[t["name"]]
