@@ -255,3 +255,28 @@ def test_the_audit_tells_fifo_evictions_from_losses_changes_and_doubles():
     assert doubled.duplicated == 1 and not doubled.ok
     off = audit.compare(before, items([(1, 0), (1, 1), (1, 2), (2, 0)], 7, 0))
     assert off.counters_off == 3 and not off.ok
+
+
+def test_the_supervisor_restarts_a_dying_child_then_gives_up_and_never_retries_a_usage_error(
+    tmp_path, monkeypatch
+):
+    from flappy_dist import launch
+
+    monkeypatch.setattr(launch, "MAX_BACKOFF_S", 0.01)  # the backoff's cap: no waiting here
+    lines = []
+    dying = launch.Child(
+        "learner", ["health", "--server", "127.0.0.1:1", "--timeout", "0.1"], tmp_path
+    )
+    deadline = time.monotonic() + 120
+    while not (problem := launch._supervise([dying], lines.append)):
+        assert time.monotonic() < deadline, lines
+        time.sleep(0.05)
+    assert problem.startswith(f"gave up: learner died {launch.MAX_RESTARTS + 1} times in a row")
+    assert str(dying.log_path) in problem and dying.restarts == launch.MAX_RESTARTS
+    assert dying.log_path.read_text().count("--- flappy-dist run: restart") == launch.MAX_RESTARTS
+    assert len([line for line in lines if "starting it again" in line]) == launch.MAX_RESTARTS
+    wrong = launch.Child("server", ["server", "--port", "99999"], tmp_path)
+    wrong.process.wait(60)
+    problem = launch._supervise([wrong], lines.append)
+    assert problem.startswith("server exited (2): it would fail again") and wrong.restarts == 0
+    assert "--port" in problem  # the tail of its log says what was wrong
