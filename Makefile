@@ -77,7 +77,7 @@ play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, pr
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
 
 chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training run: what survived each (docs/reliability.md)
-	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=40000 --faults $(FAULTS) \
+	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=60000 --faults $(FAULTS) \
 	  --seed $(SEED) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
 soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG): memory slopes, errors

@@ -31,6 +31,7 @@ learner:
   publish_every_updates: 100
   checkpoint_every_updates: 4000
   log_every_updates: 100
+  seed: 1                # the networks' initialisation: runs of one seed start alike
 replay:
   # with --checkpoint-dir (flappy-dist run gives one): a checkpoint this often, in seconds
   # (a 200k-item table: ~60 MB, well under a second)

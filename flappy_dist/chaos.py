@@ -119,9 +119,11 @@ class Chaos:
         command += ["--actors", str(actors), "--run-dir", str(run_dir)]
         command += ["--port", str(self.port), "--eval-every-minutes", "0"]
         command += ["--minutes", f"{minutes:g}"] if minutes else []
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.output = run_dir / "chaos-run.out"  # what `flappy-dist run` printed
         self.started = time.monotonic()
-        self.run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        with open(self.output, "w") as out:
+            self.run = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
         self.memory: dict[str, list[tuple[float, float]]] = {}
         self._memory_at = 0.0
         self.client = self._connect()
@@ -130,7 +132,10 @@ class Chaos:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             if self.run.poll() is not None:
-                raise RuntimeError(f"the run exited ({self.run.returncode}) before it served")
+                raise RuntimeError(
+                    f"the run exited ({self.run.returncode}) before it served: "
+                    + self.output.read_text()[-2000:]
+                )
             try:
                 return ReplayClient(self.address, timeout=5.0)
             except ReplayError:

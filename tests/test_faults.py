@@ -280,3 +280,39 @@ def test_the_supervisor_restarts_a_dying_child_then_gives_up_and_never_retries_a
     problem = launch._supervise([wrong], lines.append)
     assert problem.startswith("server exited (2): it would fail again") and wrong.restarts == 0
     assert "--port" in problem  # the tail of its log says what was wrong
+
+
+def test_retry_waits_out_an_absent_server_then_names_it_and_other_errors_pass_at_once():
+    import grpc
+
+    from flappy_dist.replay.client import ReplayError, Retry
+
+    lines = []
+    retry = Retry("10.0.0.9:8000", timeout=1.0, log=lines.append)
+    calls = []
+
+    def away():
+        calls.append(time.monotonic())
+        raise ReplayError("unavailable", grpc.StatusCode.UNAVAILABLE)
+
+    with pytest.raises(ReplayError, match=r"replay server 10.0.0.9:8000 has been away for 1 s"):
+        retry.call(away, what="publishing")
+    assert calls[-1] - calls[0] >= 1.0 and retry.retries == len(calls) - 1
+    assert "is away (publishing: unavailable); retrying for up to 1 s" in lines[0]
+    answers = iter([ReplayError("unavailable", grpc.StatusCode.UNAVAILABLE), "ok"])
+
+    def back():
+        answer = next(answers)
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+    fresh = Retry("10.0.0.9:8000", timeout=5.0, log=lines.append)
+    assert fresh.call(back) == "ok" and fresh.away_since is None
+    assert lines[-1].startswith("replay server 10.0.0.9:8000 is back after")
+
+    def refused():
+        raise ReplayError("no such table", grpc.StatusCode.NOT_FOUND)
+
+    with pytest.raises(ReplayError, match="no such table"):
+        fresh.call(refused)
