@@ -80,8 +80,9 @@ chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training r
 	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=60000 --faults $(FAULTS) \
 	  --seed $(SEED) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
-soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG): memory slopes, errors
-	$(FD) chaos --config $(CONFIG) --actors 4 --faults 0 --minutes 30 $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG, a 50k table): memory slopes, errors
+	$(FD) chaos --config $(CONFIG) --set replay.tables.0.max_size=50000 --actors 4 --faults 0 \
+	  --minutes 30 $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
 bench-replay: install  ## the replay server's speed and memory (--tls: also over TLS)
 	$(FD) bench replay

@@ -315,6 +315,8 @@ def run_chaos(
         interrupted = True
         raise
     finally:
+        if minutes is not None:  # the run stops itself then, and takes a while to stop
+            finish_timeout_s = max(finish_timeout_s, 60 * minutes + 300)
         code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
     report = summary(results, chaos.memory)
     learner_log = (run_dir / "logs" / "learner.log").read_text()
@@ -362,6 +364,10 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
             for role, points in sorted(memory.items())
         },
         "memory_mb_last": {role: round(points[-1][1]) for role, points in sorted(memory.items())},
+        "memory_mb": {  # the samples: (seconds since the start, MB) of each process
+            role: [(round(t), round(mb, 1)) for t, mb in points]
+            for role, points in sorted(memory.items())
+        },
         "details": [dataclasses.asdict(r) for r in results],
     }
 
@@ -383,7 +389,8 @@ def print_report(report: dict, out=sys.stdout) -> None:
     run = report["run"]
     finished = "finished its training" if run["finished"] else "NOT finished"
     print(
-        f"run: exit {run['exit_code']}, {finished}, restarts: {run['restarts'] or 'none'}, "
+        f"run: exit {'- (stopped by chaos)' if run['exit_code'] is None else run['exit_code']}, "
+        f"{finished}, restarts: {run['restarts'] or 'none'}, "
         f"tracebacks in logs: {run['errors']}",
         file=out,
     )
