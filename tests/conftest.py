@@ -10,8 +10,11 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 @pytest.fixture(autouse=True)
 def no_server_outlives_its_test():
+    """Kill the servers a test started and left running (it failed before stopping them);
+    not those of module-scoped fixtures, started before it."""
+    before = len(ServerProcess.started)
     yield
-    while ServerProcess.started:
+    while len(ServerProcess.started) > before:
         process = ServerProcess.started.pop().process
         if process.poll() is None:
             process.kill()
