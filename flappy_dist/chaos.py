@@ -110,8 +110,8 @@ def slope_per_hour(points: list[tuple[float, float]]) -> float | None:
 
 
 class Chaos:
-    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, minutes=None, log=print):
-        self.config, self.run_dir, self.log = load(config, overrides), run_dir, log
+    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, minutes=None):
+        self.config, self.run_dir = load(config, overrides), run_dir
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         command = [sys.executable, "-m", "flappy_dist", "run", "--config", str(config)]
@@ -282,7 +282,7 @@ def run_chaos(
     let the run finish its train steps (or its ``minutes``); the report as a dict (see
     ``summary``)."""
     rng = random.Random(seed)
-    chaos = Chaos(config, overrides, actors, run_dir, minutes, log)
+    chaos = Chaos(config, overrides, actors, run_dir, minutes)
     results: list[FaultResult] = []
     interrupted = False
     try:

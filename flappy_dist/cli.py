@@ -403,15 +403,17 @@ def run_local(args) -> int:
         args.set.append(f"learner.train_steps={args.train_steps}")
     if args.resume:
         run_dir = pathlib.Path(args.resume)
-        problem = (
-            "give --resume RUN_DIR alone: the run's own config.yaml is its config (add --set "
-            "to change a value)"
-            if args.config is not None or args.run_dir is not None
-            else None
-            if (run_dir / "config.yaml").is_file()
-            else f"{run_dir} holds no run to resume (no config.yaml): give a directory made by "
-            "`flappy-dist run`"
-        )
+        problem = None
+        if args.config is not None or args.run_dir is not None:
+            problem = (
+                "give --resume RUN_DIR alone: the run's own config.yaml is its config (add "
+                "--set to change a value)"
+            )
+        elif not (run_dir / "config.yaml").is_file():
+            problem = (
+                f"{run_dir} holds no run to resume (no config.yaml): give a directory made by "
+                "`flappy-dist run`"
+            )
         if problem:
             print(f"flappy-dist run: {problem}", file=sys.stderr)
             return 2

@@ -64,7 +64,6 @@ def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path
 
         player = threading.Thread(target=play)
         player.start()
-        (info,) = direct.server_info().tables
         assert wait_until(lambda: direct.server_info().tables[0].waiting_inserts == 1)
         link.kill()  # mid-insert: chunks unconfirmed, one with its items cut short
         link.wait()
@@ -129,8 +128,6 @@ def test_after_a_kill_the_checkpointed_items_are_back_and_the_episode_goes_on_an
 
 
 def test_an_episode_whose_writer_stays_away_ends_after_the_grace(tmp_path):
-    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}")
-    server.stop()
     server = ServerProcess(
         tmp_path, 10_000, "{min_size_to_sample: 1}", "--set", "replay.writer_grace_s=1.5"
     )
