@@ -20,7 +20,7 @@ def state(client):
 def all_items(client, batch_size=2000):
     """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
     sampler = client.sampler("experience", batch_size)
-    batch = sampler.next()
+    batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
     sampler.close()
     return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}
 
@@ -147,7 +147,8 @@ def test_checkpoint_records_refuse_tampering(tmp_path):
             "samples": 0,
             "deletes": 0,
             "episodes_started": 0,
-            "dictionary": b"",
+            "codebook": np.float32([1.0, 0.5]),
+            "escaped_values": 0,
             "episodes": [],
             "items": (np.zeros(0, np.int64), np.zeros(0, np.int64)),
         }

@@ -39,7 +39,7 @@ def test_items_come_back_as_the_windows_that_were_written(server):
         writer.close()
         assert writer.items_confirmed == 37
         sampler = client.sampler("experience", batch_size=64)
-        batch = sampler.next()
+        batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
         sampler.close()
     assert batch["obs"].shape == (64, 4, 180) and batch["next_obs"].shape == (64, 4, 180)
     for i in range(64):

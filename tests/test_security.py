@@ -318,7 +318,7 @@ def test_requests_built_to_hurt_are_refused_at_once_and_change_nothing(locked):
         ),
         (
             "SampleStream",
-            replay_pb2.SampleRequest(table="experience", batch_size=4096, timeout_s=float("nan")),
+            replay_pb2.SampleRequest(table="experience", batch_size=256, timeout_s=float("nan")),
             None,
             None,
         ),

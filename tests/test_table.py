@@ -5,9 +5,9 @@ import pytest
 
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
+from flappy_dist.replay.codebook import Codebook
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
 from flappy_dist.replay.table import (
-    DICTIONARY_ROWS,
     EpisodeLost,
     InvalidInsert,
     Signature,
@@ -272,15 +272,17 @@ def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
     assert sampled_away
 
 
-def test_blocks_and_the_dictionary_survive_a_checkpoint(tmp_path):
-    """More chunks than DICTIONARY_ROWS (the first packed without the dictionary, the later ones
-    against it), windows across block and chunk edges: the same items before and after a
-    checkpoint file is written, read and restored."""
+def test_coded_rows_and_the_codebook_survive_a_checkpoint(tmp_path):
+    """Windows across chunk edges, rows coded against a codebook that filled (a small one: the
+    later values stay behind the escape code): the same items before and after a checkpoint
+    file is written, read and restored."""
     lengths = {e: 150 + e for e in range(1, 11)}
     table = make_table(max_size=5000)
+    table.codebook = Codebook(np.float32, 180, capacity=400)
     for episode, length in lengths.items():
-        insert_episode(table, episode, length, chunk=20)  # blocks of 16 and 4 steps
-    assert table.stats()["chunks"] > DICTIONARY_ROWS and table._dictionary  # both kinds held
+        insert_episode(table, episode, length, chunk=20)
+    stats = table.stats()
+    assert stats["codebook_values"] == 400 and stats["escaped_values"] > 0
     check_batch(table.sample(3000, timeout=1), lengths)
     path = checkpoint.write(tmp_path, [table.snapshot()], (0, b"", {}))
     (snap,), _ = checkpoint.read(path)

@@ -17,10 +17,12 @@ import zlib
 
 import numpy as np
 
+from flappy_dist.replay.codebook import CodedRows
+
 SUFFIX = ".fdckpt"
 _HEADER = struct.Struct("<4sQ")
 _CRC = struct.Struct("<I")
-FORMAT = 2  # 2: blocks of BLOCK_STEPS steps and the table's lz4 dictionary
+FORMAT = 3  # 3: rows coded against the table's codebook (2: lz4 blocks, before 2026-12-17)
 
 
 class CorruptCheckpoint(ValueError):
@@ -54,26 +56,20 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
         records += 1
         for snap in snapshots:
-            meta = {k: v for k, v in snap.items() if k not in ("episodes", "items", "dictionary")}
-            _record(out, b"TABL", _json(meta), snap["dictionary"])
+            meta = {k: v for k, v in snap.items() if k not in ("episodes", "items", "codebook")}
+            meta["codebook"] = snap["codebook"].dtype.str
+            _record(out, b"TABL", _json(meta), snap["codebook"].tobytes())
             records += 1
             for episode in snap["episodes"]:
                 meta = {k: v for k, v in episode.items() if k != "chunks"}
                 meta["chunks"] = len(episode["chunks"])
                 _record(out, b"EPIS", _json(meta))
                 records += 1
-                for first_step, steps, blocks, with_dictionary, values in episode["chunks"]:
-                    layout = [[n, v.dtype.str, list(v.shape)] for n, v in values.items()]
-                    head = {
-                        "first_step": first_step,
-                        "steps": steps,
-                        "blocks": [len(b) for b in blocks],
-                        "dictionary": with_dictionary,
-                        "values": layout,
-                    }
-                    _record(
-                        out, b"CHNK", _json(head), *blocks, *(v.tobytes() for v in values.values())
-                    )
+                for first_step, steps, rows, values in episode["chunks"]:
+                    arrays = {**_row_arrays(rows), **{f"value:{n}": v for n, v in values.items()}}
+                    layout = [[n, v.dtype.str, list(v.shape)] for n, v in arrays.items()]
+                    head = {"first_step": first_step, "steps": steps, "arrays": layout}
+                    _record(out, b"CHNK", _json(head), *(v.tobytes() for v in arrays.values()))
                     records += 1
             _record(out, b"ITEM", *(column.astype("<i8").tobytes() for column in snap["items"]))
             records += 1
@@ -84,6 +80,18 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         os.fsync(out.fileno())
     os.replace(temporary, final)
     return final
+
+
+def _row_arrays(rows: CodedRows) -> dict[str, np.ndarray]:
+    arrays = {
+        "mask": np.frombuffer(rows.mask, np.uint8),
+        "codes": np.frombuffer(rows.codes, np.uint8),
+        "code_ends": np.asarray(rows.code_ends),
+        "escapes": np.frombuffer(rows.escapes, np.uint8),
+    }
+    if rows.escape_ends is not None:
+        arrays["escape_ends"] = np.asarray(rows.escape_ends)
+    return arrays
 
 
 def _read_records(data: memoryview):
@@ -125,28 +133,33 @@ def read(path) -> tuple[list[dict], tuple]:
             if head.get("format") != FORMAT:
                 raise CorruptCheckpoint(f"format {head.get('format')} is not {FORMAT}")
         elif kind == b"TABL":
-            meta, dictionary = _split_json(payload)
-            snapshots.append({**meta, "dictionary": bytes(dictionary), "episodes": []})
+            meta, codebook = _split_json(payload)
+            codebook = np.frombuffer(bytes(codebook), meta["codebook"])
+            snapshots.append({**meta, "codebook": codebook, "episodes": []})
         elif kind == b"EPIS":
             meta, _ = _split_json(payload)
             meta["chunks"] = []
             snapshots[-1]["episodes"].append(meta)
         elif kind == b"CHNK":
             head, rest = _split_json(payload)
-            blocks, offset = [], 0
-            for length in head["blocks"]:
-                blocks.append(bytes(rest[offset : offset + length]))
-                offset += length
-            values = {}
-            for name, dtype, shape in head["values"]:
+            arrays, offset = {}, 0
+            for name, dtype, shape in head["arrays"]:
                 dtype = np.dtype(dtype)
                 size = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
-                values[name] = np.frombuffer(bytes(rest[offset : offset + size]), dtype).reshape(
+                arrays[name] = np.frombuffer(bytes(rest[offset : offset + size]), dtype).reshape(
                     shape
                 )
                 offset += size
+            rows = CodedRows(
+                memoryview(arrays["mask"].tobytes()),
+                memoryview(arrays["codes"].tobytes()),
+                memoryview(arrays["code_ends"].copy()),
+                memoryview(arrays["escapes"].tobytes()),
+                memoryview(arrays["escape_ends"].copy()) if "escape_ends" in arrays else None,
+            )
+            values = {n[6:]: v for n, v in arrays.items() if n.startswith("value:")}
             snapshots[-1]["episodes"][-1]["chunks"].append(
-                (head["first_step"], head["steps"], tuple(blocks), head["dictionary"], values)
+                (head["first_step"], head["steps"], rows, values)
             )
         elif kind == b"ITEM":
             third = len(payload) // 3  # episode ids, steps, times sampled

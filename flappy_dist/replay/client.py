@@ -24,7 +24,6 @@ from flappy_dist.replay.server import (
     PARAMS_PIECE_BYTES,
     SERVICE,
 )
-from flappy_dist.replay.table import SampledRows, stack
 from flappy_dist.replay.tls import diagnose
 
 
@@ -49,6 +48,7 @@ CHANNEL_OPTIONS = [
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.initial_reconnect_backoff_ms", 250),
     ("grpc.max_reconnect_backoff_ms", 2_000),
+    ("grpc.http2.max_frame_size", 1 << 22),
 ]
 
 
@@ -285,8 +285,18 @@ class ReplayClient:
         )
         return self._call(self.stub.ReportEpisodes, request).params
 
-    def sampler(self, table: str, batch_size: int, prefetch: int = 4, timeout: float | None = None):
-        return Sampler(self, table, batch_size, prefetch, timeout or self.timeout)
+    def sampler(
+        self,
+        table: str,
+        batch_size: int,
+        prefetch: int = 4,
+        timeout: float | None = None,
+        device="cpu",
+    ):
+        """Batches of ``table`` as torch tensors on ``device`` (replay/sampler.py)."""
+        from flappy_dist.replay.sampler import Sampler  # torch: not for every client
+
+        return Sampler(self, table, batch_size, prefetch, timeout or self.timeout, device)
 
     def writer(
         self,
@@ -298,60 +308,6 @@ class ReplayClient:
         name: str = "",
     ):
         return Writer(self, table, chunk_length, max_in_flight, cancel, timeout, name)
-
-
-class Sampler:
-    """Batches of a table as arrays, fetched by a background thread ahead of use.
-
-    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``.
-    """
-
-    def __init__(self, client: ReplayClient, table: str, batch_size: int, prefetch: int, timeout):
-        self.client, self.timeout = client, timeout
-        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
-        request = replay_pb2.SampleRequest(table=table, batch_size=batch_size, timeout_s=timeout)
-        self._call = client.stub.SampleStream(request)
-        self._closing = False
-        self._thread = threading.Thread(target=self._fetch, daemon=True, name="sampler")
-        self._thread.start()
-
-    def _fetch(self) -> None:
-        try:
-            for response in self._call:
-                rows = SampledRows(
-                    from_tensor(response.rows),
-                    from_tensor(response.window),
-                    # copies: the few bytes of each field, so that the arrays are writable
-                    {name: from_tensor(t).copy() for name, t in response.fields.items()},
-                )
-                self._queue.put(stack(rows, "obs"))
-        except grpc.RpcError as error:
-            if not self._closing:
-                self._queue.put(_error(self.client.address, error))
-
-    def next(self) -> dict[str, np.ndarray]:
-        item = self.poll(self.timeout + 1.0)
-        if item is None:
-            raise ReplayError(
-                f"no batch from {self.client.address} within {self.timeout + 1:g} s", None
-            )
-        return item
-
-    def poll(self, timeout: float) -> dict[str, np.ndarray] | None:
-        """The next batch, or None if none came within ``timeout`` s (for callers that check
-        something else between waits)."""
-        try:
-            item = self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        if isinstance(item, ReplayError):
-            raise item
-        return item
-
-    def close(self) -> None:
-        self._closing = True
-        self._call.cancel()
-        self._thread.join(timeout=5)
 
 
 @dataclasses.dataclass

@@ -83,14 +83,48 @@ def fill_tensor(tensor: replay_pb2.Tensor, array: np.ndarray) -> None:
     tensor.shape[:] = array.shape
 
 
-def sample_response(table: Table, plans) -> replay_pb2.SampleResponse:
-    batch = table.assemble(plans)
-    response = replay_pb2.SampleResponse()
-    fill_tensor(response.rows, batch.rows)
-    fill_tensor(response.window, batch.window)
+class _CodebookSent:
+    """How much of its table's codebook one sample stream has sent."""
+
+    size = 0
+
+
+def _bytes_field(number: int, data: bytes) -> bytes:
+    """A length-delimited protobuf field, serialized: its key, its length, its bytes."""
+    key, length = (number << 3) | 2, len(data)
+    varint = bytearray()
+    while length >= 0x80:
+        varint.append(length & 0x7F | 0x80)
+        length >>= 7
+    varint.append(length)
+    return b"".join((bytes([key]), varint, data))
+
+
+_BIG_FIELDS = {
+    name: replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
+    for name in ("mask", "codes", "escapes")
+}
+
+
+def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
+    """A SampleResponse, serialized. The megabyte of coded rows is appended as serialized
+    fields rather than set on the message, which would copy it twice more (set, serialize)."""
+    batch = table.assemble(draw)
+    size = table.codebook.size  # after the draw: every code in the batch is below it
+    sig = table.signature
+    head = replay_pb2.SampleResponse(
+        rows=batch.rows, row_shape=sig.field(sig.stacked).shape, codebook_start=sent.size
+    )
+    fill_tensor(head.codebook, table.codebook.values(sent.size, size))
+    sent.size = size
+    fill_tensor(head.window, batch.window)
     for name, values in batch.fields.items():
-        fill_tensor(response.fields[name], values)
-    return response
+        fill_tensor(head.fields[name], values)
+    parts = [head.SerializeToString()]
+    for name, number in _BIG_FIELDS.items():
+        if data := getattr(batch, name):
+            parts.append(_bytes_field(number, data))
+    return b"".join(parts)
 
 
 class _Wakeup:
@@ -118,6 +152,19 @@ _HANDLERS = {
     (True, True): grpc.stream_stream_rpc_method_handler,
 }
 LOGGED_REFUSALS = 100  # refusals logged one by one; after that, one in every 1,000
+
+
+def method_handlers(service) -> grpc.GenericRpcHandler:
+    """The service's handlers as replay_pb2_grpc makes them, except that SampleStream's
+    responses go out as the bytes its handler serialized (``sample_response``)."""
+    handlers = {}
+    for method in replay_pb2.DESCRIPTOR.services_by_name["Replay"].methods:
+        request = getattr(replay_pb2, method.input_type.name)
+        response = getattr(replay_pb2, method.output_type.name)
+        serializer = None if method.name == "SampleStream" else response.SerializeToString
+        make = _HANDLERS[method.client_streaming, method.server_streaming]
+        handlers[method.name] = make(getattr(service, method.name), request.FromString, serializer)
+    return grpc.method_handlers_generic_handler(SERVICE, handlers)
 
 
 class AuthInterceptor(grpc.aio.ServerInterceptor):
@@ -358,17 +405,17 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                     self.tables[key[0]].end_episode(key[1])
                     self.episodes_abandoned += 1
 
-    async def _batch(self, table: Table, request) -> replay_pb2.SampleResponse:
+    async def _batch(self, table: Table, request, sent) -> bytes:
         """Wait for the rate limiter, draw a batch, and build its response in the pool."""
-        plans = None
+        drawn = None
 
         def draw() -> bool:
-            nonlocal plans
-            plans = table.try_draw(request.batch_size)
-            return plans is not None
+            nonlocal drawn
+            drawn = table.try_draw(request.batch_size)
+            return drawn is not None
 
         await self._wait(table, draw, wait_limit(request.timeout_s), False)
-        return await self._loop.run_in_executor(self._pool, sample_response, table, plans)
+        return await self._loop.run_in_executor(self._pool, sample_response, table, drawn, sent)
 
     async def SampleStream(self, request, context):
         table = await self._table(request.table, context)
@@ -389,7 +436,8 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         async with self._stream("samplers", context):
             # One batch ahead: the next is drawn and built while this one is on its way (a
             # closed stream leaves one drawn batch unsent, counted by the limiter).
-            sent, pending = 0, asyncio.ensure_future(self._batch(table, request))
+            codebook = _CodebookSent()
+            sent, pending = 0, asyncio.ensure_future(self._batch(table, request, codebook))
             try:
                 while True:
                     try:
@@ -401,7 +449,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                     sent += 1
                     more = request.batches == 0 or sent < request.batches
                     if more:
-                        pending = asyncio.ensure_future(self._batch(table, request))
+                        pending = asyncio.ensure_future(self._batch(table, request, codebook))
                     yield response
                     if not more:
                         return
@@ -561,6 +609,7 @@ class ReplayServer:
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.so_reuseport", 0),
+            ("grpc.http2.max_frame_size", 1 << 22),
             *KEEPALIVE_OPTIONS,
         ]
         checkpointer = self.checkpoint if checkpoint_dir is not None else None
@@ -590,7 +639,7 @@ class ReplayServer:
         )
         interceptors = [AuthInterceptor(roles, auth, self.log)] if roles is not None else []
         self.grpc_server = grpc.aio.server(options=options, interceptors=interceptors)
-        replay_pb2_grpc.add_ReplayServicer_to_server(self.service, self.grpc_server)
+        self.grpc_server.add_generic_rpc_handlers((method_handlers(self.service),))
         self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
         try:

@@ -1,7 +1,9 @@
 """A replay table: FIFO items over compressed, reference-counted chunks of episode steps.
 
 Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the
-signature (``Signature``). Step k holds the observation at k and the action, reward and terminal
+signature (``Signature``). The stacked field's rows are kept coded against the table's
+``Codebook`` (exact, ~3x smaller than the values, and sampled without decompressing); the small
+fields as they are. Step k holds the observation at k and the action, reward and terminal
 flag that followed it. An item is transition t of an episode: the ``stack`` observations ending at
 step t, the ``stack`` ending at t + 1, and the other fields of step t. Windows that reach before
 the episode's first step repeat step 0, as the actor's frame memory does, so no transition is
@@ -27,10 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flappy_dist.replay.chunk_codec import BLOCK_STEPS, Field, decode_column, pack, unpack
+from flappy_dist.replay.chunk_codec import Field, decode_column
+from flappy_dist.replay.codebook import Codebook, CodedRows
 from flappy_dist.replay.rate_limiter import RateLimiter, RateLimiterConfig
-
-DICTIONARY_ROWS = 64  # the lz4 dictionary: the last row of each of the first 64 chunks
 
 
 class InvalidInsert(ValueError):
@@ -95,13 +96,12 @@ class TableConfig:
 
 @dataclass(eq=False)
 class _Chunk:
-    """Steps first_step.. of one episode: the stacked field as lz4 blocks of BLOCK_STEPS steps,
-    the small per-step fields decoded (a few bytes a step)."""
+    """Steps first_step.. of one episode: the stacked field's rows coded, the small per-step
+    fields as they are (a few bytes a step)."""
 
     first_step: int
     steps: int
-    blocks: tuple[bytes, ...]
-    dictionary: bytes  # what the blocks were compressed against (b"": none)
+    rows: CodedRows
     values: dict[str, np.ndarray]
     refs: int = 0  # items that read this chunk
 
@@ -111,7 +111,7 @@ class _Chunk:
 
     @property
     def nbytes(self) -> int:
-        return sum(map(len, self.blocks)) + sum(v.nbytes for v in self.values.values())
+        return self.rows.nbytes + sum(v.nbytes for v in self.values.values())
 
 
 @dataclass(eq=False)
@@ -144,14 +144,20 @@ class Table:
         capacity = config.max_size * (2 if config.max_times_sampled else 1)
         self._item_episode = np.empty(capacity, dtype=object)
         self._item_step = np.zeros(capacity, dtype=np.int64)
-        self._times_sampled = np.zeros(capacity, dtype=np.int64)
+        self._times_sampled = np.zeros(capacity, dtype=np.int32)
+        # each item's other fields at its step t, so that a batch gathers them in one go
+        self._item_fields = {
+            f.name: np.zeros((capacity, *f.shape), f.dtype)
+            for f in self.signature.fields
+            if f.name != self.signature.stacked
+        }
         self._alive = np.zeros(capacity, dtype=bool)
         self._head = 0  # ring position of the oldest slot
         self._slots = 0  # slots in use, dead ones included
         self._size = 0  # live items
         self._episodes: dict[int, _Episode] = {}
-        self._dictionary = b""  # made from the first chunks' rows, then kept for good
-        self._dictionary_rows: list[np.ndarray] = []
+        stacked = self.signature.field(self.signature.stacked)
+        self.codebook = Codebook(stacked.dtype, int(np.prod(stacked.shape, dtype=np.int64)))
         self.episodes_started = 0
         self.duplicate_chunks = 0  # resent chunks whose steps were stored already
         self.duplicate_items = 0  # resent items that existed already
@@ -205,7 +211,7 @@ class Table:
         """The first half of ``insert``, which never waits: check and store the chunk. Then
         ``advance`` creates the items as the rate limiter admits them, and ``finish`` closes
         the insert, whatever happened in between."""
-        chunk = self._check_chunk(columns, steps) if steps else None
+        checked = self._check_chunk(columns, steps) if steps else None
         with self._cond:
             episode = self._episodes.get(episode_id)
             stored = episode.next_step if episode else 0
@@ -237,9 +243,11 @@ class Table:
             self._check_items(episode_id, episode, items, stored if resent else stored + steps)
             if episode is None:
                 episode = self._open_episode(episode_id)
-            if chunk is not None and not resent:
-                chunk.first_step = first_step
-                self._store(episode, chunk)
+            if checked is not None and not resent:  # coded last: a refused chunk adds no codes
+                stacked, values = checked
+                self._store(
+                    episode, _Chunk(first_step, steps, self.codebook.encode(stacked), values)
+                )
             return PendingInsert(episode, items, end_of_episode)
 
     def advance(self, pending: "PendingInsert") -> bool:
@@ -276,7 +284,7 @@ class Table:
         with self._cond:
             return [e.id for e in self._episodes.values() if not e.ended]
 
-    def _check_chunk(self, columns: dict[str, bytes], steps: int) -> _Chunk:
+    def _check_chunk(self, columns: dict[str, bytes], steps: int) -> tuple[np.ndarray, dict]:
         names = {f.name for f in self.signature.fields}
         if set(columns) != names:
             raise InvalidInsert(
@@ -285,25 +293,7 @@ class Table:
             )
         # Decoding checks every column (ChunkError names the field), the stacked one included.
         values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
-        stacked = values.pop(self.signature.stacked)
-        dictionary = self._compression_dictionary(stacked)
-        return _Chunk(-1, steps, pack(stacked, dictionary), dictionary, values)
-
-    def _compression_dictionary(self, rows: np.ndarray) -> bytes:
-        """The lz4 dictionary to pack a new chunk against. The first DICTIONARY_ROWS chunks each
-        give their last row and are packed without one; every later chunk is packed against
-        those rows, which come from many moments of many episodes (the first rows of a game,
-        before any pipe is in view, would make a poor dictionary)."""
-        if self._dictionary:  # set once, then only read: no lock needed
-            return self._dictionary
-        with self._cond:
-            if self._dictionary:
-                return self._dictionary
-            self._dictionary_rows.append(rows[-1].copy())
-            if len(self._dictionary_rows) == DICTIONARY_ROWS:
-                self._dictionary = np.stack(self._dictionary_rows).tobytes()
-                self._dictionary_rows = []
-            return b""
+        return values.pop(self.signature.stacked), values
 
     def _check_items(self, episode_id, episode, items, stored) -> None:
         next_item = episode.next_item if episode else 0
@@ -350,10 +340,14 @@ class Table:
             deleted = 1
         if self._slots == len(self._alive):
             self._compact()
-        for i in episode.chunk_range(*self._window(t)):
-            episode.chunks[i].refs += 1
-        episode.next_item = t + 1
         position = (self._head + self._slots) % len(self._alive)
+        for i in episode.chunk_range(*self._window(t)):
+            chunk = episode.chunks[i]
+            chunk.refs += 1
+            if chunk.first_step <= t < chunk.end:
+                for name, column in self._item_fields.items():
+                    column[position] = chunk.values[name][t - chunk.first_step]
+        episode.next_item = t + 1
         self._item_episode[position] = episode
         self._item_step[position] = t
         self._times_sampled[position] = 0
@@ -388,7 +382,8 @@ class Table:
     def _compact(self) -> None:
         """Move the live items to the front of the ring, in order."""
         live = self._live_positions()
-        for array in (self._item_episode, self._item_step, self._times_sampled, self._alive):
+        arrays = (self._item_episode, self._item_step, self._times_sampled, self._alive)
+        for array in (*arrays, *self._item_fields.values()):
             array[: len(live)] = array[live]
         self._item_episode[len(live) :] = None
         self._alive[len(live) :] = False
@@ -413,27 +408,22 @@ class Table:
     # --- sampling ----------------------------------------------------------------------------
 
     def sample(self, batch_size: int, timeout: float = 10.0) -> dict[str, np.ndarray]:
-        """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``)."""
-        return stack(self.sample_rows(batch_size, timeout), self.signature.stacked)
-
-    def sample_rows(self, batch_size: int, timeout: float = 10.0) -> "SampledRows":
-        """A batch as the rows of the stacked field it reads, each row once (what the server
-        sends): waits for the rate limiter up to ``timeout`` s."""
-        plans = None
+        """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``):
+        waits for the rate limiter up to ``timeout`` s."""
+        drawn = None
 
         def draw() -> bool:
-            nonlocal plans
-            plans = self.try_draw(batch_size)
-            return plans is not None
+            nonlocal drawn
+            drawn = self.try_draw(batch_size)
+            return drawn is not None
 
         with self._cond:
             self.limiter.wait(draw, timeout, False)
-        # Chunks are immutable: decompress outside the lock, so that inserts go on meanwhile.
-        return self.assemble(plans)
+        return self.stack(self.assemble(drawn))
 
     def try_draw(self, batch_size: int) -> list | None:
-        """Draw ``batch_size`` items if the rate limiter admits them now (None if not), as
-        read plans for ``assemble``; never waits."""
+        """Draw ``batch_size`` items if the rate limiter admits them now (None if not), for
+        ``assemble``; never waits."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
@@ -444,9 +434,9 @@ class Table:
                 positions = (self._head + draws) % len(self._alive)
             else:
                 positions = self._live_positions()[draws]
-            plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
+            draw = self._read_plan(positions)
             self.limiter.record(samples=batch_size, deletes=self._count_samples(positions))
-            return plans
+            return draw
 
     def _count_samples(self, positions: np.ndarray) -> int:
         """Count the samples of each item; delete those sampled max_times_sampled times."""
@@ -459,61 +449,68 @@ class Table:
             self._delete(position)
         return len(spent)
 
-    def _read_plan(self, episode: _Episode, t) -> tuple[int, list[tuple[_Chunk, int]]]:
-        """Item t's step and the (chunk, block index) pairs that hold its window, in order."""
-        t = int(t)
-        lo, hi = self._window(t)
+    def _read_plan(self, positions: np.ndarray) -> "Draw":
+        """What the items at ``positions`` read: the (rows, first row, end row) pieces of chunks
+        that hold their windows, in item order, and their fields."""
+        steps = self._item_step[positions]
+        lows = np.maximum(steps - self.signature.stack + 1, 0)
         pieces = []
-        for i in episode.chunk_range(lo, hi):
+        append = pieces.append
+        for episode, lo, t in zip(
+            self._item_episode[positions].tolist(), lows.tolist(), steps.tolist(), strict=True
+        ):
+            end = t + 2  # one past step t + 1
+            i = bisect.bisect_right(episode.firsts, lo) - 1
             chunk = episode.chunks[i]
-            first = max(lo, chunk.first_step) - chunk.first_step
-            last = min(hi, chunk.end - 1) - chunk.first_step
-            pieces.extend((chunk, b) for b in range(first // BLOCK_STEPS, last // BLOCK_STEPS + 1))
-        return t, pieces
+            first = chunk.first_step
+            if end <= first + chunk.steps:  # the whole window in one chunk: most items
+                append((chunk.rows, lo - first, end - first))
+                continue
+            for chunk in episode.chunks[i : bisect.bisect_right(episode.firsts, t + 1)]:
+                first = chunk.first_step
+                append((chunk.rows, max(lo, first) - first, min(end, chunk.end) - first))
+        fields = {name: column[positions] for name, column in self._item_fields.items()}
+        return Draw(steps, lows, pieces, fields)
 
-    def assemble(self, plans) -> "SampledRows":
-        """Decompress the rows that drawn items read (no lock: chunks are immutable)."""
-        sig = self.signature
-        block_rows: dict[tuple[int, int], int] = {}  # (id(chunk), block) -> its first row
-        value_rows: dict[int, int] = {}  # id(chunk) -> the first row of its small fields
-        blocks: list[tuple[bytes, int]] = []
-        chunks: list[_Chunk] = []
-        width = max(len(pieces) for _, pieces in plans)
-        firsts = np.full((len(plans), width), np.iinfo(np.int64).max)  # per item, its blocks
-        bases = np.zeros((len(plans), width), dtype=np.int64)  # row of step s: bases + s
-        value_bases = np.zeros((len(plans), width), dtype=np.int64)  # the same, small fields
-        steps = np.empty(len(plans), dtype=np.int64)
-        rows_so_far = values_so_far = 0
-        for i, (t, pieces) in enumerate(plans):
-            steps[i] = t
-            for k, (chunk, b) in enumerate(pieces):
-                first = chunk.first_step + b * BLOCK_STEPS
-                row = block_rows.get((id(chunk), b))
-                if row is None:
-                    row = block_rows[id(chunk), b] = rows_so_far
-                    length = min(BLOCK_STEPS, chunk.end - first)
-                    rows_so_far += length
-                    blocks.append((chunk.blocks[b], length, chunk.dictionary))
-                value_row = value_rows.get(id(chunk))
-                if value_row is None:
-                    value_row = value_rows[id(chunk)] = values_so_far
-                    values_so_far += chunk.steps
-                    chunks.append(chunk)
-                firsts[i, k] = first
-                bases[i, k] = row - first
-                value_bases[i, k] = value_row - chunk.first_step
-        # Steps t - stack + 1 .. t + 1; before step 0 the episode's step 0 repeats.
-        window = np.maximum(steps[:, None] + np.arange(2 - sig.stack - 1, 2), 0)
-        holder = (window[:, :, None] >= firsts[:, None, :]).sum(axis=2) - 1
-        rows = np.take_along_axis(bases, holder, axis=1) + window
-        frames = unpack(sig.field(sig.stacked), blocks)
-        used, inverse = np.unique(rows, return_inverse=True)
-        at_t = np.take_along_axis(value_bases, holder[:, -2:-1], axis=1)[:, 0] + steps
-        fields = {
-            name: np.concatenate([c.values[name] for c in chunks])[at_t]
-            for name in chunks[0].values
-        }
-        return SampledRows(frames[used], inverse.reshape(rows.shape).astype(np.int32), fields)
+    def assemble(self, draw: "Draw") -> "CodedBatch":
+        """The bytes that drawn items read: each item's window rows, coded, in item order (no
+        lock: chunks are immutable)."""
+        mask_bytes, escape_bytes = self.codebook.mask_bytes, self.codebook.dtype.itemsize
+        masks, codes, escapes = [], [], []
+        for rows, a, b in draw.pieces:
+            masks.append(rows.mask[a * mask_bytes : b * mask_bytes])
+            ends = rows.code_ends
+            codes.append(rows.codes[2 * ends[a] : 2 * ends[b]])
+            if rows.escape_ends is not None:
+                ends = rows.escape_ends
+                escapes.append(rows.escapes[escape_bytes * ends[a] : escape_bytes * ends[b]])
+        # Row k of item i's window is step t - stack + 1 + k; before step 0, step 0 repeats.
+        steps, lows = draw.steps, draw.lows
+        counts = steps + 2 - lows
+        first_row = np.cumsum(counts) - counts
+        wanted = np.maximum(steps[:, None] + np.arange(1 - self.signature.stack, 2), lows[:, None])
+        window = (first_row[:, None] + wanted - lows[:, None]).astype(np.int32)
+        return CodedBatch(
+            b"".join(masks),
+            b"".join(codes),
+            b"".join(escapes),
+            int(counts.sum()),
+            window,
+            draw.fields,
+        )
+
+    def stack(self, batch: "CodedBatch") -> dict[str, np.ndarray]:
+        """A batch decoded here: ``stacked`` and ``next_<stacked>`` (batch, stack, *shape),
+        the other fields (batch, *shape)."""
+        import torch  # tests and audits decode here; the server never does
+
+        from flappy_dist.replay.decode import codebook_tensor, decode_windows
+
+        sig, cpu = self.signature, torch.device("cpu")
+        field = sig.field(sig.stacked)
+        codebook = codebook_tensor(self.codebook.values(), cpu)
+        frames = decode_windows(batch, codebook, field.dtype, field.shape, cpu).numpy()
+        return {sig.stacked: frames[:, :-1], f"next_{sig.stacked}": frames[:, 1:], **batch.fields}
 
     def digests(self, batch: int = 4096) -> list[tuple[int, int, bytes]]:
         """(episode id, step t, digest of what a sample of it holds) for every live item,
@@ -522,15 +519,17 @@ class Table:
         with self._cond:
             positions = self._live_positions()
             keys = [(self._item_episode[p].id, int(self._item_step[p])) for p in positions]
-            plans = [self._read_plan(self._item_episode[p], self._item_step[p]) for p in positions]
+            draws = [self._read_plan(positions[s : s + batch]) for s in range(0, len(keys), batch)]
+        sig = self.signature
         found = []
-        for start in range(0, len(plans), batch):
-            rows = self.assemble(plans[start : start + batch])
-            frames = rows.rows[rows.window]
+        for start, draw in zip(range(0, len(keys), batch), draws, strict=True):
+            arrays = self.stack(self.assemble(draw))
+            frames = np.concatenate([arrays[sig.stacked], arrays[f"next_{sig.stacked}"][:, -1:]], 1)
             for i, (episode, t) in enumerate(keys[start : start + batch]):
                 digest = hashlib.blake2b(frames[i].tobytes(), digest_size=16)
-                for name in sorted(rows.fields):
-                    digest.update(rows.fields[name][i].tobytes())
+                for name in sorted(arrays):
+                    if name not in (sig.stacked, f"next_{sig.stacked}"):
+                        digest.update(arrays[name][i].tobytes())
                 found.append((episode, t, digest.digest()))
         return found
 
@@ -542,10 +541,11 @@ class Table:
 
     @property
     def max_item_bytes(self) -> int:
-        """The most one sampled item adds to a response: its stack + 1 rows (when no other
-        item shares them), their indices, and its other fields."""
-        sig = self.signature
-        rows = (sig.stack + 1) * (sig.field(sig.stacked).nbytes(1) + 4)
+        """The most one sampled item adds to a response: its stack + 1 rows coded at worst
+        (every value escaped), their indices, and its other fields."""
+        sig, book = self.signature, self.codebook
+        row = book.mask_bytes + book.width * (2 + book.dtype.itemsize)
+        rows = (sig.stack + 1) * (row + 4)
         return rows + sum(f.nbytes(1) for f in sig.fields if f.name != sig.stacked)
 
     def stats(self) -> dict:
@@ -575,6 +575,8 @@ class Table:
                 "duplicate_chunks": self.duplicate_chunks,
                 "duplicate_items": self.duplicate_items,
                 "episodes_lost": self.episodes_lost,
+                "codebook_values": self.codebook.size,
+                "escaped_values": self.codebook.escaped,
                 "insertable_now": rl.insertable(),
                 "sampleable_now": rl.sampleable(),
                 "stack": self.signature.stack,
@@ -588,7 +590,7 @@ class Table:
             self._item_episode[:] = None
             self._alive[:] = False
             self._head = self._slots = self._size = 0
-            self._episodes.clear()
+            self._episodes.clear()  # the codebook stays: it only grows
             self.stored_bytes = self.raw_bytes = self.chunks_stored = 0
             rl = self.limiter
             rl.inserts = rl.samples = rl.deletes = 0
@@ -606,7 +608,8 @@ class Table:
                 "samples": rl.samples,
                 "deletes": rl.deletes,
                 "episodes_started": self.episodes_started,
-                "dictionary": self._dictionary,
+                "codebook": self.codebook.values(),
+                "escaped_values": self.codebook.escaped,
                 "episodes": [
                     {
                         "id": e.id,
@@ -614,10 +617,7 @@ class Table:
                         "next_item": e.next_item,
                         "ended": e.ended,
                         "abandoned": e.abandoned,
-                        "chunks": [
-                            (c.first_step, c.steps, c.blocks, bool(c.dictionary), c.values)
-                            for c in e.chunks
-                        ],
+                        "chunks": [(c.first_step, c.steps, c.rows, c.values) for c in e.chunks],
                     }
                     for e in self._episodes.values()
                 ],
@@ -632,12 +632,11 @@ class Table:
         """Replace the contents with a snapshot's: items in their FIFO order, counters as saved."""
         with self._cond:
             self.reset()
-            self._dictionary = snap["dictionary"]
+            self.codebook.restore(snap["codebook"], snap["escaped_values"])
             for saved in snap["episodes"]:
                 episode = self._open_episode(saved["id"])
-                for first_step, steps, blocks, packed_with_dictionary, values in saved["chunks"]:
-                    dictionary = self._dictionary if packed_with_dictionary else b""
-                    self._store(episode, _Chunk(first_step, steps, blocks, dictionary, values))
+                for first_step, steps, rows, values in saved["chunks"]:
+                    self._store(episode, _Chunk(first_step, steps, rows, values))
             for episode_id, t, times in zip(*snap["items"], strict=True):
                 self._add_item(self._episodes[int(episode_id)], int(t))
                 self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
@@ -690,17 +689,24 @@ class PendingInsert:
 
 
 @dataclass
-class SampledRows:
-    """A batch as sent: ``rows`` of the stacked field, each once; ``window`` (batch, stack + 1)
-    indexes ``rows``; ``fields`` are the other fields at each item's step t."""
+class Draw:
+    """Drawn items: their steps t, first window steps, the chunk pieces they read, fields."""
 
-    rows: np.ndarray
-    window: np.ndarray
+    steps: np.ndarray
+    lows: np.ndarray
+    pieces: list
     fields: dict[str, np.ndarray]
 
 
-def stack(batch: SampledRows, stacked: str) -> dict[str, np.ndarray]:
-    """Arrays of a batch: ``stacked`` and ``next_<stacked>`` (batch, stack, *shape), the other
-    fields (batch, *shape)."""
-    frames = batch.rows[batch.window]
-    return {stacked: frames[:, :-1], f"next_{stacked}": frames[:, 1:], **batch.fields}
+@dataclass
+class CodedBatch:
+    """A batch as sent: the coded rows of every item's window (``rows`` of them, in item
+    order: ``mask``, ``codes``, ``escapes`` as in CodedRows), ``window`` (batch, stack + 1)
+    indexing those rows, and ``fields``, the other fields at each item's step t."""
+
+    mask: bytes
+    codes: bytes
+    escapes: bytes
+    rows: int
+    window: np.ndarray
+    fields: dict[str, np.ndarray]

@@ -1,0 +1,121 @@
+"""The stacked field's rows, exact and small: a table-wide codebook of the values they hold.
+
+LIDAR frames repeat their values a great deal: 9,186 distinct float32 values in 128,064 frames
+of scripted play, and rays that hit nothing read exactly 1.0 (37 % of all readings). A table
+keeps each distinct value once, by bit pattern (so 0.0 and -0.0, or two NaNs, stay apart), in a
+codebook of up to 65,535 entries, and stores a row as a bit mask of the positions whose value is
+not the codebook's first entry (the most frequent value of the first rows it saw) and one 16-bit
+code for each of those. A 180-ray frame of 720 B becomes ~250 B, and nothing is decompressed
+when an item is sampled: a batch is slices of the stored bytes, and the learner turns it into
+values on its own device (``replay/decode.py``). Once the codebook is
+full, new values are kept as they are behind the code ESCAPE: any data round-trip exactly; they
+only take more room.
+"""
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+ESCAPE = 0xFFFF  # the value is not in the codebook: it is the next of the escaped values
+CAPACITY = ESCAPE  # codes 0 .. 65534
+
+
+@dataclass(frozen=True, eq=False)
+class CodedRows:
+    """Rows as a table stores them: ``mask`` holds ``mask_bytes`` per row; ``codes`` (uint16)
+    and ``escapes`` (raw values) follow the rows in order; ``code_ends[k]`` is how many codes
+    rows 0..k-1 hold (``escape_ends`` the same for escapes, None when there are none)."""
+
+    mask: memoryview
+    codes: memoryview
+    code_ends: memoryview  # of int32: indexing gives Python ints, fast
+    escapes: memoryview
+    escape_ends: memoryview | None
+
+    @property
+    def nbytes(self) -> int:
+        ends = self.escape_ends.nbytes if self.escape_ends is not None else 0
+        return len(self.mask) + len(self.codes) + len(self.escapes) + self.code_ends.nbytes + ends
+
+
+def _unsigned(dtype: np.dtype) -> np.dtype:
+    """The unsigned integer type whose bit patterns stand for ``dtype``'s values."""
+    return np.dtype(f"<u{dtype.itemsize}")
+
+
+class Codebook:
+    """Values (by bit pattern) to codes, for one table; grows only, thread-safe."""
+
+    def __init__(self, dtype, width: int, capacity: int = CAPACITY):
+        self.dtype, self.width = np.dtype(dtype), width  # width: values per row
+        self.mask_bytes = (width + 7) // 8
+        self._bits = _unsigned(self.dtype)
+        self._values = np.zeros(capacity, self._bits)  # code -> bit pattern
+        self.size = 0  # codes in use; values[:size] never change
+        self._keys = np.empty(0, self._bits)  # the bit patterns, sorted
+        self._key_codes = np.empty(0, np.uint16)
+        self._lock = threading.Lock()
+        self.escaped = 0  # values stored behind ESCAPE: the codebook was full
+
+    def values(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Codes start..stop-1 (default: to the current size) as values of the field's dtype."""
+        return self._values[start : self.size if stop is None else stop].view(self.dtype).copy()
+
+    def encode(self, rows: np.ndarray) -> CodedRows:
+        """(steps, *shape) values of the field's dtype as CodedRows."""
+        bits = np.ascontiguousarray(rows).reshape(len(rows), self.width).view(self._bits)
+        with self._lock:
+            if self.size == 0:  # the fill value: the most frequent one of the first rows
+                found, counts = np.unique(bits, return_counts=True)
+                self._add(found[np.argmax(counts)][None])
+            differs = bits != self._values[0]
+            values = bits[differs]
+            codes = self._codes(values)
+        counts = differs.sum(axis=1)
+        code_ends = np.zeros(len(rows) + 1, np.int32)
+        np.cumsum(counts, out=code_ends[1:])
+        escaped = codes == ESCAPE
+        escape_ends = None
+        if escaped.any():
+            so_far = np.concatenate([[0], np.cumsum(escaped)]).astype(np.int32)
+            escape_ends = memoryview(so_far[code_ends])
+            with self._lock:
+                self.escaped += int(so_far[-1])
+        return CodedRows(
+            memoryview(np.packbits(differs, axis=1).tobytes()),
+            memoryview(codes.astype("<u2").tobytes()),
+            memoryview(code_ends),
+            memoryview(values[escaped].tobytes()),
+            escape_ends,
+        )
+
+    def _codes(self, values: np.ndarray) -> np.ndarray:
+        """The code of each value, adding the new ones while there is room (else ESCAPE)."""
+        unique, inverse = np.unique(values, return_inverse=True)
+        at = np.searchsorted(self._keys, unique)
+        known = at < len(self._keys)
+        known[known] = self._keys[at[known]] == unique[known]
+        codes = np.full(len(unique), ESCAPE, np.uint16)
+        codes[known] = self._key_codes[at[known]]
+        new = np.flatnonzero(~known)[: len(self._values) - self.size]
+        codes[new] = self._add(unique[new])
+        return codes[inverse]
+
+    def _add(self, values: np.ndarray) -> np.ndarray:
+        codes = np.arange(self.size, self.size + len(values), dtype=np.uint16)
+        self._values[self.size : self.size + len(values)] = values
+        keys = np.concatenate([self._keys, values])
+        order = np.argsort(keys, kind="stable")
+        self._keys, self._key_codes = keys[order], np.concatenate([self._key_codes, codes])[order]
+        self.size += len(values)
+        return codes
+
+    def restore(self, values: np.ndarray, escaped: int) -> None:
+        """Start over from ``values`` (a checkpoint's codebook, in code order)."""
+        with self._lock:
+            self.size = 0
+            self._keys = np.empty(0, self._bits)
+            self._key_codes = np.empty(0, np.uint16)
+            self._add(np.asarray(values, self.dtype).view(self._bits))
+            self.escaped = escaped
