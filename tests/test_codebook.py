@@ -7,17 +7,22 @@ import torch
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
 from flappy_dist.replay.codebook import ESCAPE, Codebook
-from flappy_dist.replay.decode import codebook_tensor, decode, decode_windows
+from flappy_dist.replay.decode import codebook_tensor, decode, decode_windows, decode_with_torch
 from flappy_dist.replay.table import CodedBatch
 
 
 def decoded(book: Codebook, coded, rows: int) -> np.ndarray:
-    """What a sampler gets back for ``rows`` rows coded as ``coded``."""
+    """What a sampler gets back for ``rows`` rows coded as ``coded``: on the CPU (compiled),
+    and as on a GPU (torch ops, here on CPU tensors), which must agree bit for bit."""
     mask = np.frombuffer(coded.mask, np.uint8).reshape(rows, -1)
-    codes = torch.frombuffer(bytearray(coded.codes), dtype=torch.uint16)
-    escapes = torch.from_numpy(np.frombuffer(coded.escapes, book.dtype).copy())
+    codes = np.frombuffer(coded.codes, "<u2")
+    escapes = np.frombuffer(coded.escapes, book.dtype)
     table = codebook_tensor(book.values(), torch.device("cpu"))
-    return decode(mask, codes, escapes, table, book.width).numpy()
+    compiled = decode(mask, codes, escapes, table, book.width).numpy()
+    tensors = (torch.from_numpy(a.copy()) for a in (mask, codes, escapes))
+    with_torch = decode_with_torch(*tensors, table, book.width).numpy()
+    np.testing.assert_array_equal(with_torch.view(np.uint8), compiled.view(np.uint8))
+    return compiled
 
 
 def awkward_values(rng, rows: int, width: int) -> np.ndarray:
@@ -78,15 +83,14 @@ def test_lidar_frames_take_about_a_third_of_their_values():
     coded = [book.encode(frames[s : s + 64]) for s in range(0, len(frames), 64)]
     per_row = sum(c.nbytes for c in coded) / len(frames)
     assert per_row < 720 / 2.5, per_row
-    window = np.arange(len(frames) // 2, dtype=np.int32)[:, None] + np.arange(3)
-    batch = CodedBatch(
+    batch = CodedBatch(  # every frame once, as items of 4 consecutive rows
         b"".join(bytes(c.mask) for c in coded),
         b"".join(bytes(c.codes) for c in coded),
         b"",
-        len(frames),
-        window,
+        len(frames) // 4,
+        4,
         {},
     )
     table = codebook_tensor(book.values(), torch.device("cpu"))
-    got = decode_windows(batch, table, np.float32, (180,), torch.device("cpu")).numpy()
-    np.testing.assert_array_equal(got, frames[window])
+    got = decode_windows(batch, table, np.float32, (180,)).numpy()
+    np.testing.assert_array_equal(got, frames.reshape(-1, 4, 180))

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
 from flappy_dist.launch import free_port
@@ -89,18 +90,6 @@ def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.nd
         "rewards": np.stack(rewards, axis=1).astype(np.float32),
         "terminals": np.stack(terminals, axis=1),
     }
-
-
-def proc_rss_bytes(pid: int) -> int:
-    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError(f"no VmRSS for process {pid}")
-
-
-def proc_cpu_seconds(pid: int) -> float:
-    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def write_all(address: str, data_path: str, chunk_length: int, results, security=None):

@@ -69,7 +69,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
-    __slots__ = ("window", "fields", "rows", "row_shape", "mask", "codes", "escapes", "codebook_start", "codebook")
+    __slots__ = ("fields", "items", "window", "row_shape", "mask", "codes", "escapes", "codebook_start", "codebook")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -77,25 +77,25 @@ class SampleResponse(_message.Message):
         key: str
         value: Tensor
         def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
-    WINDOW_FIELD_NUMBER: _ClassVar[int]
     FIELDS_FIELD_NUMBER: _ClassVar[int]
-    ROWS_FIELD_NUMBER: _ClassVar[int]
+    ITEMS_FIELD_NUMBER: _ClassVar[int]
+    WINDOW_FIELD_NUMBER: _ClassVar[int]
     ROW_SHAPE_FIELD_NUMBER: _ClassVar[int]
     MASK_FIELD_NUMBER: _ClassVar[int]
     CODES_FIELD_NUMBER: _ClassVar[int]
     ESCAPES_FIELD_NUMBER: _ClassVar[int]
     CODEBOOK_START_FIELD_NUMBER: _ClassVar[int]
     CODEBOOK_FIELD_NUMBER: _ClassVar[int]
-    window: Tensor
     fields: _containers.MessageMap[str, Tensor]
-    rows: int
+    items: int
+    window: int
     row_shape: _containers.RepeatedScalarFieldContainer[int]
     mask: bytes
     codes: bytes
     escapes: bytes
     codebook_start: int
     codebook: Tensor
-    def __init__(self, window: _Optional[_Union[Tensor, _Mapping]] = ..., fields: _Optional[_Mapping[str, Tensor]] = ..., rows: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ServerInfoRequest(_message.Message):
     __slots__ = ()

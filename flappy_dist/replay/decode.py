@@ -1,10 +1,14 @@
-"""Coded rows (``replay/codebook.py``) back to values, with torch, on the learner's device.
+"""Coded rows (``replay/codebook.py``) back to values, on the learner's device.
 
-Torch ops (and numpy's nonzero) let go of the GIL, so a sampler thread decoding does not stop
-the train step in the main thread. Kept apart from the codebook so that the server and the
-``stats`` command never import torch.
+On the CPU one compiled pass (numba, ``nogil``) walks each row's mask and codes: 1.1 ms for a
+batch of 256 items of 17 LIDAR rows where numpy and torch took five passes and 3.7 ms, and it
+lets go of the GIL, so a sampler thread decoding does not stop the train step in the main
+thread. On a GPU the same decode is a few torch ops on the device, after the coded bytes went
+there through pinned memory. Kept apart from the codebook so that the server and the ``stats``
+command import neither numba nor torch.
 """
 
+import numba
 import numpy as np
 import torch
 
@@ -13,48 +17,68 @@ from flappy_dist.replay.codebook import ESCAPE
 BIT_ORDER = np.arange(7, -1, -1, dtype=np.uint8)  # np.packbits' order: the first bit is the MSB
 
 
+@numba.njit(nogil=True, cache=True)
+def _decode_rows(mask, codes, escapes, codebook, out) -> None:  # pragma: no cover (compiled)
+    """Fill ``out`` (rows, width) from ``mask`` (rows, mask bytes), codes and escapes."""
+    fill = codebook[0]
+    code = escaped = 0
+    rows, width = out.shape
+    for r in range(rows):
+        for j in range(width):
+            if (mask[r, j >> 3] >> (7 - (j & 7))) & 1:
+                c = codes[code]
+                code += 1
+                if c == ESCAPE:
+                    out[r, j] = escapes[escaped]
+                    escaped += 1
+                else:
+                    out[r, j] = codebook[c]
+            else:
+                out[r, j] = fill
+
+
 def decode(
     mask: np.ndarray,
-    codes: torch.Tensor,
-    escapes: torch.Tensor,
+    codes: np.ndarray,
+    escapes: np.ndarray,
     codebook: torch.Tensor,
     width: int,
 ) -> torch.Tensor:
     """The (rows, width) values of coded rows on the codebook's device: ``mask`` (rows, mask
-    bytes) uint8 on the host, ``codes`` uint16, ``escapes`` the escaped values, ``codebook``
-    ESCAPE + 1 values in code order (entry ESCAPE unused)."""
+    bytes) uint8, ``codes`` uint16 and ``escapes`` (the escaped values) on the host,
+    ``codebook`` ESCAPE + 1 values in code order (entry ESCAPE unused)."""
     device = codebook.device
-    if device.type == "cpu":  # numpy finds the positions 5x faster than torch here
-        bits = np.unpackbits(mask, axis=1, count=width)
-        positions = torch.from_numpy(np.flatnonzero(bits))
-    else:
-        mask = to_device(mask, np.dtype(np.uint8), device).view(len(mask), -1)
-        shifts = torch.from_numpy(BIT_ORDER).to(device)
-        bits = ((mask.unsqueeze(-1) >> shifts) & 1).flatten(1)[:, :width]
-        positions = bits.flatten().nonzero().squeeze(1)
+    if device.type == "cpu":
+        out = torch.empty((len(mask), width), dtype=codebook.dtype)
+        _decode_rows(mask, codes, escapes, codebook.numpy(), out.numpy())
+        return out
+    arrays = (to_device(a, device) for a in (mask, codes, escapes))
+    return decode_with_torch(*arrays, codebook, width)
+
+
+def decode_with_torch(mask, codes, escapes, codebook, width: int) -> torch.Tensor:
+    """``decode`` with torch ops on the tensors' device (a GPU's)."""
+    bits = (mask.unsqueeze(-1) >> torch.from_numpy(BIT_ORDER).to(mask.device)) & 1
+    differs = bits.flatten(1)[:, :width].bool()
     codes = codes.int()
     values = codebook.index_select(0, codes)
     if escapes.numel():
         values.masked_scatter_(codes == ESCAPE, escapes)
-    rows = torch.full((len(mask) * width,), codebook[0].item(), dtype=codebook.dtype, device=device)
-    return rows.index_copy_(0, positions, values).view(len(mask), width)
+    rows = torch.full(differs.shape, codebook[0].item(), dtype=codebook.dtype, device=mask.device)
+    return rows.masked_scatter_(differs, values)
+
+
+def to_device(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    """``array`` on ``device``; for CUDA, into pinned memory, then a non-blocking copy."""
+    if device.type != "cuda":
+        return torch.from_numpy(array.copy()).to(device)
+    pinned = torch.empty(array.shape, dtype=torch_dtype(array.dtype), pin_memory=True)
+    pinned.numpy()[...] = array
+    return pinned.to(device, non_blocking=True)
 
 
 def torch_dtype(dtype: np.dtype) -> torch.dtype:
     return torch.from_numpy(np.empty(0, dtype)).dtype
-
-
-def to_device(data, dtype: np.dtype, device: torch.device) -> torch.Tensor:
-    """A tensor of the bytes ``data`` as ``dtype`` on ``device``, in one copy (into pinned
-    memory, then a non-blocking copy, for CUDA)."""
-    source = np.frombuffer(data, np.uint8)
-    if not len(source):
-        return torch.empty(0, dtype=torch_dtype(dtype), device=device)
-    if device.type != "cuda":
-        return torch.from_numpy(source.copy()).view(torch_dtype(dtype))
-    pinned = torch.empty(len(source), dtype=torch.uint8, pin_memory=True)
-    pinned.numpy()[:] = source
-    return pinned.to(device, non_blocking=True).view(torch_dtype(dtype))
 
 
 def codebook_tensor(values: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -64,16 +88,14 @@ def codebook_tensor(values: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(padded).to(device)
 
 
-def decode_windows(batch, codebook: torch.Tensor, dtype, shape, device) -> torch.Tensor:
-    """A sampled batch's (batch, stack + 1, *shape) windows (``batch``: a CodedBatch) on
-    ``device``."""
-    width = int(np.prod(shape, dtype=np.int64))
+def decode_windows(batch, codebook: torch.Tensor, dtype, shape) -> torch.Tensor:
+    """A sampled batch's (items, window, *shape) values (``batch``: a CodedBatch) on the
+    codebook's device."""
     rows = decode(
-        np.frombuffer(batch.mask, np.uint8).reshape(batch.rows, -1),
-        to_device(batch.codes, np.dtype("<u2"), device),
-        to_device(batch.escapes, np.dtype(dtype), device),
+        np.frombuffer(batch.mask, np.uint8).reshape(batch.items * batch.window, -1),
+        np.frombuffer(batch.codes, "<u2"),
+        np.frombuffer(batch.escapes, dtype),
         codebook,
-        width,
+        int(np.prod(shape, dtype=np.int64)),
     )
-    window = torch.from_numpy(np.ascontiguousarray(batch.window, np.int64)).to(device)
-    return rows.index_select(0, window.flatten()).view(*window.shape, *shape)
+    return rows.view(batch.items, batch.window, *shape)

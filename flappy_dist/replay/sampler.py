@@ -11,7 +11,7 @@ import torch
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.client import ReplayError, _error, from_tensor
 from flappy_dist.replay.codebook import ESCAPE
-from flappy_dist.replay.decode import codebook_tensor, decode_windows
+from flappy_dist.replay.decode import codebook_tensor, decode_windows, to_device
 from flappy_dist.replay.table import CodedBatch
 
 
@@ -38,6 +38,9 @@ class Sampler:
         self._thread.start()
 
     def _fetch(self) -> None:
+        # One thread for this thread's ops (the setting is per thread): the train step keeps
+        # the learner's threads to itself.
+        torch.set_num_threads(1)
         cuda = self.device.type == "cuda"
         stream = torch.cuda.Stream(self.device) if cuda else None
         try:
@@ -68,16 +71,14 @@ class Sampler:
         if len(added) or self._codebook_tensor is None:
             self._codebook = np.concatenate([self._codebook.astype(added.dtype), added])
             self._codebook_tensor = codebook_tensor(self._codebook, self.device)
-        window = from_tensor(response.window)
         batch = CodedBatch(
-            response.mask, response.codes, response.escapes, response.rows, window, {}
+            response.mask, response.codes, response.escapes, response.items, response.window, {}
         )
         frames = decode_windows(
-            batch, self._codebook_tensor, added.dtype, tuple(response.row_shape), self.device
+            batch, self._codebook_tensor, added.dtype, tuple(response.row_shape)
         )
         fields = {
-            name: torch.from_numpy(from_tensor(t).copy()).to(self.device, non_blocking=True)
-            for name, t in response.fields.items()
+            name: to_device(from_tensor(t), self.device) for name, t in response.fields.items()
         }
         return {"obs": frames[:, :-1], "next_obs": frames[:, 1:], **fields}
 

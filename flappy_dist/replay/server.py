@@ -113,11 +113,13 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
     size = table.codebook.size  # after the draw: every code in the batch is below it
     sig = table.signature
     head = replay_pb2.SampleResponse(
-        rows=batch.rows, row_shape=sig.field(sig.stacked).shape, codebook_start=sent.size
+        items=batch.items,
+        window=batch.window,
+        row_shape=sig.field(sig.stacked).shape,
+        codebook_start=sent.size,
     )
     fill_tensor(head.codebook, table.codebook.values(sent.size, size))
     sent.size = size
-    fill_tensor(head.window, batch.window)
     for name, values in batch.fields.items():
         fill_tensor(head.fields[name], values)
     parts = [head.SerializeToString()]

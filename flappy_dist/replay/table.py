@@ -451,15 +451,18 @@ class Table:
 
     def _read_plan(self, positions: np.ndarray) -> "Draw":
         """What the items at ``positions`` read: the (rows, first row, end row) pieces of chunks
-        that hold their windows, in item order, and their fields."""
-        steps = self._item_step[positions]
-        lows = np.maximum(steps - self.signature.stack + 1, 0)
+        that hold their windows' stack + 1 rows, in item order (a window that reaches before
+        step 0 repeats step 0's row), and their fields."""
+        stack = self.signature.stack
         pieces = []
         append = pieces.append
-        for episode, lo, t in zip(
-            self._item_episode[positions].tolist(), lows.tolist(), steps.tolist(), strict=True
+        for episode, t in zip(
+            self._item_episode[positions].tolist(), self._item_step[positions].tolist(), strict=True
         ):
-            end = t + 2  # one past step t + 1
+            lo, end = t - stack + 1, t + 2  # steps lo .. t + 1
+            if lo < 0:
+                pieces.extend([(episode.chunks[0].rows, 0, 1)] * -lo)
+                lo = 0
             i = bisect.bisect_right(episode.firsts, lo) - 1
             chunk = episode.chunks[i]
             first = chunk.first_step
@@ -470,11 +473,11 @@ class Table:
                 first = chunk.first_step
                 append((chunk.rows, max(lo, first) - first, min(end, chunk.end) - first))
         fields = {name: column[positions] for name, column in self._item_fields.items()}
-        return Draw(steps, lows, pieces, fields)
+        return Draw(len(positions), pieces, fields)
 
     def assemble(self, draw: "Draw") -> "CodedBatch":
-        """The bytes that drawn items read: each item's window rows, coded, in item order (no
-        lock: chunks are immutable)."""
+        """The bytes that drawn items read: each item's stack + 1 rows, coded, in item order
+        (no lock: chunks are immutable)."""
         mask_bytes, escape_bytes = self.codebook.mask_bytes, self.codebook.dtype.itemsize
         masks, codes, escapes = [], [], []
         for rows, a, b in draw.pieces:
@@ -484,18 +487,12 @@ class Table:
             if rows.escape_ends is not None:
                 ends = rows.escape_ends
                 escapes.append(rows.escapes[escape_bytes * ends[a] : escape_bytes * ends[b]])
-        # Row k of item i's window is step t - stack + 1 + k; before step 0, step 0 repeats.
-        steps, lows = draw.steps, draw.lows
-        counts = steps + 2 - lows
-        first_row = np.cumsum(counts) - counts
-        wanted = np.maximum(steps[:, None] + np.arange(1 - self.signature.stack, 2), lows[:, None])
-        window = (first_row[:, None] + wanted - lows[:, None]).astype(np.int32)
         return CodedBatch(
             b"".join(masks),
             b"".join(codes),
             b"".join(escapes),
-            int(counts.sum()),
-            window,
+            draw.items,
+            self.signature.stack + 1,
             draw.fields,
         )
 
@@ -509,7 +506,7 @@ class Table:
         sig, cpu = self.signature, torch.device("cpu")
         field = sig.field(sig.stacked)
         codebook = codebook_tensor(self.codebook.values(), cpu)
-        frames = decode_windows(batch, codebook, field.dtype, field.shape, cpu).numpy()
+        frames = decode_windows(batch, codebook, field.dtype, field.shape).numpy()
         return {sig.stacked: frames[:, :-1], f"next_{sig.stacked}": frames[:, 1:], **batch.fields}
 
     def digests(self, batch: int = 4096) -> list[tuple[int, int, bytes]]:
@@ -690,23 +687,22 @@ class PendingInsert:
 
 @dataclass
 class Draw:
-    """Drawn items: their steps t, first window steps, the chunk pieces they read, fields."""
+    """Drawn items: how many, the chunk pieces they read, their fields."""
 
-    steps: np.ndarray
-    lows: np.ndarray
+    items: int
     pieces: list
     fields: dict[str, np.ndarray]
 
 
 @dataclass
 class CodedBatch:
-    """A batch as sent: the coded rows of every item's window (``rows`` of them, in item
-    order: ``mask``, ``codes``, ``escapes`` as in CodedRows), ``window`` (batch, stack + 1)
-    indexing those rows, and ``fields``, the other fields at each item's step t."""
+    """A batch as sent: each item's ``window`` rows (its stack + 1 steps t - stack + 1 .. t + 1,
+    step 0 repeated before the episode's start), coded, in item order (``mask``, ``codes``,
+    ``escapes`` as in CodedRows), and ``fields``, the other fields at each item's step t."""
 
     mask: bytes
     codes: bytes
     escapes: bytes
-    rows: int
-    window: np.ndarray
+    items: int
+    window: int
     fields: dict[str, np.ndarray]

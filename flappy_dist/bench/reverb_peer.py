@@ -1,0 +1,159 @@
+"""The Reverb side of ``flappy-dist bench replay --peer reverb``: the same workload on Reverb.
+
+Run by the bench with the Python of Reverb's own venv (``make bench-peers`` builds it:
+dm-reverb 0.14.0 needs TensorFlow and has no wheel past Python 3.11), never imported by
+flappy-dist: ``python reverb_peer.py EPISODES.npz SECONDS BATCH`` prints one JSON line.
+
+The same processes as ours: a Reverb server, one writer process, one sampler process. The
+writer appends every recorded step once (``TrajectoryWriter``) and creates, for each
+transition t >= 16 - 1, an item of the last 17 observations (obs and next_obs of a 16-frame
+stack, stored once and referenced) and the action, reward and terminal flag of step t: Reverb
+cannot repeat an episode's first step as flappy-dist's windows do, so the first 15 transitions
+of an episode have no item. The sampler reads batches from ``TrajectoryDataset``, Reverb's
+fastest path, into tensors. The figures mean what ours do (bench/replay.py).
+"""
+
+import json
+import multiprocessing as mp
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))  # for bench/proc.py only
+
+from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes  # noqa: E402
+
+STACK = 16
+TABLE = "experience"
+
+
+def signature(tf):
+    return {
+        "obs": tf.TensorSpec([STACK + 1, 180], tf.float32),
+        "action": tf.TensorSpec([], tf.int64),
+        "reward": tf.TensorSpec([], tf.float32),
+        "terminal": tf.TensorSpec([], tf.bool),
+    }
+
+
+def serve(max_size: int, ports) -> None:
+    import reverb
+    import tensorflow as tf
+
+    table = reverb.Table(
+        TABLE,
+        sampler=reverb.selectors.Uniform(),
+        remover=reverb.selectors.Fifo(),
+        max_size=max_size,
+        rate_limiter=reverb.rate_limiters.MinSize(1),
+        signature=signature(tf),
+    )
+    server = reverb.Server(tables=[table])
+    ports.put(server.port)
+    server.wait()
+
+
+def write_all(address: str, data_path: str, results) -> None:
+    import numpy as np
+    import reverb
+
+    data = np.load(data_path)
+    frames, actions, rewards = data["frames"], data["actions"], data["rewards"]
+    terminals = data["terminals"]
+    client = reverb.Client(address)
+    items = 0
+    start = time.perf_counter()
+    with client.trajectory_writer(num_keep_alive_refs=STACK + 1) as writer:
+        for e in range(len(frames)):
+            steps = actions.shape[1]
+            for k in range(steps + 1):
+                last = k == steps
+                writer.append(
+                    {
+                        "obs": frames[e, k],
+                        "action": np.int64(0 if last else actions[e, k]),
+                        "reward": np.float32(0 if last else rewards[e, k]),
+                        "terminal": bool(False if last else terminals[e, k]),
+                    }
+                )
+                if k >= STACK:  # transition t = k - 1 has its 17 observations
+                    history = writer.history
+                    writer.create_item(
+                        TABLE,
+                        1.0,
+                        {
+                            "obs": history["obs"][-(STACK + 1) :],
+                            "action": history["action"][-2],
+                            "reward": history["reward"][-2],
+                            "terminal": history["terminal"][-2],
+                        },
+                    )
+                    items += 1
+            writer.end_episode()
+        writer.flush()
+    results.put({"kind": "writer", "items": items, "seconds": time.perf_counter() - start})
+
+
+def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
+    import reverb
+
+    dataset = reverb.TrajectoryDataset.from_table_signature(
+        address, TABLE, max_in_flight_samples_per_worker=2 * batch_size
+    ).batch(batch_size)
+    batches = iter(dataset)
+    next(batches)
+    start, count = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        batch = next(batches)
+        count += 1
+    elapsed = time.perf_counter() - start
+    assert tuple(batch.data["obs"].shape) == (batch_size, STACK + 1, 180)
+    results.put({"kind": "sampler", "items": count * batch_size, "seconds": elapsed})
+
+
+def measure(data_path: str, seconds: float, batch_size: int, max_size: int) -> dict:
+    ctx = mp.get_context("spawn")
+    ports, results = ctx.Queue(), ctx.Queue()
+    server = ctx.Process(target=serve, args=(max_size, ports), daemon=True)
+    server.start()
+    try:
+        address = f"localhost:{ports.get(timeout=120)}"
+        time.sleep(1.0)  # the server's imports and threads settle before the baseline
+        rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+        writer = ctx.Process(target=write_all, args=(address, data_path, results))
+        writer.start()
+        filled = results.get(timeout=3600)
+        writer.join()
+        rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+        sampler = ctx.Process(target=sample_for, args=(address, seconds, batch_size, results))
+        sampler.start()
+        sampled = results.get(timeout=3600)
+        sampler.join()
+        cpu2 = proc_cpu_seconds(server.pid)
+        mixed = [
+            ctx.Process(target=write_all, args=(address, data_path, results)),
+            ctx.Process(target=sample_for, args=(address, seconds, batch_size, results)),
+        ]
+        for process in mixed:
+            process.start()
+        both = {r["kind"]: r for r in (results.get(timeout=3600), results.get(timeout=3600))}
+        for process in mixed:
+            process.join()
+    finally:
+        server.kill()
+        server.join()
+    return {
+        "inserts_per_s": round(filled["items"] / filled["seconds"]),
+        "samples_per_s": round(sampled["items"] / sampled["seconds"]),
+        "bytes_per_item": round((rss1 - rss0) / filled["items"]),
+        "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / filled["items"], 1),
+        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu1) / sampled["items"], 1),
+        "mixed_inserts_per_s": round(both["writer"]["items"] / both["writer"]["seconds"]),
+        "mixed_samples_per_s": round(both["sampler"]["items"] / both["sampler"]["seconds"]),
+        "items": filled["items"],
+    }
+
+
+if __name__ == "__main__":
+    path, seconds, batch = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+    print(json.dumps(measure(path, seconds, batch, max_size=int(sys.argv[4]))))
