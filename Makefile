@@ -21,7 +21,7 @@ SCORE_LIMIT ?= 100
 FAULTS     ?= 40
 SEED       ?= 0
 
-.PHONY: help install test test-fast lint proto bench-env bench-replay bench-learner bench-scale clean \
+.PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
         run server actor learner stats eval play plot tensorboard chaos soak \
         k8s-render k8s-scale compose-up deploy-secrets k8s-secrets
 
@@ -87,6 +87,17 @@ soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG
 bench-replay: install  ## the replay server's speed and memory (--tls: also over TLS)
 	$(FD) bench replay
 
+# Reverb 0.14.0 needs TensorFlow and Python <= 3.11: a venv of its own, never imported by us.
+REVERB_VENV := .venv-reverb
+$(REVERB_VENV)/.installed:
+	$(PYTHON) -m venv $(REVERB_VENV)
+	$(REVERB_VENV)/bin/pip install --quiet --upgrade pip
+	$(REVERB_VENV)/bin/pip install --quiet 'dm-reverb[tensorflow]==0.14.0'
+	touch $@
+
+bench-peers: install $(REVERB_VENV)/.installed  ## bench replay and Reverb 0.14.0 side by side (builds .venv-reverb)
+	$(FD) bench replay --peer reverb --peer-python $(REVERB_VENV)/bin/python
+
 bench-learner: install ## learner updates/s on batches in memory and from a server
 	$(FD) bench learner
 
@@ -124,4 +135,4 @@ compose-up:            ## server, learner, ACTORS actors and TensorBoard with Do
 	docker compose -f deploy/compose.yaml up --build --detach --scale actor=$(ACTORS)
 
 clean:
-	rm -rf $(VENV) .pytest_cache build *.egg-info
+	rm -rf $(VENV) $(REVERB_VENV) .pytest_cache build *.egg-info

@@ -337,7 +337,7 @@ def run_learner_command(args) -> int:
     if config is None:
         return 2
     try:
-        device = pick_device(args.device)
+        device = pick_device(args.device or config.learner.device)
     except ValueError as error:
         print(f"flappy-dist learner: {error}", file=sys.stderr)
         return 2
@@ -379,8 +379,7 @@ def add_learner_parser(roles) -> None:
     learner.add_argument(
         "--device",
         choices=["auto", "cpu", "cuda"],
-        default="auto",
-        help="where to train (default auto: cuda if there is one)",
+        help="where to train (default: the config's learner.device; auto: cuda if there is one)",
     )
     learner.add_argument(
         "--run-dir",
@@ -818,7 +817,19 @@ def add_stats_parser(roles) -> None:
 def bench_replay(args) -> int:
     from flappy_dist.bench import replay
 
-    result = replay.run(args.games, args.steps, args.sample_seconds, args.chunk_length, args.tls)
+    try:
+        result = replay.run(
+            args.games,
+            args.steps,
+            args.sample_seconds,
+            args.chunk_length,
+            args.tls,
+            args.peer,
+            args.peer_python,
+        )
+    except replay.PeerError as error:
+        print(f"flappy-dist bench replay: {error}", file=sys.stderr)
+        return 1
     print(json.dumps(result) if args.json else replay.format_table(result))
     return 0
 
@@ -859,6 +870,18 @@ def add_bench_replay_parser(targets) -> None:
         "--tls",
         action="store_true",
         help="measure again over TLS with a token, and print both and their ratios",
+    )
+    replay.add_argument(
+        "--peer",
+        choices=["reverb"],
+        help="run the same workload on a peer right after (reverb: DeepMind Reverb 0.14.0) and "
+        "print both and their ratios",
+    )
+    replay.add_argument(
+        "--peer-python",
+        default=".venv-reverb/bin/python",
+        help="the Python of the peer's venv (default .venv-reverb/bin/python, which "
+        "`make bench-peers` builds)",
     )
     replay.set_defaults(run=bench_replay)
 
@@ -924,11 +947,10 @@ def add_bench_scale_parser(targets) -> None:
 
 def bench_learner(args) -> int:
     from flappy_dist.bench import learner
-    from flappy_dist.config import ConfigError
 
     try:
-        result = learner.run(args.configs, args.seconds)
-    except ConfigError as error:
+        result = learner.run(args.configs, args.seconds, args.device)
+    except ValueError as error:  # a ConfigError, or --device cuda without a GPU
         print(f"flappy-dist bench learner: {error}", file=sys.stderr)
         return 2
     print(json.dumps(result) if args.json else learner.format_table(result))
@@ -955,6 +977,11 @@ def add_bench_learner_parser(targets) -> None:
         type=float,
         default=20.0,
         help="seconds per measurement (bare, served; a third of it per actor size) (default 20)",
+    )
+    learn.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        help="where the learner trains (default: each config's learner.device)",
     )
     learn.set_defaults(run=bench_learner)
 

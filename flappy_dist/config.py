@@ -317,6 +317,9 @@ class LearnerConfig:
     prefetch: int = 4  # batches the sampler thread keeps ready
     threads: int = 1  # torch CPU threads for the train step
     seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch
+    device: str = "auto"  # where to train: auto (cuda if there is one), cpu or cuda
+    bf16: bool = False  # the forward passes under bfloat16 autocast (for GPUs; weights stay fp32)
+    compile: bool = False  # torch.compile the networks (for GPUs: minutes of compiling first)
     # Give up (checkpoint, exit 1, naming the server) once the server has been away this long
     # (seconds); until then retry with backoff and go on where it was.
     reconnect_timeout_s: float = 600.0
@@ -328,6 +331,7 @@ class LearnerConfig:
         )
         _positive(self, "reconnect_timeout_s")
         _positive(self, "log_every_updates", "prefetch", "threads")
+        _one_of("device", self.device, ("auto", "cpu", "cuda"))
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)
@@ -372,9 +376,11 @@ def _dataclass_section(cls, value, where: str, minimum: int = 0):
     for key, given in value.items():
         kind = fields[key]
         optional = type(None) in typing.get_args(kind)
-        base = next(t for t in (int, float, str) if t is kind or t in typing.get_args(kind))
+        base = next(t for t in (bool, int, float, str) if t is kind or t in typing.get_args(kind))
         if given is None and optional:
             kwargs[key] = None
+        elif base is bool and isinstance(given, bool):
+            kwargs[key] = given
         elif base is float and isinstance(given, (int, float)) and not isinstance(given, bool):
             kwargs[key] = float(given)
         elif base is int and isinstance(given, int) and not isinstance(given, bool):

@@ -75,6 +75,11 @@ class Learner:
             torch.manual_seed(cfg.seed)
         self.model = MotionTransformer(config.model).to(device)
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
+        # What the train step calls: the networks, compiled if the config asks (the modules
+        # themselves stay as they are, for checkpoints and publishing).
+        self.online, self.target = self.model, self.ema
+        if cfg.compile:
+            self.online, self.target = torch.compile(self.model), torch.compile(self.ema)
         decayed, kept = self.model.decay_groups()
         self.optimizer = torch.optim.AdamW(
             [
@@ -99,9 +104,11 @@ class Learner:
         reward = torch.as_tensor(batch["reward"], device=to).float()
         terminal = torch.as_tensor(batch["terminal"], device=to).float()
         self.model.train()
-        q = self.model(obs).gather(1, action[:, None])[:, 0]
-        with torch.no_grad():
-            target = reward + cfg.gamma * (1.0 - terminal) * self.ema(next_obs).amax(dim=1)
+        with torch.autocast(to.type, torch.bfloat16, enabled=cfg.bf16):
+            q = self.online(obs).gather(1, action[:, None])[:, 0].float()
+            with torch.no_grad():
+                next_q = self.target(next_obs).amax(dim=1).float()
+        target = reward + cfg.gamma * (1.0 - terminal) * next_q
         loss = log_cosh(target - q).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -308,7 +315,9 @@ def train(
             retry.call(client.set_params, blob, learner.version, metadata, what="publishing")
 
         def open_sampler():
-            return client.sampler(cfg.table, cfg.batch_size, cfg.prefetch, SAMPLE_TIMEOUT_S)
+            return client.sampler(
+                cfg.table, cfg.batch_size, cfg.prefetch, SAMPLE_TIMEOUT_S, learner.device
+            )
 
         publish()
         progress = Progress(run_dir, cfg.train_steps, cfg.table, log)

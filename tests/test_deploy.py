@@ -131,7 +131,7 @@ def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
             )
         else:
             assert flag(args, "--auth-file") == MOUNT + "auth.yaml" and flag(args, "--tls-cert")
-    assert set(config_map["data"]) == {"cpu.yaml", "paper.yaml"}
+    assert set(config_map["data"]) == {"cpu.yaml", "paper.yaml", "gpu.yaml"}
     assert config_map["data"]["cpu.yaml"] == (ROOT / "configs/cpu.yaml").read_text()
 
 

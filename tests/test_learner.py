@@ -147,3 +147,29 @@ def test_learner_seed_makes_the_initial_networks_the_same():
     first, second, other = weights(7), weights(7), weights(8)
     assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
     assert not all(torch.equal(a, c) for a, c in zip(first, other, strict=True))
+
+
+@pytest.mark.parametrize("switches", [["learner.bf16=true"], ["learner.compile=true"]])
+def test_the_gpu_switches_train_on_the_cpu_too(switches, tmp_path):
+    """bf16 autocast and torch.compile (gpu.yaml's switches) run the same train step: the
+    fixed target is learnt, and the checkpoint holds the plain modules' weights."""
+    config = load("tests/tiny.yaml", ["learner.learning_rate=0.003", *switches])
+    learner = Learner(config, torch.device("cpu"))
+    batch = next(batches(config, 1))
+    batch["terminal"][:] = True
+    first = learner.train_step(batch)["loss"]
+    for _ in range(150):
+        last = learner.train_step(batch)["loss"]
+    assert last < 0.3 * first
+    state = load_checkpoint(learner.save(tmp_path))
+    plain = Learner(load("tests/tiny.yaml"), torch.device("cpu"))
+    plain.load_state(state)
+    for mine, theirs in zip(plain.model.parameters(), learner.model.parameters(), strict=True):
+        assert torch.equal(mine, theirs)
+
+
+def test_gpu_yaml_is_the_paper_config_on_cuda_with_bf16_and_compile():
+    gpu, paper = load("gpu"), load("paper")
+    assert gpu.model == paper.model and gpu.tables == paper.tables
+    assert (gpu.learner.device, gpu.learner.bf16, gpu.learner.compile) == ("cuda", True, True)
+    assert gpu.learner.batch_size == paper.learner.batch_size == 256

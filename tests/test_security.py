@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from replay_helpers import ServerProcess, chunk, free_port, step_obs, write_episode
 
-from flappy_dist.bench.replay import proc_rss_bytes
+from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.client import ReplayClient, ReplayError, Security
 

@@ -5,11 +5,17 @@ the same learner fed as in production (``served``): a ``flappy-dist server`` in 
 process holding transitions of real LIDAR frames (the scripted policy's, as in bench replay),
 the learner's prefetching sampler thread pulling batches over gRPC. The table uses a MinSize
 limiter so that no ratio throttles the measurement. Also the actor's loop (vector env, frame
-memory, batched inference with the config's model) in env steps/s at 1, 16 and 64 envs.
-The learner uses the config's ``learner.threads`` torch threads, the actor loop one, as in a run.
+memory, batched inference with the config's model) in env steps/s at 1, 16 and 64 envs and at
+the config's ``actor.envs``, and what the bare speed asks of the rest: sampled items/s, inserts/s
+at the table's samples per insert, and how many such actors give them.
+The learner uses the config's ``learner.threads`` torch threads, the actor loop one, as in a run,
+and trains on the config's ``learner.device`` (or ``--device``), with its bf16 and compile
+switches; on CUDA, batches are decoded on the GPU.
 """
 
+import copy
 import itertools
+import math
 import pathlib
 import sys
 import tempfile
@@ -24,7 +30,7 @@ from flappy_dist.agent.policy import boltzmann
 from flappy_dist.bench.replay import record_episodes, server_process
 from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.learner import Learner
+from flappy_dist.learner import Learner, pick_device
 from flappy_dist.replay.client import ReplayClient
 
 ACTOR_ENVS = (1, 16, 64)
@@ -69,17 +75,19 @@ def actor_steps_per_s(model: MotionTransformer, envs: int, seconds: float) -> fl
     return envs * timed(step, seconds)
 
 
-def bench_config(path: str, seconds: float, data: dict, log) -> dict:
+def bench_config(path: str, seconds: float, data: dict, device: str | None, log) -> dict:
     config = load(path)
     batch_size = config.learner.batch_size
+    device = pick_device(device or config.learner.device)
     with tempfile.TemporaryDirectory() as tmp:
         with server_process(tmp, max_size=200_000, stack=config.model.frames) as (_, address):
             fill(address, data)
             torch.manual_seed(0)
             torch.set_num_threads(config.learner.threads)
-            learner = Learner(config, torch.device("cpu"))
+            learner = Learner(config, device)
             with ReplayClient(address, timeout=60) as client:
-                sampler = client.sampler("experience", batch_size, config.learner.prefetch)
+                prefetch = config.learner.prefetch
+                sampler = client.sampler("experience", batch_size, prefetch, device=device)
                 batches = [sampler.next() for _ in range(8)]
                 held = itertools.cycle(batches)
                 log(f"{path}: bare train steps for {seconds:g} s ...")
@@ -88,12 +96,17 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
                 served = timed(lambda: learner.train_step(sampler.next()), seconds)
                 sampler.close()
     torch.set_num_threads(1)
-    model = learner.ema.eval()
+    model = copy.deepcopy(learner.ema).cpu().eval()  # actors infer on their CPU
     actor = {}
-    for envs in ACTOR_ENVS:
+    for envs in sorted({*ACTOR_ENVS, config.actor.envs}):
         log(f"{path}: actor loop with {envs} envs ...")
         actor[str(envs)] = round(actor_steps_per_s(model, envs, seconds / 3), 1)
+    items = bare * batch_size
+    inserts = items / config.tables[0].rate_limiter.samples_per_insert
     return {
+        "device": str(device),
+        "bf16": config.learner.bf16,
+        "compile": config.learner.compile,
         "batch_size": batch_size,
         "threads": config.learner.threads,
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -101,24 +114,39 @@ def bench_config(path: str, seconds: float, data: dict, log) -> dict:
         "served_updates_per_s": round(served, 2),
         "ratio": round(served / bare, 3),
         "actor_env_steps_per_s": actor,
+        "sampled_items_per_s_needed": round(items),
+        "inserts_per_s_needed": round(inserts),
+        "actor_envs": config.actor.envs,
+        "actors_needed": math.ceil(inserts / actor[str(config.actor.envs)]),
     }
 
 
-def run(configs: list[str], seconds: float, log=lambda line: print(line, file=sys.stderr)):
+def run(
+    configs: list[str],
+    seconds: float,
+    device: str | None = None,
+    log=lambda line: print(line, file=sys.stderr),
+):
     log("recording 16 x 1000 scripted LIDAR steps ...")
     data = record_episodes(16, 1000)
-    return {pathlib.Path(path).stem: bench_config(path, seconds, data, log) for path in configs}
+    return {
+        pathlib.Path(path).stem: bench_config(path, seconds, data, device, log) for path in configs
+    }
 
 
 def format_table(result: dict) -> str:
     lines = []
     for name, r in result.items():
         actor = ", ".join(f"{n} envs {v:,.0f}" for n, v in r["actor_env_steps_per_s"].items())
+        switches = "".join(f", {k}" for k in ("bf16", "compile") if r[k])
         lines += [
-            f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}, "
-            f"{r['threads']} torch threads):",
+            f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}, on {r['device']}"
+            f"{switches}, {r['threads']} torch threads):",
             f"  bare   {r['bare_updates_per_s']:8.2f} updates/s",
             f"  served {r['served_updates_per_s']:8.2f} updates/s   ratio {r['ratio']:.3f}",
             f"  actor env steps/s: {actor}",
+            f"  at the bare speed: {r['sampled_items_per_s_needed']:,} sampled items/s, "
+            f"{r['inserts_per_s_needed']:,} inserts/s: {r['actors_needed']} actors of "
+            f"{r['actor_envs']} envs",
         ]
     return "\n".join(lines)

@@ -1,12 +1,16 @@
-"""``flappy-dist bench replay``: the replay server's speed and memory, against Reverb's figures.
+"""``flappy-dist bench replay``: the replay server's speed and memory, and Reverb's beside it.
 
 Three processes, as in production: ``flappy-dist server`` on a free local port, one writer
 process and one sampler process. Items are DQN transitions of 16-frame stacks of real LIDAR
 frames, recorded from FlappyBirdVectorEnv(64) driven by the scripted policy (so the frames
-compress as real ones do, not as random data). Server memory and CPU are read from /proc.
+code as real ones do, not as random data). Server memory and CPU are read from /proc. Sampled
+items are counted as the learner gets them: decoded, tensors of floats. With ``--peer reverb``
+the same recorded frames go through Reverb 0.14.0 (``bench/reverb_peer.py``, in Reverb's own
+venv) right after, and the ratios are of figures measured in this one run.
 """
 
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import pathlib
@@ -22,8 +26,9 @@ from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
 from flappy_dist.launch import free_port
 
-# Reverb 0.14.0 on this machine (SPEC section 3), frames stored once.
-REVERB = {"inserts_per_s": 9400, "samples_per_s": 9400, "bytes_per_item": 3700}
+REVERB_PYTHON = ".venv-reverb/bin/python"  # made by `make bench-peers`
+PEER = pathlib.Path(__file__).with_name("reverb_peer.py")
+BATCH = 256
 CONFIG = """
 replay:
   tables:
@@ -171,7 +176,7 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
                 flush=True,
             )
             sampler = ctx.Process(
-                target=sample_for, args=(address, sample_seconds, 256, results, security)
+                target=sample_for, args=(address, sample_seconds, BATCH, results, security)
             )
             sampler.start()
             sampled = results.get(timeout=600)
@@ -186,7 +191,7 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
                 target=write_all, args=(address, data_path, chunk_length, results, security)
             )
             mixed_sampler = ctx.Process(
-                target=sample_for, args=(address, sample_seconds, 256, results, security)
+                target=sample_for, args=(address, sample_seconds, BATCH, results, security)
             )
             mixed_writer.start()
             mixed_sampler.start()
@@ -223,13 +228,34 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
         "param_pull_ms": round(1e3 * float(np.median(pull)), 2),
         "items": inserted,
         "chunk_length": chunk_length,
-        "inserts_vs_reverb": round(inserts_per_s / REVERB["inserts_per_s"], 2),
-        "samples_vs_reverb": round(samples_per_s / REVERB["samples_per_s"], 2),
-        "bytes_per_item_vs_reverb": round(bytes_per_item / REVERB["bytes_per_item"], 3),
     }
 
 
 RATIOS = ("inserts_per_s", "samples_per_s", "mixed_inserts_per_s", "mixed_samples_per_s")
+PEER_RATIOS = (*RATIOS, "bytes_per_item", "server_cpu_us_per_insert", "server_cpu_us_per_sample")
+
+
+class PeerError(RuntimeError):
+    """The peer's venv is missing, or its run failed."""
+
+
+def reverb(data_path: str, items: int, sample_seconds: float, python: str, log) -> dict:
+    """The Reverb peer's figures for the same recorded frames (its venv's ``python``)."""
+    if not pathlib.Path(python).exists():
+        raise PeerError(
+            f"no Reverb venv at {python}: `make bench-peers` builds .venv-reverb "
+            "(dm-reverb 0.14.0 with TensorFlow, Python 3.11), or give --peer-python"
+        )
+    print("the same on Reverb 0.14.0 ...", file=log, flush=True)
+    run = subprocess.run(
+        [python, str(PEER), data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000)],
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    if run.returncode != 0:
+        raise PeerError(f"the Reverb peer failed (exit {run.returncode}):\n{run.stderr[-3000:]}")
+    return json.loads(run.stdout.strip().splitlines()[-1])
 
 
 def secure(folder) -> tuple[tuple, object]:
@@ -248,23 +274,40 @@ def secure(folder) -> tuple[tuple, object]:
     return args, Security(token=token, tls_ca=str(files["ca.pem"]))
 
 
-def run(envs, steps, sample_seconds, chunk_length, tls=False, log=sys.stderr) -> dict:
-    """The figures on plaintext; with ``tls``, also over TLS with a token, side by side."""
+def run(
+    envs,
+    steps,
+    sample_seconds,
+    chunk_length,
+    tls=False,
+    peer=None,
+    peer_python=REVERB_PYTHON,
+    log=sys.stderr,
+) -> dict:
+    """The figures on plaintext; with ``tls``, also over TLS with a token, and with ``peer``
+    ("reverb"), Reverb's, each side by side with the ratios."""
     with tempfile.TemporaryDirectory() as tmp:
         print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
         data_path = os.path.join(tmp, "episodes.npz")
         np.savez(data_path, **record_episodes(envs, steps))
         figures = (tmp, data_path, envs * steps, sample_seconds, chunk_length)
         plain = measure(*figures, (), None, log)
-        if not tls:
-            return plain
-        print("the same over TLS, with a token ...", file=log, flush=True)
-        secured = measure(*figures, *secure(tmp), log)
-    ratios = {key: round(secured[key] / plain[key], 3) for key in RATIOS}
-    return {"plaintext": plain, "tls_with_token": secured, "tls_vs_plaintext": ratios}
+        result = {"flappy_dist": plain}
+        if tls:
+            print("the same over TLS, with a token ...", file=log, flush=True)
+            secured = measure(*figures, *secure(tmp), log)
+            result["tls_with_token"] = secured
+            result["tls_vs_plaintext"] = {k: round(secured[k] / plain[k], 3) for k in RATIOS}
+        if peer == "reverb":
+            theirs = reverb(data_path, envs * steps, sample_seconds, peer_python, log)
+            result["reverb"] = theirs
+            result["flappy_dist_vs_reverb"] = {
+                k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS
+            }
+    return result if len(result) > 1 else plain
 
 
 def format_table(result: dict) -> str:
-    if "plaintext" in result:
+    if "flappy_dist" in result:
         return "\n\n".join(f"{name}:\n{format_table(part)}" for name, part in result.items())
     return "\n".join(f"{key:28s} {value:>14,}" for key, value in result.items())

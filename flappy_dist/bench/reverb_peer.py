@@ -25,6 +25,7 @@ from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes  # noqa: E40
 
 STACK = 16
 TABLE = "experience"
+FLUSH_EVERY = 64  # items; our writer sends chunks of 64 steps
 
 
 def signature(tf):
@@ -89,6 +90,8 @@ def write_all(address: str, data_path: str, results) -> None:
                         },
                     )
                     items += 1
+                    if items % FLUSH_EVERY == 0:  # as Reverb asks: bounded pending items
+                        writer.flush(block_until_num_items=FLUSH_EVERY)
             writer.end_episode()
         writer.flush()
     results.put({"kind": "writer", "items": items, "seconds": time.perf_counter() - start})

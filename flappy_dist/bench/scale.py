@@ -23,7 +23,8 @@ import time
 
 import numpy as np
 
-from flappy_dist.bench.replay import proc_rss_bytes, record_episodes, server_process
+from flappy_dist.bench.proc import proc_rss_bytes
+from flappy_dist.bench.replay import record_episodes, server_process
 
 LEVELS = (1, 16, 64, 256, 1024)
 CHUNK = 64

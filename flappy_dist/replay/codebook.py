@@ -21,7 +21,7 @@ ESCAPE = 0xFFFF  # the value is not in the codebook: it is the next of the escap
 CAPACITY = ESCAPE  # codes 0 .. 65534
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class CodedRows:
     """Rows as a table stores them: ``mask`` holds ``mask_bytes`` per row; ``codes`` (uint16)
     and ``escapes`` (raw values) follow the rows in order; ``code_ends[k]`` is how many codes

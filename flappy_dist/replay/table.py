@@ -94,7 +94,7 @@ class TableConfig:
             raise ValueError(f"table {self.name!r}: remover {self.remover!r} unknown: use 'fifo'")
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class _Chunk:
     """Steps first_step.. of one episode: the stacked field's rows coded, the small per-step
     fields as they are (a few bytes a step)."""
@@ -350,7 +350,8 @@ class Table:
         episode.next_item = t + 1
         self._item_episode[position] = episode
         self._item_step[position] = t
-        self._times_sampled[position] = 0
+        if self.config.max_times_sampled:  # else never touched: its pages stay unmapped
+            self._times_sampled[position] = 0
         self._alive[position] = True
         self._slots += 1
         self._size += 1
@@ -636,7 +637,8 @@ class Table:
                     self._store(episode, _Chunk(first_step, steps, rows, values))
             for episode_id, t, times in zip(*snap["items"], strict=True):
                 self._add_item(self._episodes[int(episode_id)], int(t))
-                self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
+                if times:
+                    self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
             for saved in snap["episodes"]:
                 episode = self._episodes[saved["id"]]
                 episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]

@@ -13,6 +13,7 @@ configMapGenerator:
     files:
       - ../../../configs/cpu.yaml
       - ../../../configs/paper.yaml
+      - ../../../configs/gpu.yaml
 images:
   - name: flappy-dist
     newName: flappy-dist
