@@ -1,6 +1,7 @@
 """The flappy-dist command, run as a user runs it."""
 
 import json
+import math
 import pathlib
 import subprocess
 import sys
@@ -308,7 +309,14 @@ def test_bench_learner_json_gives_bare_served_and_their_ratio():
     assert figures["ratio"] == pytest.approx(
         figures["served_updates_per_s"] / figures["bare_updates_per_s"], abs=0.002
     )
-    assert set(figures["actor_env_steps_per_s"]) == {"1", "16", "64"}
+    assert set(figures["actor_env_steps_per_s"]) == {"1", "4", "16", "64"}  # tiny.yaml: 4 envs
+    # What the bare speed asks of the rest, at tiny.yaml's 8 samples per insert
+    items = figures["bare_updates_per_s"] * 32
+    assert figures["sampled_items_per_s_needed"] == pytest.approx(items, abs=1)
+    assert figures["inserts_per_s_needed"] == pytest.approx(items / 8, abs=1)
+    per_actor = figures["actor_env_steps_per_s"]["4"]
+    assert figures["actors_needed"] == math.ceil(figures["inserts_per_s_needed"] / per_actor)
+    assert figures["device"] == "cpu"
 
 
 def test_bench_replay_json_prints_the_figures_of_three_processes():
@@ -331,6 +339,22 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
     ):
         assert figures[key] > 0, key
     assert figures["items"] == 2 * 300 + 200 * 64  # the fill, then 200 chunks timed one by one
+    missing = flappy_dist(
+        "bench",
+        "replay",
+        "--games",
+        "1",
+        "--steps",
+        "50",
+        "--sample-seconds",
+        "0.2",
+        "--peer",
+        "reverb",
+        "--peer-python",
+        "/nonexistent/python",
+    )
+    assert missing.returncode == 1 and "Traceback" not in missing.stderr
+    assert "no Reverb venv at /nonexistent/python: `make bench-peers`" in missing.stderr
 
 
 def test_play_writes_a_gif_of_the_episode(tmp_path):

@@ -149,7 +149,10 @@ def test_learner_seed_makes_the_initial_networks_the_same():
     assert not all(torch.equal(a, c) for a, c in zip(first, other, strict=True))
 
 
-@pytest.mark.parametrize("switches", [["learner.bf16=true"], ["learner.compile=true"]])
+@pytest.mark.parametrize(
+    "switches",
+    [["learner.bf16=true"], pytest.param(["learner.compile=true"], marks=pytest.mark.slow)],
+)
 def test_the_gpu_switches_train_on_the_cpu_too(switches, tmp_path):
     """bf16 autocast and torch.compile (gpu.yaml's switches) run the same train step: the
     fixed target is learnt, and the checkpoint holds the plain modules' weights."""

@@ -241,11 +241,6 @@ class PeerError(RuntimeError):
 
 def reverb(data_path: str, items: int, sample_seconds: float, python: str, log) -> dict:
     """The Reverb peer's figures for the same recorded frames (its venv's ``python``)."""
-    if not pathlib.Path(python).exists():
-        raise PeerError(
-            f"no Reverb venv at {python}: `make bench-peers` builds .venv-reverb "
-            "(dm-reverb 0.14.0 with TensorFlow, Python 3.11), or give --peer-python"
-        )
     print("the same on Reverb 0.14.0 ...", file=log, flush=True)
     run = subprocess.run(
         [python, str(PEER), data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000)],
@@ -286,6 +281,11 @@ def run(
 ) -> dict:
     """The figures on plaintext; with ``tls``, also over TLS with a token, and with ``peer``
     ("reverb"), Reverb's, each side by side with the ratios."""
+    if peer == "reverb" and not pathlib.Path(peer_python).exists():
+        raise PeerError(
+            f"no Reverb venv at {peer_python}: `make bench-peers` builds .venv-reverb "
+            "(dm-reverb 0.14.0 with TensorFlow, Python 3.11), or give --peer-python"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
         data_path = os.path.join(tmp, "episodes.npz")

@@ -3,12 +3,8 @@
 On the wire, one column holds one field (say, the LIDAR frames) of consecutive steps as an lz4
 frame with a content checksum. LIDAR frames compress about 2.2x with plain lz4 (runs of rays
 that hit nothing read exactly 1.0); byte shuffling or XOR deltas between frames made them
-larger, so neither is used. The server, once it has checked a column, keeps it as bare lz4
-blocks (``pack``/``unpack``): checking the frame's checksum costs more than decompressing it,
-and blocks are decompressed every time an item on them is sampled. Blocks are short
-(``BLOCK_STEPS``), so that an item of 17 frames decompresses 32 rows, not a whole chunk, and
-compressed against a dictionary of typical rows, which wins back, and more, the ratio that
-short blocks lose.
+larger, so neither is used. The server, once it has checked a column, keeps the stacked field
+coded against its codebook (``replay/codebook.py``) and the others as they are.
 
 Decoding never trusts the sender: the frame must declare its decompressed size, that size must
 be what the field's dtype, shape and step count call for (checked before decompressing, so a
@@ -17,11 +13,8 @@ small message cannot expand into a huge one), and the checksum must match.
 
 from dataclasses import dataclass
 
-import lz4.block
 import lz4.frame
 import numpy as np
-
-BLOCK_STEPS = 16  # steps per stored lz4 block
 
 
 class ChunkError(ValueError):
@@ -82,22 +75,3 @@ def decode_column(field: Field, data: bytes, steps: int) -> np.ndarray:
             f"field {field.name!r}: decompressed to {len(raw)} bytes, expected {expected}"
         )
     return np.frombuffer(raw, dtype=field.dtype).reshape((steps, *field.shape))
-
-
-def pack(values: np.ndarray, dictionary: bytes) -> tuple[bytes, ...]:
-    """Checked values to bare lz4 blocks of ``BLOCK_STEPS`` steps each (the last may hold
-    fewer), for the server's own storage, each compressed against ``dictionary``."""
-    values = np.ascontiguousarray(values)
-    return tuple(
-        lz4.block.compress(values[s : s + BLOCK_STEPS].tobytes(), store_size=False, dict=dictionary)
-        for s in range(0, len(values), BLOCK_STEPS)
-    )
-
-
-def unpack(field: Field, blocks: list[tuple[bytes, int, bytes]]) -> np.ndarray:
-    """The rows of ``(block, steps, dictionary)`` made by ``pack``, concatenated in order."""
-    raw = b"".join(
-        lz4.block.decompress(block, uncompressed_size=field.nbytes(steps), dict=dictionary)
-        for block, steps, dictionary in blocks
-    )
-    return np.frombuffer(raw, dtype=field.dtype).reshape((-1, *field.shape))
