@@ -150,7 +150,8 @@ def test_checkpoint_records_refuse_tampering(tmp_path):
             "codebook": np.float32([1.0, 0.5]),
             "escaped_values": 0,
             "episodes": [],
-            "items": (np.zeros(0, np.int64), np.zeros(0, np.int64)),
+            "items": (np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int32)),
+            "item_fields": {"reward": np.zeros(0, np.float32)},
         }
     ]
     path = checkpoint.write(tmp_path, snaps, (0, b"", {}))

@@ -56,7 +56,8 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
         records += 1
         for snap in snapshots:
-            meta = {k: v for k, v in snap.items() if k not in ("episodes", "items", "codebook")}
+            kept_apart = ("episodes", "items", "item_fields", "codebook")
+            meta = {k: v for k, v in snap.items() if k not in kept_apart}
             meta["codebook"] = snap["codebook"].dtype.str
             _record(out, b"TABL", _json(meta), snap["codebook"].tobytes())
             records += 1
@@ -66,12 +67,15 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
                 _record(out, b"EPIS", _json(meta))
                 records += 1
                 for first_step, steps, rows, values in episode["chunks"]:
-                    arrays = {**_row_arrays(rows), **{f"value:{n}": v for n, v in values.items()}}
-                    layout = [[n, v.dtype.str, list(v.shape)] for n, v in arrays.items()]
-                    head = {"first_step": first_step, "steps": steps, "arrays": layout}
-                    _record(out, b"CHNK", _json(head), *(v.tobytes() for v in arrays.values()))
+                    held = {f"value:{n}": v for n, v in (values or {}).items()}
+                    arrays = {**_row_arrays(rows), **held}
+                    head = {"first_step": first_step, "steps": steps, "values": values is not None}
+                    _arrays_record(out, b"CHNK", head, arrays)
                     records += 1
-            _record(out, b"ITEM", *(column.astype("<i8").tobytes() for column in snap["items"]))
+            ids, steps, times = snap["items"]
+            columns = {"episode": ids, "step": steps, "times_sampled": times}
+            arrays = {**columns, **{f"value:{n}": v for n, v in snap["item_fields"].items()}}
+            _arrays_record(out, b"ITEM", {}, arrays)
             records += 1
         version, blob, metadata = params
         _record(out, b"PARA", _json({"version": version, "metadata": metadata}), blob)
@@ -80,6 +84,28 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         os.fsync(out.fileno())
     os.replace(temporary, final)
     return final
+
+
+def _arrays_record(out, kind: bytes, head: dict, arrays: dict[str, np.ndarray]) -> None:
+    """A record of ``head`` (JSON) and named arrays, their layout in the head."""
+    head = {**head, "arrays": [[n, v.dtype.str, list(v.shape)] for n, v in arrays.items()]}
+    _record(out, kind, _json(head), *(np.ascontiguousarray(v).tobytes() for v in arrays.values()))
+
+
+def _read_arrays(payload: memoryview) -> tuple[dict, dict[str, np.ndarray]]:
+    """The head and arrays of a record that ``_arrays_record`` wrote."""
+    head, rest = _split_json(payload)
+    arrays, offset = {}, 0
+    for name, dtype, shape in head["arrays"]:
+        dtype = np.dtype(dtype)
+        size = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+        arrays[name] = np.frombuffer(bytes(rest[offset : offset + size]), dtype).reshape(shape)
+        offset += size
+    return head, arrays
+
+
+def _values(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {n[len("value:") :]: v for n, v in arrays.items() if n.startswith("value:")}
 
 
 def _row_arrays(rows: CodedRows) -> dict[str, np.ndarray]:
@@ -141,15 +167,7 @@ def read(path) -> tuple[list[dict], tuple]:
             meta["chunks"] = []
             snapshots[-1]["episodes"].append(meta)
         elif kind == b"CHNK":
-            head, rest = _split_json(payload)
-            arrays, offset = {}, 0
-            for name, dtype, shape in head["arrays"]:
-                dtype = np.dtype(dtype)
-                size = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
-                arrays[name] = np.frombuffer(bytes(rest[offset : offset + size]), dtype).reshape(
-                    shape
-                )
-                offset += size
+            head, arrays = _read_arrays(payload)
             rows = CodedRows(
                 memoryview(arrays["mask"].tobytes()),
                 memoryview(arrays["codes"].tobytes()),
@@ -157,15 +175,14 @@ def read(path) -> tuple[list[dict], tuple]:
                 memoryview(arrays["escapes"].tobytes()),
                 memoryview(arrays["escape_ends"].copy()) if "escape_ends" in arrays else None,
             )
-            values = {n[6:]: v for n, v in arrays.items() if n.startswith("value:")}
+            values = _values(arrays) if head["values"] else None
             snapshots[-1]["episodes"][-1]["chunks"].append(
                 (head["first_step"], head["steps"], rows, values)
             )
         elif kind == b"ITEM":
-            third = len(payload) // 3  # episode ids, steps, times sampled
-            snapshots[-1]["items"] = tuple(
-                np.frombuffer(bytes(payload[i * third : (i + 1) * third]), "<i8") for i in range(3)
-            )
+            _, arrays = _read_arrays(payload)
+            snapshots[-1]["items"] = (arrays["episode"], arrays["step"], arrays["times_sampled"])
+            snapshots[-1]["item_fields"] = _values(arrays)
         elif kind == b"PARA":
             meta, blob = _split_json(payload)
             params = (meta["version"], bytes(blob), meta["metadata"])

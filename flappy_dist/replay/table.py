@@ -97,12 +97,13 @@ class TableConfig:
 @dataclass(eq=False, slots=True)
 class _Chunk:
     """Steps first_step.. of one episode: the stacked field's rows coded, the small per-step
-    fields as they are (a few bytes a step)."""
+    fields as they are (a few bytes a step) until every item of its steps was created (items
+    keep their own copy): then None."""
 
     first_step: int
     steps: int
     rows: CodedRows
-    values: dict[str, np.ndarray]
+    values: dict[str, np.ndarray] | None
     refs: int = 0  # items that read this chunk
 
     @property
@@ -111,7 +112,7 @@ class _Chunk:
 
     @property
     def nbytes(self) -> int:
-        return self.rows.nbytes + sum(v.nbytes for v in self.values.values())
+        return self.rows.nbytes + sum(v.nbytes for v in (self.values or {}).values())
 
 
 @dataclass(eq=False)
@@ -143,7 +144,7 @@ class Table:
         # it fills.
         capacity = config.max_size * (2 if config.max_times_sampled else 1)
         self._item_episode = np.empty(capacity, dtype=object)
-        self._item_step = np.zeros(capacity, dtype=np.int64)
+        self._item_step = np.zeros(capacity, dtype=np.int32)
         self._times_sampled = np.zeros(capacity, dtype=np.int32)
         # each item's other fields at its step t, so that a batch gathers them in one go
         self._item_fields = {
@@ -326,7 +327,9 @@ class Table:
 
     def _raw_bytes(self, chunk: _Chunk) -> int:
         """What a chunk holds once decompressed."""
-        return sum(f.nbytes(chunk.steps) for f in self.signature.fields)
+        sig = self.signature
+        held = [f for f in sig.fields if f.name == sig.stacked or chunk.values is not None]
+        return sum(f.nbytes(chunk.steps) for f in held)
 
     def _window(self, t: int) -> tuple[int, int]:
         """First and last step that item t reads."""
@@ -344,9 +347,15 @@ class Table:
         for i in episode.chunk_range(*self._window(t)):
             chunk = episode.chunks[i]
             chunk.refs += 1
-            if chunk.first_step <= t < chunk.end:
+            if chunk.first_step <= t < chunk.end and chunk.values is not None:
                 for name, column in self._item_fields.items():
                     column[position] = chunk.values[name][t - chunk.first_step]
+                if t + 1 == chunk.end:  # its last step's item: no later item reads its values
+                    self.stored_bytes -= chunk.nbytes
+                    self.raw_bytes -= self._raw_bytes(chunk)
+                    chunk.values = None
+                    self.stored_bytes += chunk.nbytes
+                    self.raw_bytes += self._raw_bytes(chunk)
         episode.next_item = t + 1
         self._item_episode[position] = episode
         self._item_step[position] = t
@@ -624,6 +633,7 @@ class Table:
                     self._item_step[positions].copy(),
                     self._times_sampled[positions].copy(),
                 ),
+                "item_fields": {n: c[positions].copy() for n, c in self._item_fields.items()},
             }
 
     def restore(self, snap: dict) -> None:
@@ -639,6 +649,8 @@ class Table:
                 self._add_item(self._episodes[int(episode_id)], int(t))
                 if times:
                     self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
+            for name, column in self._item_fields.items():  # chunks may have let theirs go
+                column[: self._slots] = snap["item_fields"][name]
             for saved in snap["episodes"]:
                 episode = self._episodes[saved["id"]]
                 episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]
