@@ -26,7 +26,17 @@ class ServerCollector:
             "table_inserts": ("counter", "items inserted since the table began", "inserts"),
             "table_samples": ("counter", "items sampled (a batch of 256 counts 256)", "samples"),
             "table_deletes": ("counter", "items deleted (FIFO or max_times_sampled)", "deletes"),
-            "table_stored_bytes": ("gauge", "compressed bytes of the chunks held", "stored_bytes"),
+            "table_stored_bytes": ("gauge", "coded bytes of the chunks held", "stored_bytes"),
+            "table_codebook_values": (
+                "gauge",
+                "distinct values in the stacked field's codebook (at most 65,535)",
+                "codebook_values",
+            ),
+            "table_escaped_values": (
+                "counter",
+                "values stored raw since the codebook filled",
+                "escaped_values",
+            ),
             "table_episodes": ("gauge", "episodes with chunks in the table", "episodes"),
             "table_duplicate_chunks": (
                 "counter",

@@ -112,7 +112,8 @@ def format_info(info: dict, rates: dict | None = None) -> str:
             f"({t['waiting_inserts']} now), sampling {t['blocked_sample_seconds']:.1f} s "
             f"({t['waiting_samples']} now)",
             f"  stored {stored:,} bytes ({stored / max(1, size):.0f} per item), "
-            f"raw {raw:,} ({raw / max(1, stored):.2f}x)",
+            f"raw {raw:,} ({raw / max(1, stored):.2f}x); codebook {t['codebook_values']:,} "
+            f"of 65,535 values, {t['escaped_values']:,} stored raw past it",
             f"  resent by writers that reconnected: {t['duplicate_chunks']:,} chunks "
             f"({t['duplicate_items']:,} items) it had already; {t['episodes_lost']:,} chunks "
             "of episodes it could not continue (sent on as new episodes)",
