@@ -142,7 +142,7 @@ def test_a_config_is_found_by_name_from_any_folder_and_a_missing_one_is_named(tm
     for command in (["server"], ["bench", "scale"]):
         missing = flappy_dist(*command, "--config", "cpuu", cwd=tmp_path)
         assert missing.returncode == 2 and "cannot read config cpuu" in missing.stderr
-        assert "cpu, paper" in missing.stderr and "Traceback" not in missing.stderr
+        assert "cpu, gpu, paper" in missing.stderr and "Traceback" not in missing.stderr
 
 
 def test_a_built_wheel_carries_the_configs_and_the_shipped_model(tmp_path):

@@ -210,7 +210,7 @@ def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
     report = tmp_path / "chaos.json"
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "chaos", "--config", "tests/tiny.yaml"]
-        + ["--set", "learner.train_steps=2500", "--faults", "4", "--seed", "1"]
+        + ["--set", "learner.train_steps=4000", "--faults", "4", "--seed", "1"]
         + ["--min-gap-seconds", "2", "--max-gap-seconds", "4", "--stall-seconds", "5"]
         + ["--run-dir", str(tmp_path / "run"), "--json", str(report)],
         capture_output=True,
