@@ -57,6 +57,16 @@ def learning_rate_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
+    """The learner's batches: on the CPU from a sampler process (a sampler thread would slow the
+    train step), on a GPU from a thread that decodes on the device."""
+    from flappy_dist.replay.sampler import ProcessSampler
+
+    if device.type == "cpu":
+        return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)
+    return client.sampler(cfg.table, cfg.batch_size, cfg.prefetch, timeout, device)
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -315,9 +325,7 @@ def train(
             retry.call(client.set_params, blob, learner.version, metadata, what="publishing")
 
         def open_sampler():
-            return client.sampler(
-                cfg.table, cfg.batch_size, cfg.prefetch, SAMPLE_TIMEOUT_S, learner.device
-            )
+            return open_learner_sampler(client, cfg, learner.device, SAMPLE_TIMEOUT_S)
 
         publish()
         progress = Progress(run_dir, cfg.train_steps, cfg.table, log)

@@ -17,6 +17,7 @@ from replay_helpers import ServerProcess, free_port, step_obs, wait_until, write
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient, ReplayError
+from flappy_dist.replay.sampler import ProcessSampler
 
 
 @pytest.fixture
@@ -31,15 +32,21 @@ def table_info(client):
     return info
 
 
-def test_items_come_back_as_the_windows_that_were_written(server):
+@pytest.mark.parametrize("kind", ["thread", "process"])
+def test_items_come_back_as_the_windows_that_were_written(server, kind):
+    """The sampler thread, and the CPU learner's sampler process (batches in shared memory)."""
     with ReplayClient(server.address) as client:
+        client.reset("experience")  # the module's server: the other kind's run left items
         writer = client.writer("experience", chunk_length=5)
         write_episode(writer, 30)
         write_episode(writer, 7, start=1000)
         writer.close()
         assert writer.items_confirmed == 37
-        sampler = client.sampler("experience", batch_size=64)
-        batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
+        if kind == "thread":
+            sampler = client.sampler("experience", batch_size=64)
+        else:
+            sampler = ProcessSampler(client, "experience", 64, prefetch=2, timeout=30)
+        batch = {name: tensor.numpy().copy() for name, tensor in sampler.next().items()}
         sampler.close()
     assert batch["obs"].shape == (64, 4, 180) and batch["next_obs"].shape == (64, 4, 180)
     for i in range(64):

@@ -30,7 +30,7 @@ from flappy_dist.agent.policy import boltzmann
 from flappy_dist.bench.replay import record_episodes, server_process
 from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.learner import Learner, pick_device
+from flappy_dist.learner import Learner, open_learner_sampler, pick_device
 from flappy_dist.replay.client import ReplayClient
 
 ACTOR_ENVS = (1, 16, 64)
@@ -86,8 +86,7 @@ def bench_config(path: str, seconds: float, data: dict, device: str | None, log)
             torch.set_num_threads(config.learner.threads)
             learner = Learner(config, device)
             with ReplayClient(address, timeout=60) as client:
-                prefetch = config.learner.prefetch
-                sampler = client.sampler("experience", batch_size, prefetch, device=device)
+                sampler = open_learner_sampler(client, config.learner, device, 60.0)
                 batches = [sampler.next() for _ in range(8)]
                 held = itertools.cycle(batches)
                 log(f"{path}: bare train steps for {seconds:g} s ...")

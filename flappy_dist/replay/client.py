@@ -34,6 +34,9 @@ class ReplayError(RuntimeError):
         super().__init__(message)
         self.code = code
 
+    def __reduce__(self):  # keeps the code when a sampler process sends one to the learner
+        return ReplayError, (str(self), self.code)
+
 
 class WriterCancelled(RuntimeError):
     """A writer's cancel event was set while it waited for the server to take a chunk."""
@@ -185,7 +188,7 @@ class ReplayClient:
     def __init__(self, address: str, timeout: float = 10.0, security: Security | None = None):
         self.address = address
         self.timeout = timeout
-        security = security or Security()
+        self.security = security = security or Security()
         options = [
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),

@@ -1,12 +1,22 @@
-"""The learner's side of sampling: batches decoded into tensors on its device, ahead of use."""
+"""The learner's side of sampling: batches decoded into tensors on its device, ahead of use.
+
+``Sampler`` fetches and decodes in a thread of the learner's process (on a GPU the decode runs
+on the device). ``ProcessSampler``, the CPU learner's, does the same in a process of its own
+and hands the tensors over in shared memory: a sampler thread beside a CPU train step slowed
+the step by 25-30 % (the GIL and gRPC's own threads waking hundreds of times a second), a
+sampler process by 1-3 % (docs/benchmarks.md).
+"""
 
 import contextlib
 import queue
+import signal
 import threading
+import time
 
 import grpc
 import numpy as np
 import torch
+import torch.multiprocessing
 
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.client import ReplayError, _error, from_tensor
@@ -108,3 +118,128 @@ class Sampler:
         self._closing = True
         self._call.cancel()
         self._thread.join(timeout=5)
+
+
+class ProcessSampler:
+    """``Sampler``'s batches (CPU tensors), fetched and decoded by a child process into a ring
+    of shared-memory slots, so that the learner's process runs nothing but its train step.
+    Only slot numbers travel per batch; a batch stays valid until the next ``poll``/``next``."""
+
+    def __init__(self, client, table: str, batch_size: int, prefetch: int, timeout: float):
+        self.address, self.timeout = client.address, timeout
+        context = torch.multiprocessing.get_context("spawn")
+        # Pipes and a SimpleQueue, not Queues: those start a feeder thread in the learner.
+        self._ready, ready = context.Pipe(duplex=False)  # the shared tensors once, then slots
+        self._free = context.SimpleQueue()  # slots the child may fill again; -1: stop
+        for slot in range(prefetch + 2):  # prefetch filled, one in use, one being filled
+            self._free.put(slot)
+        self._slots = None
+        self._in_use = None
+        self._stop = context.Event()
+        self._process = context.Process(
+            target=_serve_batches,
+            args=(client.address, client.timeout, client.security, table, batch_size, prefetch)
+            + (timeout, prefetch + 2, ready, self._free, self._stop),
+            daemon=True,
+            name="sampler",
+        )
+        self._process.start()
+
+    def next(self) -> dict[str, torch.Tensor]:
+        batch = self.poll(self.timeout + 1.0)
+        if batch is None:
+            raise ReplayError(f"no batch from {self.address} within {self.timeout + 1:g} s", None)
+        return batch
+
+    def poll(self, timeout: float) -> dict[str, torch.Tensor] | None:
+        """The next batch, or None if none came within ``timeout`` s (the previous batch's
+        slot goes back to the child now)."""
+        if self._in_use is not None:
+            self._free.put(self._in_use)
+            self._in_use = None
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                waiting = self._ready.poll(max(0.0, deadline - time.monotonic()))
+                item = self._ready.recv() if waiting else None
+            except EOFError:
+                item = None
+            if item is None:
+                if not self._process.is_alive():
+                    raise ReplayError(
+                        f"the sampler process for {self.address} ended (exit code "
+                        f"{self._process.exitcode}) without saying why",
+                        None,
+                    ) from None
+                return None
+            if isinstance(item, ReplayError):
+                raise item
+            if isinstance(item, int):
+                self._in_use = item
+                frames, fields = self._slots[item]
+                return {"obs": frames[:, :-1], "next_obs": frames[:, 1:], **fields}
+            self._slots = item  # the shared tensors, sent once
+
+    def close(self) -> None:
+        self._stop.set()
+        self._free.put(-1)  # wakes a child that waits for a slot
+        self._process.join(timeout=5)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=5)
+
+
+def _serve_batches(
+    address,
+    connect_timeout,
+    security,
+    table,
+    batch_size,
+    prefetch,
+    timeout,
+    slots,
+    ready,
+    free,
+    stop,
+):
+    """The sampler process: a ``Sampler``'s batches copied into shared slots, their numbers
+    sent to ``ready`` until ``stop`` is set; a ReplayError is sent there too, and ends it."""
+    from flappy_dist.replay.client import ReplayClient
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the learner's to handle
+    torch.set_num_threads(1)
+    shared = None
+    try:
+        with ReplayClient(address, connect_timeout, security) as client:
+            sampler = Sampler(client, table, batch_size, prefetch, timeout)
+            try:
+                while not stop.is_set():
+                    batch = sampler.poll(0.5)
+                    if batch is None:
+                        continue
+                    frames = torch.cat([batch["obs"], batch["next_obs"][:, -1:]], dim=1)
+                    fields = {k: v for k, v in batch.items() if k not in ("obs", "next_obs")}
+                    if shared is None:
+                        shared = [
+                            (
+                                frames.clone().share_memory_(),
+                                {k: v.clone().share_memory_() for k, v in fields.items()},
+                            )
+                            for _ in range(slots)
+                        ]
+                        ready.send(shared)
+                    slot = free.get()
+                    if slot < 0 or stop.is_set():
+                        break
+                    shared[slot][0].copy_(frames)
+                    for name, values in fields.items():
+                        shared[slot][1][name].copy_(values)
+                    ready.send(slot)
+            finally:
+                sampler.close()
+    except ReplayError as error:
+        if not stop.is_set():
+            with contextlib.suppress(OSError):
+                ready.send(error)
+    except (EOFError, OSError):  # the learner is gone (killed): nothing to send to
+        pass
