@@ -20,7 +20,8 @@ actor:
   chunk_length: 64
 learner:
   batch_size: 128        # twice the updates of 256 for the same samples/s: learnt faster
-  threads: 2             # as in the shipped run; served, one does as well (docs/benchmarks.md)
+  threads: 1             # served, one trains as fast as two and leaves a core to the server
+                         # and actors (docs/benchmarks.md); the shipped run used two
   train_steps: 200000    # the cosine schedule ends before the hour (~60 updates/s here)
   learning_rate: 0.0003
   warmup_steps: 1000
