@@ -29,10 +29,10 @@ class Sampler:
     """Batches of a table as tensors on ``device``, fetched and decoded by a background thread
     ahead of use.
 
-    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``. The
-    thread decodes with torch ops, which let go of the GIL, so that a train step in the main
-    thread goes on meanwhile; for CUDA, the coded bytes go to pinned memory, then to the device
-    without blocking, and are decoded there on a stream of the sampler's own.
+    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``. On the
+    CPU the thread decodes with one compiled pass that lets go of the GIL; for CUDA, the coded
+    bytes go to pinned memory, then to the device without blocking, and are decoded there with
+    torch ops on a stream of the sampler's own.
     """
 
     def __init__(self, client, table: str, batch_size: int, prefetch: int, timeout, device="cpu"):
