@@ -3,7 +3,8 @@
 Per config: train-step updates/s on batches already in memory (``bare``), against updates/s of
 the same learner fed as in production (``served``): a ``flappy-dist server`` in its own
 process holding transitions of real LIDAR frames (the scripted policy's, as in bench replay),
-the learner's prefetching sampler thread pulling batches over gRPC. The table uses a MinSize
+the learner's sampler pulling batches over gRPC (``open_learner_sampler``: a sampler process
+on the CPU, a thread that decodes on the device on a GPU). The table uses a MinSize
 limiter so that no ratio throttles the measurement. Also the actor's loop (vector env, frame
 memory, batched inference with the config's model) in env steps/s at 1, 16 and 64 envs and at
 the config's ``actor.envs``, and what the bare speed asks of the rest: sampled items/s, inserts/s

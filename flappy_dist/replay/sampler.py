@@ -3,8 +3,8 @@
 ``Sampler`` fetches and decodes in a thread of the learner's process (on a GPU the decode runs
 on the device). ``ProcessSampler``, the CPU learner's, does the same in a process of its own
 and hands the tensors over in shared memory: a sampler thread beside a CPU train step slowed
-the step by 25-30 % (the GIL and gRPC's own threads waking hundreds of times a second), a
-sampler process by 1-3 % (docs/benchmarks.md).
+the step by 20-30 % (the GIL and gRPC's own threads waking hundreds of times a second), a
+sampler process by about 3 % (docs/benchmarks.md).
 """
 
 import contextlib
