@@ -30,6 +30,12 @@ def nonnegative_int(text: str) -> int:
     return value
 
 
+def score_limit(text: str) -> int | None:
+    if text.lower() in ("none", "null"):
+        return None
+    return positive_int(text)
+
+
 def private_zone(text: str) -> int | None:
     if text.lower() in ("none", "null"):
         return None
@@ -158,21 +164,49 @@ def output_problem(path_text: str) -> str | None:
 # --- the commands: each one's flags beside its code ----------------------------------------
 
 
+def shard(text: str) -> tuple[int, int]:
+    index, sep, count = text.partition("/")
+    if not (sep and index.isdigit() and count.isdigit() and 0 <= int(index) < int(count)):
+        raise argparse.ArgumentTypeError(
+            f"expected K/N with 0 <= K < N, like 0/8 (the first of 8 parts), got {text!r}"
+        )
+    return int(index), int(count)
+
+
 def run_eval(args) -> int:
     import torch
 
     from flappy_dist.agent import WeightsError, load_model
-    from flappy_dist.evaluate import evaluate, evaluate_reference
+    from flappy_dist.evaluate import Progress, evaluate, shard_ids
 
     torch.set_num_threads(args.threads)
+    problem = args.out and output_problem(args.out)
+    if problem:
+        print(f"flappy-dist eval: {problem}", file=sys.stderr)
+        return 2
+    index, count = args.shard
+    ids = shard_ids(args.episodes, index, count)
+    if not ids:
+        print(
+            f"flappy-dist eval: shard {index}/{count} of {args.episodes} episodes is empty: "
+            "use fewer shards than episodes",
+            file=sys.stderr,
+        )
+        return 2
+    label = "eval" + (" (reference env)" if args.reference else "")
     try:
         model = load_model(args.checkpoint)
-        if args.reference:
-            result = evaluate_reference(model, args.episodes, args.score_limit, args.seed)
-        else:
-            result = evaluate(
-                model, args.episodes, args.score_limit, args.seed, args.private_zone, args.envs
-            )
+        result = evaluate(
+            model,
+            ids,
+            args.score_limit,
+            args.seed,
+            args.private_zone,
+            args.envs,
+            args.reference,
+            args.processes,
+            Progress(len(ids), label),
+        )
     except (WeightsError, RuntimeError) as error:
         print(f"flappy-dist eval: {error}", file=sys.stderr)
         return 1
@@ -181,18 +215,26 @@ def run_eval(args) -> int:
         "reference_env": args.reference,
         "seed": args.seed,
         "score_limit": args.score_limit,
-        "private_zone": args.private_zone,
+        "private_zone": 30 if args.reference else args.private_zone,
+        "total_episodes": args.episodes,
+        "shard": f"{index}/{count}",
         **result,
     }
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(result) + "\n")
     if args.json:
         print(json.dumps(result))
     else:
         crashes = ", ".join(f"{k} {v}" for k, v in result["crashes"].items() if v)
+        part = f" (shard {index}/{count} of {args.episodes})" if count > 1 else ""
         print(
-            f"{args.checkpoint}: {result['episodes']} episodes, mean {result['mean_score']:.1f} "
-            f"pipes, max {result['max_score']}, {result['steps']:,} steps; ended by: {crashes}"
+            f"{args.checkpoint}: {result['episodes']} episodes{part}, mean "
+            f"{result['mean_score']:.1f} pipes, max {result['max_score']}, "
+            f"{result['steps']:,} steps; ended by: {crashes}"
         )
         print("scores:", " ".join(map(str, result["scores"])))
+        if args.out:
+            print(f"wrote {args.out}: every episode's record (flappy-dist analyze --eval)")
     return 0
 
 
@@ -200,8 +242,10 @@ def add_eval_parser(roles) -> None:
     evaluation = roles.add_parser(
         "eval",
         help="play greedy episodes with a checkpoint and report pipes per episode",
-        description="Greedy evaluation: per-episode scores (pipes passed), mean, max, steps and "
-        "what ended each episode (upper pipe, lower pipe, ground, or the score limit).",
+        description="Greedy evaluation: per-episode scores (pipes passed), mean, max, steps, "
+        "what ended each episode (upper pipe, lower pipe, ground, or the score limit) and where "
+        "a crash touched the obstacle. Episode k is seeded with SEED + k, so its result is the "
+        "same whatever --envs, --processes or --shard.",
     )
     evaluation.add_argument(
         "--checkpoint",
@@ -215,12 +259,13 @@ def add_eval_parser(roles) -> None:
     )
     evaluation.add_argument(
         "--score-limit",
-        type=positive_int,
+        type=score_limit,
         default=1000,
-        help="end an episode at this many pipes (default 1000)",
+        help="end an episode at this many pipes; none: play until the bird crashes, as the "
+        "paper's 500 episodes (default 1000)",
     )
     evaluation.add_argument(
-        "--seed", type=int, default=0, help="seed of the first env; env j gets seed + j (default 0)"
+        "--seed", type=int, default=0, help="episode k is seeded with SEED + k (default 0)"
     )
     evaluation.add_argument(
         "--private-zone",
@@ -232,15 +277,38 @@ def add_eval_parser(roles) -> None:
         "--envs",
         type=positive_int,
         default=64,
-        help="episodes played side by side in one vector env (default 64)",
+        help="episodes played side by side in one batch, per process (default 64)",
+    )
+    evaluation.add_argument(
+        "--processes",
+        type=positive_int,
+        default=1,
+        help="play in this many processes, one torch thread each, and merge (default 1)",
+    )
+    evaluation.add_argument(
+        "--shard",
+        type=shard,
+        default=(0, 1),
+        metavar="K/N",
+        help="play only part K (0 to N-1) of N: episodes K, K+N, K+2N, ...; `flappy-dist "
+        "analyze --eval` merges the parts' --out files (default 0/1: all)",
+    )
+    evaluation.add_argument(
+        "--out",
+        metavar="FILE.json",
+        help="also write the result, every episode's record included, to this file",
     )
     evaluation.add_argument(
         "--reference",
         action="store_true",
-        help="play on the authors' env (flappy-bird-gymnasium 0.4.0) instead, one at a time",
+        help="play on the authors' env (flappy-bird-gymnasium 0.4.0, private zone 30) instead, "
+        "one episode at a time per process",
     )
     evaluation.add_argument(
-        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+        "--threads",
+        type=positive_int,
+        default=1,
+        help="torch CPU threads of this process (default 1; --processes uses one each)",
     )
     add_json_argument(evaluation)
     evaluation.set_defaults(run=run_eval)

@@ -1,113 +1,132 @@
-"""Greedy evaluation: episodes batched through the vector env, or on the authors' env.
+"""Greedy evaluation: episodes batched on our game, or one at a time on the authors' env.
 
-With ``envs`` slots, slot j plays episodes j, j + envs, j + 2 envs, ... until each of
-``episodes`` episodes has been played exactly once: no bias towards short episodes. Episode k
-is reproducible from ``seed`` and ``envs`` (the vector env seeds slot j with seed + j).
+Episode k is seeded with seed + k on both, so it is the same game whatever else is played:
+``envs`` slots side by side, N processes (``processes``) or a shard of a cluster's work
+(``shard_ids``) give each episode's result exactly as one process does. Each record holds the
+episode's number, pipes passed (``score``), ``steps``, what ended it (``cause``) and, for a
+crash, where the bird touched the obstacle (``contact``, FlappyBirdGame.contact).
 """
 
+import math
+import multiprocessing
+import signal
 import sys
 import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from gymnasium.utils import seeding
 
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
-from flappy_dist.env import FlappyBirdVectorEnv
+from flappy_dist.agent.weights import from_bytes, to_bytes
+from flappy_dist.env.flappy_bird_env import lidar_observation
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
 
 CAUSES = ("upper_pipe", "lower_pipe", "ground", "limit")
+# A matrix product over fewer rows than this takes another kernel on the CPU, whose bits differ
+# in the last place: batches are padded up to it so that a row's Q-values never depend on how
+# many episodes are played beside it.
+MIN_FRAME_ROWS = 32
+PROCESS_TIMEOUT_S = 60.0  # the longest an eval process may stay silent (it reports every 0.5 s)
+
+Report = Callable[[int, int, int], None]  # (episodes done, longest running episode's pipes, steps)
 
 
-class Progress:
-    """One self-rewriting line on stderr when it is a terminal; nothing otherwise."""
-
-    def __init__(self, total: int, label: str):
-        self.total, self.label, self.start = total, label, time.monotonic()
-        self.enabled, self.last = sys.stderr.isatty(), 0.0
-
-    def update(self, done: int, steps: int, force: bool = False) -> None:
-        now = time.monotonic()
-        if not self.enabled or (now - self.last < 0.5 and not force):
-            return
-        self.last = now
-        rate = steps / max(now - self.start, 1e-9)
-        print(
-            f"\r{self.label}: {done}/{self.total} episodes, {steps:,} steps, {rate:,.0f} steps/s",
-            end="\n" if force else "",
-            file=sys.stderr,
-            flush=True,
-        )
+def q_values(model: MotionTransformer, frames: np.ndarray, attention: list | None = None):
+    """Q-values (B, 2) of frame stacks (B, T, 180), the same bits for a row in any batch."""
+    rows = len(frames)
+    padded = max(rows, math.ceil(MIN_FRAME_ROWS / model.config.frames))
+    batch = torch.from_numpy(frames)
+    if padded > rows:
+        batch = torch.cat([batch, batch[-1:].expand(padded - rows, -1, -1)])
+    layers = [] if attention is not None else None
+    q = model(batch, layers)[:rows].numpy()
+    if attention is not None:
+        attention.extend(a[:rows] for a in layers)
+    return q
 
 
-def summary(episodes: list[dict]) -> dict:
-    scores = [e["score"] for e in episodes]
-    return {
-        "episodes": len(episodes),
-        "scores": scores,
-        "mean_score": float(np.mean(scores)),
-        "max_score": int(max(scores)),
-        "steps": int(sum(e["steps"] for e in episodes)),
-        "crashes": {cause: sum(e["cause"] == cause for e in episodes) for cause in CAUSES},
-        "per_episode": episodes,
-    }
+def shard_ids(episodes: int, shard: int, shards: int) -> range:
+    """The episodes of shard ``shard`` (0 to shards - 1) when ``episodes`` are split ``shards``
+    ways: every shards-th, so that long and short ones spread evenly."""
+    return range(shard, episodes, shards)
+
+
+def episode_rng(seed: int, episode: int) -> np.random.Generator:
+    return seeding.np_random(seed + episode)[0]
+
+
+def _record(game: FlappyBirdGame, j: int, episode: int, steps: int, crash: int) -> dict:
+    record = {"episode": episode, "score": int(game.score[j]), "steps": steps}
+    record["cause"] = CRASH_CAUSES[crash] if crash else "limit"
+    if crash:
+        record["contact"] = game.contact(j, crash)
+    return record
 
 
 @torch.no_grad()
-def evaluate(
+def play_episodes(
     model: MotionTransformer,
-    episodes: int,
+    ids: Sequence[int],
     score_limit: int | None,
     seed: int = 0,
     private_zone: int | None = 15,
     envs: int = 64,
-) -> dict:
-    """Play ``episodes`` greedy episodes on our vector env; scores are pipes passed."""
+    report: Report | None = None,
+) -> list[dict]:
+    """Play the episodes ``ids`` greedily on our game, ``envs`` at a time; records in id order."""
     model.eval()
-    n = min(envs, episodes)
-    env = FlappyBirdVectorEnv(n, private_zone=private_zone, score_limit=score_limit)
-    left = np.array([len(range(j, episodes, n)) for j in range(n)])
-    played = np.zeros(n, dtype=int)
-    obs, _ = env.reset(seed=seed)
+    n = min(envs, len(ids))
+    game = FlappyBirdGame(n, private_zone, score_limit)
     memory = FrameMemory(n, model.config.frames)
-    memory.reset(slice(None), obs)
-    active, starting = np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
-    lengths = np.zeros(n, dtype=int)
-    results: dict[int, dict] = {}
-    progress, total_steps = Progress(episodes, "eval"), 0
+    rngs, pending = [None] * n, iter(ids)
+    episode, lengths = np.full(n, -1), np.zeros(n, dtype=int)
+    active = np.zeros(n, dtype=bool)
+    records, total_steps, last_report = [], 0, 0.0
+
+    def start(j: int) -> None:
+        k = next(pending, None)
+        active[j] = k is not None
+        if k is not None:
+            episode[j], lengths[j], rngs[j] = k, 0, episode_rng(seed, k)
+            game.reset([j], rngs)
+            memory.reset([j], lidar_observation(game.distances[j])[None])
+
+    for j in range(n):
+        start(j)
     while active.any():
+        playing = np.flatnonzero(active)
         actions = np.zeros(n, dtype=np.int64)
-        q = model(torch.from_numpy(memory.frames[active])).numpy()
-        actions[active] = greedy(q)
-        obs, _, terminated, truncated, infos = env.step(actions)
-        memory.push(obs)
-        memory.reset(starting, obs[starting])  # the step after an episode's end reset it
-        playing = active & ~starting
-        lengths += playing
-        total_steps += int(playing.sum())
-        for j in np.flatnonzero(playing & (terminated | truncated)):
-            cause = infos["crash"][j] if terminated[j] else "limit"
-            results[j + played[j] * n] = {
-                "score": int(infos["score"][j]),
-                "steps": int(lengths[j]),
-                "cause": cause,
-            }
-            played[j] += 1
-            lengths[j] = 0
-            active[j] = played[j] < left[j]
-        starting = terminated | truncated
-        progress.update(len(results), total_steps)
-    progress.update(len(results), total_steps, force=True)
-    return summary([results[k] for k in range(episodes)])
+        actions[playing] = greedy(q_values(model, memory.frames[playing]))
+        _, terminated, truncated, crash = game.step(actions, rngs, active)
+        memory.push(lidar_observation(game.distances))
+        lengths[playing] += 1
+        total_steps += len(playing)
+        for j in playing[(terminated | truncated)[playing]]:
+            records.append(_record(game, j, int(episode[j]), int(lengths[j]), int(crash[j])))
+            start(j)
+        now = time.monotonic()
+        if report is not None and now - last_report >= 0.5:
+            last_report = now
+            report(len(records), int(game.score[active].max(initial=0)), total_steps)
+    if report is not None:
+        report(len(records), 0, total_steps)
+    return sorted(records, key=lambda r: r["episode"])
 
 
 @torch.no_grad()
-def evaluate_reference(
-    model: MotionTransformer, episodes: int, score_limit: int | None, seed: int = 0
-) -> dict:
-    """The same on the authors' env (flappy-bird-gymnasium 0.4.0), one episode at a time,
-    episode k seeded with seed + k. Its info has no crash cause: ours is found from its state."""
+def play_reference_episodes(
+    model: MotionTransformer,
+    ids: Sequence[int],
+    score_limit: int | None,
+    seed: int = 0,
+    report: Report | None = None,
+) -> list[dict]:
+    """The same on the authors' env (flappy-bird-gymnasium 0.4.0, private zone 30), one episode
+    at a time. Its info has no crash cause: ours, and the contact, are found from its state."""
     import gymnasium
 
     try:
@@ -116,25 +135,30 @@ def evaluate_reference(
         raise RuntimeError(
             "--reference needs the authors' env: pip install 'flappy-dist[paper]'"
         ) from None
+    model.eval()
     env = gymnasium.make("FlappyBird-v0", use_lidar=True, score_limit=score_limit).unwrapped
     memory = FrameMemory(1, model.config.frames)
-    results, progress, total_steps = [], Progress(episodes, "eval (reference env)"), 0
-    for k in range(episodes):
+    records, total_steps, last_report = [], 0, 0.0
+    for k in ids:
         obs, info = env.reset(seed=seed + k)
         memory.reset(slice(None), _as_ours(obs)[None])
         steps, terminated, truncated = 0, False, False
         while not (terminated or truncated):
-            action = int(greedy(model(torch.from_numpy(memory.frames)).numpy())[0])
+            action = int(greedy(q_values(model, memory.frames))[0])
             obs, _, terminated, truncated, info = env.step(action)
             memory.push(_as_ours(obs)[None])
             steps += 1
-            progress.update(k, total_steps + steps)
+            now = time.monotonic()
+            if report is not None and now - last_report >= 0.5:
+                last_report = now
+                report(len(records), int(info["score"]), total_steps + steps)
         total_steps += steps
-        cause = _reference_cause(env) if terminated else "limit"
-        results.append({"score": int(info["score"]), "steps": steps, "cause": cause})
+        game = _reference_game(env)
+        records.append(_record(game, 0, k, steps, int(game.crashes()[0]) if terminated else 0))
     env.close()
-    progress.update(episodes, total_steps, force=True)
-    return summary(results)
+    if report is not None:
+        report(len(records), 0, total_steps)
+    return records
 
 
 def _as_ours(obs: np.ndarray) -> np.ndarray:
@@ -142,8 +166,8 @@ def _as_ours(obs: np.ndarray) -> np.ndarray:
     return np.clip(obs, 0.0, 1.0).astype(np.float32)
 
 
-def _reference_cause(env) -> str:
-    """Why the authors' game ended, by our game's crash test on a copy of its state."""
+def _reference_game(env) -> FlappyBirdGame:
+    """A one-game FlappyBirdGame holding the authors' env's bird and pipes."""
     game = FlappyBirdGame(1, None, None)
     upper = sorted(env._upper_pipes, key=lambda p: p["x"])
     lower = sorted(env._lower_pipes, key=lambda p: p["x"])
@@ -151,4 +175,123 @@ def _reference_cause(env) -> str:
     game.pipe_x[0] = [p["x"] for p in upper]
     game.upper_y[0] = [p["y"] for p in upper]
     game.lower_y[0] = [p["y"] for p in lower]
-    return CRASH_CAUSES[game.crashes()[0]]
+    game.score[0] = env._score
+    return game
+
+
+def summary(records: list[dict]) -> dict:
+    scores = [r["score"] for r in records]
+    return {
+        "episodes": len(records),
+        "scores": scores,
+        "mean_score": float(np.mean(scores)),
+        "max_score": int(max(scores)),
+        "steps": int(sum(r["steps"] for r in records)),
+        "crashes": {cause: sum(r["cause"] == cause for r in records) for cause in CAUSES},
+        "per_episode": records,
+    }
+
+
+class Progress:
+    """One self-rewriting line on stderr when it is a terminal: episodes done, the pipes of the
+    longest running episode, steps per second and the time left at the rate so far."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.label, self.start = total, label, time.monotonic()
+        self.enabled = sys.stderr.isatty()
+
+    def __call__(self, done: int, longest: int, steps: int) -> None:
+        if not self.enabled:
+            return
+        elapsed = time.monotonic() - self.start
+        eta = f"{_minutes(elapsed * (self.total - done) / done)} left" if done else "ETA ?"
+        line = (
+            f"{self.label}: {done}/{self.total} episodes, longest running {longest:,} pipes, "
+            f"{steps:,} steps, {steps / max(elapsed, 1e-9):,.0f} steps/s, {eta}"
+        )
+        print(f"\r{line:<100}", end="\n" if done == self.total else "", file=sys.stderr, flush=True)
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.0f} min" if seconds >= 120 else f"{seconds:.0f} s"
+
+
+def evaluate(
+    model: MotionTransformer,
+    ids: Sequence[int],
+    score_limit: int | None,
+    seed: int = 0,
+    private_zone: int | None = 15,
+    envs: int = 64,
+    reference: bool = False,
+    processes: int = 1,
+    report: Report | None = None,
+) -> dict:
+    """Play the episodes ``ids`` (in ``processes`` processes, each taking every processes-th
+    one) and summarise them; the records are those of one process, merged in id order."""
+    play = dict(score_limit=score_limit, seed=seed)
+    play.update(
+        {"private_zone": private_zone, "envs": envs} if not reference else {"reference": True}
+    )
+    if processes == 1:
+        return summary(_play(model, list(ids), play, report))
+    return summary(_play_in_processes(model, list(ids), play, processes, report))
+
+
+def _play(model, ids, play: dict, report: Report | None) -> list[dict]:
+    play = dict(play)
+    if play.pop("reference", False):
+        return play_reference_episodes(model, ids, report=report, **play)
+    return play_episodes(model, ids, report=report, **play)
+
+
+def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[dict]:
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    blob, parts = to_bytes(model), [ids[i::processes] for i in range(processes)]
+    workers = [
+        context.Process(target=_worker, args=(blob, part, play, i, queue), daemon=True)
+        for i, part in enumerate(parts)
+        if part
+    ]
+    for worker in workers:
+        worker.start()
+    progress = {i: (0, 0, 0) for i in range(len(workers))}
+    records, finished = [], set()
+    try:
+        while len(finished) < len(workers):
+            try:
+                kind, i, payload = queue.get(timeout=PROCESS_TIMEOUT_S)
+            except Exception:  # queue.Empty: every live process reports twice a second
+                dead = [w.exitcode for w in workers if w.exitcode is not None]
+                raise RuntimeError(
+                    f"an eval process sent nothing for {PROCESS_TIMEOUT_S:.0f} s "
+                    f"(exit codes of those that ended: {dead}); try --processes 1"
+                ) from None
+            if kind == "error":
+                raise RuntimeError(f"eval process {i}: {payload}")
+            if kind == "done":
+                records += payload
+                finished.add(i)
+            else:
+                progress[i] = payload
+            if report is not None:
+                done, longest, steps = zip(*progress.values(), strict=True)
+                report(sum(done), max(longest), sum(steps))
+    finally:
+        for worker in workers:
+            worker.join(timeout=5.0)
+            if worker.is_alive():
+                worker.terminate()
+    return sorted(records, key=lambda r: r["episode"])
+
+
+def _worker(blob: bytes, ids: list[int], play: dict, index: int, queue) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the run on Ctrl-C
+    torch.set_num_threads(1)
+    try:
+        model = from_bytes(blob)
+        records = _play(model, ids, play, lambda *p: queue.put(("progress", index, p)))
+        queue.put(("done", index, records))
+    except Exception as error:  # reported to the parent, which names it
+        queue.put(("error", index, f"{type(error).__name__}: {error}"))

@@ -235,7 +235,8 @@ def test_eval_json_with_the_papers_weights_on_both_envs():
         assert out["scores"] == [3, 3, 3] and out["mean_score"] == 3 and out["max_score"] == 3
         assert out["crashes"] == {"upper_pipe": 0, "lower_pipe": 0, "ground": 0, "limit": 3}
         assert out["steps"] > 3 * 3 * 30 and out["reference_env"] == bool(extra)
-        assert (out["seed"], out["score_limit"], out["private_zone"]) == (7, 3, 15)
+        assert (out["seed"], out["score_limit"]) == (7, 3)
+        assert out["private_zone"] == (30 if extra else 15)  # the released env hard-codes 30
 
 
 def test_a_seeded_episode_is_the_same_on_our_env_and_the_authors():
@@ -257,7 +258,13 @@ def test_a_seeded_episode_is_the_same_on_our_env_and_the_authors():
         )["per_episode"]
         for extra in ([], ["--reference"])
     ]
-    assert runs[0] == runs[1] == [{"score": 3, "steps": 139, "cause": "upper_pipe"}]
+    # Leaving the gap, the bird rose into the bottom end of the upper pipe (the gap is 100 px:
+    # its top is at y = 50): its left 15 px overlapped the pipe's last 15 px by 1 px.
+    crash = {"x": 44.5, "y": 50.5}
+    assert runs[0] == runs[1]
+    assert runs[0] == [
+        {"episode": 0, "score": 3, "steps": 139, "cause": "upper_pipe", "contact": crash}
+    ]
 
 
 def test_eval_counts_crashes_by_cause(tmp_path):

@@ -6,7 +6,12 @@ no mask -> residual; LayerNorm -> Dense ff_mult * embed_dim, exact GELU -> Dense
 -> no final LayerNorm -> reduce over time (avg, max or the last frame) -> V (1) and A (2) ->
 Q = V + A - mean(A). Initialised as the reference: TruncatedNormal(0.02) kernels and position,
 zero biases, orthogonal(0.01) heads.
+
+``forward(frames, attention=[])`` also appends each layer's attention weights (B, heads, T, T)
+to the list: softmax(QK^T / sqrt(head_dim)), what the paper's Figs 10-12 show.
 """
+
+import math
 
 import torch
 from torch import nn
@@ -17,6 +22,13 @@ from flappy_dist.config import ModelConfig
 OBSERVATION_SIZE = 180
 ACTIONS = 2
 LAYER_NORM_EPS = 1e-6
+
+
+def _head(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` for the 1- and 2-output heads as a product and a sum: a row's Q-values are
+    then the same bits in any batch (the matrix product's kernel for so few outputs depends
+    on the batch size), so that eval gives the same episodes in one process or many."""
+    return (x.unsqueeze(-2) * layer.weight).sum(-1) + layer.bias
 
 
 class EncoderBlock(nn.Module):
@@ -38,15 +50,13 @@ class EncoderBlock(nn.Module):
     def _heads(self, x: torch.Tensor) -> torch.Tensor:  # (B, T, H*h) -> (B, H, T, h)
         return x.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attention: list | None = None) -> torch.Tensor:
         h = self.attention_norm(x)
         p = self.dropout if self.training else 0.0
-        attended = F.scaled_dot_product_attention(
-            self._heads(self.query(h)),
-            self._heads(self.key(h)),
-            self._heads(self.value(h)),
-            dropout_p=p,
-        )
+        q, k, v = self._heads(self.query(h)), self._heads(self.key(h)), self._heads(self.value(h))
+        if attention is not None:  # the weights the fused kernel below applies, spelled out
+            attention.append(torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(self.head_dim), -1))
+        attended = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
         x = x + F.dropout(
             self.attention_output(attended.transpose(1, 2).flatten(2)), p, self.training
         )
@@ -76,11 +86,11 @@ class MotionTransformer(nn.Module):
         for head in (self.value, self.advantage):
             nn.init.orthogonal_(head.weight, gain=0.01)
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+    def forward(self, frames: torch.Tensor, attention: list | None = None) -> torch.Tensor:
         x = self.embed(frames) + self.position
         x = F.dropout(x, self.config.dropout, self.training)
         for block in self.blocks:
-            x = block(x)
+            x = block(x, attention)
         reduction = self.config.reduction
         if reduction == "avg":
             x = x.mean(dim=1)
@@ -88,8 +98,8 @@ class MotionTransformer(nn.Module):
             x = x.amax(dim=1)
         else:
             x = x[:, -1]
-        advantage = self.advantage(x)
-        return self.value(x) + advantage - advantage.mean(dim=1, keepdim=True)
+        advantage = _head(self.advantage, x)
+        return _head(self.value, x) + advantage - advantage.mean(dim=1, keepdim=True)
 
     def decay_groups(self) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
         """(decayed, not decayed): no weight decay on biases, LayerNorm and the position."""

@@ -168,3 +168,25 @@ class FlappyBirdGame:
         upper = (in_columns & (bird_top < self.upper_y + PIPE_HEIGHT)).any(axis=1)
         lower = (in_columns & (bird_top + PLAYER_HEIGHT > self.lower_y)).any(axis=1)
         return np.where(ground, 3, np.where(upper, 1, np.where(lower, 2, 0)))
+
+    def contact(self, i: int, crash: int) -> dict:
+        """Where game i's bird touched what it crashed into (``crash``, a code of step()),
+        relative to the pipe pair it was at (the first whose right edge is not behind the
+        bird): ``x`` from the pipe's left edge, ``y`` from the gap's centre, up positive, in
+        pixels. A pipe contact is the centre of the overlap of the bird's and the pipe's
+        rectangles (those the crash test uses); a ground contact is the bird's bottom centre."""
+        top = float(np.trunc(self.player_y[i]))
+        lefts = np.trunc(self.pipe_x[i])
+        pipe = int(np.argmax(lefts + PIPE_WIDTH > PLAYER_X))
+        left = float(lefts[pipe])
+        gap_centre = float(self.lower_y[i, pipe]) - PIPE_GAP / 2
+        if CRASH_CAUSES[crash] == "ground":
+            x, y = PLAYER_X + PLAYER_WIDTH / 2, float(self.player_y[i]) + PLAYER_HEIGHT
+        else:
+            pipe_top = float(
+                self.upper_y[i, pipe] if CRASH_CAUSES[crash] == "upper_pipe" else self.lower_y[i, pipe]
+            )
+            x0, x1 = max(PLAYER_X, left), min(PLAYER_X + PLAYER_WIDTH, left + PIPE_WIDTH)
+            y0, y1 = max(top, pipe_top), min(top + PLAYER_HEIGHT, pipe_top + PIPE_HEIGHT)
+            x, y = (x0 + x1) / 2, (y0 + y1) / 2
+        return {"x": x - left, "y": gap_centre - y}
