@@ -596,6 +596,109 @@ def add_plot_parser(roles) -> None:
     plot.set_defaults(run=run_plot)
 
 
+def run_analyze(args) -> int:
+    from flappy_dist.agent import WeightsError
+    from flappy_dist.eval_figures import EvalFileError
+
+    if not args.checkpoint and not args.eval:
+        print(
+            "flappy-dist analyze: give --checkpoint SPEC (the model's figures), --eval FILE.json "
+            "(the crash and score figures), or both",
+            file=sys.stderr,
+        )
+        return 2
+    out = pathlib.Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        print(f"flappy-dist analyze: cannot make --out {out}: {error.strerror}", file=sys.stderr)
+        return 2
+    written = []
+    try:
+        if args.eval:
+            written += analyze_eval_files(args.eval, out)
+        if args.checkpoint:
+            written += analyze_checkpoint(args, out)
+    except (WeightsError, EvalFileError, RuntimeError) as error:
+        print(f"flappy-dist analyze: {error}", file=sys.stderr)
+        return 1
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def analyze_eval_files(paths: list[str], out: pathlib.Path) -> list[pathlib.Path]:
+    from flappy_dist.eval_figures import describe, draw_crashes, draw_scores, load_series
+
+    series = load_series(paths)
+    for s in series:
+        print(describe(s))
+    merged = out / "eval-merged.json"
+    merged.write_text(json.dumps([s.result for s in series]) + "\n")
+    return [draw_crashes(series, out / "crashes.png"), draw_scores(series, out / "scores.png"), merged]
+
+
+def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:
+    import torch
+
+    from flappy_dist.agent import load_model
+    from flappy_dist.analyze import analyze_model
+
+    torch.set_num_threads(1)
+    model = load_model(args.checkpoint)
+    title = args.checkpoint.split("/")[-1]
+    return analyze_model(model, out, title, args.seed, args.steps, args.heads, args.private_zone)
+
+
+def add_analyze_parser(roles) -> None:
+    analysis = roles.add_parser(
+        "analyze",
+        help="the paper's analysis figures: embeddings, attention, Q-values, crashes, scores",
+        description="Draw what a checkpoint learned (--checkpoint: embedding-similarity.png, "
+        "attention.gif, attention-{entering,in,leaving}.png, qvalues.png, from one greedy "
+        "episode) and what evaluations found (--eval: crashes.png, scores.png, "
+        "eval-merged.json, shards of one evaluation merged) into --out. Needs matplotlib "
+        "(the plot extra).",
+    )
+    analysis.add_argument(
+        "--checkpoint",
+        metavar="SPEC",
+        help="a .pt model or learner checkpoint, a run directory, a Keras .h5 file or "
+        "paper:NAME (e.g. paper:LIDAR_AVG_16steps_15px); default: no model figures",
+    )
+    analysis.add_argument(
+        "--eval",
+        nargs="+",
+        metavar="FILE.json",
+        help="files written by `flappy-dist eval --out`; the shards of one evaluation are "
+        "merged, each evaluation gets its colour (default: no crash and score figures)",
+    )
+    analysis.add_argument(
+        "--out", default="analysis", help="the folder to write into (default analysis/)"
+    )
+    analysis.add_argument(
+        "--seed", type=int, default=0, help="seed of the analysed episode, as eval's (default 0)"
+    )
+    analysis.add_argument(
+        "--steps",
+        type=positive_int,
+        default=600,
+        help="the analysed episode's most steps (default 600: 20 s of game, ~15 pipes)",
+    )
+    analysis.add_argument(
+        "--heads",
+        action="store_true",
+        help="draw each attention head's matrix too, besides their average",
+    )
+    analysis.add_argument(
+        "--private-zone",
+        type=private_zone,
+        default=15,
+        help="the zone circle drawn around the bird: none, 0, 15 or 30 (default 15)",
+    )
+    analysis.set_defaults(run=run_analyze)
+
+
 def run_play(args) -> int:
     import torch
 
@@ -1316,6 +1419,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plot_parser(roles)
     add_play_parser(roles)
     add_eval_parser(roles)
+    add_analyze_parser(roles)
     add_export_model_parser(roles)
     add_new_token_parser(roles)
     add_make_certs_parser(roles)

@@ -4,8 +4,8 @@ import csv
 import pathlib
 
 
-def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathlib.Path:
-    """Mean and max greedy score against wall time and against env steps; returns the PNG."""
+def pyplot():
+    """matplotlib.pyplot drawing to files (no display), or RuntimeError saying how to get it."""
     try:
         import matplotlib
 
@@ -13,6 +13,12 @@ def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathli
         import matplotlib.pyplot as plt
     except ImportError:
         raise RuntimeError("plotting needs matplotlib: pip install 'flappy-dist[plot]'") from None
+    return plt
+
+
+def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathlib.Path:
+    """Mean and max greedy score against wall time and against env steps; returns the PNG."""
+    plt = pyplot()
     path = run_dir / "curve.csv"
     if not path.is_file():
         raise RuntimeError(

@@ -1,0 +1,185 @@
+"""``flappy-dist analyze --eval``: eval --out files, shards merged, as the paper's Figs 13-14.
+
+- ``crashes.png``: where each crash touched the obstacle, on a drawing of one pipe pair (x from
+  the pipe's left edge, y from the gap's centre, up positive), one colour per series (Fig 14).
+- ``scores.png``: the score histograms of the series on one figure, log-scaled bins (Fig 13).
+
+A series is one evaluation: the files that share checkpoint, env, seed, score limit, private
+zone and episode count are its shards (``eval --shard K/N``) and must be all there, once each.
+"""
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from flappy_dist.env.constants import PIPE_GAP, PIPE_WIDTH
+from flappy_dist.evaluate import summary
+from flappy_dist.plot import pyplot
+
+UPPER_END_PX = 5  # a crash this close under the upper pipe's bottom end counts as "at its end"
+SERIES_KEYS = ("checkpoint", "reference_env", "seed", "score_limit", "private_zone")
+
+
+class EvalFileError(ValueError):
+    """An eval file that cannot be read, or shards that do not make a whole evaluation."""
+
+
+@dataclasses.dataclass
+class Series:
+    label: str
+    result: dict  # flappy_dist.evaluate.summary of every episode, plus SERIES_KEYS
+    files: list[str]
+
+    @property
+    def records(self) -> list[dict]:
+        return self.result["per_episode"]
+
+    def upper_end_share(self) -> float | None:
+        """Share of the crashes that hit the upper pipe's bottom end (its last UPPER_END_PX)."""
+        crashes = [r for r in self.records if "contact" in r]
+        if not crashes:
+            return None
+        at_end = [
+            r for r in crashes
+            if r["cause"] == "upper_pipe" and r["contact"]["y"] <= PIPE_GAP / 2 + UPPER_END_PX
+        ]  # fmt: skip
+        return len(at_end) / len(crashes)
+
+
+def _read(path: str) -> dict:
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except OSError as error:
+        raise EvalFileError(f"{path}: {error.strerror}") from None
+    except json.JSONDecodeError as error:
+        raise EvalFileError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
+    needed = (*SERIES_KEYS, "total_episodes", "shard", "per_episode")
+    if not isinstance(data, dict) or any(key not in data for key in needed):
+        raise EvalFileError(
+            f"{path}: not a `flappy-dist eval --out` file (it needs the keys {', '.join(needed)})"
+        )
+    return data
+
+
+def load_series(paths: list[str]) -> list[Series]:
+    """The evaluations in ``paths``, in the order their first file comes, shards merged."""
+    groups: dict[tuple, list[tuple[str, dict]]] = {}
+    for path in paths:
+        data = _read(path)
+        key = (*(data[k] for k in SERIES_KEYS), data["total_episodes"])
+        groups.setdefault(key, []).append((path, data))
+    return [_merge(files) for files in groups.values()]
+
+
+def _merge(files: list[tuple[str, dict]]) -> Series:
+    first = files[0][1]
+    names = ", ".join(path for path, _ in files)
+    counts = {data["shard"].split("/")[1] for _, data in files}
+    if len(counts) > 1:
+        raise EvalFileError(f"{names}: shards of one evaluation split {sorted(counts)} ways")
+    count = int(counts.pop())
+    seen = sorted(int(data["shard"].split("/")[0]) for _, data in files)
+    if seen != list(range(count)):
+        missing = sorted(set(range(count)) - set(seen))
+        twice = sorted({k for k in seen if seen.count(k) > 1})
+        raise EvalFileError(
+            f"{names}: an evaluation in {count} shards needs each once; "
+            + (f"missing {', '.join(f'{k}/{count}' for k in missing)}" if missing else "")
+            + ("; " if missing and twice else "")
+            + (f"given twice {', '.join(f'{k}/{count}' for k in twice)}" if twice else "")
+        )
+    records = sorted((r for _, data in files for r in data["per_episode"]), key=_episode)
+    if [_episode(r) for r in records] != list(range(first["total_episodes"])):
+        raise EvalFileError(f"{names}: the episodes are not 0 to {first['total_episodes'] - 1}")
+    limit = first["score_limit"]
+    label = (
+        f"{first['checkpoint'].split('/')[-1]}"
+        + (" (authors' env)" if first["reference_env"] else "")
+        + (f", limit {limit}" if limit else ", no limit")
+    )
+    result = {k: first[k] for k in SERIES_KEYS} | summary(records)
+    return Series(label, result, [path for path, _ in files])
+
+
+def _episode(record: dict) -> int:
+    if "episode" not in record:
+        raise EvalFileError("an episode record without its number: made by an older eval; rerun")
+    return record["episode"]
+
+
+def draw_crashes(series: list[Series], out: pathlib.Path) -> pathlib.Path:
+    """Contact points over one pipe pair drawn to scale; ground contacts where they happened."""
+    plt = pyplot()
+    from matplotlib.patches import Rectangle
+
+    figure, ax = plt.subplots(figsize=(6, 9))
+    half = PIPE_GAP / 2
+    for bottom in (half, -half - 400):
+        ax.add_patch(Rectangle((0, bottom), PIPE_WIDTH, 400, color="#63ab34", alpha=0.35))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, s in enumerate(series):
+        crashes = [r for r in s.records if "contact" in r]
+        share = s.upper_end_share()
+        causes = ", ".join(f"{c.replace('_', ' ')} {n}" for c, n in s.result["crashes"].items())
+        label = f"{s.label}, {s.result['episodes']} episodes:\n{causes}"
+        if share is not None:
+            label += f"; {share:.0%} at the upper pipe's end"
+        ax.scatter(
+            [r["contact"]["x"] for r in crashes],
+            [r["contact"]["y"] for r in crashes],
+            s=14, alpha=0.6, color=colours[k % len(colours)], label=label,
+        )  # fmt: skip
+    ax.axhline(0, color="grey", linewidth=0.5, linestyle=":")
+    ax.text(PIPE_WIDTH / 2, half + 8, "upper pipe", ha="center", fontsize=8)
+    ax.text(PIPE_WIDTH / 2, -half - 16, "lower pipe", ha="center", fontsize=8)
+    ax.set_xlim(-60, PIPE_WIDTH + 60)
+    ys = [r["contact"]["y"] for s in series for r in s.records if "contact" in r]
+    ax.set_ylim(min([-half - 40, *ys]) - 10, max([half + 60, *ys]) + 10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x from the pipe's left edge (px)")
+    ax.set_ylabel("y from the gap's centre, up (px); ground crashes at the ground")
+    ax.set_title("Where the bird crashed")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=7)
+    figure.tight_layout()
+    figure.savefig(out, dpi=100)
+    plt.close(figure)
+    return out
+
+
+def draw_scores(series: list[Series], out: pathlib.Path) -> pathlib.Path:
+    """Share of episodes per log-spaced score bin, a step line per series (0 counts as 1)."""
+    plt = pyplot()
+    top = max(max(s.result["max_score"] for s in series), 10)
+    bins = np.geomspace(1, top * 1.05, 30)
+    figure, ax = plt.subplots(figsize=(9, 4.5))
+    for s in series:
+        scores = np.maximum(np.array(s.result["scores"]), 1)
+        weights = np.full(len(scores), 100 / len(scores))
+        ax.hist(
+            scores, bins=bins, weights=weights, histtype="step", linewidth=1.5,
+            label=f"{s.label}: {s.result['episodes']} episodes, mean "
+            f"{s.result['mean_score']:.1f}, max {s.result['max_score']}",
+        )  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xlabel("pipes passed (log-scaled bins; 0 counted as 1)")
+    ax.set_ylabel("episodes (%)")
+    ax.set_title("Score histogram")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(out, dpi=100)
+    plt.close(figure)
+    return out
+
+
+def describe(s: Series) -> str:
+    result, share = s.result, s.upper_end_share()
+    causes = ", ".join(f"{c} {n}" for c, n in result["crashes"].items() if n)
+    end = f"; {share:.0%} of crashes at the upper pipe's end" if share is not None else ""
+    shards = f" ({len(s.files)} shards)" if len(s.files) > 1 else ""
+    return (
+        f"{s.label}{shards}: {result['episodes']} episodes, mean {result['mean_score']:.1f}, "
+        f"max {result['max_score']}; ended by: {causes}{end}"
+    )
