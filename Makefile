@@ -23,7 +23,7 @@ SEED       ?= 0
 
 .PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
         run server actor learner stats eval play plot tensorboard chaos soak \
-        k8s-render k8s-scale compose-up deploy-secrets k8s-secrets
+        k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | expand -t 16
@@ -127,6 +127,9 @@ k8s-secrets:           ## the Secret flappy-dist-secrets from SECRETS, in the cu
 KUSTOMIZE := kubectl kustomize --load-restrictor LoadRestrictionsNone
 k8s-render:            ## the Kubernetes manifests (deploy/k8s; OVERLAY=gpu for a GPU learner)
 	$(KUSTOMIZE) deploy/k8s$(if $(OVERLAY),/overlays/$(OVERLAY))
+
+k8s-eval:              ## the paper's 500 uncapped episodes as a Kubernetes Job of 50 shards (deploy/k8s/eval)
+	kubectl apply -k deploy/k8s/eval
 
 k8s-scale:             ## ACTORS actor pods in the current kubectl context
 	kubectl scale deployment/flappy-dist-actor --replicas=$(ACTORS)

@@ -15,7 +15,8 @@ RUN pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 COPY pyproject.toml README.md ./
 COPY flappy_dist ./flappy_dist
 COPY protos ./protos
-RUN pip install .
+# paper: the authors' weights (eval paper:NAME, the eval Job); plot: analyze's figures.
+RUN pip install '.[paper,plot]'
 # Configs ship in the package (--config cpu); this copy lets paths such as configs/cpu.yaml
 # resolve too. Kubernetes mounts its own.
 COPY configs ./configs

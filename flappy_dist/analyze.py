@@ -262,7 +262,9 @@ def draw_qvalues(
     flaps = steps[episode.actions == 1]
     ax.plot(flaps, np.full(len(flaps), low), "|", color="black", label="flap chosen")
     for k, step in enumerate(episode.passed):
-        ax.axvline(step, color="green", alpha=0.4, linewidth=1, label="pipe passed" if not k else None)
+        ax.axvline(
+            step, color="green", alpha=0.4, linewidth=1, label="pipe passed" if not k else None
+        )
     top, bottom = ax.get_ylim()[1], ax.get_ylim()[0]
     for k, (moment, step) in enumerate(moments.items()):
         ax.axvline(step, color="purple", linestyle=":", linewidth=1)

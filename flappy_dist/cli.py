@@ -635,7 +635,11 @@ def analyze_eval_files(paths: list[str], out: pathlib.Path) -> list[pathlib.Path
         print(describe(s))
     merged = out / "eval-merged.json"
     merged.write_text(json.dumps([s.result for s in series]) + "\n")
-    return [draw_crashes(series, out / "crashes.png"), draw_scores(series, out / "scores.png"), merged]
+    return [
+        draw_crashes(series, out / "crashes.png"),
+        draw_scores(series, out / "scores.png"),
+        merged,
+    ]
 
 
 def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:

@@ -30,7 +30,7 @@ class EvalFileError(ValueError):
 class Series:
     label: str
     result: dict  # flappy_dist.evaluate.summary of every episode, plus SERIES_KEYS
-    files: list[str]
+    shards: list[str]  # "K/N" of each part
 
     @property
     def records(self) -> list[dict]:
@@ -48,34 +48,43 @@ class Series:
         return len(at_end) / len(crashes)
 
 
-def _read(path: str) -> dict:
+def _read(path: str) -> list[dict]:
+    """The eval results in ``path``: one JSON object (eval --out), or one per line (JSON Lines,
+    as `kubectl logs` of the eval Job's pods gives them)."""
     try:
-        data = json.loads(pathlib.Path(path).read_text())
+        text = pathlib.Path(path).read_text()
     except OSError as error:
         raise EvalFileError(f"{path}: {error.strerror}") from None
+    try:
+        results = [json.loads(text)]
     except json.JSONDecodeError as error:
-        raise EvalFileError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
+        try:
+            results = [json.loads(line) for line in text.splitlines() if line.strip()]
+        except json.JSONDecodeError:
+            raise EvalFileError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
     needed = (*SERIES_KEYS, "total_episodes", "shard", "per_episode")
-    if not isinstance(data, dict) or any(key not in data for key in needed):
-        raise EvalFileError(
-            f"{path}: not a `flappy-dist eval --out` file (it needs the keys {', '.join(needed)})"
-        )
-    return data
+    for data in results:
+        if not isinstance(data, dict) or any(key not in data for key in needed):
+            raise EvalFileError(
+                f"{path}: not a `flappy-dist eval --out` file (it needs the keys "
+                f"{', '.join(needed)})"
+            )
+    return results
 
 
 def load_series(paths: list[str]) -> list[Series]:
     """The evaluations in ``paths``, in the order their first file comes, shards merged."""
     groups: dict[tuple, list[tuple[str, dict]]] = {}
     for path in paths:
-        data = _read(path)
-        key = (*(data[k] for k in SERIES_KEYS), data["total_episodes"])
-        groups.setdefault(key, []).append((path, data))
+        for data in _read(path):
+            key = (*(data[k] for k in SERIES_KEYS), data["total_episodes"])
+            groups.setdefault(key, []).append((path, data))
     return [_merge(files) for files in groups.values()]
 
 
 def _merge(files: list[tuple[str, dict]]) -> Series:
     first = files[0][1]
-    names = ", ".join(path for path, _ in files)
+    names = ", ".join(dict.fromkeys(path for path, _ in files))
     counts = {data["shard"].split("/")[1] for _, data in files}
     if len(counts) > 1:
         raise EvalFileError(f"{names}: shards of one evaluation split {sorted(counts)} ways")
@@ -100,7 +109,7 @@ def _merge(files: list[tuple[str, dict]]) -> Series:
         + (f", limit {limit}" if limit else ", no limit")
     )
     result = {k: first[k] for k in SERIES_KEYS} | summary(records)
-    return Series(label, result, [path for path, _ in files])
+    return Series(label, result, [data["shard"] for _, data in files])
 
 
 def _episode(record: dict) -> int:
@@ -178,7 +187,7 @@ def describe(s: Series) -> str:
     result, share = s.result, s.upper_end_share()
     causes = ", ".join(f"{c} {n}" for c, n in result["crashes"].items() if n)
     end = f"; {share:.0%} of crashes at the upper pipe's end" if share is not None else ""
-    shards = f" ({len(s.files)} shards)" if len(s.files) > 1 else ""
+    shards = f" ({len(s.shards)} shards)" if len(s.shards) > 1 else ""
     return (
         f"{s.label}{shards}: {result['episodes']} episodes, mean {result['mean_score']:.1f}, "
         f"max {result['max_score']}; ended by: {causes}{end}"

@@ -35,6 +35,7 @@ PROCESS_TIMEOUT_S = 60.0  # the longest an eval process may stay silent (it repo
 Report = Callable[[int, int, int], None]  # (episodes done, longest running episode's pipes, steps)
 
 
+@torch.no_grad()
 def q_values(model: MotionTransformer, frames: np.ndarray, attention: list | None = None):
     """Q-values (B, 2) of frame stacks (B, T, 180), the same bits for a row in any batch."""
     rows = len(frames)

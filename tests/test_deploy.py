@@ -179,3 +179,24 @@ def test_makefile_deploy_targets_reach_their_commands():
         "compose-up", "ACTORS=8"
     )
     assert dry("k8s-render", "OVERLAY=gpu").strip().endswith("deploy/k8s/overlays/gpu")
+    assert dry("k8s-eval").strip() == "kubectl apply -k deploy/k8s/eval"
+
+
+@needs_kubectl
+def test_the_eval_job_plays_every_shard_of_one_evaluation_once():
+    (job,) = render("deploy/k8s/eval")
+    kubernetes_validate.validate(job, KUBERNETES, strict=True)
+    spec = job["spec"]
+    assert spec["completionMode"] == "Indexed" and spec["parallelism"] <= spec["completions"]
+    (container,) = spec["template"]["spec"]["containers"]
+    index = "$(JOB_COMPLETION_INDEX)"
+    (env,) = [e for e in container["env"] if e["name"] == "JOB_COMPLETION_INDEX"]
+    assert "job-completion-index" in env["valueFrom"]["fieldRef"]["fieldPath"]
+    shard = flag(container["command"], "--shard")
+    assert shard == f"{index}/{spec['completions']}"  # pod K plays part K of completions parts
+    for k in (0, spec["completions"] - 1):  # what the pods run, once the index is filled in
+        args = flappy_args([a.replace(index, str(k)) for a in container["command"]])
+        assert args[0] == "eval" and "--json" in args  # the pod's log is its shard's result
+    assert int(flag(args, "--episodes")) % spec["completions"] == 0
+    assert flag(args, "--score-limit") == "none" and flag(args, "--checkpoint").startswith("paper:")
+    assert "'.[paper,plot]'" in (ROOT / "deploy/Dockerfile").read_text()  # paper:NAME in the image

@@ -184,7 +184,9 @@ class FlappyBirdGame:
             x, y = PLAYER_X + PLAYER_WIDTH / 2, float(self.player_y[i]) + PLAYER_HEIGHT
         else:
             pipe_top = float(
-                self.upper_y[i, pipe] if CRASH_CAUSES[crash] == "upper_pipe" else self.lower_y[i, pipe]
+                self.upper_y[i, pipe]
+                if CRASH_CAUSES[crash] == "upper_pipe"
+                else self.lower_y[i, pipe]
             )
             x0, x1 = max(PLAYER_X, left), min(PLAYER_X + PLAYER_WIDTH, left + PIPE_WIDTH)
             y0, y1 = max(top, pipe_top), min(top + PLAYER_HEIGHT, pipe_top + PIPE_HEIGHT)

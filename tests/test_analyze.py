@@ -1,0 +1,241 @@
+"""flappy-dist analyze and the evaluation it reads: the figures' numbers, crash contacts, shards."""
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from flappy_dist.agent import MotionTransformer, load_model
+from flappy_dist.analyze import embedding_similarity, gap_moments, record_episode
+from flappy_dist.config import load
+from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_WIDTH, PLAYER_X
+from flappy_dist.env.game import FlappyBirdGame
+from flappy_dist.evaluate import q_values
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def flappy_dist(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "flappy_dist", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def tiny_model(layers: int = 1) -> MotionTransformer:
+    torch.manual_seed(0)
+    config = dataclasses.replace(load("tests/tiny.yaml").model, num_layers=layers)
+    return MotionTransformer(config).eval()
+
+
+def test_similarity_of_embeddings_set_by_hand():
+    model = tiny_model()  # 4 timesteps of 16 dims
+    position = torch.zeros(1, 4, 16)
+    position[0, 0, 0] = 2.0  # e0 = 2 x
+    position[0, 1, :2] = 1.0  # e1 = x + y
+    position[0, 2, 1] = 0.5  # e2 = y / 2
+    position[0, 3, 0] = -3.0  # e3 = -3 x
+    model.position.data = position
+    r = 1 / math.sqrt(2)
+    expected = [[1, r, 0, -1], [r, 1, r, -r], [0, r, 1, 0], [-1, -r, 0, 1]]
+    np.testing.assert_allclose(embedding_similarity(model), expected, atol=1e-12)
+
+
+def reference_attention(model: MotionTransformer, frames: torch.Tensor) -> list[torch.Tensor]:
+    """Each layer's attention weights from the parameters, by the equations of SPEC section 2."""
+    p = {name: value.detach() for name, value in model.state_dict().items()}
+    heads, dim = model.config.num_heads, model.config.head_dim
+    x = frames @ p["embed.weight"].T + p["embed.bias"] + p["position"]
+    weights = []
+    for i in range(model.config.num_layers):
+
+        def layer(name, h, i=i):
+            return h @ p[f"blocks.{i}.{name}.weight"].T + p[f"blocks.{i}.{name}.bias"]
+
+        def norm(name, h, i=i):
+            mean, var = h.mean(-1, keepdim=True), h.var(-1, unbiased=False, keepdim=True)
+            scale, shift = p[f"blocks.{i}.{name}.weight"], p[f"blocks.{i}.{name}.bias"]
+            return (h - mean) / torch.sqrt(var + 1e-6) * scale + shift
+
+        h = norm("attention_norm", x)
+        q, k, v = (
+            layer(n, h).unflatten(-1, (heads, dim)).transpose(1, 2)
+            for n in ("query", "key", "value")
+        )
+        w = torch.exp(q @ k.transpose(-1, -2) / math.sqrt(dim))
+        w = w / w.sum(-1, keepdim=True)
+        weights.append(w)
+        x = x + layer("attention_output", (w @ v).transpose(1, 2).flatten(2))
+        x = x + layer("mlp_out", F.gelu(layer("mlp_in", norm("mlp_norm", x))))
+    return weights
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_attention_weights_equal_a_reference_computation(layers):
+    model = tiny_model(layers)
+    for parameter in model.parameters():  # weights large enough that attention is not uniform
+        parameter.data.normal_(0, 0.5)
+    frames = torch.rand(3, model.config.frames, 180)
+    attention: list = []
+    with torch.no_grad():
+        q = model(frames, attention)
+        assert torch.equal(q, model(frames))  # asking for the weights does not change Q
+    expected = reference_attention(model, frames)
+    assert [a.shape for a in attention] == [(3, 2, 4, 4)] * layers
+    for got, want in zip(attention, expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        assert got.std() > 0.05  # far from uniform: the test can tell a wrong computation
+    torch.testing.assert_close(attention[0].sum(-1), torch.ones(3, 2, 4))
+
+
+@pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-60min", "tiny"])
+def test_a_rows_q_values_are_the_same_bits_in_any_batch(spec):
+    torch.set_num_threads(1)
+    if spec == "tiny":
+        model = tiny_model()
+    else:
+        model = load_model(spec if ":" in spec else f"flappy_dist/assets/{spec}.pt")
+    frames = np.random.default_rng(0).random((70, model.config.frames, 180), dtype=np.float32)
+    batch = q_values(model, frames)
+    for rows in (slice(0, 1), slice(5, 7), slice(10, 43), slice(1, 70)):
+        assert np.array_equal(q_values(model, frames[rows]), batch[rows]), rows
+
+
+def test_a_crash_contact_is_the_middle_of_the_overlap_relative_to_the_gap():
+    game = FlappyBirdGame(1, None, None)
+    game.pipe_x[0] = [40.0, 200.0, 350.0]
+    game.lower_y[0] = [200, 250, 250]  # the gap of the first pipe: y 100 to 200
+    game.upper_y[0] = game.lower_y[0] - 100 - 320
+    game.player_y[0] = 95.7  # the bird's rectangle: x 57 to 91, y 95 to 119
+    assert game.crashes()[0] == 1  # the upper pipe's bottom end, at y 100
+    # overlap x 57..91 (the pipe spans 40..92), y 95..100: centre (74, 97.5); gap centre 150
+    assert game.contact(0, 1) == {"x": 74 - 40, "y": 150 - 97.5}
+    game.player_y[0] = 180.2  # bird y 180 to 204: into the lower pipe, whose top is y 200
+    assert game.crashes()[0] == 2
+    assert game.contact(0, 2) == {"x": 34.0, "y": 150 - 202.0}
+    game.player_y[0] = 381.0  # the ground (y 404.48): the bird's bottom centre
+    assert game.crashes()[0] == 3
+    assert game.contact(0, 3) == {"x": 57 + 17 - 40, "y": 150 - 405.0}
+
+
+def test_the_still_moments_are_when_the_bird_enters_crosses_and_leaves_the_gap():
+    model = load_model("paper:LIDAR_AVG_16steps_15px")
+    episode = record_episode(model, seed=0, steps=120)
+    moments = gap_moments(episode, model.config.frames)
+
+    def pipe(step):  # left edge of the pipe scored at moments["in"], at that step
+        xs = episode.pipe_x[moments["in"]]
+        left = xs[np.argmax(xs + PIPE_WIDTH > PLAYER_X)]
+        return left + 4 * (moments["in"] - step)
+
+    assert episode.scores[moments["in"]] == episode.scores[moments["in"] - 1] + 1
+    assert moments["in"] >= model.config.frames  # the memory holds no padding by then
+    assert pipe(moments["entering"]) <= LIDAR_ORIGIN_X < pipe(moments["entering"] - 1)
+    leaving = moments["leaving"]
+    assert pipe(leaving) + PIPE_WIDTH < PLAYER_X <= pipe(leaving - 1) + PIPE_WIDTH
+    assert episode.attention.shape == (len(episode.actions), 2, 6, 16, 16)
+
+
+def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
+    common = ("eval", "--episodes", "24", "--score-limit", "40", "--seed", "11", "--json")
+    runs = {}
+    for name, extra in {
+        "one": [],
+        "processes": ["--processes", "2", "--envs", "5"],
+        "reference": ["--reference", "--shard", "1/4"],
+    }.items():
+        result = flappy_dist(*common, *extra)
+        assert result.returncode == 0, result.stderr
+        runs[name] = json.loads(result.stdout)
+    records = runs["one"]["per_episode"]
+    assert [r["episode"] for r in records] == list(range(24))
+    assert {r["cause"] for r in records} >= {"upper_pipe", "limit"}  # crashes and full games
+    assert runs["processes"]["per_episode"] == records
+    assert runs["reference"]["per_episode"] == records[1::4]  # the authors' env: the same games
+
+    files = [str(tmp_path / f"shard-{k}.json") for k in range(3)]
+    for k, path in enumerate(files):
+        shard = flappy_dist(*common, "--shard", f"{k}/3", "--out", path)
+        assert shard.returncode == 0, shard.stderr
+    merged = flappy_dist("analyze", "--eval", *files, "--out", str(tmp_path / "figures"))
+    assert merged.returncode == 0, merged.stderr
+    assert "(3 shards): 24 episodes" in merged.stdout
+    (series,) = json.loads((tmp_path / "figures" / "eval-merged.json").read_text())
+    assert series["per_episode"] == records
+    assert series["scores"] == runs["one"]["scores"]
+
+    lines = tmp_path / "shards.jsonl"  # as `kubectl logs` of the eval Job's pods gives them
+    lines.write_text("".join(open(path).read() for path in reversed(files)))
+    merged = flappy_dist("analyze", "--eval", str(lines), "--out", str(tmp_path / "lines"))
+    assert merged.returncode == 0, merged.stderr
+    (series,) = json.loads((tmp_path / "lines" / "eval-merged.json").read_text())
+    assert series["per_episode"] == records
+
+    missing = flappy_dist("analyze", "--eval", *files[:2], "--out", str(tmp_path / "no"))
+    assert missing.returncode == 1 and "Traceback" not in missing.stderr
+    assert "missing 2/3" in missing.stderr
+
+
+def image_size(path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        image.verify()
+    with Image.open(path) as image:
+        return image.size
+
+
+def test_analyze_writes_every_figure_at_its_size(tmp_path):
+    evaluated = tmp_path / "eval.json"
+    played = flappy_dist("eval", "--episodes", "6", "--score-limit", "20", "--out", str(evaluated))
+    assert played.returncode == 0, played.stderr
+    result = flappy_dist(
+        "analyze",
+        "--checkpoint",
+        "paper:LIDAR_AVG_16steps_15px",
+        "--steps",
+        "80",
+        "--eval",
+        str(evaluated),
+        "--out",
+        str(tmp_path),
+    )
+    assert result.returncode == 0, result.stderr
+    sizes = {  # figure inches x dpi
+        "embedding-similarity.png": (880, 840),  # (1.6 + 0.45 T) x (1.2 + 0.45 T), T = 16
+        "attention-entering.png": (504, 592),  # 2 layers, heads averaged: 6.3 x 7.4 at 80 dpi
+        "attention-in.png": (504, 592),
+        "attention-leaving.png": (504, 592),
+        "qvalues.png": (1100, 400),
+        "crashes.png": (600, 900),
+        "scores.png": (900, 450),
+        "attention.gif": (288 + 8 + 232, 512),  # the game, then 2 tiles of 16 x 14 px
+    }
+    for name, size in sizes.items():
+        assert f"wrote {tmp_path / name}" in result.stdout
+        assert image_size(tmp_path / name) == size, name
+    assert (tmp_path / "qvalues.png").read_bytes()[:8] == PNG
+    from PIL import Image
+
+    with Image.open(tmp_path / "attention.gif") as gif:
+        assert gif.n_frames == 40  # every second one of 80 steps
+
+
+def test_analyze_names_what_is_wrong(tmp_path):
+    nothing = flappy_dist("analyze", "--out", str(tmp_path))
+    assert nothing.returncode == 2 and "give --checkpoint SPEC" in nothing.stderr
+    (tmp_path / "bad.json").write_text("{not json")
+    bad = flappy_dist("analyze", "--eval", str(tmp_path / "bad.json"), "--out", str(tmp_path))
+    assert bad.returncode == 1 and "bad.json: not JSON" in bad.stderr
+    (tmp_path / "other.json").write_text('{"scores": [1]}')
+    other = flappy_dist("analyze", "--eval", str(tmp_path / "other.json"), "--out", str(tmp_path))
+    assert other.returncode == 1 and "not a `flappy-dist eval --out` file" in other.stderr
+    shard = flappy_dist("eval", "--shard", "3/3")
+    assert shard.returncode == 2 and "expected K/N with 0 <= K < N" in shard.stderr
+    for result in (nothing, bad, other, shard):
+        assert "Traceback" not in result.stderr
