@@ -22,7 +22,7 @@ FAULTS     ?= 40
 SEED       ?= 0
 
 .PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
-        run server actor learner stats eval play plot tensorboard chaos soak \
+        run server actor learner stats eval play analyze plot tensorboard chaos soak \
         k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -75,6 +75,9 @@ eval: install          ## EPISODES greedy episodes of CHECKPOINT (default: the s
 
 play: install          ## one greedy episode of CHECKPOINT as play.gif (rays, private zone)
 	$(FD) play --checkpoint $(CHECKPOINT) --out play.gif
+
+analyze: install       ## the paper's figures of CHECKPOINT (embeddings, attention, Q-values) in analysis/
+	$(FD) analyze --checkpoint $(CHECKPOINT) --out analysis
 
 chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training run: what survived each (docs/reliability.md)
 	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=60000 --faults $(FAULTS) \

@@ -129,7 +129,7 @@ def draw_similarity(similarity: np.ndarray, out: pathlib.Path, title: str) -> pa
     plt = pyplot()
     frames = len(similarity)
     labels = timestep_labels(frames)
-    figure, ax = plt.subplots(figsize=(1.6 + 0.45 * frames, 1.2 + 0.45 * frames))
+    figure, ax = plt.subplots(figsize=(max(6.0, 1.6 + 0.45 * frames), 1.2 + 0.45 * frames))
     image = ax.imshow(similarity, cmap="viridis", vmin=min(0.0, similarity.min()), vmax=1.0)
     for i in range(frames):
         for j in range(frames):
@@ -140,7 +140,7 @@ def draw_similarity(similarity: np.ndarray, out: pathlib.Path, title: str) -> pa
             )  # fmt: skip
     ax.set_xticks(range(frames), labels, rotation=90)
     ax.set_yticks(range(frames), labels)
-    ax.set_title(f"{title}: cosine similarity of timestep embeddings")
+    ax.set_title(f"{title}\ncosine similarity of timestep embeddings")
     figure.colorbar(image, ax=ax, fraction=0.046)
     figure.tight_layout()
     figure.savefig(out, dpi=100)
