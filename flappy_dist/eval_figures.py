@@ -41,11 +41,7 @@ class Series:
         crashes = [r for r in self.records if "contact" in r]
         if not crashes:
             return None
-        at_end = [
-            r for r in crashes
-            if r["cause"] == "upper_pipe" and r["contact"]["y"] <= PIPE_GAP / 2 + UPPER_END_PX
-        ]  # fmt: skip
-        return len(at_end) / len(crashes)
+        return sum(map(_at_upper_end, crashes)) / len(crashes)
 
 
 def _read(path: str) -> list[dict]:
@@ -118,17 +114,26 @@ def _episode(record: dict) -> int:
     return record["episode"]
 
 
+def _at_upper_end(record: dict) -> bool:
+    return record["cause"] == "upper_pipe" and record["contact"]["y"] <= PIPE_GAP / 2 + UPPER_END_PX
+
+
 def draw_crashes(series: list[Series], out: pathlib.Path) -> pathlib.Path:
-    """Contact points over one pipe pair drawn to scale; ground contacts where they happened."""
+    """Left: the contact points over one pipe pair drawn to scale (ground contacts where they
+    happened). Right: where along the upper pipe's bottom end, as a share of all crashes."""
     plt = pyplot()
     from matplotlib.patches import Rectangle
 
-    figure, ax = plt.subplots(figsize=(6, 9))
+    figure, (ax, along) = plt.subplots(
+        1, 2, figsize=(11, 9), gridspec_kw={"width_ratios": [1.2, 1]}
+    )
     half = PIPE_GAP / 2
     for bottom in (half, -half - 400):
         ax.add_patch(Rectangle((0, bottom), PIPE_WIDTH, 400, color="#63ab34", alpha=0.35))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    bins = np.arange(0, PIPE_WIDTH + 4, 4)
     for k, s in enumerate(series):
+        colour = colours[k % len(colours)]
         crashes = [r for r in s.records if "contact" in r]
         share = s.upper_end_share()
         causes = ", ".join(f"{c.replace('_', ' ')} {n}" for c, n in s.result["crashes"].items())
@@ -138,8 +143,12 @@ def draw_crashes(series: list[Series], out: pathlib.Path) -> pathlib.Path:
         ax.scatter(
             [r["contact"]["x"] for r in crashes],
             [r["contact"]["y"] for r in crashes],
-            s=14, alpha=0.6, color=colours[k % len(colours)], label=label,
+            s=14, alpha=0.6, color=colour, label=label,
         )  # fmt: skip
+        at_end = [r["contact"]["x"] for r in crashes if _at_upper_end(r)]
+        if at_end:
+            weights = np.full(len(at_end), 100 / len(crashes))
+            along.hist(at_end, bins=bins, weights=weights, histtype="step", color=colour)
     ax.axhline(0, color="grey", linewidth=0.5, linestyle=":")
     ax.text(PIPE_WIDTH / 2, half + 8, "upper pipe", ha="center", fontsize=8)
     ax.text(PIPE_WIDTH / 2, -half - 16, "lower pipe", ha="center", fontsize=8)
@@ -151,6 +160,11 @@ def draw_crashes(series: list[Series], out: pathlib.Path) -> pathlib.Path:
     ax.set_ylabel("y from the gap's centre, up (px); ground crashes at the ground")
     ax.set_title("Where the bird crashed")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=7)
+    along.set_xlim(0, PIPE_WIDTH)
+    along.set_xlabel("x along the upper pipe's bottom end (px from its left edge)")
+    along.set_ylabel("crashes (% of the series' crashes), 4 px bins")
+    along.set_title(f"At the upper pipe's end (the last {UPPER_END_PX} px above the gap)")
+    along.grid(alpha=0.3)
     figure.tight_layout()
     figure.savefig(out, dpi=100)
     plt.close(figure)

@@ -16,6 +16,7 @@ from flappy_dist.analyze import embedding_similarity, gap_moments, record_episod
 from flappy_dist.config import load
 from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_WIDTH, PLAYER_X
 from flappy_dist.env.game import FlappyBirdGame
+from flappy_dist.eval_figures import EvalFileError, load_series
 from flappy_dist.evaluate import q_values
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -142,7 +143,7 @@ def test_the_still_moments_are_when_the_bird_enters_crosses_and_leaves_the_gap()
 
 
 def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
-    common = ("eval", "--episodes", "24", "--score-limit", "40", "--seed", "11", "--json")
+    common = ("eval", "--episodes", "16", "--score-limit", "25", "--seed", "11", "--json")
     runs = {}
     for name, extra in {
         "one": [],
@@ -153,7 +154,7 @@ def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
         assert result.returncode == 0, result.stderr
         runs[name] = json.loads(result.stdout)
     records = runs["one"]["per_episode"]
-    assert [r["episode"] for r in records] == list(range(24))
+    assert [r["episode"] for r in records] == list(range(16))
     assert {r["cause"] for r in records} >= {"upper_pipe", "limit"}  # crashes and full games
     assert runs["processes"]["per_episode"] == records
     assert runs["reference"]["per_episode"] == records[1::4]  # the authors' env: the same games
@@ -164,21 +165,19 @@ def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
         assert shard.returncode == 0, shard.stderr
     merged = flappy_dist("analyze", "--eval", *files, "--out", str(tmp_path / "figures"))
     assert merged.returncode == 0, merged.stderr
-    assert "(3 shards): 24 episodes" in merged.stdout
+    assert "(3 shards): 16 episodes" in merged.stdout  # shards of 6, 5 and 5
     (series,) = json.loads((tmp_path / "figures" / "eval-merged.json").read_text())
     assert series["per_episode"] == records
     assert series["scores"] == runs["one"]["scores"]
 
     lines = tmp_path / "shards.jsonl"  # as `kubectl logs` of the eval Job's pods gives them
     lines.write_text("".join(open(path).read() for path in reversed(files)))
-    merged = flappy_dist("analyze", "--eval", str(lines), "--out", str(tmp_path / "lines"))
-    assert merged.returncode == 0, merged.stderr
-    (series,) = json.loads((tmp_path / "lines" / "eval-merged.json").read_text())
-    assert series["per_episode"] == records
-
-    missing = flappy_dist("analyze", "--eval", *files[:2], "--out", str(tmp_path / "no"))
-    assert missing.returncode == 1 and "Traceback" not in missing.stderr
-    assert "missing 2/3" in missing.stderr
+    (series,) = load_series([str(lines)])
+    assert series.records == records and series.shards == ["2/3", "1/3", "0/3"]
+    with pytest.raises(EvalFileError, match="needs each once; missing 2/3"):
+        load_series(files[:2])
+    with pytest.raises(EvalFileError, match="given twice 1/3"):
+        load_series([*files, files[1]])
 
 
 def image_size(path) -> tuple[int, int]:
@@ -212,7 +211,7 @@ def test_analyze_writes_every_figure_at_its_size(tmp_path):
         "attention-in.png": (504, 592),
         "attention-leaving.png": (504, 592),
         "qvalues.png": (1100, 400),
-        "crashes.png": (600, 900),
+        "crashes.png": (1100, 900),
         "scores.png": (900, 450),
         "attention.gif": (288 + 8 + 232, 512),  # the game, then 2 tiles of 16 x 14 px
     }

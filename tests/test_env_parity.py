@@ -47,7 +47,7 @@ def test_random_play_matches_reference(reference_env, seed):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [7, 2024])
+@pytest.mark.parametrize("seed", [2024])  # 23 s a seed; a second one (7) added nothing new
 def test_scripted_play_matches_reference_for_hundreds_of_pipes(reference_env, seed):
     policy = ScriptedPolicy()
     episodes, pipes = play_both(

@@ -89,8 +89,8 @@ def test_past_max_streams_a_stream_is_refused_and_names_the_limit(tmp_path):
                     break
                 await asyncio.sleep(0.05)
             extra = replay_pb2_grpc.ReplayStub(channel).InsertStream()
-            await extra.write(chunk(99))
             with pytest.raises(grpc.aio.AioRpcError) as refused:
+                await extra.write(chunk(99))  # raises when the refusal comes back before it
                 await extra.read()
             return refused.value, (await info_of(server.address))[0]
         finally:
