@@ -674,8 +674,9 @@ def add_analyze_parser(roles) -> None:
         "--eval",
         nargs="+",
         metavar="FILE.json",
-        help="files written by `flappy-dist eval --out`; the shards of one evaluation are "
-        "merged, each evaluation gets its colour (default: no crash and score figures)",
+        help="files written by `flappy-dist eval --out`, or JSON Lines of `eval --json` "
+        "results (the eval Job's pod logs); the shards of one evaluation are merged, each "
+        "evaluation gets its colour (default: no crash and score figures)",
     )
     analysis.add_argument(
         "--out", default="analysis", help="the folder to write into (default analysis/)"

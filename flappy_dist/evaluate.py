@@ -13,6 +13,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
+from queue import Empty
 
 import numpy as np
 import torch
@@ -30,7 +31,9 @@ CAUSES = ("upper_pipe", "lower_pipe", "ground", "limit")
 # in the last place: batches are padded up to it so that a row's Q-values never depend on how
 # many episodes are played beside it.
 MIN_FRAME_ROWS = 32
-PROCESS_TIMEOUT_S = 60.0  # the longest an eval process may stay silent (it reports every 0.5 s)
+PROCESS_TIMEOUT_S = (
+    60.0  # the longest eval processes may all stay silent (each reports every 0.5 s)
+)
 
 Report = Callable[[int, int, int], None]  # (episodes done, longest running episode's pipes, steps)
 
@@ -258,17 +261,15 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
     for worker in workers:
         worker.start()
     progress = {i: (0, 0, 0) for i in range(len(workers))}
-    records, finished = [], set()
+    records, finished, heard = [], set(), time.monotonic()
     try:
         while len(finished) < len(workers):
             try:
-                kind, i, payload = queue.get(timeout=PROCESS_TIMEOUT_S)
-            except Exception:  # queue.Empty: every live process reports twice a second
-                dead = [w.exitcode for w in workers if w.exitcode is not None]
-                raise RuntimeError(
-                    f"an eval process sent nothing for {PROCESS_TIMEOUT_S:.0f} s "
-                    f"(exit codes of those that ended: {dead}); try --processes 1"
-                ) from None
+                kind, i, payload = queue.get(timeout=1.0)
+            except Empty:
+                _check_workers(workers, finished, time.monotonic() - heard)
+                continue
+            heard = time.monotonic()
             if kind == "error":
                 raise RuntimeError(f"eval process {i}: {payload}")
             if kind == "done":
@@ -285,6 +286,19 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
             if worker.is_alive():
                 worker.terminate()
     return sorted(records, key=lambda r: r["episode"])
+
+
+def _check_workers(workers, finished: set, silent_s: float) -> None:
+    """RuntimeError if a process died before its result came (one that exits 0 has sent it),
+    or all have been silent for PROCESS_TIMEOUT_S (each reports twice a second as it plays)."""
+    for i, worker in enumerate(workers):
+        if i not in finished and worker.exitcode not in (None, 0):
+            raise RuntimeError(
+                f"eval process {i} ended (exit code {worker.exitcode}) before its episodes were "
+                "done: out of memory? try fewer --processes"
+            )
+    if silent_s > PROCESS_TIMEOUT_S:
+        raise RuntimeError(f"no eval process has reported for {PROCESS_TIMEOUT_S:.0f} s")
 
 
 def _worker(blob: bytes, ids: list[int], play: dict, index: int, queue) -> None:
