@@ -238,3 +238,11 @@ def test_analyze_names_what_is_wrong(tmp_path):
     assert shard.returncode == 2 and "expected K/N with 0 <= K < N" in shard.stderr
     for result in (nothing, bad, other, shard):
         assert "Traceback" not in result.stderr
+
+
+def test_the_analysed_episode_is_the_one_eval_plays():
+    model = load_model("paper:LIDAR_AVG_16steps_30px")
+    episode = record_episode(model, seed=7002, steps=600)
+    # eval's pinned record of this seed (test_cli): 3 pipes, 139 steps, then the upper pipe
+    assert (episode.ended, len(episode.actions), int(episode.scores[-1])) == ("upper_pipe", 139, 3)
+    assert len(episode.passed) == 3 and episode.q.shape == (139, 2)
