@@ -36,6 +36,15 @@ def score_limit(text: str) -> int | None:
     return positive_int(text)
 
 
+def shard(text: str) -> tuple[int, int]:
+    index, sep, count = text.partition("/")
+    if not (sep and index.isdigit() and count.isdigit() and 0 <= int(index) < int(count)):
+        raise argparse.ArgumentTypeError(
+            f"expected K/N with 0 <= K < N, like 0/8 (the first of 8 parts), got {text!r}"
+        )
+    return int(index), int(count)
+
+
 def private_zone(text: str) -> int | None:
     if text.lower() in ("none", "null"):
         return None
@@ -162,15 +171,6 @@ def output_problem(path_text: str) -> str | None:
 
 
 # --- the commands: each one's flags beside its code ----------------------------------------
-
-
-def shard(text: str) -> tuple[int, int]:
-    index, sep, count = text.partition("/")
-    if not (sep and index.isdigit() and count.isdigit() and 0 <= int(index) < int(count)):
-        raise argparse.ArgumentTypeError(
-            f"expected K/N with 0 <= K < N, like 0/8 (the first of 8 parts), got {text!r}"
-        )
-    return int(index), int(count)
 
 
 def run_eval(args) -> int:
