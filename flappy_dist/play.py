@@ -9,6 +9,7 @@ from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
 from flappy_dist.env import FlappyBirdEnv
+from flappy_dist.evaluate import q_values
 
 
 @torch.no_grad()
@@ -21,7 +22,8 @@ def play(
     private_zone: int | None = 15,
 ) -> dict:
     """Play until the episode ends or ``max_steps``; every ``frame_skip``-th frame goes in the
-    GIF (30 / frame_skip frames per second). Returns score, steps and how it ended."""
+    GIF (30 / frame_skip frames per second). The episode is eval's first of this seed. Returns
+    score, steps and how it ended."""
     try:
         from PIL import Image
     except ImportError:
@@ -33,7 +35,7 @@ def play(
     frames = [env.render()]
     steps, ended = 0, "max_steps"
     while steps < max_steps:
-        action = int(greedy(model(torch.from_numpy(memory.frames)).numpy())[0])
+        action = int(greedy(q_values(model, memory.frames))[0])
         obs, _, terminated, truncated, info = env.step(action)
         memory.push(obs[None])
         steps += 1

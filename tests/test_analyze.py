@@ -240,9 +240,12 @@ def test_analyze_names_what_is_wrong(tmp_path):
         assert "Traceback" not in result.stderr
 
 
-def test_the_analysed_episode_is_the_one_eval_plays():
+def test_the_analysed_and_the_played_episode_are_the_one_eval_plays(tmp_path):
     model = load_model("paper:LIDAR_AVG_16steps_30px")
     episode = record_episode(model, seed=7002, steps=600)
     # eval's pinned record of this seed (test_cli): 3 pipes, 139 steps, then the upper pipe
     assert (episode.ended, len(episode.actions), int(episode.scores[-1])) == ("upper_pipe", 139, 3)
     assert len(episode.passed) == 3 and episode.q.shape == (139, 2)
+    args = ("--checkpoint", "paper:LIDAR_AVG_16steps_30px", "--seed", "7002")
+    played = flappy_dist("play", *args, "--out", str(tmp_path / "play.gif"))
+    assert "139 steps, 3 pipes, ended by upper_pipe" in played.stdout, played.stderr

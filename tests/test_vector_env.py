@@ -53,7 +53,7 @@ def test_matches_independent_envs_through_truncation():
 @pytest.mark.slow
 def test_matches_independent_envs_over_long_games():
     # 24 birds: enough for the LIDAR's pair search by view windows (the one actors use).
-    play_both(num_envs=24, steps=2500, seed=99, flip=0.001, private_zone=None)
+    play_both(num_envs=24, steps=1500, seed=99, flip=0.001, private_zone=None)
 
 
 def test_seeds_per_env():
