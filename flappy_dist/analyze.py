@@ -193,7 +193,8 @@ def draw_still(
         ax.set_xlabel("attended timestep", fontsize=8)
         ax.set_ylabel("query timestep", fontsize=8)
         figure.colorbar(image, ax=ax, fraction=0.046)
-    figure.suptitle(f"{title}: {moment} the gap (brighter: more attention)")
+    when = f"{moment} the gap" if episode.passed else f"no pipe passed, the {moment} still"
+    figure.suptitle(f"{title}: {when} (brighter: more attention)")
     figure.tight_layout()
     figure.savefig(out, dpi=80)
     plt.close(figure)
@@ -206,14 +207,17 @@ def write_gif(episode: Episode, heads: bool, out: pathlib.Path) -> pathlib.Path:
     from PIL import Image, ImageDraw
 
     colours = (pyplot().get_cmap("inferno")(np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
-    height = episode.frames[0].shape[0]
+    game_height, width = episode.frames[0].shape[:2]
     layers, frames = episode.attention.shape[1], episode.attention.shape[-1]
     columns = len(_matrices(episode.attention[0], heads)) // layers
-    cell = max(2, min((height // layers - 18) // frames, 720 // columns // frames))
+    cell = max(1, min((game_height // layers - 18) // frames, 720 // columns // frames))
     tile = cell * frames
+    height = max(game_height, 18 + layers * (tile + 18))  # many layers: taller than the game
     images = []
     for step in range(0, len(episode.actions), GIF_STEPS_PER_FRAME):
-        panel = np.full((height, 8 + columns * (tile + 8), 3), 255, dtype=np.uint8)
+        canvas = np.full((height, width + 8 + columns * (tile + 8), 3), 255, dtype=np.uint8)
+        canvas[:game_height, :width] = episode.frames[step]
+        panel = canvas[:, width:]
         labels = []
         for k, (label, matrix) in enumerate(_matrices(episode.attention[step], heads, True)):
             top, left = 18 + (k // columns) * (tile + 18), 8 + (k % columns) * (tile + 8)
@@ -222,9 +226,8 @@ def write_gif(episode: Episode, heads: bool, out: pathlib.Path) -> pathlib.Path:
                 colours[shade], np.ones((cell, cell, 1), dtype=np.uint8)
             )
             labels.append(((left, top - 14), label))
-        image = Image.fromarray(np.concatenate([episode.frames[step], panel], axis=1))
+        image = Image.fromarray(canvas)
         draw = ImageDraw.Draw(image)
-        width = episode.frames[0].shape[1]
         for xy, label in labels:
             draw.text((xy[0] + width, xy[1]), label, fill=(0, 0, 0))
         draw.text(
@@ -234,7 +237,7 @@ def write_gif(episode: Episode, heads: bool, out: pathlib.Path) -> pathlib.Path:
         )
         q = episode.q[step]
         draw.text(
-            (6, height - 40),
+            (6, game_height - 40),
             f"step {step}, {episode.scores[step]} pipes\nQ idle {q[0]:.2f}  flap {q[1]:.2f}"
             f"  -> {'flap' if episode.actions[step] else 'idle'}",
             fill=(0, 0, 0),

@@ -162,6 +162,8 @@ def output_problem(path_text: str) -> str | None:
     """Why a file could not be written at ``path_text`` (checked before any work), or None."""
     import os
 
+    if pathlib.Path(path_text).is_dir():
+        return f"cannot write {path_text}: it is a folder (name a file in it)"
     folder = pathlib.Path(path_text).resolve().parent
     if not folder.is_dir():
         return f"cannot write {path_text}: the folder {folder} does not exist"
@@ -220,8 +222,13 @@ def run_eval(args) -> int:
         "shard": f"{index}/{count}",
         **result,
     }
+    status = 0
     if args.out:
-        pathlib.Path(args.out).write_text(json.dumps(result) + "\n")
+        try:
+            pathlib.Path(args.out).write_text(json.dumps(result) + "\n")
+        except OSError as error:  # the results still go to stdout below
+            print(f"flappy-dist eval: cannot write {args.out}: {error.strerror}", file=sys.stderr)
+            status = 1
     if args.json:
         print(json.dumps(result))
     else:
@@ -233,9 +240,9 @@ def run_eval(args) -> int:
             f"{result['steps']:,} steps; ended by: {crashes}"
         )
         print("scores:", " ".join(map(str, result["scores"])))
-        if args.out:
+        if args.out and not status:
             print(f"wrote {args.out}: every episode's record (flappy-dist analyze --eval)")
-    return 0
+    return status
 
 
 def add_eval_parser(roles) -> None:
@@ -265,7 +272,10 @@ def add_eval_parser(roles) -> None:
         "paper's 500 episodes (default 1000)",
     )
     evaluation.add_argument(
-        "--seed", type=int, default=0, help="episode k is seeded with SEED + k (default 0)"
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="episode k is seeded with SEED + k (default 0)",
     )
     evaluation.add_argument(
         "--private-zone",
@@ -622,6 +632,10 @@ def run_analyze(args) -> int:
     except (WeightsError, EvalFileError, RuntimeError) as error:
         print(f"flappy-dist analyze: {error}", file=sys.stderr)
         return 1
+    except OSError as error:  # a figure that cannot be written: a full disk, a folder in its way
+        where = error.filename or "a figure"
+        print(f"flappy-dist analyze: cannot write {where}: {error.strerror}", file=sys.stderr)
+        return 1
     for path in written:
         print(f"wrote {path}")
     return 0
@@ -650,8 +664,20 @@ def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:
 
     torch.set_num_threads(1)
     model = load_model(args.checkpoint)
-    title = args.checkpoint.split("/")[-1]
+    title = args.checkpoint.rstrip("/").split("/")[-1]
     return analyze_model(model, out, title, args.seed, args.steps, args.heads, args.private_zone)
+
+
+MAX_ANALYSED_STEPS = 3000
+
+
+def analysed_steps(text: str) -> int:
+    steps = positive_int(text)
+    if steps > MAX_ANALYSED_STEPS:
+        raise argparse.ArgumentTypeError(
+            f"at most {MAX_ANALYSED_STEPS:,} steps (every frame is kept in memory), got {steps:,}"
+        )
+    return steps
 
 
 def add_analyze_parser(roles) -> None:
@@ -682,13 +708,17 @@ def add_analyze_parser(roles) -> None:
         "--out", default="analysis", help="the folder to write into (default analysis/)"
     )
     analysis.add_argument(
-        "--seed", type=int, default=0, help="seed of the analysed episode, as eval's (default 0)"
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="seed of the analysed episode, as eval's (default 0)",
     )
     analysis.add_argument(
         "--steps",
-        type=positive_int,
+        type=analysed_steps,
         default=600,
-        help="the analysed episode's most steps (default 600: 20 s of game, ~15 pipes)",
+        help=f"the analysed episode's most steps, up to {MAX_ANALYSED_STEPS:,} (every frame is "
+        "kept: ~0.5 MB a step; default 600: 20 s of game, ~15 pipes)",
     )
     analysis.add_argument(
         "--heads",
@@ -748,7 +778,9 @@ def add_play_parser(roles) -> None:
         "model, from a 60-minute run on 2 CPU cores)",
     )
     show_play.add_argument("--out", default="play.gif", help="the GIF to write (default play.gif)")
-    show_play.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
+    show_play.add_argument(
+        "--seed", type=nonnegative_int, default=0, help="seed of the episode (default 0)"
+    )
     show_play.add_argument(
         "--max-steps",
         type=positive_int,

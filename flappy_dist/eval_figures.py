@@ -15,7 +15,7 @@ import pathlib
 import numpy as np
 
 from flappy_dist.env.constants import PIPE_GAP, PIPE_WIDTH
-from flappy_dist.evaluate import summary
+from flappy_dist.evaluate import CAUSES, summary
 from flappy_dist.plot import pyplot
 
 UPPER_END_PX = 5  # a crash this close under the upper pipe's bottom end counts as "at its end"
@@ -53,19 +53,60 @@ def _read(path: str) -> list[dict]:
         raise EvalFileError(f"{path}: {error.strerror}") from None
     try:
         results = [json.loads(text)]
-    except json.JSONDecodeError as error:
-        try:
-            results = [json.loads(line) for line in text.splitlines() if line.strip()]
-        except json.JSONDecodeError:
-            raise EvalFileError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
-    needed = (*SERIES_KEYS, "total_episodes", "shard", "per_episode")
+    except json.JSONDecodeError as whole:
+        results = []
+        for number, line in enumerate(text.splitlines(), start=1):
+            if line.strip():
+                try:
+                    results.append(json.loads(line))
+                except json.JSONDecodeError as error:
+                    where = f"line {number}" if results else f"line {whole.lineno}"
+                    message = error.msg if results else whole.msg
+                    raise EvalFileError(f"{path}: not JSON ({message}, {where})") from None
     for data in results:
-        if not isinstance(data, dict) or any(key not in data for key in needed):
-            raise EvalFileError(
-                f"{path}: not a `flappy-dist eval --out` file (it needs the keys "
-                f"{', '.join(needed)})"
-            )
+        problem = _problem(data)
+        if problem:
+            raise EvalFileError(f"{path}: not a `flappy-dist eval --out` result: {problem}")
     return results
+
+
+def _problem(data) -> str | None:
+    """What makes ``data`` other than an eval result this module can draw, or None."""
+    if not isinstance(data, dict):
+        return "not a JSON object"
+    missing = [k for k in (*SERIES_KEYS, "total_episodes", "shard", "per_episode") if k not in data]
+    if missing:
+        return f"no {', '.join(missing)}"
+    if not isinstance(data["checkpoint"], str) or not _is_int(data["total_episodes"], 1):
+        return "checkpoint must be a string and total_episodes a whole number >= 1"
+    if any(not isinstance(data[k], (str, int, float, type(None))) for k in SERIES_KEYS):
+        return f"{', '.join(SERIES_KEYS)} must be plain values"
+    index, _, count = str(data["shard"]).partition("/")
+    if not (index.isdigit() and count.isdigit() and int(index) < int(count)):
+        return f"shard {data['shard']!r} is not K/N with K < N"
+    records = data["per_episode"]
+    if not isinstance(records, list) or not records:
+        return "per_episode must be a non-empty list of episode records"
+    for record in records:
+        if not (
+            isinstance(record, dict)
+            and _is_int(record.get("episode"), 0)
+            and _is_int(record.get("score"), 0)
+            and _is_int(record.get("steps"), 0)
+            and record.get("cause") in CAUSES
+        ):
+            return f"an episode record without episode, score, steps or cause: {record!r:.80}"
+        contact = record.get("contact")
+        if record["cause"] != "limit" and not (
+            isinstance(contact, dict)
+            and all(isinstance(contact.get(k), (int, float)) for k in "xy")
+        ):
+            return f"episode {record['episode']} crashed but has no contact (an older eval? rerun)"
+    return None
+
+
+def _is_int(value, least: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
 
 
 def load_series(paths: list[str]) -> list[Series]:
@@ -95,23 +136,19 @@ def _merge(files: list[tuple[str, dict]]) -> Series:
             + ("; " if missing and twice else "")
             + (f"given twice {', '.join(f'{k}/{count}' for k in twice)}" if twice else "")
         )
-    records = sorted((r for _, data in files for r in data["per_episode"]), key=_episode)
-    if [_episode(r) for r in records] != list(range(first["total_episodes"])):
+    records = sorted(
+        (r for _, data in files for r in data["per_episode"]), key=lambda r: r["episode"]
+    )
+    if [r["episode"] for r in records] != list(range(first["total_episodes"])):
         raise EvalFileError(f"{names}: the episodes are not 0 to {first['total_episodes'] - 1}")
     limit = first["score_limit"]
     label = (
-        f"{first['checkpoint'].split('/')[-1]}"
+        f"{first['checkpoint'].rstrip('/').split('/')[-1]}"
         + (" (authors' env)" if first["reference_env"] else "")
         + (f", limit {limit}" if limit else ", no limit")
     )
     result = {k: first[k] for k in SERIES_KEYS} | summary(records)
     return Series(label, result, [data["shard"] for _, data in files])
-
-
-def _episode(record: dict) -> int:
-    if "episode" not in record:
-        raise EvalFileError("an episode record without its number: made by an older eval; rerun")
-    return record["episode"]
 
 
 def _at_upper_end(record: dict) -> bool:

@@ -9,6 +9,7 @@ crash, where the bird touched the obstacle (``contact``, FlappyBirdGame.contact)
 
 import math
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -264,10 +265,10 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
     records, finished, heard = [], set(), time.monotonic()
     try:
         while len(finished) < len(workers):
+            _check_workers(workers, finished, time.monotonic() - heard)
             try:
                 kind, i, payload = queue.get(timeout=1.0)
             except Empty:
-                _check_workers(workers, finished, time.monotonic() - heard)
                 continue
             heard = time.monotonic()
             if kind == "error":
@@ -281,16 +282,18 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
                 done, longest, steps = zip(*progress.values(), strict=True)
                 report(sum(done), max(longest), sum(steps))
     finally:
+        for i, worker in enumerate(workers):
+            if i not in finished:  # an error or Ctrl-C: the others stop now, not in turn
+                worker.terminate()
         for worker in workers:
             worker.join(timeout=5.0)
-            if worker.is_alive():
-                worker.terminate()
     return sorted(records, key=lambda r: r["episode"])
 
 
 def _check_workers(workers, finished: set, silent_s: float) -> None:
     """RuntimeError if a process died before its result came (one that exits 0 has sent it),
-    or all have been silent for PROCESS_TIMEOUT_S (each reports twice a second as it plays)."""
+    or all have been silent for PROCESS_TIMEOUT_S (each reports twice a second as it plays).
+    Checked at every message, so a death is named within a second."""
     for i, worker in enumerate(workers):
         if i not in finished and worker.exitcode not in (None, 0):
             raise RuntimeError(
@@ -304,9 +307,15 @@ def _check_workers(workers, finished: set, silent_s: float) -> None:
 def _worker(blob: bytes, ids: list[int], play: dict, index: int, queue) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the run on Ctrl-C
     torch.set_num_threads(1)
+    parent = multiprocessing.parent_process()
+
+    def report(*progress) -> None:
+        if not parent.is_alive():  # the parent was killed: nobody waits for these episodes
+            os._exit(1)
+        queue.put(("progress", index, progress))
+
     try:
         model = from_bytes(blob)
-        records = _play(model, ids, play, lambda *p: queue.put(("progress", index, p)))
-        queue.put(("done", index, records))
+        queue.put(("done", index, _play(model, ids, play, report)))
     except Exception as error:  # reported to the parent, which names it
         queue.put(("error", index, f"{type(error).__name__}: {error}"))

@@ -1,5 +1,6 @@
 """A real replay server process for tests, and steps that say which step they are."""
 
+import pathlib
 import subprocess
 import sys
 import time
@@ -116,3 +117,11 @@ def chunk(episode_id: int, steps: int = 3, seed: int = 0) -> replay_pb2.InsertRe
         request_id=episode_id,
         timeout_s=600,
     )
+
+
+def running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan's new parent may be slow to reap it)."""
+    try:
+        return "\tZ" not in pathlib.Path(f"/proc/{pid}/status").read_text().split("State:")[1][:4]
+    except OSError:
+        return False

@@ -3,12 +3,17 @@
 import dataclasses
 import json
 import math
+import os
+import pathlib
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import torch
+from replay_helpers import running
 from torch.nn import functional as F
 
 from flappy_dist.agent import MotionTransformer, load_model
@@ -233,7 +238,7 @@ def test_analyze_names_what_is_wrong(tmp_path):
     assert bad.returncode == 1 and "bad.json: not JSON" in bad.stderr
     (tmp_path / "other.json").write_text('{"scores": [1]}')
     other = flappy_dist("analyze", "--eval", str(tmp_path / "other.json"), "--out", str(tmp_path))
-    assert other.returncode == 1 and "not a `flappy-dist eval --out` file" in other.stderr
+    assert other.returncode == 1 and "not a `flappy-dist eval --out` result: no" in other.stderr
     shard = flappy_dist("eval", "--shard", "3/3")
     assert shard.returncode == 2 and "expected K/N with 0 <= K < N" in shard.stderr
     for result in (nothing, bad, other, shard):
@@ -249,3 +254,69 @@ def test_the_analysed_and_the_played_episode_are_the_one_eval_plays(tmp_path):
     args = ("--checkpoint", "paper:LIDAR_AVG_16steps_30px", "--seed", "7002")
     played = flappy_dist("play", *args, "--out", str(tmp_path / "play.gif"))
     assert "139 steps, 3 pipes, ended by upper_pipe" in played.stdout, played.stderr
+
+
+def test_the_gif_grows_to_hold_many_layers_and_long_memories(tmp_path):
+    from PIL import Image
+
+    from flappy_dist.analyze import write_gif
+
+    torch.manual_seed(0)
+    config = dataclasses.replace(load("tests/tiny.yaml").model, num_layers=12, frames=64)
+    episode = record_episode(MotionTransformer(config), seed=0, steps=6)
+    with Image.open(write_gif(episode, True, tmp_path / "deep.gif")) as gif:
+        # 12 rows of 64 x 1 px tiles, 18 px apart: taller than the game's 512; 3 tiles a row
+        assert gif.size == (288 + 8 + 3 * (64 + 8), 18 + 12 * (64 + 18))
+        assert gif.n_frames == 3
+
+
+def eval_workers(parent: int) -> list[int]:
+    """The eval processes a `flappy-dist eval --processes` parent spawned (not its helpers)."""
+    found = []
+    for status in pathlib.Path("/proc").glob("[0-9]*/status"):
+        try:
+            ppid = int(status.read_text().split("PPid:")[1].split()[0])
+            cmdline = (status.parent / "cmdline").read_bytes()
+        except (OSError, IndexError):
+            continue
+        if ppid == parent and b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+            found.append(int(status.parent.name))
+    return found
+
+
+def wait_for(condition, timeout_s: float = 30.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError("timed out")
+
+
+def uncapped_eval(processes: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "flappy_dist", "eval", "--episodes", "400"]
+        + ["--score-limit", "none", "--processes", str(processes)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_a_killed_eval_process_is_named_and_a_killed_parent_takes_its_processes_along():
+    parent = uncapped_eval(2)
+    try:
+        workers = wait_for(lambda: len(eval_workers(parent.pid)) == 2 and eval_workers(parent.pid))
+        os.kill(workers[0], signal.SIGKILL)
+        _, stderr = parent.communicate(timeout=30)  # named within a second or two, not at the end
+        assert parent.returncode == 1 and "Traceback" not in stderr
+        assert "ended (exit code -9) before its episodes were done" in stderr
+    finally:
+        parent.kill()
+        parent.wait()
+    orphaned = uncapped_eval(2)
+    workers = wait_for(lambda: len(eval_workers(orphaned.pid)) == 2 and eval_workers(orphaned.pid))
+    orphaned.kill()  # SIGKILL: no clean-up runs in the parent
+    orphaned.wait()
+    wait_for(lambda: not any(map(running, workers)), 10.0)

@@ -12,7 +12,14 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from replay_helpers import ServerProcess, free_port, step_obs, wait_until, write_episode
+from replay_helpers import (
+    ServerProcess,
+    free_port,
+    running,
+    step_obs,
+    wait_until,
+    write_episode,
+)
 
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
@@ -377,3 +384,34 @@ def test_stats_watch_refreshes_with_rates_until_interrupted(server):
     out, err = watcher.communicate(timeout=10)
     assert watcher.returncode == 0 and "Traceback" not in err
     assert out.count("table experience") >= 2 and "inserts/s" in out
+
+
+SAMPLING_LEARNER = """
+import sys, time
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.sampler import ProcessSampler
+with ReplayClient(sys.argv[1]) as client:
+    sampler = ProcessSampler(client, "experience", 8, prefetch=2, timeout=30)
+    sampler.next()  # then holds it: the child fills every other slot and waits for one back
+    print(sampler._process.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def test_the_sampler_process_of_a_learner_killed_with_9_ends(server):
+    with ReplayClient(server.address) as client:
+        client.reset("experience")
+        writer = client.writer("experience", chunk_length=5)
+        write_episode(writer, 30)
+        writer.close()
+    learner = subprocess.Popen(
+        [sys.executable, "-c", SAMPLING_LEARNER, server.address], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        child = int(learner.stdout.readline())
+        time.sleep(1.0)  # the child has filled the free slots by now and waits for one
+        assert running(child)
+    finally:
+        learner.kill()  # SIGKILL: the learner sets no stop and closes nothing
+        learner.wait()
+    assert wait_until(lambda: not running(child), timeout=10)

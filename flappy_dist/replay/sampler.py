@@ -8,6 +8,7 @@ sampler process by about 3 % (docs/benchmarks.md).
 """
 
 import contextlib
+import multiprocessing
 import queue
 import signal
 import threading
@@ -208,12 +209,17 @@ def _serve_batches(
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the learner's to handle
     torch.set_num_threads(1)
+    learner = multiprocessing.parent_process()
     shared = None
+
+    def wanted() -> bool:  # a learner killed with -9 cannot set stop
+        return not stop.is_set() and learner.is_alive()
+
     try:
         with ReplayClient(address, connect_timeout, security) as client:
             sampler = Sampler(client, table, batch_size, prefetch, timeout)
             try:
-                while not stop.is_set():
+                while wanted():
                     batch = sampler.poll(0.5)
                     if batch is None:
                         continue
@@ -228,7 +234,9 @@ def _serve_batches(
                             for _ in range(slots)
                         ]
                         ready.send(shared)
-                    slot = free.get()
+                    while free.empty() and wanted():  # SimpleQueue.get cannot time out
+                        time.sleep(0.005)  # the learner holds prefetched batches
+                    slot = free.get() if wanted() else -1
                     if slot < 0 or stop.is_set():
                         break
                     shared[slot][0].copy_(frames)
