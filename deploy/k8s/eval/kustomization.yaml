@@ -3,7 +3,8 @@
 #   make k8s-eval                  (kubectl apply -k deploy/k8s/eval)
 # Each pod prints its shard's result as one JSON line, its whole log; once the Job is complete
 # (kubectl wait --for=condition=complete job/flappy-dist-eval --timeout=24h), merge them:
-#   kubectl logs -l job-name=flappy-dist-eval --tail=-1 --max-log-requests=50 > shards.jsonl
+#   for pod in $(kubectl get pods -l job-name=flappy-dist-eval \
+#       --field-selector=status.phase=Succeeded -o name); do kubectl logs "$pod"; done > shards.jsonl
 #   flappy-dist analyze --eval shards.jsonl --out analysis/
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
