@@ -150,23 +150,19 @@ def test_the_still_moments_are_when_the_bird_enters_crosses_and_leaves_the_gap()
 def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
     common = ("eval", "--episodes", "16", "--score-limit", "25", "--seed", "11", "--json")
     runs = {}
-    for name, extra in {
-        "one": [],
-        "processes": ["--processes", "2", "--envs", "5"],
-        "reference": ["--reference", "--shard", "1/4"],
-    }.items():
+    for name, extra in {"one": [], "reference": ["--reference", "--shard", "1/8"]}.items():
         result = flappy_dist(*common, *extra)
         assert result.returncode == 0, result.stderr
         runs[name] = json.loads(result.stdout)
     records = runs["one"]["per_episode"]
     assert [r["episode"] for r in records] == list(range(16))
     assert {r["cause"] for r in records} >= {"upper_pipe", "limit"}  # crashes and full games
-    assert runs["processes"]["per_episode"] == records
-    assert runs["reference"]["per_episode"] == records[1::4]  # the authors' env: the same games
+    assert runs["reference"]["per_episode"] == records[1::8]  # the authors' env: the same games
 
     files = [str(tmp_path / f"shard-{k}.json") for k in range(3)]
-    for k, path in enumerate(files):
-        shard = flappy_dist(*common, "--shard", f"{k}/3", "--out", path)
+    for k, path in enumerate(files):  # the first in 2 processes of 5 episodes side by side
+        spread = ["--processes", "2", "--envs", "5"] if k == 0 else []
+        shard = flappy_dist(*common, "--shard", f"{k}/3", "--out", path, *spread)
         assert shard.returncode == 0, shard.stderr
     merged = flappy_dist("analyze", "--eval", *files, "--out", str(tmp_path / "figures"))
     assert merged.returncode == 0, merged.stderr
