@@ -234,9 +234,12 @@ def evaluate(
 ) -> dict:
     """Play the episodes ``ids`` (in ``processes`` processes, each taking every processes-th
     one) and summarise them; the records are those of one process, merged in id order."""
-    play = dict(score_limit=score_limit, seed=seed)
-    play.update(
-        {"private_zone": private_zone, "envs": envs} if not reference else {"reference": True}
+    play = dict(
+        score_limit=score_limit,
+        seed=seed,
+        private_zone=private_zone,
+        envs=envs,
+        reference=reference,
     )
     if processes == 1:
         return summary(_play(model, list(ids), play, report))
@@ -244,10 +247,11 @@ def evaluate(
 
 
 def _play(model, ids, play: dict, report: Report | None) -> list[dict]:
-    play = dict(play)
-    if play.pop("reference", False):
-        return play_reference_episodes(model, ids, report=report, **play)
-    return play_episodes(model, ids, report=report, **play)
+    """``ids`` played as ``evaluate``'s arguments ``play`` say, in this process."""
+    limit, seed = play["score_limit"], play["seed"]
+    if play["reference"]:  # the released env has its own zone and plays one at a time
+        return play_reference_episodes(model, ids, limit, seed, report)
+    return play_episodes(model, ids, limit, seed, play["private_zone"], play["envs"], report)
 
 
 def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[dict]:
