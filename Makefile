@@ -22,7 +22,7 @@ FAULTS     ?= 40
 SEED       ?= 0
 
 .PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
-        run server actor learner stats eval play analyze plot tensorboard chaos soak \
+        run ablate server actor learner stats eval play analyze plot tensorboard chaos soak \
         k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -57,6 +57,13 @@ bench-env: install     ## env speed against the reference, on one core
 run: install           ## server (on PORT), ACTORS actors and a learner here, for MINUTES minutes (RESUME=RUN_DIR: go on with that run)
 	$(FD) run $(if $(RESUME),--resume $(RESUME),--config $(CONFIG)) --actors $(ACTORS) \
 	  --minutes $(MINUTES) --port $(PORT) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+
+# ablate: every variant of VARIANTS x SEEDS trained MINUTES each, one after another, then compared
+VARIANTS   ?= configs/ablations/cpu.yaml
+SEEDS      ?= 1
+ablate: install        ## VARIANTS (configs/ablations/cpu.yaml) x SEEDS, MINUTES each: a table of pipes per crash
+	$(FD) ablate --config $(CONFIG) --variants $(VARIANTS) --seeds $(SEEDS) --minutes $(MINUTES) \
+	  $(if $(RUN_DIR),--out $(RUN_DIR))
 
 server: install        ## the replay server on HOST:PORT
 	$(FD) server --config $(CONFIG) --host $(HOST) --port $(PORT)

@@ -3,8 +3,10 @@
 All envs share one replay writer: one insert stream per actor, whatever its env count, each
 env's episode sent in chunks of ``chunk_length`` steps. Inference is batched over the envs.
 The first ``warmup_steps`` env steps, and every step until the learner has published weights,
-take random actions; then actions are drawn from softmax(Q / temperature). Newer weights are
-looked for every ``param_pull_steps`` env steps.
+take random actions; then actions are drawn from softmax(Q / temperature), each env's
+temperature as ``actor.exploration`` says (agent/policy.py): with a ladder, this actor's envs
+take its rungs of the fleet's (``fleet``: actor K of N). Newer weights are looked for every
+``param_pull_steps`` env steps.
 A reporter thread tells the server every few seconds about the actor (name, envs, env steps,
 weights version) and the episodes it finished: ``flappy-dist stats`` shows the fleet.
 
@@ -25,7 +27,7 @@ import torch
 
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
-from flappy_dist.agent.policy import boltzmann, temperature
+from flappy_dist.agent.policy import boltzmann, fleet_rungs, ladder, temperature
 from flappy_dist.agent.weights import from_bytes
 from flappy_dist.config import Config
 from flappy_dist.env import FlappyBirdVectorEnv
@@ -46,10 +48,17 @@ class Actor:
         timeout: float = 30.0,  # to connect, and for every unary call
         log=print,
         security: Security | None = None,
+        fleet: tuple[int, int] = (0, 1),  # this actor is K of N (from 0): its ladder rungs
     ):
         self.address, self.config, self.timeout, self.log = address, config, timeout, log
         self.security = security
         self.envs = envs or config.actor.envs
+        # each env's temperature with a ladder (0: greedy); None: one that decays for all
+        self.temps = None
+        if config.actor.exploration == "ladder":
+            actor, actors = fleet
+            rungs = ladder(self.envs * actors, config.actor)
+            self.temps = rungs[fleet_rungs(self.envs, actor, actors)]
         self.seed = int(np.random.SeedSequence().entropy % 2**31) if seed is None else seed
         self.name = f"{socket.gethostname()}:{os.getpid()}"
         self.stop = threading.Event()
@@ -85,6 +94,7 @@ class Actor:
             cancel=self.stop,
             timeout=cfg.reconnect_timeout_s,
             name=self.name,
+            horizon=next(t for t in self.config.tables if t.name == cfg.table).signature.horizon,
         )
         env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
         obs, _ = env.reset(seed=self.seed)
@@ -115,7 +125,7 @@ class Actor:
                     if ended[i]:
                         writer.end_episode(env=i)
                         cause = infos["crash"][i] if terminated[i] else "limit"
-                        self._finish(int(infos["score"][i]), int(lengths[i]), cause)
+                        self._finish(int(infos["score"][i]), int(lengths[i]), cause, i)
                         lengths[i] = 0
                 starting = ended  # autoreset: these envs start anew at the next step
                 self.env_steps += int(playing.sum())
@@ -130,13 +140,22 @@ class Actor:
         except WriterCancelled:
             pass
 
-    def _finish(self, score: int, steps: int, cause: str) -> None:
+    def _temperatures(self):
+        """Each env's temperature now (an array with a ladder, else one for all)."""
+        if self.temps is not None:
+            return self.temps
+        return temperature(self.env_steps, self.config.actor)
+
+    def _finish(self, score: int, steps: int, cause: str, env: int) -> None:
+        temps = self._temperatures()
         episode = {
             "actor": self.name,
             "score": score,
             "steps": steps,
             "cause": cause,
             "param_version": self.version,
+            # the temperature env ``env`` plays at (at the episode's end, with a decay)
+            "exploration": float(temps if self.temps is None else temps[env]),
         }
         with self._report_lock:
             self._finished.append(episode)
@@ -148,7 +167,7 @@ class Actor:
             return rng.integers(0, 2, self.envs)
         with torch.no_grad():
             q = self.model(torch.from_numpy(memory.frames)).numpy()
-        return boltzmann(q, temperature(self.env_steps, cfg), rng)
+        return boltzmann(q, self._temperatures(), rng)
 
     def _pull(self, client: ReplayClient) -> None:
         try:
@@ -209,7 +228,13 @@ class Actor:
     def _log_progress(self, rate: float) -> None:
         scores = self.recent_scores
         recent = f"mean score {np.mean(scores):.1f}, max {max(scores)}" if scores else "none"
-        temp = temperature(self.env_steps, self.config.actor)
+        if self.temps is None:
+            temps = f"temperature {temperature(self.env_steps, self.config.actor):.3f}"
+        else:
+            greedy = int((self.temps == 0).sum())
+            warm = self.temps[self.temps > 0]
+            span = f"{warm.max():.3g} to {warm.min():.3g}" if len(warm) else "none"
+            temps = f"temperatures {span}, {greedy} envs greedy"
         writer = self.writer
         faults = (
             f"; {writer.reconnects} reconnects, {writer.resent} chunks resent, "
@@ -220,7 +245,7 @@ class Actor:
         self.log(
             f"actor {self.name}: {self.env_steps:,} env steps, {rate:,.0f}/s; "
             f"episodes {self.episodes_done:,} (last reported: {recent}); "
-            f"weights v{self.version}, temperature {temp:.3f}{faults}"
+            f"weights v{self.version}, {temps}{faults}"
         )
 
 
@@ -231,10 +256,11 @@ def run_actor(
     seed: int | None,
     timeout: float,
     security: Security | None = None,
+    fleet: tuple[int, int] = (0, 1),
 ) -> int:
     torch.set_num_threads(1)
     log = lambda line: print(line, flush=True)  # noqa: E731
-    actor = Actor(address, config, envs, seed, timeout, log, security)
+    actor = Actor(address, config, envs, seed, timeout, log, security, fleet)
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: actor.stop.set())
     print(f"actor {actor.name}: {actor.envs} envs, seed {actor.seed}, server {address}", flush=True)

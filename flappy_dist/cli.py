@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 
@@ -17,6 +18,16 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
     return value
 
 
@@ -179,7 +190,7 @@ def run_eval(args) -> int:
     import torch
 
     from flappy_dist.agent import WeightsError, load_model
-    from flappy_dist.evaluate import Progress, evaluate, shard_ids
+    from flappy_dist.evaluate import ALL_EPISODES, Progress, evaluate, shard_ids
 
     torch.set_num_threads(args.threads)
     problem = args.out and output_problem(args.out)
@@ -187,7 +198,7 @@ def run_eval(args) -> int:
         print(f"flappy-dist eval: {problem}", file=sys.stderr)
         return 2
     index, count = args.shard
-    ids = shard_ids(args.episodes, index, count)
+    ids = shard_ids(ALL_EPISODES if args.steps else args.episodes, index, count)
     if not ids:
         print(
             f"flappy-dist eval: shard {index}/{count} of {args.episodes} episodes is empty: "
@@ -207,7 +218,8 @@ def run_eval(args) -> int:
             args.envs,
             args.reference,
             args.processes,
-            Progress(len(ids), label),
+            Progress(len(ids), label, args.steps),
+            args.steps,
         )
     except (WeightsError, RuntimeError) as error:
         print(f"flappy-dist eval: {error}", file=sys.stderr)
@@ -218,7 +230,8 @@ def run_eval(args) -> int:
         "seed": args.seed,
         "score_limit": args.score_limit,
         "private_zone": 30 if args.reference else args.private_zone,
-        "total_episodes": args.episodes,
+        "total_episodes": None if args.steps else args.episodes,
+        "step_budget": args.steps,
         "shard": f"{index}/{count}",
         **result,
     }
@@ -234,15 +247,32 @@ def run_eval(args) -> int:
     else:
         crashes = ", ".join(f"{k} {v}" for k, v in result["crashes"].items() if v)
         part = f" (shard {index}/{count} of {args.episodes})" if count > 1 else ""
+        mean, median = result["mean_score"], result["median_score"]
+        ended = f"mean {mean:.1f} pipes, median {median:g}" if mean is not None else "none ended"
         print(
-            f"{args.checkpoint}: {result['episodes']} episodes{part}, mean "
-            f"{result['mean_score']:.1f} pipes, max {result['max_score']}, "
-            f"{result['steps']:,} steps; ended by: {crashes}"
+            f"{args.checkpoint}: {result['episodes']} episodes{part}, {ended}, max "
+            f"{result['max_score']}, {result['steps']:,} steps; ended by: {crashes}"
         )
-        print("scores:", " ".join(map(str, result["scores"])))
+        print(f"pipes per crash: {pipes_per_crash_text(result)}")
+        if len(result["scores"]) <= MAX_SCORES_SHOWN:
+            print("scores:", " ".join(map(str, result["scores"])))
         if args.out and not status:
             print(f"wrote {args.out}: every episode's record (flappy-dist analyze --eval)")
     return status
+
+
+MAX_SCORES_SHOWN = 200  # eval prints every score of at most this many episodes (--out: all)
+
+
+def pipes_per_crash_text(result: dict) -> str:
+    """'812.0 (95 %: 640 to 1,020; 4,060 pipes, 5 crashes)' from an eval result."""
+    ratio, (low, high) = result["pipes_per_crash"], result["pipes_per_crash_95"]
+    value = "no crash" if ratio is None else f"{ratio:,.1f}"
+    top = "no bound" if high is None else f"{high:,.0f}"
+    return (
+        f"{value} (95 %: {low:,.0f} to {top}; {result['pipes']:,} pipes, "
+        f"{result['crashes_total']:,} crashes)"
+    )
 
 
 def add_eval_parser(roles) -> None:
@@ -263,6 +293,13 @@ def add_eval_parser(roles) -> None:
     )
     evaluation.add_argument(
         "--episodes", type=positive_int, default=20, help="episodes to play (default 20)"
+    )
+    evaluation.add_argument(
+        "--steps",
+        type=positive_int,
+        help="instead of --episodes, a budget of env steps over all envs: episodes 0, 1, ... "
+        "until the budget is spent (those then running are cut short: cause budget), reported "
+        "as pipes per crash with a 95%% interval; which episodes fit depends on --envs",
     )
     evaluation.add_argument(
         "--score-limit",
@@ -374,7 +411,9 @@ def run_actor_command(args) -> int:
         return 2
     try:
         security = client_security(args)
-        return run_actor(args.server, config, args.envs, args.seed, args.timeout, security)
+        return run_actor(
+            args.server, config, args.envs, args.seed, args.timeout, security, args.fleet
+        )
     except ReplayError as error:
         print(f"flappy-dist actor: {error}", file=sys.stderr)
         return 1
@@ -399,7 +438,43 @@ def add_actor_parser(roles) -> None:
         help="seed of env 0 and of exploration (default: drawn at random and printed, so "
         "that replicas started alike play different games)",
     )
+    actor.add_argument(
+        "--fleet",
+        type=shard,
+        default=(0, 1),
+        metavar="K/N",
+        help="this actor is K (0 to N-1) of N actors of one size: with actor.exploration "
+        "ladder its envs take rungs K, K+N, ... of the fleet's ladder of N x envs "
+        "temperatures (default 0/1: this actor's envs span the whole ladder)",
+    )
     actor.set_defaults(run=run_actor_command)
+
+
+def add_budget_arguments(parser) -> None:
+    """--train-steps N or --minutes M: the learner's budget, which its schedules span."""
+    budget = parser.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--train-steps",
+        type=positive_int,
+        help="train for this many learner updates, the learning rate's cosine spanning them "
+        "(sets learner.train_steps=N, learner.train_minutes=null; default: the config's budget)",
+    )
+    budget.add_argument(
+        "--minutes",
+        type=positive_float,
+        help="train for this many minutes, whatever the machine's speed: the learning rate's "
+        "cosine spans them (sets learner.train_minutes=M, learner.train_steps=null; default: "
+        "the config's budget)",
+    )
+
+
+def budget_overrides(args) -> list[str]:
+    """The --set overrides that --train-steps or --minutes stand for."""
+    if args.train_steps is not None:
+        return [f"learner.train_steps={args.train_steps}", "learner.train_minutes=null"]
+    if args.minutes is not None:
+        return [f"learner.train_minutes={args.minutes:g}", "learner.train_steps=null"]
+    return []
 
 
 def run_learner_command(args) -> int:
@@ -411,6 +486,7 @@ def run_learner_command(args) -> int:
     from flappy_dist.learner import RunDirInUse, TableMismatch, pick_device, train
     from flappy_dist.replay.client import ReplayError
 
+    args.set += budget_overrides(args)
     config = load_config(args)
     if config is None:
         return 2
@@ -469,6 +545,7 @@ def add_learner_parser(roles) -> None:
         action="store_true",
         help="continue from the newest checkpoint in RUN_DIR/checkpoints",
     )
+    add_budget_arguments(learner)
     learner.set_defaults(run=run_learner_command)
 
 
@@ -476,8 +553,7 @@ def run_local(args) -> int:
     from flappy_dist.config import DEFAULT
     from flappy_dist.launch import launch
 
-    if args.train_steps is not None:
-        args.set.append(f"learner.train_steps={args.train_steps}")
+    args.set += budget_overrides(args)
     if args.resume:
         run_dir = pathlib.Path(args.resume)
         problem = None
@@ -517,9 +593,10 @@ def run_local(args) -> int:
         args.minutes,
         run_dir,
         args.eval_every_minutes,
-        args.eval_episodes,
+        args.eval_steps,
         args.port,
         resume=bool(args.resume),
+        seed=args.seed,
     )
 
 
@@ -542,15 +619,7 @@ def add_run_parser(roles) -> None:
         help="the server's port on 127.0.0.1, where `stats` looks by default (default 8000; "
         "0: any free port)",
     )
-    budget = local.add_mutually_exclusive_group()
-    budget.add_argument(
-        "--train-steps",
-        type=positive_int,
-        help="stop after this many learner updates (default: the config's learner.train_steps)",
-    )
-    budget.add_argument(
-        "--minutes", type=float, help="stop after this many minutes (default: no time limit)"
-    )
+    add_budget_arguments(local)
     local.add_argument("--run-dir", help="where the run's files go (default runs/YYYYMMDD-HHMMSS)")
     local.add_argument(
         "--resume",
@@ -567,13 +636,128 @@ def add_run_parser(roles) -> None:
         "best as RUN_DIR/best.pt (default 5; 0: never)",
     )
     local.add_argument(
-        "--eval-episodes",
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="seeds the actors' games: actor i plays from seed 100000 x SEED + 1000 x i "
+        "(default 0); the networks' seed is the config's learner.seed",
+    )
+    local.add_argument(
+        "--eval-steps",
         type=positive_int,
-        default=20,
-        help="greedy episodes per evaluation, score limit 1000 (default 20: 10 picked a "
-        "poor best.pt)",
+        default=60_000,
+        help="env steps per evaluation, over 16 greedy envs, score limit 1000: a fixed cost "
+        "(~20 s of one core), reported as pipes per crash (default 60000)",
     )
     local.set_defaults(run=run_local)
+
+
+def run_ablate(args) -> int:
+    from flappy_dist import ablate
+
+    variants = {}
+    try:
+        if args.variants:
+            variants.update(ablate.read_variants(pathlib.Path(args.variants)))
+    except ValueError as error:
+        print(f"flappy-dist ablate: {error}", file=sys.stderr)
+        return 2
+    for name, *sets in args.variant or []:
+        variants[name] = sets
+    common = list(args.set)  # the command's own --set: every variant's too
+    variants = {name: [*common, *sets] for name, sets in variants.items()}
+    if not variants:
+        print(
+            "flappy-dist ablate: give --variant NAME [KEY=VALUE ...] or --variants FILE",
+            file=sys.stderr,
+        )
+        return 2
+    for name, sets in variants.items():  # every variant's config checked before any run
+        args.set = [*sets, "learner.seed=0"]
+        if any("=" not in s for s in sets) or load_config(args) is None:
+            print(f"flappy-dist ablate: variant {name!r}: bad --set in {sets}", file=sys.stderr)
+            return 2
+    out = pathlib.Path(args.out or time_stamped_run_dir() + "-ablate")
+    taken = [n for n in variants for s in args.seeds if (out / ablate.run_dir_name(n, s)).exists()]
+    if taken:
+        print(
+            f"flappy-dist ablate: {out} already holds runs {taken}: give a fresh --out",
+            file=sys.stderr,
+        )
+        return 2
+    rows = ablate.ablate(
+        args.config or "cpu",
+        variants,
+        args.seeds,
+        args.minutes,
+        out,
+        args.eval_steps,
+        args.eval_every_minutes,
+        log=lambda line: print(line, flush=True),
+    )
+    print(ablate.table(rows))
+    try:
+        print(f"wrote {out / 'ablation.json'} and {ablate.plot(out, rows)}")
+    except RuntimeError as error:  # no matplotlib: the table and the JSON are there
+        print(f"wrote {out / 'ablation.json'}; no figure: {error}")
+    return 1 if any("error" in r for r in rows) else 0
+
+
+def add_ablate_parser(roles) -> None:
+    ablation = roles.add_parser(
+        "ablate",
+        help="train named variants of a config x seeds for the same minutes, one after "
+        "another, and compare their last checkpoints on one step budget",
+        description="Each variant is a list of --set overrides of --config. Every variant x "
+        "seed is a `flappy-dist run` of --minutes into OUT/VARIANT-sSEED, then its last "
+        "checkpoint plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
+        "Prints a table (pipes per crash with its 95% interval, mean, median, updates/s, env "
+        "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
+    )
+    add_config_arguments(ablation)
+    ablation.set_defaults(config=None)
+    ablation.add_argument(
+        "--variant",
+        nargs="+",
+        action="append",
+        metavar=("NAME", "KEY=VALUE"),
+        help="a variant: its name, then its --set overrides (none: the config as it is); "
+        "repeat for each, e.g. --variant base --variant n3 learner.n_step=3",
+    )
+    ablation.add_argument(
+        "--variants",
+        metavar="FILE.yaml",
+        help="variants from a YAML mapping of names to lists of KEY=VALUE "
+        "(configs/ablations/cpu.yaml), before any --variant",
+    )
+    ablation.add_argument(
+        "--seeds",
+        type=nonnegative_int,
+        nargs="+",
+        default=[1],
+        help="seeds of every variant: learner.seed and the actors' games (default 1)",
+    )
+    ablation.add_argument(
+        "--minutes",
+        type=positive_float,
+        default=10.0,
+        help="training minutes of each run (default 10)",
+    )
+    ablation.add_argument(
+        "--eval-steps",
+        type=positive_int,
+        default=200_000,
+        help="env steps of each run's final evaluation (default 200000: ~1 minute)",
+    )
+    ablation.add_argument(
+        "--eval-every-minutes",
+        type=positive_float,
+        default=2.0,
+        help="in-run evaluations (20,000 steps each) this often, for the curves and the "
+        "minutes to the first pipe (default 2)",
+    )
+    ablation.add_argument("--out", help="where the runs go (default runs/YYYYMMDD-HHMMSS-ablate)")
+    ablation.set_defaults(run=run_ablate)
 
 
 def time_stamped_run_dir() -> str:
@@ -1453,6 +1637,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_actor_parser(roles)
     add_learner_parser(roles)
     add_run_parser(roles)
+    add_ablate_parser(roles)
     add_plot_parser(roles)
     add_play_parser(roles)
     add_eval_parser(roles)

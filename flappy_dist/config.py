@@ -132,7 +132,7 @@ def _rate_limiter(value, where: str) -> RateLimiterConfig:
 
 
 def _signature(value, where: str) -> Signature:
-    value = _mapping(value, where, {"stacked", "stack", "fields"}, {"fields"})
+    value = _mapping(value, where, {"stacked", "stack", "horizon", "fields"}, {"fields"})
     fields = value["fields"]
     if not isinstance(fields, dict) or not fields:
         raise ConfigError(f"{where}.fields: expected a mapping of field names, got {fields!r}")
@@ -153,6 +153,7 @@ def _signature(value, where: str) -> Signature:
             tuple(parsed),
             stacked=value.get("stacked", "obs"),
             stack=_int(value.get("stack", 16), f"{where}.stack", 1),
+            horizon=_int(value.get("horizon", 1), f"{where}.horizon", 1),
         )
     except ValueError as error:
         raise ConfigError(f"{where}: {error}") from None
@@ -242,6 +243,18 @@ def _tables(data: dict, path) -> list[TableConfig]:
     if not isinstance(tables, list) or not tables:
         raise ConfigError(f"{path}: replay.tables: expected a list of tables, got {tables!r}")
     parsed = [_table(t, f"{path}: replay.tables[{i}]") for i, t in enumerate(tables)]
+    # The learner's table looks learner.n_step steps ahead (its items' horizon), whatever its
+    # signature says (a config with no learner section, a server's, may set the horizon).
+    learner = data.get("learner") if isinstance(data.get("learner"), dict) else {}
+    n_step, name = learner.get("n_step"), learner.get("table", "experience")
+    if isinstance(n_step, int) and not isinstance(n_step, bool) and n_step >= 1:
+        for i, table in enumerate(parsed):
+            if table.name == name:
+                try:
+                    signature = dataclasses.replace(table.signature, horizon=n_step)
+                except ValueError as error:
+                    raise ConfigError(f"{path}: learner.n_step: {error}") from None
+                parsed[i] = dataclasses.replace(table, signature=signature)
     names = [t.name for t in parsed]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: replay.tables: table names must differ, got {names}")
@@ -250,6 +263,7 @@ def _tables(data: dict, path) -> list[TableConfig]:
 
 PRIVATE_ZONES = (None, 0, 15, 30)
 REDUCTIONS = ("avg", "max", "last")
+EXPLORATIONS = ("decay", "ladder")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,9 +293,15 @@ class ActorConfig:
     private_zone: int | None = 15  # x of the paper's Equation (12); None: no penalty
     score_limit: int | None = None  # end (truncate) an episode at this many pipes; None: never
     warmup_steps: int = 1000  # env steps of random actions first (the paper: 1000 per actor)
-    temp_init: float = 0.5  # Boltzmann temperature at the start
-    temp_min: float = 0.01
-    temp_decay: float = 0.999999  # temperature factor per env step
+    # How each env's Boltzmann temperature is set (agent/policy.py): "decay", one for all of an
+    # actor's envs, temp_init x temp_decay per env step down to temp_min (the paper); "ladder",
+    # every env of the fleet its own for the whole run, geometric from temp_init down to
+    # temp_min, and the fleet's last ladder_greedy envs greedy.
+    exploration: str = "decay"
+    temp_init: float = 0.5  # Boltzmann temperature at the start (decay) or the hottest rung
+    temp_min: float = 0.01  # the floor (decay) or the coldest rung that is not greedy
+    temp_decay: float = 0.999999  # temperature factor per env step (decay)
+    ladder_greedy: int = 1  # envs of the fleet that play greedily (ladder)
     param_pull_steps: int = 400  # env steps between checks for newer weights
     chunk_length: int = 64  # steps per chunk sent to the replay server
     # Give up (exit 1, naming the server) once the server has been away, or its rate limiter
@@ -293,6 +313,9 @@ class ActorConfig:
         _positive(self, "envs", "param_pull_steps", "chunk_length", "reconnect_timeout_s")
         _one_of("private_zone", self.private_zone, PRIVATE_ZONES)
         _between("temp_decay", self.temp_decay, 0.0, 1.0)
+        _one_of("exploration", self.exploration, EXPLORATIONS)
+        if self.ladder_greedy < 0:
+            raise ValueError(f"ladder_greedy must be >= 0, got {self.ladder_greedy}")
         if not 0 < self.temp_min <= self.temp_init:
             raise ValueError(f"temp_min must be > 0 and <= temp_init, got {self.temp_min}")
         if self.score_limit is not None and self.score_limit < 1:
@@ -304,12 +327,23 @@ class LearnerConfig:
     """The train step of SPEC section 2 and how often the learner publishes and saves."""
 
     batch_size: int = 256
-    train_steps: int = 1_000_000  # the cosine schedule reaches 0 here; the learner stops
+    # The budget: the learner stops at train_steps updates or after train_minutes of training,
+    # whichever comes first (null: no such bound; one must be set). The learning rate's cosine
+    # spans it whatever the machine's speed. `run --minutes M` sets train_minutes=M and
+    # train_steps=null, `run --train-steps N` the other way round.
+    train_steps: int | None = 1_000_000
+    train_minutes: float | None = None
     learning_rate: float = 3e-4
     warmup_steps: int = 1000  # linear learning-rate warm-up, then cosine decay
     weight_decay: float = 1e-4  # AdamW; not on biases, LayerNorm or the position embedding
     global_clipnorm: float = 1.0
     gamma: float = 0.99
+    # n-step returns: the target sums n discounted rewards, then bootstraps gamma^n max Q of the
+    # state n steps on (1: the paper's 1-step target); the learner's table looks n steps ahead.
+    n_step: int = 1
+    # double DQN (arXiv 1509.06461): the online network picks the next action, the EMA network
+    # values it (false: the EMA network's max, as the paper)
+    double: bool = False
     tau: float = 0.005  # EMA (target network) step after every update
     publish_every_updates: int = 100  # updates between publications of the EMA weights
     checkpoint_every_updates: int = 5000  # updates between checkpoints (and one at the end)
@@ -326,16 +360,20 @@ class LearnerConfig:
     table: str = "experience"
 
     def __post_init__(self):
-        _positive(
-            self, "batch_size", "train_steps", "publish_every_updates", "checkpoint_every_updates"
-        )
+        _positive(self, "batch_size", "publish_every_updates", "checkpoint_every_updates")
+        if self.train_steps is None and self.train_minutes is None:
+            raise ValueError("give a budget: train_steps or train_minutes (or both)")
+        if self.train_steps is not None and self.train_steps < 1:
+            raise ValueError(f"train_steps must be >= 1 or null, got {self.train_steps}")
+        if self.train_minutes is not None and not self.train_minutes > 0:
+            raise ValueError(f"train_minutes must be > 0 or null, got {self.train_minutes}")
         _positive(self, "reconnect_timeout_s")
-        _positive(self, "log_every_updates", "prefetch", "threads")
+        _positive(self, "log_every_updates", "prefetch", "threads", "n_step")
         _one_of("device", self.device, ("auto", "cpu", "cuda"))
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)
-        if self.warmup_steps >= self.train_steps:
+        if self.train_steps is not None and self.warmup_steps >= self.train_steps:
             raise ValueError(
                 f"warmup_steps ({self.warmup_steps}) must be < train_steps ({self.train_steps})"
             )

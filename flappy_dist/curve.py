@@ -1,12 +1,14 @@
 """The learning curve of a run: the learner's newest checkpoint evaluated every few minutes.
 
-Each evaluation is a ``flappy-dist eval --json`` child process (greedy, ``episodes`` episodes,
-score limit 1000, private zone 15, seeds from EVAL_SEED up, which no config is tuned on); its
-result is one row of ``RUN_DIR/curve.csv``. The checkpoint under evaluation is copied first
-(the learner rotates its checkpoints); the one with the best mean so far becomes
-``RUN_DIR/best.pt``; a resumed run appends to the curve. When the run ends normally,
-``finish`` waits for the evaluation under way and evaluates the learner's last checkpoint too,
-with every other process stopped.
+Each evaluation is a ``flappy-dist eval --json`` child process on one core (greedy, a budget of
+``steps`` env steps over EVAL_ENVS envs, score limit 1000, private zone 15, seeds from EVAL_SEED
+up, which no config is tuned on): a fixed cost, whatever the bird, so that it never eats the
+run. Its result is one row of ``RUN_DIR/curve.csv``: pipes per crash and its 95 % interval, the
+pipes and crashes it counts, and the mean and max of the episodes that ended. The checkpoint
+under evaluation is copied first (the learner rotates its checkpoints); the one with the most
+pipes per crash so far becomes ``RUN_DIR/best.pt``; a resumed run appends to the curve. When
+the run ends normally, ``finish`` waits for the evaluation under way and evaluates the
+learner's last checkpoint too, with every other process stopped.
 """
 
 import csv
@@ -22,14 +24,35 @@ import time
 from flappy_dist.learner import newest_checkpoint
 
 EVAL_SEED = 1_000_000
+EVAL_ENVS = 16  # few envs: episodes long enough to meet what a strong bird meets
 SCORE_LIMIT = 1000
-FINISH_TIMEOUT_S = 900.0  # the longest a final evaluation may take (20 x 1000 pipes: ~2 min)
-COLUMNS = ("wall_s", "train_step", "env_steps", "mean_score", "max_score", "episodes", "checkpoint")
+FINISH_TIMEOUT_S = 900.0  # the longest a final evaluation may take
+COLUMNS = (
+    "wall_s",
+    "train_step",
+    "env_steps",
+    "pipes_per_crash",  # empty: no crash (more than pipes_per_crash_low)
+    "pipes_per_crash_low",  # its 95 % interval
+    "pipes_per_crash_high",  # empty: no upper bound (no crash)
+    "pipes",
+    "crashes",
+    "mean_score",  # of the episodes that ended (empty: none did)
+    "max_score",
+    "episodes",
+    "checkpoint",
+)
+
+
+def merit(row: dict) -> float:
+    """What best.pt is chosen by: pipes per crash; with no crash, more than any bird that
+    crashed (ranked among themselves by their pipes)."""
+    value = row["pipes_per_crash"]
+    return float(value) if value not in ("", None) else 1e12 + float(row["pipes"])
 
 
 class Curve:
-    def __init__(self, run_dir: pathlib.Path, every_s: float, episodes: int, log):
-        self.run_dir, self.every_s, self.episodes, self.log = run_dir, every_s, episodes, log
+    def __init__(self, run_dir: pathlib.Path, every_s: float, steps: int, log):
+        self.run_dir, self.every_s, self.steps, self.log = run_dir, every_s, steps, log
         self.path = run_dir / "curve.csv"
         self.start = time.monotonic()
         self.next_at = self.start + every_s
@@ -39,12 +62,18 @@ class Curve:
         self._running = None  # (process, row so far, checkpoint)
         if self.path.exists():  # a resumed run: go on with its curve, its clock and its best
             with open(self.path, newline="") as f:
-                rows = list(csv.DictReader(f))
+                reader = csv.DictReader(f)
+                rows = list(reader)
+            if tuple(reader.fieldnames or ()) != COLUMNS:  # a curve of an older version
+                older = self.path.with_name("curve-before.csv")
+                os.replace(self.path, older)
+                log(f"{self.path} has other columns: kept as {older}, a new curve begins")
+                rows = []
             if rows:
                 self.start -= float(rows[-1]["wall_s"])
-                self.best = max(float(r["mean_score"]) for r in rows)
+                self.best = max(merit(r) for r in rows)
                 self.evaluated = {r["checkpoint"] for r in rows}
-        else:
+        if not self.path.exists():
             with open(self.path, "w", newline="") as f:
                 csv.writer(f).writerow(COLUMNS)
 
@@ -103,8 +132,10 @@ class Curve:
                 "eval",
                 "--checkpoint",
                 str(candidate),
-                "--episodes",
-                str(self.episodes),
+                "--steps",
+                str(self.steps),
+                "--envs",
+                str(EVAL_ENVS),
                 "--score-limit",
                 str(SCORE_LIMIT),
                 "--seed",
@@ -124,20 +155,30 @@ class Curve:
         except json.JSONDecodeError:
             self.log(f"evaluation of {checkpoint} failed (exit {process.returncode})")
             return
+        ratio, (low, high) = result["pipes_per_crash"], result["pipes_per_crash_95"]
+        mean = result["mean_score"]
         row.update(
-            mean_score=round(result["mean_score"], 2),
+            pipes_per_crash="" if ratio is None else round(ratio, 2),
+            pipes_per_crash_low=round(low, 2),
+            pipes_per_crash_high="" if high is None else round(high, 2),
+            pipes=result["pipes"],
+            crashes=result["crashes_total"],
+            mean_score="" if mean is None else round(mean, 2),
             max_score=result["max_score"],
             episodes=result["episodes"],
             checkpoint=checkpoint.name,
         )
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([row[c] for c in COLUMNS])
-        if result["mean_score"] > self.best:
-            self.best = result["mean_score"]
+        if merit(row) > self.best:
+            self.best = merit(row)
             os.replace(self.run_dir / "evaluating.pt", self.run_dir / "best.pt")
+        shown = "no crash" if ratio is None else f"{ratio:.1f}"
         self.log(
-            f"eval at step {row['train_step']:,}: mean {result['mean_score']:.1f}, "
-            f"max {result['max_score']} pipes ({self.episodes} episodes); best {self.best:.1f}"
+            f"eval at step {row['train_step']:,}: {shown} pipes per crash (95 %: {low:.0f} to "
+            f"{'-' if high is None else f'{high:.0f}'}; {result['pipes']:,} pipes, "
+            f"{result['crashes_total']} crashes in {self.steps:,} steps), max "
+            f"{result['max_score']} pipes"
         )
 
     def close(self) -> None:

@@ -5,6 +5,12 @@ Episode k is seeded with seed + k on both, so it is the same game whatever else 
 (``shard_ids``) give each episode's result exactly as one process does. Each record holds the
 episode's number, pipes passed (``score``), ``steps``, what ended it (``cause``) and, for a
 crash, where the bird touched the obstacle (``contact``, FlappyBirdGame.contact).
+
+With a step budget (``steps``) episodes 0, 1, 2, ... are played until the envs together have
+taken that many steps; those still running then end with cause ``budget``. The measure of a
+strong bird is then **pipes per crash**: all pipes passed over all crashes (a bird's crashes
+come at a steady rate per pipe: scores are geometric, docs/analysis.md), with a 95 % interval
+from the Poisson count of crashes (``pipes_per_crash``).
 """
 
 import math
@@ -27,7 +33,9 @@ from flappy_dist.agent.weights import from_bytes, to_bytes
 from flappy_dist.env.flappy_bird_env import lidar_observation
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
 
-CAUSES = ("upper_pipe", "lower_pipe", "ground", "limit")
+CAUSES = ("upper_pipe", "lower_pipe", "ground", "limit", "budget")
+CRASHES = CAUSES[:3]
+ALL_EPISODES = 10**12  # the ids of a step budget: as many as the steps take
 # A matrix product over fewer rows than this takes another kernel on the CPU, whose bits differ
 # in the last place: batches are padded up to it so that a row's Q-values never depend on how
 # many episodes are played beside it.
@@ -64,9 +72,11 @@ def episode_rng(seed: int, episode: int) -> np.random.Generator:
     return seeding.np_random(seed + episode)[0]
 
 
-def _record(game: FlappyBirdGame, j: int, episode: int, steps: int, crash: int) -> dict:
+def _record(
+    game: FlappyBirdGame, j: int, episode: int, steps: int, crash: int, uncrashed: str = "limit"
+) -> dict:
     record = {"episode": episode, "score": int(game.score[j]), "steps": steps}
-    record["cause"] = CRASH_CAUSES[crash] if crash else "limit"
+    record["cause"] = CRASH_CAUSES[crash] if crash else uncrashed
     if crash:
         record["contact"] = game.contact(j, crash)
     return record
@@ -81,8 +91,11 @@ def play_episodes(
     private_zone: int | None = 15,
     envs: int = 64,
     report: Report | None = None,
+    steps: int | None = None,
 ) -> list[dict]:
-    """Play the episodes ``ids`` greedily on our game, ``envs`` at a time; records in id order."""
+    """Play the episodes ``ids`` greedily on our game, ``envs`` at a time, until they are done
+    or the envs have taken ``steps`` steps (then the running ones end, cause ``budget``);
+    records in id order."""
     model.eval()
     n = min(envs, len(ids))
     game = FlappyBirdGame(n, private_zone, score_limit)
@@ -113,6 +126,10 @@ def play_episodes(
         for j in playing[(terminated | truncated)[playing]]:
             records.append(_record(game, j, int(episode[j]), int(lengths[j]), int(crash[j])))
             start(j)
+        if steps is not None and total_steps >= steps:
+            for j in np.flatnonzero(active):
+                records.append(_record(game, j, int(episode[j]), int(lengths[j]), 0, "budget"))
+            active[:] = False
         now = time.monotonic()
         if report is not None and now - last_report >= 0.5:
             last_report = now
@@ -129,6 +146,7 @@ def play_reference_episodes(
     score_limit: int | None,
     seed: int = 0,
     report: Report | None = None,
+    steps: int | None = None,
 ) -> list[dict]:
     """The same on the authors' env (flappy-bird-gymnasium 0.4.0, private zone 30), one episode
     at a time. Its info has no crash cause: ours, and the contact, are found from its state."""
@@ -147,19 +165,23 @@ def play_reference_episodes(
     for k in ids:
         obs, info = env.reset(seed=seed + k)
         memory.reset(slice(None), _as_ours(obs)[None])
-        steps, terminated, truncated = 0, False, False
-        while not (terminated or truncated):
+        length, terminated, truncated, cut = 0, False, False, False
+        while not (terminated or truncated or cut):
             action = int(greedy(q_values(model, memory.frames))[0])
             obs, _, terminated, truncated, info = env.step(action)
             memory.push(_as_ours(obs)[None])
-            steps += 1
+            length += 1
+            cut = steps is not None and total_steps + length >= steps
             now = time.monotonic()
             if report is not None and now - last_report >= 0.5:
                 last_report = now
-                report(len(records), int(info["score"]), total_steps + steps)
-        total_steps += steps
+                report(len(records), int(info["score"]), total_steps + length)
+        total_steps += length
         game = _reference_game(env)
-        records.append(_record(game, 0, k, steps, int(game.crashes()[0]) if terminated else 0))
+        crash = int(game.crashes()[0]) if terminated else 0
+        records.append(_record(game, 0, k, length, crash, "budget" if cut else "limit"))
+        if cut:
+            break
     env.close()
     if report is not None:
         report(len(records), 0, total_steps)
@@ -184,14 +206,58 @@ def _reference_game(env) -> FlappyBirdGame:
     return game
 
 
+def pipes_per_crash(pipes: int, crashes: int) -> tuple[float | None, float, float | None]:
+    """pipes / crashes and its 95 % interval, from the exact Poisson interval of the crash
+    count (Garwood's; a square-root normal one past 200 crashes). None: no crash (infinite)."""
+    low, high = _poisson_interval(crashes)
+    return (
+        pipes / crashes if crashes else None,
+        pipes / high,
+        pipes / low if low > 0 else None,
+    )
+
+
+def _poisson_interval(count: int) -> tuple[float, float]:
+    """The 95 % interval of a Poisson mean from one count."""
+    if count > 200:
+        return (math.sqrt(count) - 0.98) ** 2, (math.sqrt(count + 1) + 0.98) ** 2
+
+    def at_most(c: int, mean: float) -> float:  # P(X <= c)
+        term = total = math.exp(-mean)
+        for k in range(1, c + 1):
+            term *= mean / k
+            total += term
+        return total
+
+    def solve(f, target: float) -> float:  # f falls from 1 to 0 as the mean grows
+        lo, hi = 0.0, 10.0 * count + 20.0
+        for _ in range(100):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if f(mid) > target else (lo, mid)
+        return (lo + hi) / 2
+
+    low = 0.0 if count == 0 else solve(lambda m: at_most(count - 1, m), 0.975)
+    return low, solve(lambda m: at_most(count, m), 0.025)
+
+
 def summary(records: list[dict]) -> dict:
-    scores = [r["score"] for r in records]
+    """Scores of the episodes that ended (by a crash or the score limit; those a step budget
+    cut short count in pipes per crash only), and pipes per crash over all of them."""
+    scores = [r["score"] for r in records if r["cause"] != "budget"]
+    pipes = int(sum(r["score"] for r in records))
+    crashes = sum(r["cause"] in CRASHES for r in records)
+    ratio, low, high = pipes_per_crash(pipes, crashes)
     return {
         "episodes": len(records),
         "scores": scores,
-        "mean_score": float(np.mean(scores)),
-        "max_score": int(max(scores)),
+        "mean_score": float(np.mean(scores)) if scores else None,
+        "median_score": float(np.median(scores)) if scores else None,
+        "max_score": int(max(r["score"] for r in records)),
         "steps": int(sum(r["steps"] for r in records)),
+        "pipes": pipes,
+        "crashes_total": crashes,
+        "pipes_per_crash": ratio,
+        "pipes_per_crash_95": [low, high],
         "crashes": {cause: sum(r["cause"] == cause for r in records) for cause in CAUSES},
         "per_episode": records,
     }
@@ -201,20 +267,26 @@ class Progress:
     """One self-rewriting line on stderr when it is a terminal: episodes done, the pipes of the
     longest running episode, steps per second and the time left at the rate so far."""
 
-    def __init__(self, total: int, label: str):
+    def __init__(self, total: int, label: str, steps: int | None = None):
+        """``total`` episodes, or a budget of ``steps``."""
         self.total, self.label, self.start = total, label, time.monotonic()
+        self.budget = steps
         self.enabled = sys.stderr.isatty()
 
     def __call__(self, done: int, longest: int, steps: int) -> None:
         if not self.enabled:
             return
         elapsed = time.monotonic() - self.start
-        eta = f"{_minutes(elapsed * (self.total - done) / done)} left" if done else "ETA ?"
+        if self.budget is not None:
+            share, count = steps / self.budget, f"{done} episodes"
+        else:
+            share, count = done / self.total, f"{done}/{self.total} episodes"
+        eta = f"{_minutes(elapsed * (1 - share) / share)} left" if share else "ETA ?"
         line = (
-            f"{self.label}: {done}/{self.total} episodes, longest running {longest:,} pipes, "
+            f"{self.label}: {count}, longest running {longest:,} pipes, "
             f"{steps:,} steps, {steps / max(elapsed, 1e-9):,.0f} steps/s, {eta}"
         )
-        print(f"\r{line:<100}", end="\n" if done == self.total else "", file=sys.stderr, flush=True)
+        print(f"\r{line:<100}", end="\n" if share >= 1 else "", file=sys.stderr, flush=True)
 
 
 def _minutes(seconds: float) -> str:
@@ -231,27 +303,32 @@ def evaluate(
     reference: bool = False,
     processes: int = 1,
     report: Report | None = None,
+    steps: int | None = None,
 ) -> dict:
     """Play the episodes ``ids`` (in ``processes`` processes, each taking every processes-th
-    one) and summarise them; the records are those of one process, merged in id order."""
+    one; with a step budget ``steps``, each process an equal share of it) and summarise them;
+    the records are those of one process, merged in id order. ``ids`` may be a range of
+    ALL_EPISODES with a step budget."""
     play = dict(
         score_limit=score_limit,
         seed=seed,
         private_zone=private_zone,
         envs=envs,
         reference=reference,
+        steps=None if steps is None else math.ceil(steps / processes),
     )
     if processes == 1:
-        return summary(_play(model, list(ids), play, report))
-    return summary(_play_in_processes(model, list(ids), play, processes, report))
+        return summary(_play(model, ids, play, report))
+    return summary(_play_in_processes(model, ids, play, processes, report))
 
 
 def _play(model, ids, play: dict, report: Report | None) -> list[dict]:
     """``ids`` played as ``evaluate``'s arguments ``play`` say, in this process."""
-    limit, seed = play["score_limit"], play["seed"]
+    limit, seed, steps = play["score_limit"], play["seed"], play["steps"]
     if play["reference"]:  # the released env has its own zone and plays one at a time
-        return play_reference_episodes(model, ids, limit, seed, report)
-    return play_episodes(model, ids, limit, seed, play["private_zone"], play["envs"], report)
+        return play_reference_episodes(model, ids, limit, seed, report, steps)
+    zone, envs = play["private_zone"], play["envs"]
+    return play_episodes(model, ids, limit, seed, zone, envs, report, steps)
 
 
 def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[dict]:

@@ -14,10 +14,11 @@ a row (none running STABLE_S between), or exits 2 (a usage or config error), sto
 ``resume=True`` continues a stopped run from its directory: its config, the server's and the
 learner's checkpoints, its curve.
 
-The run ends when the learner has done its train steps (it tells the actors to stop), when
-``minutes`` have passed, or on Ctrl-C/SIGTERM: then the learner is stopped first (it writes a
-checkpoint), the actors next, the server last (it writes one too). Unless the run failed or
-was interrupted, the last checkpoint is then evaluated for curve.csv.
+The run ends when the learner has spent its budget (``learner.train_steps`` or
+``train_minutes``: it tells the actors to stop), on Ctrl-C/SIGTERM, or, should the learner not
+finish by itself, ``minutes`` plus LEARNER_GRACE_S after the start: then the learner is stopped
+first (it writes a checkpoint), the actors next, the server last (it writes one too). Unless
+the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv.
 """
 
 import collections
@@ -41,6 +42,9 @@ STABLE_S = 60.0  # a child running this long since its start has recovered: its 
 MAX_BACKOFF_S = 30.0
 USAGE_ERROR = 2  # a child that exits with it would fail again: not restarted
 SERVER_CHECKPOINT_EVERY_S = 60.0  # when the config sets no replay.checkpoint_every_s
+# A learner with a budget of M minutes of training finishes by itself a little after M
+# minutes of the run (its start, the actors' warm-up); past this much more the run stops it.
+LEARNER_GRACE_S = 120.0
 
 
 def free_port() -> int:
@@ -109,14 +113,16 @@ def launch(
     minutes: float | None,
     run_dir,
     eval_every_minutes: float = 5.0,
-    eval_episodes: int = 20,
+    eval_steps: int = 60_000,
     port: int = 8000,
     log=print,
     resume: bool = False,
+    seed: int = 0,
 ) -> int:
-    """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is evaluated
-    on ``eval_episodes`` episodes into RUN_DIR/curve.csv (see curve.py). The server listens on
-    127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats`` finds it by default.
+    """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is
+    evaluated on a budget of ``eval_steps`` env steps into RUN_DIR/curve.csv (see curve.py).
+    The server listens on 127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats``
+    finds it by default. Actor i plays from seed 100000 ``seed`` + 1000 i.
     ``resume``: continue the run of ``run_dir`` (``config`` is then its config.yaml)."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -143,15 +149,17 @@ def launch(
             learner.again = learn + ["--resume"]
             children.append(learner)
             for i in range(actors):
-                act = ["actor", "--server", address, "--config", config, "--seed"]
-                actor = Child(f"actor-{i}", [*act, str(1000 * i)], log_dir, resume)
+                act = ["actor", "--server", address, "--config", config]
+                act += ["--fleet", f"{i}/{actors}", "--seed"]
+                actor_seed = 100_000 * seed + 1000 * i
+                actor = Child(f"actor-{i}", [*act, str(actor_seed)], log_dir, resume)
                 children.append(actor)
             log(
                 f"run {run_dir}{' resumed' if resume else ''}: server {address}, {actors} actors, "
                 f"learner; logs in {log_dir}"
             )
             curve = (
-                Curve(run_dir, 60 * eval_every_minutes, eval_episodes, log)
+                Curve(run_dir, 60 * eval_every_minutes, eval_steps, log)
                 if eval_every_minutes
                 else None
             )
@@ -198,7 +206,7 @@ def _also_into(path, log):
 def _watch(client, children, learner, minutes, stop, curve, log) -> str:
     """Supervise and show progress until the run should end; say why it ended ("" if the
     learner finished)."""
-    deadline = None if minutes is None else time.monotonic() + 60 * minutes
+    deadline = None if minutes is None else time.monotonic() + 60 * minutes + LEARNER_GRACE_S
     history: collections.deque = collections.deque()  # (time, info) of the last RATE_WINDOW_S
     interactive = sys.stdout.isatty()
     last_line = last_poll = 0.0
@@ -276,7 +284,7 @@ def _restarts(children) -> str:
 
 
 def _time_up(minutes: float | None) -> str | None:
-    return None if minutes is None else f"{minutes:g} minutes are up"
+    return None if minutes is None else f"{minutes:g} minutes (and {LEARNER_GRACE_S:g} s) are up"
 
 
 def _progress_line(info, then: float, before) -> str:

@@ -1,17 +1,20 @@
 """The learner: trains the motion transformer on sampled batches, publishes its EMA weights.
 
-The train step (SPEC section 2): Q(s, a) of the online network against the 1-step target
-r + gamma (1 - terminal) max_a' Q_ema(s', a'), LogCosh loss, AdamW (no weight decay on biases,
-LayerNorm or the position embedding), global gradient-norm clip, linear warm-up then cosine
-decay to 0 at ``train_steps``; after every step the EMA network moves ``tau`` towards the
-online one. The EMA network is what actors play with: it is published every
-``publish_every_updates``, with metadata ``train_step`` and, once ``train_steps`` are done,
+The train step (SPEC section 2): Q(s, a) of the online network against the n-step target
+sum_k gamma^k r_{t+k} + gamma^n max_a' Q_ema(s_{t+n}, a'), which stops at the first terminal
+step (``n_step`` 1: the paper's r + gamma (1 - terminal) max_a' Q_ema(s', a')); with ``double``
+the online network picks a' and the EMA network values it. LogCosh loss, AdamW (no weight
+decay on biases, LayerNorm or the position embedding), global gradient-norm clip, linear
+warm-up then cosine decay to 0 at the end of the budget (``train_steps`` updates or
+``train_minutes`` of training, whichever comes first); after every step the EMA network moves
+``tau`` towards the online one. The EMA network is what actors play with: it is published
+every ``publish_every_updates``, with metadata ``train_step`` and, once the budget is spent,
 ``stop=1``.
 
-A checkpoint holds both networks, the optimizer, the scheduler, the step and torch's RNG
-state, so ``--resume`` continues exactly where the run stopped. SIGTERM/SIGINT end the run
-after the current update with a checkpoint (actors are not told to stop: a resumed learner
-finds them still playing).
+A checkpoint holds both networks, the optimizer, the step, the training time so far and
+torch's RNG state, so ``--resume`` continues exactly where the run stopped (a time budget
+goes on from the time trained so far). SIGTERM/SIGINT end the run after the current update
+with a checkpoint (actors are not told to stop: a resumed learner finds them still playing).
 """
 
 import copy
@@ -49,12 +52,28 @@ def log_cosh(x: torch.Tensor) -> torch.Tensor:
     return x + F.softplus(-2.0 * x) - math.log(2.0)
 
 
-def learning_rate_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
+def learning_rate_factor(step: int, warmup: int, progress: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``progress`` 1 (how far
+    through the budget the run is, after its warm-up)."""
     if step < warmup:
         return (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
-    return 0.5 * (1.0 + math.cos(math.pi * progress))
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def n_step_target(
+    reward: torch.Tensor, terminal: torch.Tensor, next_q: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """sum_k gamma^k r_k over the steps up to and including the first terminal one, plus
+    gamma^n next_q if none of the n steps was terminal. ``reward``, ``terminal``: (B, n), or
+    (B,) for n = 1; ``next_q``: (B,), the value of the state n steps on."""
+    if reward.dim() == 1:
+        reward, terminal = reward[:, None], terminal[:, None]
+    n = reward.shape[1]
+    alive = torch.cumprod(1.0 - terminal, dim=1)  # no terminal among steps 0..k
+    returns = reward[:, 0]
+    for k in range(1, n):  # the steps after a terminal one count nothing
+        returns = returns + gamma**k * alive[:, k - 1] * reward[:, k]
+    return returns + gamma**n * alive[:, -1] * next_q
 
 
 def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
@@ -97,13 +116,36 @@ class Learner:
                 {"params": kept, "weight_decay": 0.0},
             ],
             lr=cfg.learning_rate,
-        )
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer,
-            lambda step: learning_rate_factor(step, cfg.warmup_steps, cfg.train_steps),
+            foreach=True,  # one kernel per operation over all parameters, not one per tensor
         )
         self.step = 0
+        self.trained_s = 0.0  # time spent training (the clock of a train_minutes budget)
         self.version = 0  # of the last weights published
+
+    def progress(self) -> float:
+        """How far through its budget the run is: 1 when done (steps or time, whichever is
+        further)."""
+        cfg = self.config.learner
+        done = 0.0
+        if cfg.train_steps is not None:
+            done = self.step / cfg.train_steps
+        if cfg.train_minutes is not None:
+            done = max(done, self.trained_s / (60.0 * cfg.train_minutes))
+        return done
+
+    def done(self) -> bool:
+        return self.progress() >= 1.0
+
+    def learning_rate(self) -> float:
+        """The rate of the next update: warm-up, then a cosine over the rest of the budget."""
+        cfg = self.config.learner
+        after_warmup = 0.0
+        if cfg.train_steps is not None:
+            after_warmup = (self.step - cfg.warmup_steps) / (cfg.train_steps - cfg.warmup_steps)
+        if cfg.train_minutes is not None:
+            after_warmup = max(after_warmup, self.trained_s / (60.0 * cfg.train_minutes))
+        factor = learning_rate_factor(self.step, cfg.warmup_steps, after_warmup)
+        return cfg.learning_rate * factor
 
     def train_step(self, batch: dict) -> dict[str, float]:
         cfg = self.config.learner
@@ -113,28 +155,46 @@ class Learner:
         action = torch.as_tensor(batch["action"], device=to).long()
         reward = torch.as_tensor(batch["reward"], device=to).float()
         terminal = torch.as_tensor(batch["terminal"], device=to).float()
+        if action.dim() > 1:  # an n-step batch: the action of its first step
+            action = action[:, 0]
         self.model.train()
         with torch.autocast(to.type, torch.bfloat16, enabled=cfg.bf16):
             q = self.online(obs).gather(1, action[:, None])[:, 0].float()
             with torch.no_grad():
-                next_q = self.target(next_obs).amax(dim=1).float()
-        target = reward + cfg.gamma * (1.0 - terminal) * next_q
+                next_values = self.target(next_obs).float()
+                if cfg.double:  # the online network's choice, the EMA network's value of it
+                    choice = self.online(next_obs).argmax(dim=1, keepdim=True)
+                    next_q = next_values.gather(1, choice)[:, 0]
+                else:
+                    next_q = next_values.amax(dim=1)
+        target = n_step_target(reward, terminal, next_q, cfg.gamma)
         loss = log_cosh(target - q).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.global_clipnorm)
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            self.model.parameters(), cfg.global_clipnorm, foreach=True
+        )
+        rate = self.learning_rate()
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate
         self.optimizer.step()
-        self.scheduler.step()
         with torch.no_grad():
-            for ema, online in zip(self.ema.parameters(), self.model.parameters(), strict=True):
-                ema.lerp_(online, cfg.tau)
+            torch._foreach_lerp_(self._ema_parameters, self._online_parameters, cfg.tau)
         self.step += 1
         return {
             "loss": loss.item(),
             "q_mean": q.mean().item(),
             "grad_norm": grad_norm.item(),
-            "learning_rate": self.scheduler.get_last_lr()[0],
+            "learning_rate": rate,
         }
+
+    @property
+    def _ema_parameters(self) -> list[torch.Tensor]:
+        return list(self.ema.parameters())
+
+    @property
+    def _online_parameters(self) -> list[torch.Tensor]:
+        return list(self.model.parameters())
 
     def published_weights(self) -> bytes:
         return to_bytes(self.ema)
@@ -144,8 +204,8 @@ class Learner:
             **model_record(self.ema),  # "policy": what eval and the actors play with
             "online": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
             "step": self.step,
+            "trained_s": self.trained_s,
             "version": self.version,
             "torch_rng": torch.get_rng_state(),
             "config": dataclasses.asdict(self.config.learner),
@@ -155,8 +215,8 @@ class Learner:
         self.ema.load_state_dict(state["policy"])
         self.model.load_state_dict(state["online"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.version = state["step"], state["version"]
+        self.trained_s = state.get("trained_s", 0.0)  # checkpoints before time budgets: none
         torch.set_rng_state(state["torch_rng"])
 
     def save(self, folder: pathlib.Path) -> pathlib.Path:
@@ -180,27 +240,45 @@ def load_checkpoint(path: pathlib.Path) -> dict:
     return torch.load(path, weights_only=True, map_location="cpu")
 
 
+def budget_text(config) -> str:
+    """The learner's budget in words: '200,000 updates', '20 minutes' or both."""
+    parts = []
+    if config.train_steps is not None:
+        parts.append(f"{config.train_steps:,} updates")
+    if config.train_minutes is not None:
+        parts.append(f"{config.train_minutes:g} minutes")
+    return " or ".join(parts)
+
+
 class Progress:
     """Console line and TensorBoard scalars every ``log_every_updates``."""
 
-    def __init__(self, run_dir: pathlib.Path, total: int, table: str, log):
+    def __init__(self, run_dir: pathlib.Path, budget: str, table: str, log):
         from torch.utils.tensorboard import SummaryWriter
 
         self.board = SummaryWriter(str(run_dir / "tensorboard"))
-        self.total, self.table, self.log = total, table, log
-        self.start_time, self.start_step = time.monotonic(), None
+        self.budget, self.table, self.log = budget, table, log
+        self.start_time, self.start_step, self.start_progress = time.monotonic(), None, 0.0
         self.last_time, self.last_step, self.last_reported = time.monotonic(), 0, 0
 
     def update(
-        self, step: int, metrics: dict, info, batch_size: int, version: int, retries: int = 0
+        self,
+        step: int,
+        progress: float,
+        metrics: dict,
+        info,
+        batch_size: int,
+        version: int,
+        retries: int = 0,
     ) -> None:
         now = time.monotonic()
         if self.start_step is None:
-            self.start_time, self.start_step = now, step
+            self.start_time, self.start_step, self.start_progress = now, step, progress
             self.last_time, self.last_step = now, step
             return
         rate = (step - self.last_step) / max(now - self.last_time, 1e-9)
-        overall = (step - self.start_step) / max(now - self.start_time, 1e-9)
+        # budget done per second since this process began
+        overall = (progress - self.start_progress) / max(now - self.start_time, 1e-9)
         self.last_time, self.last_step = now, step
         scalars = {
             **metrics,
@@ -221,10 +299,10 @@ class Progress:
         scalars["env_steps"] = table.inserts
         for name, value in scalars.items():
             self.board.add_scalar(name, value, step)
-        eta = (self.total - step) / overall if overall > 0 else float("inf")
+        eta = (1.0 - progress) / overall if overall > 0 else float("inf")
         score = f"{scalars['actor_mean_score']:.1f}" if scores else "-"
         self.log(
-            f"learner: step {step:,}/{self.total:,} ({100 * step / self.total:.1f}%), "
+            f"learner: step {step:,} ({100 * progress:.1f}% of {self.budget}), "
             f"{rate:,.1f} updates/s, loss {metrics['loss']:.4f}, mean Q {metrics['q_mean']:.3f}, "
             f"lr {metrics['learning_rate']:.2e}, table {table.size:,} items, "
             f"env steps {table.inserts:,}, actors' mean score {score}, ETA {_duration(eta)}"
@@ -253,16 +331,19 @@ def check_table(info, config: Config, address: str) -> None:
             f"the server at {address} has no table {name!r} (its tables: "
             f"{[t.name for t in info.tables]}): start it with the learner's config"
         )
-    if (theirs.stack, theirs.stacked, dict(theirs.fields)) != (
+    horizon = theirs.horizon or 1  # 0 from servers that predate n-step tables
+    if (theirs.stack, horizon, theirs.stacked, dict(theirs.fields)) != (
         mine.stack,
+        mine.horizon,
         mine.stacked,
         mine.described(),
     ):
         raise TableMismatch(
-            f"table {name!r} at {address} stacks {theirs.stack} steps of {theirs.stacked!r} with "
-            f"fields {dict(theirs.fields)}; this learner's config has {mine.stack} of "
-            f"{mine.stacked!r} (model.frames {config.model.frames}) with {mine.described()}: "
-            "give the server and the learner the same --config"
+            f"table {name!r} at {address} stacks {theirs.stack} steps of {theirs.stacked!r}, "
+            f"{horizon} ahead, with fields {dict(theirs.fields)}; this learner's config has "
+            f"{mine.stack} of {mine.stacked!r} (model.frames {config.model.frames}), "
+            f"{mine.horizon} ahead (learner.n_step), with {mine.described()}: give the server "
+            "and the learner the same --config"
         )
 
 
@@ -298,13 +379,14 @@ def train(
                 f"{dataclasses.asdict(config.model)}: resume with the run's own config "
                 "(RUN_DIR/config.yaml after `flappy-dist run`), or use a fresh --run-dir"
             )
-        if state["step"] >= cfg.train_steps:
-            raise RunDirInUse(
-                f"the run in {run_dir} finished at step {state['step']:,} (learner.train_steps "
-                f"{cfg.train_steps:,}): raise it (--set learner.train_steps=N) to train on, or "
-                "use a fresh --run-dir"
-            )
         learner.load_state(state)
+        if learner.done():
+            raise RunDirInUse(
+                f"the run in {run_dir} finished at step {state['step']:,} after "
+                f"{learner.trained_s / 60:.1f} minutes of training (its budget: "
+                f"{budget_text(cfg)}): raise learner.train_steps or learner.train_minutes "
+                "(--set learner.train_steps=N) to train on, or use a fresh --run-dir"
+            )
         log(f"learner: resumed from {path} at step {learner.step:,}")
     elif path is not None:  # its checkpoints would be mixed with, and pruned with, ours
         raise RunDirInUse(
@@ -328,11 +410,16 @@ def train(
             return open_learner_sampler(client, cfg, learner.device, SAMPLE_TIMEOUT_S)
 
         publish()
-        progress = Progress(run_dir, cfg.train_steps, cfg.table, log)
+        progress = Progress(run_dir, budget_text(cfg), cfg.table, log)
         sampler = open_sampler()
         waited = 0.0
+        clock = None  # the training time runs from the first batch on
         try:
-            while learner.step < cfg.train_steps and not stop.is_set():
+            while not learner.done() and not stop.is_set():
+                if clock is not None:
+                    now = time.monotonic()
+                    learner.trained_s += now - clock
+                    clock = now
                 try:
                     batch = sampler.poll(POLL_S)
                 except ReplayError as error:  # the stream broke: open another once back
@@ -350,6 +437,7 @@ def train(
                     continue
                 waited = 0.0
                 retry.succeeded()
+                clock = clock or time.monotonic()
                 metrics = learner.train_step(batch)
                 if learner.step % cfg.publish_every_updates == 0:
                     publish()
@@ -358,7 +446,13 @@ def train(
                 if learner.step % cfg.log_every_updates == 0 or learner.step == 1:
                     info = retry.call(client.server_info, what="ServerInfo")
                     progress.update(
-                        learner.step, metrics, info, cfg.batch_size, learner.version, retry.retries
+                        learner.step,
+                        learner.progress(),
+                        metrics,
+                        info,
+                        cfg.batch_size,
+                        learner.version,
+                        retry.retries,
                     )
         except ReplayError:  # the server stayed away: keep what was learnt
             log(f"learner: checkpoint {learner.save(folder)} before giving up")
@@ -366,11 +460,11 @@ def train(
         finally:
             sampler.close()
             progress.close()
-        done = learner.step >= cfg.train_steps
+        done = learner.done()
         path = learner.save(folder)  # first: the one thing a stop must not lose
         publish(stopping=done)
         log(
-            f"learner: {'finished' if done else 'stopped'} at step {learner.step:,}; "
-            f"checkpoint {path}"
+            f"learner: {'finished' if done else 'stopped'} at step {learner.step:,} after "
+            f"{learner.trained_s / 60:.1f} minutes of training; checkpoint {path}"
         )
     return learner

@@ -19,6 +19,7 @@ replay:
       rate_limiter: {rate_limiter}
       signature:
         stack: 4
+        horizon: {horizon}
         fields:
           obs: {{dtype: float32, shape: [180]}}
           action: {{dtype: int64}}
@@ -34,10 +35,18 @@ class ServerProcess:
     started: list["ServerProcess"] = []
 
     def __init__(
-        self, tmp_path, max_size=10_000, rate_limiter="{min_size_to_sample: 1}", *args, port=None
+        self,
+        tmp_path,
+        max_size=10_000,
+        rate_limiter="{min_size_to_sample: 1}",
+        *args,
+        port=None,
+        horizon=1,
     ):
         config = tmp_path / "replay.yaml"
-        config.write_text(SMALL_CONFIG.format(max_size=max_size, rate_limiter=rate_limiter))
+        config.write_text(
+            SMALL_CONFIG.format(max_size=max_size, rate_limiter=rate_limiter, horizon=horizon)
+        )
         self.port = port or free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.process = subprocess.Popen(

@@ -386,16 +386,25 @@ def test_play_writes_a_gif_of_the_episode(tmp_path):
 
 
 def test_plot_renders_the_curve_and_names_a_missing_one(tmp_path):
+    from flappy_dist.curve import COLUMNS
+
     (tmp_path / "curve.csv").write_text(
-        "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint\n"
-        "300,1000,9000,0.0,0,10,learner-000001000.pt\n"
-        "600,2000,18000,4.5,12,10,learner-000002000.pt\n"
+        ",".join(COLUMNS) + "\n"
+        "300,1000,9000,,0.0,,0,0,0.0,0,40,learner-000001000.pt\n"
+        "600,2000,18000,4.5,1.5,11.2,45,10,4.5,12,26,learner-000002000.pt\n"
+        "900,3000,27000,,180.5,,680,0,,231,16,learner-000003000.pt\n"  # no crash
     )
     result = flappy_dist("plot", str(tmp_path))
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     missing = flappy_dist("plot", str(tmp_path / "nowhere"))
     assert missing.returncode == 1 and "no such file" in missing.stderr
+    (tmp_path / "curve.csv").write_text(  # a curve of an older version
+        "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint\n"
+        "300,1000,9000,0.0,0,10,learner-000001000.pt\n"
+    )
+    older = flappy_dist("plot", str(tmp_path))
+    assert older.returncode == 1 and "no pipes_per_crash column" in older.stderr
 
 
 def test_make_play_uses_the_shipped_model_which_flies(tmp_path):

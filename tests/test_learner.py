@@ -1,5 +1,6 @@
 """The learner's train step and checkpoints: the loss, the schedule, an exact resume."""
 
+import copy
 import math
 import subprocess
 import sys
@@ -44,10 +45,35 @@ def test_log_cosh_is_stable_and_right():
 
 
 def test_learning_rate_warms_up_linearly_then_decays_to_zero():
-    assert learning_rate_factor(0, 10, 110) == pytest.approx(0.1)
-    assert learning_rate_factor(9, 10, 110) == pytest.approx(1.0)
-    assert learning_rate_factor(60, 10, 110) == pytest.approx(0.5)
-    assert learning_rate_factor(110, 10, 110) == pytest.approx(0.0)
+    assert learning_rate_factor(0, 10, 0.0) == pytest.approx(0.1)
+    assert learning_rate_factor(9, 10, 0.0) == pytest.approx(1.0)
+    assert learning_rate_factor(60, 10, 0.5) == pytest.approx(0.5)
+    assert learning_rate_factor(110, 10, 1.0) == pytest.approx(0.0)
+    assert learning_rate_factor(110, 10, 1.5) == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    "budget, at, rate, progress",
+    [
+        # a step budget: warm-up over 10 steps, then the cosine over the other 100
+        (["learner.train_steps=110"], (0, 0.0), 0.1, 0.0),
+        (["learner.train_steps=110"], (60, 1e6), 0.5, 60 / 110),  # time does not count
+        (["learner.train_steps=110"], (110, 0.0), 0.0, 1.0),
+        # a time budget: the cosine spans the minutes, whatever the steps
+        (["learner.train_steps=null", "learner.train_minutes=2"], (5, 0.0), 0.6, 0.0),
+        (["learner.train_steps=null", "learner.train_minutes=2"], (10**6, 60.0), 0.5, 0.5),
+        (["learner.train_steps=null", "learner.train_minutes=2"], (20, 120.0), 0.0, 1.0),
+        # both: whichever is further along
+        (["learner.train_steps=110", "learner.train_minutes=2"], (60, 90.0), 0.1464, 0.75),
+    ],
+)
+def test_the_schedule_spans_the_budget_in_steps_or_minutes(budget, at, rate, progress):
+    config = load("tests/tiny.yaml", ["learner.learning_rate=1.0", *budget])
+    learner = Learner(config, torch.device("cpu"))
+    learner.step, learner.trained_s = at
+    assert learner.learning_rate() == pytest.approx(rate, abs=1e-4)
+    assert learner.progress() == pytest.approx(progress)
+    assert learner.done() == (progress >= 1.0)
 
 
 def test_no_weight_decay_on_biases_norms_and_position():
@@ -67,6 +93,83 @@ def test_the_train_step_learns_a_fixed_target():
     for _ in range(300):
         last = learner.train_step(batch)["loss"]
     assert last < 0.2 * first
+
+
+def hand_step(learner, batch, n_step: int = 1, double: bool = False):
+    """One train step written out from the definitions, on copies of the learner's networks:
+    the loss, the online network's gradient after the global clip, the EMA network after."""
+    cfg = learner.config.learner
+    online, ema = copy.deepcopy(learner.model), copy.deepcopy(learner.ema)
+    obs, next_obs = torch.as_tensor(batch["obs"]), torch.as_tensor(batch["next_obs"])
+    rewards = np.asarray(batch["reward"], np.float64).reshape(len(obs), n_step)
+    terminals = np.asarray(batch["terminal"]).reshape(len(obs), n_step)
+    actions = np.asarray(batch["action"]).reshape(len(obs), -1)[:, 0]
+    with torch.no_grad():
+        next_values = ema(next_obs).double().numpy()
+        choices = online(next_obs).argmax(1).numpy() if double else next_values.argmax(1)
+    targets = []
+    for i in range(len(obs)):  # sum_k gamma^k r_k up to the first terminal, else bootstrap
+        y, discount = 0.0, 1.0
+        for k in range(n_step):
+            y += discount * rewards[i, k]
+            discount *= cfg.gamma
+            if terminals[i, k]:
+                break
+        else:
+            y += discount * next_values[i, choices[i]]
+        targets.append(y)
+    q = online(obs)[torch.arange(len(obs)), torch.as_tensor(actions)]
+    x = torch.tensor(targets, dtype=torch.float64) - q.double()
+    loss = torch.log(torch.cosh(x)).mean()
+    loss.backward()
+    grads = [p.grad.double() for p in online.parameters()]
+    norm = torch.sqrt(sum((g**2).sum() for g in grads)).item()
+    scale = min(1.0, cfg.global_clipnorm / (norm + 1e-6))
+    return loss.item(), [g * scale for g in grads], ema, online
+
+
+@pytest.mark.parametrize("n_step, double", [(1, False), (3, False), (1, True), (3, True)])
+def test_the_train_step_is_the_td_target_the_ema_update_and_the_clip(n_step, double):
+    """Against hand_step on a tiny network whose EMA differs from the online one, on rows
+    with and without terminal steps: the target's gamma, (1 - terminal), the EMA network's
+    value of the next state (the online network's choice with double DQN), the global clip
+    (in AdamW's first moment), and tau."""
+    config = load(
+        "tests/tiny.yaml",
+        [f"learner.n_step={n_step}", f"learner.double={str(double).lower()}"]
+        + ["learner.gamma=0.9", "learner.tau=0.25", "learner.global_clipnorm=0.01"],
+    )
+    learner = Learner(config, torch.device("cpu"))
+    with torch.no_grad():  # an EMA network unlike the online one, as during training
+        for p in learner.ema.parameters():
+            p.add_(torch.randn_like(p) * 0.5)
+    rng = np.random.default_rng(0)
+    b, t = 16, config.model.frames
+    shape = (b,) if n_step == 1 else (b, n_step)
+    batch = {
+        "obs": rng.random((b, t, 180), dtype=np.float32),
+        "next_obs": rng.random((b, t, 180), dtype=np.float32),
+        "action": rng.integers(0, 2, shape),
+        "reward": rng.choice([-1.0, 0.1, 1.0], shape).astype(np.float32),
+        "terminal": rng.random(shape) < 0.3,
+    }
+    flags = batch["terminal"].reshape(b, -1)
+    assert flags.any(axis=1).sum() >= 3 and (~flags.any(axis=1)).sum() >= 3  # both kinds
+    loss, grads, ema_before, online_before = hand_step(learner, batch, n_step, double)
+    metrics = learner.train_step(batch)
+    assert metrics["loss"] == pytest.approx(loss, rel=1e-5)
+    beta1 = learner.optimizer.param_groups[0]["betas"][0]
+    for p, g in zip(learner.model.parameters(), grads, strict=True):
+        moment = learner.optimizer.state[p]["exp_avg"]
+        torch.testing.assert_close(moment.double(), (1 - beta1) * g, rtol=1e-4, atol=1e-9)
+    for new, old, online in zip(
+        learner.ema.parameters(), ema_before.parameters(), learner.model.parameters(), strict=True
+    ):
+        torch.testing.assert_close(new, old + 0.25 * (online - old), rtol=1e-5, atol=1e-6)
+    assert any(  # the online network moved: the EMA update above used the new one
+        not torch.equal(a, b)
+        for a, b in zip(learner.model.parameters(), online_before.parameters(), strict=True)
+    )
 
 
 def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):
@@ -93,7 +196,7 @@ def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):
         ours = getattr(resumed, net).state_dict()
         for name, value in getattr(straight, net).state_dict().items():
             assert torch.equal(ours[name], value), f"{net}.{name}"
-    assert resumed.scheduler.get_last_lr() == straight.scheduler.get_last_lr()
+    assert resumed.learning_rate() == straight.learning_rate()
 
 
 def test_only_the_newest_three_checkpoints_are_kept(tmp_path):

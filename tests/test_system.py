@@ -8,6 +8,7 @@ import time
 
 from replay_helpers import free_port, wait_until
 
+from flappy_dist.curve import COLUMNS
 from flappy_dist.learner import load_checkpoint, newest_checkpoint
 from flappy_dist.replay.client import ReplayClient
 
@@ -189,8 +190,8 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
         "600",
         "--eval-every-minutes",
         "0.05",
-        "--eval-episodes",
-        "2",
+        "--eval-steps",
+        "400",
     )
     assert done.returncode == 0, done.stdout + done.stderr
     run = tmp_path / "run"
@@ -206,14 +207,14 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert load_checkpoint(newest_checkpoint(run / "checkpoints"))["step"] == 600
     assert any((run / "tensorboard").iterdir())
     rows = (run / "curve.csv").read_text().splitlines()
-    assert rows[0] == "wall_s,train_step,env_steps,mean_score,max_score,episodes,checkpoint"
+    assert rows[0] == ",".join(COLUMNS)
     assert len(rows) >= 2 and (run / "best.pt").is_file()
     assert rows[-1].endswith(",learner-000000600.pt")  # the last checkpoint is evaluated too
     assert not (run / "evaluating.pt").exists()
 
 
-def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
-    # Far more updates than 18 s allow: the minutes end the run, not the learner.
+def test_run_trains_for_its_minutes_then_resumes_to_a_longer_budget(tmp_path):
+    # Far more updates than 18 s allow: the minutes are the budget, whatever the steps.
     done = run_command(
         tmp_path,
         "--minutes",
@@ -221,28 +222,32 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
         "--eval-every-minutes",
         "0",
         "--set",
-        "learner.train_steps=100000",
+        "learner.train_steps=100000",  # --minutes replaces the step budget
         "--set",
         "replay.tables.0.max_size=12345",  # a list item's value; it reaches the server too
     )
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "0.3 minutes are up" in done.stdout
+    assert "run stopped" not in done.stdout  # the learner finished: nothing cut it short
     assert "experience (max_size 12345)" in (tmp_path / "run" / "logs" / "server.log").read_text()
     kept = (tmp_path / "run" / "config.yaml").read_text()  # the run's config, as resolved
-    assert "max_size: 12345" in kept and "train_steps: 100000" in kept
+    assert "max_size: 12345" in kept and "train_minutes: 0.3" in kept
+    assert "train_steps: null" in kept
     again = run_command(tmp_path, "--minutes", "0.1")  # the directory belongs to that run
     assert again.returncode == 2 and "holds an earlier run" in again.stderr
     assert "Traceback" not in again.stderr
     logs = tmp_path / "run" / "logs"
     learner_log = (logs / "learner.log").read_text()
-    assert "stopped at step" in learner_log  # SIGTERM: the learner wrote its checkpoint
-    stopped_at = load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))["step"]
-    assert "stopped after" in (logs / "actor-0.log").read_text()
+    assert "finished at step" in learner_log and "after 0.3 minutes of training" in learner_log
+    state = load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))
+    stopped_at = state["step"]
+    assert 18.0 <= state["trained_s"] < 20.0  # its last update ends the 18 s
+    assert "the learner asked to stop" in (logs / "actor-0.log").read_text()
     assert "checkpoint written to" in (logs / "server.log").read_text()  # at its SIGTERM
-    # the whole run goes on: the server's table from its checkpoint, the learner from its own
+    # the whole run goes on: the server's table from its checkpoint, the learner from its own,
+    # to a budget of 0.5 minutes of training in all
     resumed = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "run", "--resume", str(tmp_path / "run")]
-        + ["--port", "0", "--minutes", "0.2", "--eval-every-minutes", "0"],
+        + ["--port", "0", "--minutes", "0.5", "--eval-every-minutes", "0"],
         capture_output=True,
         text=True,
         timeout=240,
@@ -253,9 +258,12 @@ def test_run_stops_after_its_minutes_with_a_checkpoint(tmp_path):
         in (logs / "learner.log").read_text()
     )
     assert f"at step {stopped_at:,}" in (logs / "learner.log").read_text()
+    assert "after 0.5 minutes of training" in (logs / "learner.log").read_text()
+    assert 30.0 <= load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))[
+        "trained_s"
+    ] < 32.0
     assert "restored checkpoint" in (logs / "server.log").read_text()
     assert "max_size: 12345" in (tmp_path / "run" / "config.yaml").read_text()  # its config
-    assert "stopped at step" in (logs / "learner.log").read_text().split("--resume ---")[0]
 
 
 def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
@@ -268,7 +276,7 @@ def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
     )
     learner_log = run / "logs" / "learner.log"
     assert wait_until(
-        lambda: learner_log.exists() and "step 10/" in learner_log.read_text(), timeout=120
+        lambda: learner_log.exists() and "step 10 (" in learner_log.read_text(), timeout=120
     )
     launcher.send_signal(signal.SIGINT)  # what Ctrl-C sends (the children are not in its group)
     out, _ = launcher.communicate(timeout=120)

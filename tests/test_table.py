@@ -161,7 +161,11 @@ def test_a_bad_chunk_leaves_the_table_untouched(change, error, message):
     [
         (6, [3], "item 3 comes after item 4"),
         (6, [5, 5], "item 5 comes after item 5"),
-        (6, [8], r"item 8 needs steps 8 and 9, only steps 0..8 are stored"),
+        (
+            6,
+            [8],
+            r"item 8 needs steps 8 to 9 \(the table.s horizon is 1\), only steps 0..8 are stored",
+        ),
     ],
 )
 def test_items_and_steps_must_follow_the_episode(first, items, message):

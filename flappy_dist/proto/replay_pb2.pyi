@@ -69,7 +69,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
-    __slots__ = ("fields", "items", "window", "row_shape", "mask", "codes", "escapes", "codebook_start", "codebook")
+    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "mask", "codes", "escapes", "codebook_start", "codebook")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -80,6 +80,7 @@ class SampleResponse(_message.Message):
     FIELDS_FIELD_NUMBER: _ClassVar[int]
     ITEMS_FIELD_NUMBER: _ClassVar[int]
     WINDOW_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
     ROW_SHAPE_FIELD_NUMBER: _ClassVar[int]
     MASK_FIELD_NUMBER: _ClassVar[int]
     CODES_FIELD_NUMBER: _ClassVar[int]
@@ -89,20 +90,21 @@ class SampleResponse(_message.Message):
     fields: _containers.MessageMap[str, Tensor]
     items: int
     window: int
+    horizon: int
     row_shape: _containers.RepeatedScalarFieldContainer[int]
     mask: bytes
     codes: bytes
     escapes: bytes
     codebook_start: int
     codebook: Tensor
-    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ServerInfoRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -139,6 +141,7 @@ class TableInfo(_message.Message):
     EPISODES_LOST_FIELD_NUMBER: _ClassVar[int]
     CODEBOOK_VALUES_FIELD_NUMBER: _ClassVar[int]
     ESCAPED_VALUES_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -168,7 +171,8 @@ class TableInfo(_message.Message):
     episodes_lost: int
     codebook_values: int
     escaped_values: int
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ...) -> None: ...
+    horizon: int
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")
@@ -270,28 +274,46 @@ class ActorStatus(_message.Message):
     def __init__(self, name: _Optional[str] = ..., envs: _Optional[int] = ..., env_steps: _Optional[int] = ..., param_version: _Optional[int] = ..., episodes: _Optional[int] = ..., host: _Optional[str] = ..., env_steps_per_second: _Optional[float] = ..., last_seen_seconds: _Optional[float] = ..., streams: _Optional[int] = ...) -> None: ...
 
 class Episode(_message.Message):
-    __slots__ = ("actor", "score", "steps", "cause", "param_version")
+    __slots__ = ("actor", "score", "steps", "cause", "param_version", "exploration")
     ACTOR_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     CAUSE_FIELD_NUMBER: _ClassVar[int]
     PARAM_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EXPLORATION_FIELD_NUMBER: _ClassVar[int]
     actor: str
     score: int
     steps: int
     cause: str
     param_version: int
-    def __init__(self, actor: _Optional[str] = ..., score: _Optional[int] = ..., steps: _Optional[int] = ..., cause: _Optional[str] = ..., param_version: _Optional[int] = ...) -> None: ...
+    exploration: float
+    def __init__(self, actor: _Optional[str] = ..., score: _Optional[int] = ..., steps: _Optional[int] = ..., cause: _Optional[str] = ..., param_version: _Optional[int] = ..., exploration: _Optional[float] = ...) -> None: ...
+
+class RungScores(_message.Message):
+    __slots__ = ("exploration", "episodes", "recent", "recent_mean_score", "recent_max_score")
+    EXPLORATION_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    RECENT_FIELD_NUMBER: _ClassVar[int]
+    RECENT_MEAN_SCORE_FIELD_NUMBER: _ClassVar[int]
+    RECENT_MAX_SCORE_FIELD_NUMBER: _ClassVar[int]
+    exploration: float
+    episodes: int
+    recent: int
+    recent_mean_score: float
+    recent_max_score: int
+    def __init__(self, exploration: _Optional[float] = ..., episodes: _Optional[int] = ..., recent: _Optional[int] = ..., recent_mean_score: _Optional[float] = ..., recent_max_score: _Optional[int] = ...) -> None: ...
 
 class EpisodesInfo(_message.Message):
-    __slots__ = ("reported", "actors", "recent")
+    __slots__ = ("reported", "actors", "recent", "rungs")
     REPORTED_FIELD_NUMBER: _ClassVar[int]
     ACTORS_FIELD_NUMBER: _ClassVar[int]
     RECENT_FIELD_NUMBER: _ClassVar[int]
+    RUNGS_FIELD_NUMBER: _ClassVar[int]
     reported: int
     actors: int
     recent: _containers.RepeatedCompositeFieldContainer[Episode]
-    def __init__(self, reported: _Optional[int] = ..., actors: _Optional[int] = ..., recent: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ...) -> None: ...
+    rungs: _containers.RepeatedCompositeFieldContainer[RungScores]
+    def __init__(self, reported: _Optional[int] = ..., actors: _Optional[int] = ..., recent: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ..., rungs: _Optional[_Iterable[_Union[RungScores, _Mapping]]] = ...) -> None: ...
 
 class ReportEpisodesRequest(_message.Message):
     __slots__ = ("episodes", "status")

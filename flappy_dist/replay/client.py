@@ -309,8 +309,9 @@ class ReplayClient:
         cancel: threading.Event | None = None,
         timeout: float | None = None,
         name: str = "",
+        horizon: int = 1,
     ):
-        return Writer(self, table, chunk_length, max_in_flight, cancel, timeout, name)
+        return Writer(self, table, chunk_length, max_in_flight, cancel, timeout, name, horizon)
 
 
 @dataclasses.dataclass
@@ -321,6 +322,7 @@ class _Episode:
     steps: list  # steps not sent yet; the last one may await its action
     next_step: int = 0  # first step not sent yet
     next_item: int = 0  # first transition not created yet
+    terminated: bool = False  # a step ended it with terminal=True
 
 
 class Writer:
@@ -329,7 +331,11 @@ class Writer:
 
     For each env: ``begin_episode(obs, env=i)``, then ``step(action, reward, terminal,
     next_obs, env=i)`` for each transition, then ``end_episode(env=i)``. Each step makes one
-    item. At most ``max_in_flight`` chunks wait for the server's confirmation: the rate
+    item once the ``horizon`` steps after it are sent (the table's: n-step returns look that far
+    ahead); at the end of an episode that terminated, its last items too (their windows repeat
+    the last step and their terminal flag ends the return), while an episode cut short (a score
+    limit, a stop) keeps its last horizon - 1 steps out, as they cannot be bootstrapped right.
+    At most ``max_in_flight`` chunks wait for the server's confirmation: the rate
     limiter's backpressure reaches the caller as a wait (up to the writer's timeout) in
     ``step``. ``name`` (an actor's) travels with the stream, so the server's fleet counts it.
 
@@ -353,10 +359,14 @@ class Writer:
         cancel: threading.Event | None = None,
         timeout: float | None = None,
         name: str = "",
+        horizon: int = 1,
     ):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
+        self.horizon = horizon
         self._max_in_flight = max_in_flight
         self._cancel = cancel  # once set, a send waiting for room raises WriterCancelled
         self._metadata = ((ACTOR_METADATA, name),) if name else None
@@ -435,6 +445,7 @@ class Writer:
             raise RuntimeError(f"step() before begin_episode() of env {env}: start one first")
         last = episode.steps[-1]
         last["action"], last["reward"], last["terminal"] = action, reward, terminal
+        episode.terminated = episode.terminated or bool(terminal)
         episode.steps.append({"obs": np.asarray(next_obs)})
         if len(episode.steps) > self.chunk_length:
             self._send(episode, self.chunk_length, end=False)
@@ -463,6 +474,9 @@ class Writer:
         if self._lost:
             self._begin_lost_episodes_anew()
         steps = episode.steps[:count]
+        stored = episode.next_step + len(steps)  # steps sent once this one is
+        # items whose window is sent: horizon steps on, or the episode's end if it terminated
+        items_end = stored - (1 if end and episode.terminated else self.horizon)
         columns = []
         for name, dtype in (
             ("obs", np.float32),
@@ -479,13 +493,13 @@ class Writer:
             first_step=episode.next_step,
             steps=len(steps),
             columns=columns,
-            items=list(range(episode.next_item, episode.next_step + len(steps) - 1)),
+            items=list(range(episode.next_item, items_end)),
             end_of_episode=end,
             request_id=next(self._ids),
             timeout_s=self.timeout,
         )
-        episode.next_step += len(steps)
-        episode.next_item = episode.next_step - 1  # transitions whose next step is sent
+        episode.next_step = stored
+        episode.next_item = max(episode.next_item, items_end)
         episode.steps = episode.steps[count:]
         self._put(request)
 

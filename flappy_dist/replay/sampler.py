@@ -30,7 +30,9 @@ class Sampler:
     """Batches of a table as tensors on ``device``, fetched and decoded by a background thread
     ahead of use.
 
-    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``. On the
+    ``next()`` returns ``{"obs": (B, T, 180), "next_obs": ..., "action": (B,), ...}``:
+    next_obs is the window ``horizon`` steps on (the table's), and with a horizon h > 1 the
+    other fields are (B, h) (see replay/table.py). On the
     CPU the thread decodes with one compiled pass that lets go of the GIL; for CUDA, the coded
     bytes go to pinned memory, then to the device without blocking, and are decoded there with
     torch ops on a stream of the sampler's own.
@@ -44,6 +46,7 @@ class Sampler:
         self._call = client.stub.SampleStream(request)
         self._codebook = np.zeros(0)
         self._codebook_tensor = None
+        self.horizon = 1  # the table's, from its first batch on
         self._closing = False
         self._thread = threading.Thread(target=self._fetch, daemon=True, name="sampler")
         self._thread.start()
@@ -91,7 +94,8 @@ class Sampler:
         fields = {
             name: to_device(from_tensor(t), self.device) for name, t in response.fields.items()
         }
-        return {"obs": frames[:, :-1], "next_obs": frames[:, 1:], **fields}
+        self.horizon = response.horizon or 1
+        return as_batch(frames, fields, self.horizon)
 
     def next(self) -> dict[str, np.ndarray]:
         item = self.poll(self.timeout + 1.0)
@@ -119,6 +123,12 @@ class Sampler:
         self._closing = True
         self._call.cancel()
         self._thread.join(timeout=5)
+
+
+def as_batch(frames: torch.Tensor, fields: dict, horizon: int) -> dict[str, torch.Tensor]:
+    """A batch from its windows (B, stack + horizon, ...): obs ends at step t, next_obs at
+    t + horizon."""
+    return {"obs": frames[:, :-horizon], "next_obs": frames[:, horizon:], **fields}
 
 
 class ProcessSampler:
@@ -178,8 +188,8 @@ class ProcessSampler:
             if isinstance(item, int):
                 self._in_use = item
                 frames, fields = self._slots[item]
-                return {"obs": frames[:, :-1], "next_obs": frames[:, 1:], **fields}
-            self._slots = item  # the shared tensors, sent once
+                return as_batch(frames, fields, self._horizon)
+            self._slots, self._horizon = item  # the shared tensors and the horizon, sent once
 
     def close(self) -> None:
         self._stop.set()
@@ -223,7 +233,8 @@ def _serve_batches(
                     batch = sampler.poll(0.5)
                     if batch is None:
                         continue
-                    frames = torch.cat([batch["obs"], batch["next_obs"][:, -1:]], dim=1)
+                    horizon = sampler.horizon
+                    frames = torch.cat([batch["obs"], batch["next_obs"][:, -horizon:]], dim=1)
                     fields = {k: v for k, v in batch.items() if k not in ("obs", "next_obs")}
                     if shared is None:
                         shared = [
@@ -233,7 +244,7 @@ def _serve_batches(
                             )
                             for _ in range(slots)
                         ]
-                        ready.send(shared)
+                        ready.send((shared, horizon))
                     while free.empty() and wanted():  # SimpleQueue.get cannot time out
                         time.sleep(0.005)  # the learner holds prefetched batches
                     slot = free.get() if wanted() else -1

@@ -115,6 +115,7 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
     head = replay_pb2.SampleResponse(
         items=batch.items,
         window=batch.window,
+        horizon=batch.horizon,
         row_shape=sig.field(sig.stacked).shape,
         codebook_start=sent.size,
     )
@@ -350,11 +351,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
     async def _insert(
         self, table: Table, request, open_episodes: set, context
     ) -> replay_pb2.InsertResponse:
-        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + 1:
+        horizon = table.signature.horizon  # an episode's end brings its last horizon items
+        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + horizon:
             await context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
-                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and one item more "
-                f"than its steps; this one: {request.steps} steps, {len(request.items)} items",
+                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and {horizon} "
+                f"item(s) more than its steps (the table's horizon); this one: {request.steps} "
+                f"steps, {len(request.items)} items",
             )
         key = (request.table, request.episode_id)
         self.awaiting_writer.pop(key, None)  # its writer is back
@@ -464,7 +467,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
     def info(self) -> replay_pb2.ServerInfoResponse:
         """Everything ServerInfo answers (the metrics read it too, from their thread)."""
         version, size, age, metadata = self.params.info()
-        reported, recent = self.episodes.info()
+        reported, recent, rungs = self.episodes.info()
         return replay_pb2.ServerInfoResponse(
             tables=[replay_pb2.TableInfo(**t.stats()) for t in self.tables.values()],
             params=replay_pb2.ParamsInfo(
@@ -474,7 +477,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             samplers=self.samplers,
             uptime_seconds=time.monotonic() - self.started,
             episodes=replay_pb2.EpisodesInfo(
-                reported=reported, actors=self.fleet.active(ACTIVE_S), recent=recent
+                reported=reported,
+                actors=self.fleet.active(ACTIVE_S),
+                recent=recent,
+                rungs=rungs,
             ),
             actors=[replay_pb2.ActorStatus(**a) for a in self.fleet.info()],
             limits=replay_pb2.ServerLimits(

@@ -33,6 +33,7 @@ def _json_safe(value):
 
 
 SILENT_S = 10.0  # an actor that has not reported for this long is shown as silent
+MAX_RUNGS_SHOWN = 64  # exploration rungs listed one per line
 NO_BOUND = sys.maxsize  # what insertable_now / sampleable_now say when nothing limits them
 
 
@@ -96,6 +97,17 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         )
     else:
         lines.append("episodes: none reported yet")
+    rungs = episodes["rungs"]
+    if len(rungs) > MAX_RUNGS_SHOWN:  # a decaying temperature: a new one every few episodes
+        lines.append(f"score by temperature: {len(rungs)} temperatures seen (a decay)")
+    elif len(rungs) > 1:  # an exploration ladder
+        lines.append("score by temperature (its last episodes, up to 20 each):")
+        lines += [
+            f"  {'greedy' if r['exploration'] == 0 else format(r['exploration'], '.4g'):>8}: "
+            f"mean {r['recent_mean_score']:.1f} pipes, max {r['recent_max_score']} "
+            f"({r['episodes']:,} episodes)"
+            for r in rungs
+        ]
     for t in info["tables"]:
         size, stored, raw = t["size"], t["stored_bytes"], t["raw_bytes"]
         observed = t["samples"] / max(1, t["inserts"])

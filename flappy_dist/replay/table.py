@@ -4,10 +4,14 @@ Steps arrive in chunks: consecutive steps of one episode, one lz4 column per fie
 signature (``Signature``). The stacked field's rows are kept coded against the table's
 ``Codebook`` (exact, ~3x smaller than the values, and sampled without decompressing); the small
 fields as they are. Step k holds the observation at k and the action, reward and terminal
-flag that followed it. An item is transition t of an episode: the ``stack`` observations ending at
-step t, the ``stack`` ending at t + 1, and the other fields of step t. Windows that reach before
-the episode's first step repeat step 0, as the actor's frame memory does, so no transition is
-skipped. Each step's observation is stored once, however many items see it.
+flag that followed it. An item is transition t of an episode seen over the signature's
+``horizon`` h of steps (n-step returns; 1: a plain transition): the ``stack`` observations ending
+at step t, the ``stack`` ending at t + h, and the other fields of steps t .. t + h - 1 (shape
+(h, ...) per item when h > 1). Windows that reach before the episode's first step repeat step 0,
+as the actor's frame memory does, so no transition is skipped; an item of an episode's last h - 1
+steps (created once the episode has ended) repeats its last step after it, and its fields past
+the last transition are zeros: the episode's terminal flag comes first, so a learner bootstraps
+nothing past the end. Each step's observation is stored once, however many items see it.
 
 A chunk counts the items that reference it and is freed once none do and no later item of its
 episode can (items of an episode are created in step order).
@@ -45,11 +49,13 @@ class EpisodeLost(InvalidInsert):
 
 @dataclass(frozen=True)
 class Signature:
-    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of."""
+    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of;
+    ``horizon``: the steps an item looks ahead (its window ends at t + horizon)."""
 
     fields: tuple[Field, ...]
     stacked: str = "obs"
     stack: int = 16
+    horizon: int = 1
 
     def __post_init__(self):
         names = [f.name for f in self.fields]
@@ -59,6 +65,15 @@ class Signature:
             raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
         if self.stack < 1:
             raise ValueError(f"stack must be >= 1, got {self.stack}")
+        if not 1 <= self.horizon <= self.stack:
+            raise ValueError(
+                f"horizon must be >= 1 and at most the stack ({self.stack}), got {self.horizon}"
+            )
+
+    @property
+    def window(self) -> int:
+        """Rows each item reads: its stack, then horizon more."""
+        return self.stack + self.horizon
 
     def field(self, name: str) -> Field:
         return next(f for f in self.fields if f.name == name)
@@ -146,9 +161,11 @@ class Table:
         self._item_episode = np.empty(capacity, dtype=object)
         self._item_step = np.zeros(capacity, dtype=np.int32)
         self._times_sampled = np.zeros(capacity, dtype=np.int32)
-        # each item's other fields at its step t, so that a batch gathers them in one go
+        # each item's other fields at its steps t .. t + horizon - 1, so that a batch gathers
+        # them in one go
+        horizon = self.signature.horizon
         self._item_fields = {
-            f.name: np.zeros((capacity, *f.shape), f.dtype)
+            f.name: np.zeros((capacity, *([horizon] if horizon > 1 else []), *f.shape), f.dtype)
             for f in self.signature.fields
             if f.name != self.signature.stacked
         }
@@ -241,7 +258,9 @@ class Table:
                         "begin a new episode"
                     )
                 raise InvalidInsert(f"episode {episode_id} has ended: start a new episode id")
-            self._check_items(episode_id, episode, items, stored if resent else stored + steps)
+            self._check_items(
+                episode_id, episode, items, stored if resent else stored + steps, end_of_episode
+            )
             if episode is None:
                 episode = self._open_episode(episode_id)
             if checked is not None and not resent:  # coded last: a refused chunk adds no codes
@@ -296,18 +315,22 @@ class Table:
         values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
         return values.pop(self.signature.stacked), values
 
-    def _check_items(self, episode_id, episode, items, stored) -> None:
+    def _check_items(self, episode_id, episode, items, stored, end_of_episode) -> None:
+        """Items in step order, each with its window stored: t + horizon, or, at the end of
+        the episode, t + 1 (the last items' windows then repeat the last step)."""
         next_item = episode.next_item if episode else 0
+        ahead = 1 if end_of_episode else self.signature.horizon
         for t in items:
             if t < next_item:
                 raise InvalidInsert(
                     f"episode {episode_id}: item {t} comes after item {next_item - 1}: "
                     "create items in step order, each once"
                 )
-            if t + 1 >= stored:
+            if t + ahead >= stored:
                 raise InvalidInsert(
-                    f"episode {episode_id}: item {t} needs steps {t} and {t + 1}, "
-                    f"only steps 0..{stored - 1} are stored"
+                    f"episode {episode_id}: item {t} needs steps {t} to {t + ahead} (the "
+                    f"table's horizon is {self.signature.horizon}), only steps "
+                    f"0..{stored - 1} are stored"
                 )
             next_item = t + 1
 
@@ -332,8 +355,9 @@ class Table:
         return sum(f.nbytes(chunk.steps) for f in held)
 
     def _window(self, t: int) -> tuple[int, int]:
-        """First and last step that item t reads."""
-        return max(0, t - self.signature.stack + 1), t + 1
+        """First and last step that item t reads (the last may lie past an ended episode's
+        end: its chunks are then the episode's last)."""
+        return max(0, t - self.signature.stack + 1), t + self.signature.horizon
 
     def _add_item(self, episode: _Episode, t: int) -> int:
         """Append item t; a full table first deletes its oldest item (FIFO). Returns deletes."""
@@ -344,18 +368,29 @@ class Table:
         if self._slots == len(self._alive):
             self._compact()
         position = (self._head + self._slots) % len(self._alive)
+        horizon = self.signature.horizon
+        if horizon > 1:  # steps past the episode's end stay zero
+            for column in self._item_fields.values():
+                column[position] = 0
         for i in episode.chunk_range(*self._window(t)):
             chunk = episode.chunks[i]
             chunk.refs += 1
-            if chunk.first_step <= t < chunk.end and chunk.values is not None:
+            if chunk.values is None or chunk.end <= t:
+                continue
+            lo, hi = max(t, chunk.first_step), min(t + horizon, chunk.end)  # steps of its fields
+            if lo < hi:
+                a, b = lo - chunk.first_step, hi - chunk.first_step
                 for name, column in self._item_fields.items():
-                    column[position] = chunk.values[name][t - chunk.first_step]
-                if t + 1 == chunk.end:  # its last step's item: no later item reads its values
-                    self.stored_bytes -= chunk.nbytes
-                    self.raw_bytes -= self._raw_bytes(chunk)
-                    chunk.values = None
-                    self.stored_bytes += chunk.nbytes
-                    self.raw_bytes += self._raw_bytes(chunk)
+                    if horizon == 1:
+                        column[position] = chunk.values[name][a]
+                    else:
+                        column[position, lo - t : hi - t] = chunk.values[name][a:b]
+            if t + 1 == chunk.end:  # its last step's item: no later item reads its values
+                self.stored_bytes -= chunk.nbytes
+                self.raw_bytes -= self._raw_bytes(chunk)
+                chunk.values = None
+                self.stored_bytes += chunk.nbytes
+                self.raw_bytes += self._raw_bytes(chunk)
         episode.next_item = t + 1
         self._item_episode[position] = episode
         self._item_step[position] = t
@@ -461,32 +496,39 @@ class Table:
 
     def _read_plan(self, positions: np.ndarray) -> "Draw":
         """What the items at ``positions`` read: the (rows, first row, end row) pieces of chunks
-        that hold their windows' stack + 1 rows, in item order (a window that reaches before
-        step 0 repeats step 0's row), and their fields."""
-        stack = self.signature.stack
+        that hold their windows' stack + horizon rows, in item order (a window that reaches
+        before step 0 repeats step 0's row, one past an ended episode's last step repeats that
+        step's row), and their fields."""
+        stack, horizon = self.signature.stack, self.signature.horizon
         pieces = []
         append = pieces.append
         for episode, t in zip(
             self._item_episode[positions].tolist(), self._item_step[positions].tolist(), strict=True
         ):
-            lo, end = t - stack + 1, t + 2  # steps lo .. t + 1
+            lo, end = t - stack + 1, t + horizon + 1  # steps lo .. t + horizon
             if lo < 0:
                 pieces.extend([(episode.chunks[0].rows, 0, 1)] * -lo)
                 lo = 0
+            past_end = end - episode.next_step  # > 0 only for an ended episode's last items
+            if past_end > 0:
+                end = episode.next_step
             i = bisect.bisect_right(episode.firsts, lo) - 1
             chunk = episode.chunks[i]
             first = chunk.first_step
             if end <= first + chunk.steps:  # the whole window in one chunk: most items
                 append((chunk.rows, lo - first, end - first))
-                continue
-            for chunk in episode.chunks[i : bisect.bisect_right(episode.firsts, t + 1)]:
-                first = chunk.first_step
-                append((chunk.rows, max(lo, first) - first, min(end, chunk.end) - first))
+            else:
+                for chunk in episode.chunks[i : bisect.bisect_right(episode.firsts, end - 1)]:
+                    first = chunk.first_step
+                    append((chunk.rows, max(lo, first) - first, min(end, chunk.end) - first))
+            if past_end > 0:
+                last = episode.chunks[-1]
+                pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
         fields = {name: column[positions] for name, column in self._item_fields.items()}
         return Draw(len(positions), pieces, fields)
 
     def assemble(self, draw: "Draw") -> "CodedBatch":
-        """The bytes that drawn items read: each item's stack + 1 rows, coded, in item order
+        """The bytes that drawn items read: each item's stack + horizon rows, coded, in item order
         (no lock: chunks are immutable)."""
         mask_bytes, escape_bytes = self.codebook.mask_bytes, self.codebook.dtype.itemsize
         masks, codes, escapes = [], [], []
@@ -502,41 +544,49 @@ class Table:
             b"".join(codes),
             b"".join(escapes),
             draw.items,
-            self.signature.stack + 1,
+            self.signature.window,
             draw.fields,
+            self.signature.horizon,
         )
 
-    def stack(self, batch: "CodedBatch") -> dict[str, np.ndarray]:
-        """A batch decoded here: ``stacked`` and ``next_<stacked>`` (batch, stack, *shape),
-        the other fields (batch, *shape)."""
+    def windows(self, batch: "CodedBatch") -> np.ndarray:
+        """A batch's rows decoded here: (batch, stack + horizon, *shape)."""
         import torch  # tests and audits decode here; the server never does
 
         from flappy_dist.replay.decode import codebook_tensor, decode_windows
 
-        sig, cpu = self.signature, torch.device("cpu")
-        field = sig.field(sig.stacked)
-        codebook = codebook_tensor(self.codebook.values(), cpu)
-        frames = decode_windows(batch, codebook, field.dtype, field.shape).numpy()
-        return {sig.stacked: frames[:, :-1], f"next_{sig.stacked}": frames[:, 1:], **batch.fields}
+        field = self.signature.field(self.signature.stacked)
+        codebook = codebook_tensor(self.codebook.values(), torch.device("cpu"))
+        return decode_windows(batch, codebook, field.dtype, field.shape).numpy()
+
+    def stack(self, batch: "CodedBatch") -> dict[str, np.ndarray]:
+        """A batch decoded here: ``stacked`` (the window ending at t) and ``next_<stacked>``
+        (the one ending at t + horizon), each (batch, stack, *shape), the other fields
+        (batch, *shape), or (batch, horizon, *shape) when horizon > 1."""
+        sig = self.signature
+        frames = self.windows(batch)
+        return {
+            sig.stacked: frames[:, : sig.stack],
+            f"next_{sig.stacked}": frames[:, sig.horizon :],
+            **batch.fields,
+        }
 
     def digests(self, batch: int = 4096) -> list[tuple[int, int, bytes]]:
         """(episode id, step t, digest of what a sample of it holds) for every live item,
-        oldest first: what a checkpoint audit compares. The digest covers the item's stack + 1
-        rows and its other fields at t."""
+        oldest first: what a checkpoint audit compares. The digest covers the item's stack +
+        horizon rows and its other fields."""
         with self._cond:
             positions = self._live_positions()
             keys = [(self._item_episode[p].id, int(self._item_step[p])) for p in positions]
             draws = [self._read_plan(positions[s : s + batch]) for s in range(0, len(keys), batch)]
-        sig = self.signature
         found = []
         for start, draw in zip(range(0, len(keys), batch), draws, strict=True):
-            arrays = self.stack(self.assemble(draw))
-            frames = np.concatenate([arrays[sig.stacked], arrays[f"next_{sig.stacked}"][:, -1:]], 1)
+            coded = self.assemble(draw)
+            frames = self.windows(coded)
             for i, (episode, t) in enumerate(keys[start : start + batch]):
                 digest = hashlib.blake2b(frames[i].tobytes(), digest_size=16)
-                for name in sorted(arrays):
-                    if name not in (sig.stacked, f"next_{sig.stacked}"):
-                        digest.update(arrays[name][i].tobytes())
+                for name in sorted(coded.fields):
+                    digest.update(coded.fields[name][i].tobytes())
                 found.append((episode, t, digest.digest()))
         return found
 
@@ -548,12 +598,12 @@ class Table:
 
     @property
     def max_item_bytes(self) -> int:
-        """The most one sampled item adds to a response: its stack + 1 rows coded at worst
-        (every value escaped), their indices, and its other fields."""
+        """The most one sampled item adds to a response: its stack + horizon rows coded at
+        worst (every value escaped), their indices, and its other fields."""
         sig, book = self.signature, self.codebook
         row = book.mask_bytes + book.width * (2 + book.dtype.itemsize)
-        rows = (sig.stack + 1) * (row + 4)
-        return rows + sum(f.nbytes(1) for f in sig.fields if f.name != sig.stacked)
+        rows = sig.window * (row + 4)
+        return rows + sum(f.nbytes(sig.horizon) for f in sig.fields if f.name != sig.stacked)
 
     def stats(self) -> dict:
         """Counters that explain the table's behaviour, as plain numbers."""
@@ -587,6 +637,7 @@ class Table:
                 "insertable_now": rl.insertable(),
                 "sampleable_now": rl.sampleable(),
                 "stack": self.signature.stack,
+                "horizon": self.signature.horizon,
                 "stacked": self.signature.stacked,
                 "fields": self.signature.described(),
             }
@@ -710,9 +761,10 @@ class Draw:
 
 @dataclass
 class CodedBatch:
-    """A batch as sent: each item's ``window`` rows (its stack + 1 steps t - stack + 1 .. t + 1,
-    step 0 repeated before the episode's start), coded, in item order (``mask``, ``codes``,
-    ``escapes`` as in CodedRows), and ``fields``, the other fields at each item's step t."""
+    """A batch as sent: each item's ``window`` rows (its stack + horizon steps t - stack + 1 ..
+    t + horizon, step 0 repeated before the episode's start and an ended episode's last step
+    after its end), coded, in item order (``mask``, ``codes``, ``escapes`` as in CodedRows),
+    and ``fields``, the other fields at each item's steps t .. t + horizon - 1."""
 
     mask: bytes
     codes: bytes
@@ -720,3 +772,4 @@ class CodedBatch:
     items: int
     window: int
     fields: dict[str, np.ndarray]
+    horizon: int = 1

@@ -1,0 +1,220 @@
+"""``flappy-dist ablate``: named variants of a config (each a list of ``--set``s) x seeds, each
+trained by ``flappy-dist run`` for the same minutes, one run after another on this machine,
+then each run's last checkpoint evaluated on the same fixed step budget.
+
+Every run lands in OUT/<variant>-s<seed>/ (a whole run directory: curve.csv, logs, ...). The
+result, printed as a table and written to OUT/ablation.json, has per run: pipes per crash and
+its 95 % interval, the mean and median of the episodes that ended, updates/s and env steps/s
+over the run, and the minutes to the first pipe (the first in-run evaluation whose greedy bird
+passed one); OUT/ablation.png draws the runs' curves side by side. The last checkpoint, not
+the best, is evaluated: the best was chosen on the in-run evaluations' noise. The evaluation's
+seeds (EVAL_SEED on) are not those of the in-run evaluations nor of docs/results.md's tests.
+"""
+
+import csv
+import json
+import math
+import pathlib
+import subprocess
+import sys
+import time
+
+from flappy_dist.learner import load_checkpoint, newest_checkpoint
+
+EVAL_SEED = 2_000_000
+EVAL_ENVS = 16
+SCORE_LIMIT = 1000
+
+
+def read_variants(path: pathlib.Path) -> dict[str, list[str]]:
+    """A YAML mapping of variant names to lists of ``section.key=value`` (``[]``: the config as
+    it is); ValueError names what is wrong."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as error:
+        raise ValueError(f"cannot read {path}: {error.strerror}") from None
+    except yaml.YAMLError as error:
+        raise ValueError(f"{path} is not valid YAML: {error}") from None
+    if not isinstance(data, dict) or not data:
+        raise ValueError(f"{path}: expected a mapping of variant names to lists of key=value")
+    variants = {}
+    for name, sets in data.items():
+        sets = sets or []
+        if not isinstance(sets, list) or not all(isinstance(s, str) and "=" in s for s in sets):
+            raise ValueError(
+                f"{path}: variant {name!r}: expected a list of key=value, got {sets!r}"
+            )
+        variants[str(name)] = sets
+    return variants
+
+
+def run_dir_name(variant: str, seed: int) -> str:
+    return f"{variant}-s{seed}"
+
+
+def train(config: str, sets: list[str], seed: int, minutes: float, run_dir, eval_every, log):
+    """One ``flappy-dist run`` of the variant; its exit code."""
+    command = [sys.executable, "-m", "flappy_dist", "run", "--config", config, "--port", "0"]
+    for assignment in [*sets, f"learner.seed={seed}"]:
+        command += ["--set", assignment]
+    command += ["--seed", str(seed), "--minutes", f"{minutes:g}", "--run-dir", str(run_dir)]
+    command += ["--eval-every-minutes", f"{eval_every:g}", "--eval-steps", "20000"]
+    log(f"ablate: {' '.join(command[3:])}")
+    with open(run_dir.parent / f"{run_dir.name}.out", "w") as out:
+        return subprocess.run(command, stdout=out, stderr=subprocess.STDOUT).returncode
+
+
+def evaluate(checkpoint: pathlib.Path, steps: int) -> dict:
+    """``flappy-dist eval --steps`` of a checkpoint, as its JSON result."""
+    command = [sys.executable, "-m", "flappy_dist", "eval", "--checkpoint", str(checkpoint)]
+    command += ["--steps", str(steps), "--envs", str(EVAL_ENVS), "--seed", str(EVAL_SEED)]
+    command += ["--score-limit", str(SCORE_LIMIT), "--json"]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"evaluating {checkpoint} failed: {done.stderr.strip()[-500:]}")
+    return json.loads(done.stdout)
+
+
+def measure(run_dir: pathlib.Path, result: dict) -> dict:
+    """What a run did: updates/s over its training time, env steps/s and the minutes to the
+    first pipe from its curve."""
+    state = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))
+    with open(run_dir / "curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    last = rows[-1] if rows else None
+    first_pipe = next((float(r["wall_s"]) / 60 for r in rows if int(r["pipes"]) > 0), None)
+    ratio, (low, high) = result["pipes_per_crash"], result["pipes_per_crash_95"]
+    return {
+        "pipes_per_crash": ratio,
+        "pipes_per_crash_95": [low, high],
+        "pipes": result["pipes"],
+        "crashes": result["crashes_total"],
+        "mean_score": result["mean_score"],
+        "median_score": result["median_score"],
+        "train_steps": state["step"],
+        "updates_per_s": state["step"] / max(state.get("trained_s", 0.0), 1e-9),
+        "env_steps": int(last["env_steps"]) if last else None,
+        "env_steps_per_s": int(last["env_steps"]) / float(last["wall_s"]) if last else None,
+        "minutes_to_first_pipe": first_pipe,
+    }
+
+
+def ablate(
+    config: str,
+    variants: dict[str, list[str]],
+    seeds: list[int],
+    minutes: float,
+    out: pathlib.Path,
+    eval_steps: int,
+    eval_every: float,
+    log=print,
+) -> list[dict]:
+    """Run every variant with every seed, one after another; the rows of the table."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    total, started = len(variants) * len(seeds), time.monotonic()
+    for name, sets in variants.items():
+        for seed in seeds:
+            run_dir = out / run_dir_name(name, seed)
+            log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {minutes:g} minutes")
+            code = train(config, sets, seed, minutes, run_dir, eval_every, log)
+            row = {"variant": name, "sets": sets, "seed": seed, "run_dir": str(run_dir)}
+            checkpoint = newest_checkpoint(run_dir / "checkpoints")
+            if code != 0 or checkpoint is None:
+                row["error"] = f"the run exited {code}: see {run_dir}.out and {run_dir}/logs"
+                log(f"ablate: {name}, seed {seed}: {row['error']}")
+            else:
+                row.update(measure(run_dir, evaluate(checkpoint, eval_steps)))
+                log(f"ablate: {name}, seed {seed}: {format_row(row)}")
+            rows.append(row)
+            write(out, config, minutes, eval_steps, rows)
+    log(f"ablate: {total} runs in {(time.monotonic() - started) / 60:.0f} minutes")
+    return rows
+
+
+def write(out: pathlib.Path, config: str, minutes: float, eval_steps: int, rows) -> None:
+    result = {
+        "config": config,
+        "minutes": minutes,
+        "eval": {"steps": eval_steps, "envs": EVAL_ENVS, "seed": EVAL_SEED, "limit": SCORE_LIMIT},
+        "runs": rows,
+    }
+    (out / "ablation.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
+def _number(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def format_row(row: dict) -> str:
+    if "error" in row:
+        return row["error"]
+    low, high = row["pipes_per_crash_95"]
+    return (
+        f"pipes per crash {_number(row['pipes_per_crash'], ',.1f')} "
+        f"({_number(low, ',.0f')} to {_number(high, ',.0f')}), "
+        f"mean {_number(row['mean_score'], '.1f')}, "
+        f"median {_number(row['median_score'], 'g')}, {row['updates_per_s']:.1f} updates/s, "
+        f"{_number(row['env_steps_per_s'], ',.0f')} env steps/s, first pipe at "
+        f"{_number(row['minutes_to_first_pipe'], '.0f')} min"
+    )
+
+
+def table(rows: list[dict]) -> str:
+    """The runs as a Markdown table."""
+    lines = [
+        "| variant | seed | pipes per crash (95 %) | mean | median | updates/s | env steps/s "
+        "| first pipe (min) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['variant']} | {r['seed']} | {r['error']} | | | | | |")
+            continue
+        low, high = r["pipes_per_crash_95"]
+        lines.append(
+            f"| {r['variant']} | {r['seed']} | {_number(r['pipes_per_crash'], ',.1f')} "
+            f"({_number(low, ',.0f')}-{_number(high, ',.0f')}) | {_number(r['mean_score'], '.1f')} "
+            f"| {_number(r['median_score'], 'g')} | {r['updates_per_s']:.1f} "
+            f"| {_number(r['env_steps_per_s'], ',.0f')} "
+            f"| {_number(r['minutes_to_first_pipe'], '.0f')} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(out: pathlib.Path, rows: list[dict]) -> pathlib.Path:
+    """Each run's in-run curve (pipes per crash against minutes), a panel per variant."""
+    from flappy_dist.plot import pyplot
+
+    plt = pyplot()
+    names = list(dict.fromkeys(r["variant"] for r in rows))
+    columns = min(4, len(names))
+    lines = math.ceil(len(names) / columns)
+    figure, axes = plt.subplots(
+        lines, columns, figsize=(4 * columns, 3.2 * lines), sharey=True, squeeze=False
+    )
+    for ax, name in zip(axes.flat, names, strict=False):
+        for r in rows:
+            path = pathlib.Path(r["run_dir"]) / "curve.csv"
+            if r["variant"] != name or not path.is_file():
+                continue
+            with open(path, newline="") as f:
+                curve = list(csv.DictReader(f))
+            minutes = [float(c["wall_s"]) / 60 for c in curve]
+            ratios = [float(c["pipes_per_crash"] or c["pipes"]) for c in curve]
+            ax.plot(minutes, ratios, marker="o", label=f"seed {r['seed']}")
+        ax.set_title(name)
+        ax.set_xlabel("minutes")
+        ax.set_yscale("symlog", linthresh=1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes.flat[len(names) :]:
+        ax.set_visible(False)
+    axes[0][0].set_ylabel("pipes per crash (in-run evaluations)")
+    figure.tight_layout()
+    path = out / "ablation.png"
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+    return path
