@@ -22,7 +22,7 @@ FAULTS     ?= 40
 SEED       ?= 0
 
 .PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
-        run ablate server actor learner stats eval play analyze plot tensorboard chaos soak \
+        run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos soak \
         k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -110,6 +110,18 @@ bench-peers: install $(REVERB_VENV)/.installed  ## bench replay and Reverb 0.14.
 
 bench-learner: install ## learner updates/s on batches in memory and from a server
 	$(FD) bench learner
+
+# gpu-check: what a GPU machine gives gpu.yaml, in <= 10 minutes; the figures land in GPU_CHECK/
+GPU_CHECK  ?= gpu-check
+GPU_ACTORS ?= 8
+gpu-check: install     ## on a CUDA machine: bench learner (gpu.yaml), a 5-minute run, its eval: GPU_CHECK/
+	mkdir -p $(GPU_CHECK)
+	$(FD) bench learner --configs gpu --device cuda --seconds 20 --json > $(GPU_CHECK)/bench-learner.json
+	$(FD) run --config gpu --minutes 5 --actors $(GPU_ACTORS) --port 0 --run-dir $(GPU_CHECK)/run \
+	  --eval-every-minutes 2.5 > $(GPU_CHECK)/run.out 2>&1
+	$(FD) eval --checkpoint $(GPU_CHECK)/run --steps 100000 --envs 16 --seed 2000000 --json \
+	  > $(GPU_CHECK)/eval.json
+	@echo "figures: $(GPU_CHECK)/bench-learner.json, $(GPU_CHECK)/run/curve.csv, $(GPU_CHECK)/eval.json"
 
 bench-scale: install   ## one server against 1 to 1,024 streams, then 16 actors and a learner
 	$(FD) bench scale

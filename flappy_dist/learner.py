@@ -118,20 +118,23 @@ class Learner:
             lr=cfg.learning_rate,
             foreach=True,  # one kernel per operation over all parameters, not one per tensor
         )
+        # the tensors the EMA update reads and writes (loading a state copies into them)
+        self._ema_parameters = list(self.ema.parameters())
+        self._online_parameters = list(self.model.parameters())
         self.step = 0
         self.trained_s = 0.0  # time spent training (the clock of a train_minutes budget)
         self.version = 0  # of the last weights published
 
-    def progress(self) -> float:
-        """How far through its budget the run is: 1 when done (steps or time, whichever is
-        further)."""
+    def progress(self, warmup: int = 0) -> float:
+        """How far through its budget the run is, 1 when done: the larger of the share of
+        train_steps done (counted from step ``warmup``) and of train_minutes."""
         cfg = self.config.learner
-        done = 0.0
+        shares = []
         if cfg.train_steps is not None:
-            done = self.step / cfg.train_steps
+            shares.append((self.step - warmup) / (cfg.train_steps - warmup))
         if cfg.train_minutes is not None:
-            done = max(done, self.trained_s / (60.0 * cfg.train_minutes))
-        return done
+            shares.append(self.trained_s / (60.0 * cfg.train_minutes))
+        return max(shares)
 
     def done(self) -> bool:
         return self.progress() >= 1.0
@@ -139,12 +142,7 @@ class Learner:
     def learning_rate(self) -> float:
         """The rate of the next update: warm-up, then a cosine over the rest of the budget."""
         cfg = self.config.learner
-        after_warmup = 0.0
-        if cfg.train_steps is not None:
-            after_warmup = (self.step - cfg.warmup_steps) / (cfg.train_steps - cfg.warmup_steps)
-        if cfg.train_minutes is not None:
-            after_warmup = max(after_warmup, self.trained_s / (60.0 * cfg.train_minutes))
-        factor = learning_rate_factor(self.step, cfg.warmup_steps, after_warmup)
+        factor = learning_rate_factor(self.step, cfg.warmup_steps, self.progress(cfg.warmup_steps))
         return cfg.learning_rate * factor
 
     def train_step(self, batch: dict) -> dict[str, float]:
@@ -187,14 +185,6 @@ class Learner:
             "grad_norm": grad_norm.item(),
             "learning_rate": rate,
         }
-
-    @property
-    def _ema_parameters(self) -> list[torch.Tensor]:
-        return list(self.ema.parameters())
-
-    @property
-    def _online_parameters(self) -> list[torch.Tensor]:
-        return list(self.model.parameters())
 
     def published_weights(self) -> bytes:
         return to_bytes(self.ema)

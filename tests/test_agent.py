@@ -9,7 +9,7 @@ import torch
 
 from flappy_dist.agent import FrameMemory, MotionTransformer, load_keras_weights, load_model
 from flappy_dist.agent.keras import read_h5
-from flappy_dist.agent.policy import boltzmann, greedy, temperature
+from flappy_dist.agent.policy import boltzmann, fleet_rungs, greedy, ladder, temperature
 from flappy_dist.agent.weights import WeightsError, from_bytes, to_bytes
 from flappy_dist.config import ActorConfig, ModelConfig, load
 
@@ -148,3 +148,44 @@ def test_temperature_decays_per_env_step_to_its_floor():
     assert temperature(0, config) == 0.5
     assert temperature(10, config) == pytest.approx(0.5 * 0.99**10)
     assert temperature(10_000, config) == 0.01
+
+
+def test_boltzmann_takes_a_temperature_per_row_and_zero_is_greedy():
+    q = np.tile([[0.0, 0.3], [0.3, 0.0]], (100_000, 1))
+    temps = np.tile([1.0, 0.0], 100_000)
+    actions = boltzmann(q, temps, np.random.default_rng(2))
+    assert abs(actions[0::2].mean() - 1 / (1 + np.exp(-0.3))) < 0.005  # softmax at 1.0
+    assert (actions[1::2] == 0).all()  # greedy: the larger Q, always
+
+
+def test_the_ladder_spans_the_fleet_geometrically_with_greedy_rungs_last():
+    config = ActorConfig(exploration="ladder", temp_init=0.2, temp_min=0.002, ladder_greedy=2)
+    rungs = ladder(8, config)
+    np.testing.assert_allclose(rungs[:6], 0.2 * 0.01 ** (np.arange(6) / 5))
+    assert rungs[-2:].tolist() == [0.0, 0.0]
+    assert ladder(1, config).tolist() == [0.2]  # a fleet of one env explores
+    assert ladder(2, config).tolist() == [0.2, 0.0]
+    # 2 actors of 4 envs: each takes every other rung, so each spans the whole ladder
+    assert fleet_rungs(4, 0, 2).tolist() == [0, 2, 4, 6]
+    assert fleet_rungs(4, 1, 2).tolist() == [1, 3, 5, 7]
+    together = np.sort(np.concatenate([fleet_rungs(4, k, 2) for k in range(2)]))
+    assert together.tolist() == list(range(8))
+
+
+def test_episodes_are_scored_by_rung_and_a_bad_temperature_is_refused():
+    from flappy_dist.proto import replay_pb2
+    from flappy_dist.replay.episodes import RUNG_RECENT, EpisodeLog
+
+    log = EpisodeLog()
+    log.add([replay_pb2.Episode(score=s, exploration=0.2) for s in range(30)])
+    log.add([replay_pb2.Episode(score=50, exploration=0.0), replay_pb2.Episode(score=70)])
+    reported, recent, rungs = log.info()
+    assert reported == 32 and len(recent) == 32
+    hot, greedy = rungs  # hottest first
+    assert (hot.exploration, hot.episodes, hot.recent) == (0.2, 30, RUNG_RECENT)
+    assert hot.recent_mean_score == np.mean(range(10, 30)) and hot.recent_max_score == 29
+    assert (greedy.exploration, greedy.episodes, greedy.recent_mean_score) == (0.0, 2, 60.0)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="exploration must be a temperature >= 0"):
+            log.add([replay_pb2.Episode(exploration=bad)])
+    assert log.info()[0] == 32

@@ -106,6 +106,10 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
         ("server", "model.frames=99", "model.frames (99) must equal the stack"),
         ("server", "replay.tables.3.max_size=5", "replay.tables.3: expected an index below 1"),
         ("server", "replay.tables.0.max_size=0", "max_size: expected a whole number >= 1"),
+        ("learner", "learner.n_step=9", "horizon must be >= 1 and at most the stack (8), got 9"),
+        ("server", "learner.n_step=0", "learner: n_step must be >= 1, got 0"),
+        ("actor", "actor.exploration=eps", "exploration must be one of ['decay', 'ladder']"),
+        ("learner", "learner.train_minutes=-2", "train_minutes must be > 0 or null, got -2.0"),
     ],
 )
 def test_a_bad_config_value_is_named_at_start(command, override, message):
@@ -233,7 +237,13 @@ def test_eval_json_with_the_papers_weights_on_both_envs():
         assert result.returncode == 0, result.stderr
         out = json.loads(result.stdout)
         assert out["scores"] == [3, 3, 3] and out["mean_score"] == 3 and out["max_score"] == 3
-        assert out["crashes"] == {"upper_pipe": 0, "lower_pipe": 0, "ground": 0, "limit": 3}
+        assert out["crashes"] == {
+            "upper_pipe": 0,
+            "lower_pipe": 0,
+            "ground": 0,
+            "limit": 3,
+            "budget": 0,
+        }
         assert out["steps"] > 3 * 3 * 30 and out["reference_env"] == bool(extra)
         assert (out["seed"], out["score_limit"]) == (7, 3)
         assert out["private_zone"] == (30 if extra else 15)  # the released env hard-codes 30
@@ -492,3 +502,50 @@ def test_eval_takes_a_run_directory_and_plays_its_best_checkpoint(tmp_path):
     shown = flappy_dist("eval", "--checkpoint", str(tmp_path), "--episodes", "2", "--json")
     assert shown.returncode == 0, shown.stderr
     assert len(json.loads(shown.stdout)["scores"]) == 2
+
+
+@pytest.mark.parametrize(
+    "crashes, low, high",  # Garwood's exact 95 % interval of a Poisson mean
+    [(0, 0.0, 3.689), (1, 0.02532, 5.572), (10, 4.795, 18.39), (150, 126.9, 176.0)],
+)
+def test_pipes_per_crash_and_its_interval_from_the_count_of_crashes(crashes, low, high):
+    from flappy_dist.evaluate import pipes_per_crash
+
+    ratio, lo, hi = pipes_per_crash(1000, crashes)
+    assert ratio == (None if crashes == 0 else 1000 / crashes)
+    assert lo == pytest.approx(1000 / high, rel=2e-3)
+    assert (hi is None) if crashes == 0 else hi == pytest.approx(1000 / low, rel=2e-3)
+
+
+def test_pipes_per_crash_past_the_exact_range_stays_close_to_it():
+    from flappy_dist.evaluate import _poisson_interval
+
+    low, high = _poisson_interval(201)  # the square-root normal interval
+    assert low == pytest.approx(174.2, rel=5e-3) and high == pytest.approx(230.7, rel=5e-3)
+
+
+def test_eval_on_a_step_budget_counts_every_pipe_and_crash(tmp_path):
+    import torch
+
+    from flappy_dist.config import load
+    from flappy_dist.learner import Learner
+
+    # an untrained network: it crashes every ~50 steps, so the budget sees many crashes
+    checkpoint = str(Learner(load("tests/tiny.yaml"), torch.device("cpu")).save(tmp_path))
+    args = ["eval", "--checkpoint", checkpoint, "--steps", "3000", "--envs", "8", "--seed", "5"]
+    result = flappy_dist(*args, "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    records = out["per_episode"]
+    assert out["steps"] == sum(r["steps"] for r in records) == 3000  # 375 steps of 8 envs
+    assert [r["episode"] for r in records] == list(range(len(records)))  # 0, 1, 2, ... in order
+    cut = [r for r in records if r["cause"] == "budget"]
+    assert len(cut) == 8  # the envs playing when the budget ran out
+    assert out["pipes"] == sum(r["score"] for r in records)
+    crashes = sum(r["cause"] in ("upper_pipe", "lower_pipe", "ground") for r in records)
+    assert out["crashes_total"] == crashes and out["pipes_per_crash"] == out["pipes"] / crashes
+    assert out["scores"] == [r["score"] for r in records if r["cause"] != "budget"]
+    assert (out["step_budget"], out["total_episodes"]) == (3000, None)
+    assert crashes > 20
+    text = flappy_dist(*args)
+    assert f"pipes per crash: {out['pipes_per_crash']:,.1f} (95 %:" in text.stdout

@@ -49,6 +49,10 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
                     CONFIG,
                     "--seed",
                     str(100 * i),
+                    "--set",
+                    "actor.exploration=ladder",  # 8 rungs: 7 from 0.5 to 0.01, one greedy
+                    "--fleet",
+                    f"{i}/2",
                 )
                 for i in range(2)
             ]
@@ -101,6 +105,14 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
             played_with = {e.param_version for e in episodes.recent}
             assert len(played_with - {0}) >= 2  # the actors took newer and newer weights
             assert {e.cause for e in episodes.recent} <= {"upper_pipe", "lower_pipe", "ground"}
+            # Each env kept its rung: actor 0 the even rungs, actor 1 the odd ones.
+            rungs = [0.5 * 0.02 ** (k / 6) for k in range(7)] + [0.0]
+            for i, mine in enumerate((rungs[0::2], rungs[1::2])):
+                first = log_of(tmp_path, f"actor-{i}").splitlines()[0]  # "actor HOST:PID: ..."
+                name = first.removeprefix("actor ").split(": ")[0]
+                played = {e.exploration for e in episodes.recent if e.actor == name}
+                assert played and all(min(abs(t - r) for r in mine) < 1e-9 for t in played)
+            assert {round(r.exploration, 6) for r in episodes.rungs} <= {round(r, 6) for r in rungs}
             assert (run_dir / "tensorboard").is_dir()
             # The checkpoint plays: eval takes it as it is.
             evaluated = subprocess.run(
@@ -259,9 +271,11 @@ def test_run_trains_for_its_minutes_then_resumes_to_a_longer_budget(tmp_path):
     )
     assert f"at step {stopped_at:,}" in (logs / "learner.log").read_text()
     assert "after 0.5 minutes of training" in (logs / "learner.log").read_text()
-    assert 30.0 <= load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))[
-        "trained_s"
-    ] < 32.0
+    assert (
+        30.0
+        <= load_checkpoint(newest_checkpoint(tmp_path / "run" / "checkpoints"))["trained_s"]
+        < 32.0
+    )
     assert "restored checkpoint" in (logs / "server.log").read_text()
     assert "max_size: 12345" in (tmp_path / "run" / "config.yaml").read_text()  # its config
 

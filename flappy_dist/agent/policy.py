@@ -23,8 +23,8 @@ def temperature(env_steps: int, config: ActorConfig) -> float:
 
 def ladder(rungs: int, config: ActorConfig) -> np.ndarray:
     """The temperatures of a fleet's ``rungs`` envs: geometric from temp_init to temp_min,
-    then ``ladder_greedy`` zeros (greedy), hottest first."""
-    greedy_rungs = min(config.ladder_greedy, rungs)
+    then ``ladder_greedy`` zeros (greedy), hottest first; one rung at least explores."""
+    greedy_rungs = min(config.ladder_greedy, rungs - 1)
     warm = rungs - greedy_rungs
     spacing = np.arange(warm) / max(1, warm - 1)
     temps = config.temp_init * (config.temp_min / config.temp_init) ** spacing

@@ -47,9 +47,9 @@ def timed(step, seconds: float) -> float:
     return count / (time.perf_counter() - start)
 
 
-def fill(address: str, data: dict) -> None:
+def fill(address: str, data: dict, horizon: int = 1) -> None:
     with ReplayClient(address, timeout=60) as client:
-        writer = client.writer("experience", chunk_length=64)
+        writer = client.writer("experience", chunk_length=64, horizon=horizon)
         frames, actions = data["frames"], data["actions"]
         for e in range(len(frames)):
             writer.begin_episode(frames[e, 0])
@@ -81,8 +81,10 @@ def bench_config(path: str, seconds: float, data: dict, device: str | None, log)
     batch_size = config.learner.batch_size
     device = pick_device(device or config.learner.device)
     with tempfile.TemporaryDirectory() as tmp:
-        with server_process(tmp, max_size=200_000, stack=config.model.frames) as (_, address):
-            fill(address, data)
+        horizon = config.learner.n_step
+        table = {"max_size": 200_000, "stack": config.model.frames, "horizon": horizon}
+        with server_process(tmp, **table) as (_, address):
+            fill(address, data, horizon)
             torch.manual_seed(0)
             torch.set_num_threads(config.learner.threads)
             learner = Learner(config, device)
@@ -108,6 +110,8 @@ def bench_config(path: str, seconds: float, data: dict, device: str | None, log)
         "bf16": config.learner.bf16,
         "compile": config.learner.compile,
         "batch_size": batch_size,
+        "n_step": config.learner.n_step,
+        "double": config.learner.double,
         "threads": config.learner.threads,
         "parameters": sum(p.numel() for p in model.parameters()),
         "bare_updates_per_s": round(bare, 2),
@@ -138,7 +142,8 @@ def format_table(result: dict) -> str:
     lines = []
     for name, r in result.items():
         actor = ", ".join(f"{n} envs {v:,.0f}" for n, v in r["actor_env_steps_per_s"].items())
-        switches = "".join(f", {k}" for k in ("bf16", "compile") if r[k])
+        switches = "".join(f", {k}" for k in ("bf16", "compile", "double") if r[k])
+        switches += f", {r['n_step']}-step" if r["n_step"] > 1 else ""
         lines += [
             f"{name} ({r['parameters']:,} parameters, batch {r['batch_size']}, on {r['device']}"
             f"{switches}, {r['threads']} torch threads):",

@@ -37,6 +37,7 @@ replay:
       rate_limiter: {{min_size_to_sample: 1}}
       signature:
         stack: {stack}
+        horizon: {horizon}
         fields:
           obs: {{dtype: float32, shape: [180]}}
           action: {{dtype: int64}}
@@ -46,12 +47,12 @@ replay:
 
 
 @contextlib.contextmanager
-def server_process(folder, max_size: int, stack: int = 16, args: tuple = ()):
+def server_process(folder, max_size: int, stack: int = 16, args: tuple = (), horizon: int = 1):
     """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
     nothing throttles a measurement) and ``args``; yields (the process, its address), stops
     it after."""
     config = pathlib.Path(folder) / "replay.yaml"
-    config.write_text(CONFIG.format(max_size=max_size, stack=stack))
+    config.write_text(CONFIG.format(max_size=max_size, stack=stack, horizon=horizon))
     port = free_port()
     server = subprocess.Popen(
         [
