@@ -1,6 +1,10 @@
-# The paper's settings (Table 4) with the learner on a GPU: paper.yaml plus the device, bfloat16
-# autocast and torch.compile. `flappy-dist bench learner --config gpu --device cuda` says how
-# many updates/s the card gives, the sampled items/s that needs and the actors that feed it.
+# The paper's model (Table 4) with the learner on a GPU: the device, bfloat16 autocast and
+# torch.compile, a budget in wall-clock time (60 minutes; or the paper's 1e6 updates, whichever
+# comes first) and the levers the CPU ablation found (docs/results.md): the exploration ladder
+# (a per-env temperature across the fleet: the paper's decay per actor step would still be at
+# 0.15 after a 15-minute run of many actors) and 5-step returns. `flappy-dist bench learner
+# --configs gpu --device cuda` (`make gpu-check`) says how many updates/s the card gives and
+# how many actors of 16 envs feed it at 32 samples per insert. Not yet run on a GPU here.
 model:
   frames: 16          # frame_stack: the episodic memory
   embed_dim: 128
@@ -11,22 +15,25 @@ model:
   reduction: avg      # global average pooling, the paper's best
   dropout: 0.0
 actor:
-  envs: 1             # the released trainer: one env per actor process
+  envs: 16            # batched inference (the released trainer: one env per actor process)
   private_zone: 15
   warmup_steps: 1000  # random actions first, = min_size_to_sample
-  temp_init: 0.5
-  temp_min: 0.01
-  temp_decay: 0.999999
+  exploration: ladder # every env of the fleet its own temperature, 0.2 down to 0.002, one greedy
+  temp_init: 0.2
+  temp_min: 0.002
+  ladder_greedy: 1
   param_pull_steps: 400
   chunk_length: 64
 learner:
   batch_size: 256
   train_steps: 1000000
+  train_minutes: 60   # whichever comes first; `run --minutes M` sets this alone
   learning_rate: 0.0003
   warmup_steps: 1000
   weight_decay: 0.0001
   global_clipnorm: 1.0
   gamma: 0.99
+  n_step: 5           # 5-step returns: the table's items look 5 steps ahead
   tau: 0.005
   publish_every_updates: 100
   checkpoint_every_updates: 10000

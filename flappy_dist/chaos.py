@@ -18,6 +18,7 @@ soak; with faults a restarted process starts low again, so its slope means littl
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import random
@@ -292,10 +293,17 @@ def run_chaos(
         order = []
         while len(order) < faults:
             order += rng.sample(kinds, len(kinds))
-        total = chaos.config.learner.train_steps
+        budget = chaos.config.learner  # --minutes replaces the config's budget (run's rule)
+        total = None if minutes else budget.train_steps
+        seconds = 60 * (minutes or budget.train_minutes or math.inf)
+
+        def near_end() -> bool:
+            steps_done = total is not None and (chaos.train_step() or 0) >= 0.9 * total
+            return steps_done or time.monotonic() - chaos.started >= 0.9 * seconds
+
         for i, kind in enumerate(order[:faults]):
             time.sleep(rng.uniform(*gap_s))
-            if (chaos.train_step() or 0) >= 0.9 * total:
+            if near_end():
                 log("chaos: the run is near its end: no more faults")
                 break
             result = chaos.fault(kind, rng, stall_s)
@@ -322,8 +330,7 @@ def run_chaos(
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     report["run"] = {
         "exit_code": code,
-        "finished": f"finished at step {total:,}" in learner_log
-        or (minutes is not None and f"{minutes:g} minutes are up" in run_log),
+        "finished": "learner: finished at step" in learner_log,  # its whole budget
         "restarts": _last_restarts(run_log),
         "errors": sum(log_text.count("Traceback") for log_text in _logs(run_dir)),
     }

@@ -654,7 +654,9 @@ def add_run_parser(roles) -> None:
 
 def run_ablate(args) -> int:
     from flappy_dist import ablate
+    from flappy_dist.config import DEFAULT
 
+    args.config = args.config or DEFAULT
     variants = {}
     try:
         if args.variants:
@@ -686,7 +688,7 @@ def run_ablate(args) -> int:
         )
         return 2
     rows = ablate.ablate(
-        args.config or "cpu",
+        args.config,
         variants,
         args.seeds,
         args.minutes,
@@ -715,7 +717,6 @@ def add_ablate_parser(roles) -> None:
         "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
     )
     add_config_arguments(ablation)
-    ablation.set_defaults(config=None)
     ablation.add_argument(
         "--variant",
         nargs="+",

@@ -59,7 +59,7 @@ class Curve:
         self.best = float("-inf")
         self.env_steps = 0  # the table's inserts at the last poll
         self.evaluated: set[str] = set()  # checkpoint names
-        self._running = None  # (process, row so far, checkpoint)
+        self._running = None  # (process, row so far, checkpoint, its output file)
         if self.path.exists():  # a resumed run: go on with its curve, its clock and its best
             with open(self.path, newline="") as f:
                 reader = csv.DictReader(f)
@@ -86,8 +86,8 @@ class Curve:
             self._record(*self._running)
         now = time.monotonic()
         checkpoint = newest_checkpoint(self.run_dir / "checkpoints")
-        if now < self.next_at or checkpoint is None:
-            return
+        if now < self.next_at or checkpoint is None or checkpoint.name in self.evaluated:
+            return  # not due, or no checkpoint newer than the last one evaluated
         self.next_at = now + self.every_s
         self._start(checkpoint)
 
@@ -104,7 +104,7 @@ class Curve:
         self.close()
 
     def _wait(self, stop: threading.Event) -> None:
-        process, _, checkpoint = self._running
+        process, _, checkpoint, _ = self._running
         deadline = time.monotonic() + FINISH_TIMEOUT_S
         while process.poll() is None:
             if stop.wait(0.5):
@@ -124,6 +124,9 @@ class Curve:
         self.evaluated.add(checkpoint.name)
         candidate = self.run_dir / "evaluating.pt"
         shutil.copyfile(checkpoint, candidate)
+        # into a file, not a pipe: a weak bird's JSON (every episode's record) outgrows a pipe's
+        # buffer, and a child blocked on a full pipe never ends
+        output = open(self.run_dir / "evaluating.json", "w+")  # noqa: SIM115 (read at its end)
         process = subprocess.Popen(
             [
                 sys.executable,
@@ -142,16 +145,18 @@ class Curve:
                 str(EVAL_SEED + step),
                 "--json",
             ],
-            stdout=subprocess.PIPE,
+            stdout=output,
             stderr=subprocess.DEVNULL,
-            text=True,
         )
-        self._running = (process, row, checkpoint)
+        self._running = (process, row, checkpoint, output)
 
-    def _record(self, process, row: dict, checkpoint: pathlib.Path) -> None:
+    def _record(self, process, row: dict, checkpoint: pathlib.Path, output) -> None:
         self._running = None
+        output.seek(0)
+        text = output.read()
+        output.close()
         try:
-            result = json.loads(process.stdout.read())
+            result = json.loads(text)
         except json.JSONDecodeError:
             self.log(f"evaluation of {checkpoint} failed (exit {process.returncode})")
             return
@@ -185,5 +190,7 @@ class Curve:
         if self._running is not None:
             self._running[0].kill()
             self._running[0].wait()
+            self._running[3].close()
             self._running = None
         (self.run_dir / "evaluating.pt").unlink(missing_ok=True)
+        (self.run_dir / "evaluating.json").unlink(missing_ok=True)

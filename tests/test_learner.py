@@ -274,8 +274,16 @@ def test_the_gpu_switches_train_on_the_cpu_too(switches, tmp_path):
         assert torch.equal(mine, theirs)
 
 
-def test_gpu_yaml_is_the_paper_config_on_cuda_with_bf16_and_compile():
+def test_gpu_yaml_is_the_paper_model_on_cuda_with_bf16_compile_and_a_time_budget():
+    import dataclasses
+
     gpu, paper = load("gpu"), load("paper")
-    assert gpu.model == paper.model and gpu.tables == paper.tables
+    assert gpu.model == paper.model
+    # the paper's table, but for its items looking n_step ahead
+    (table,) = gpu.tables
+    assert table.signature.horizon == gpu.learner.n_step == 5
+    assert dataclasses.replace(table.signature, horizon=1) == paper.tables[0].signature
     assert (gpu.learner.device, gpu.learner.bf16, gpu.learner.compile) == ("cuda", True, True)
     assert gpu.learner.batch_size == paper.learner.batch_size == 256
+    assert (gpu.learner.train_minutes, gpu.learner.train_steps) == (60, 1_000_000)
+    assert gpu.actor.exploration == "ladder"  # no temperature left hot by a short run

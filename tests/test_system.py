@@ -298,3 +298,31 @@ def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
     assert "run stopped: interrupted" in out and "exit codes" not in out
     assert "stopped at step" in learner_log.read_text()
     assert newest_checkpoint(run / "checkpoints") is not None
+
+
+def test_an_in_run_evaluation_of_a_weak_bird_ends_and_is_recorded(tmp_path):
+    """A weak bird plays hundreds of episodes in its step budget: its eval's JSON (every
+    record) is far larger than a pipe's buffer, and must not block the eval child."""
+    import csv
+
+    import torch
+
+    from flappy_dist.config import load
+    from flappy_dist.curve import Curve
+    from flappy_dist.learner import Learner
+
+    Learner(load(CONFIG), torch.device("cpu")).save(tmp_path / "checkpoints")  # untrained
+    lines = []
+    curve = Curve(tmp_path, every_s=0.0, steps=20_000, log=lines.append)
+    curve.poll(env_steps=123)  # starts the evaluation
+
+    def recorded() -> bool:
+        curve.poll(env_steps=123)
+        return curve._running is None
+
+    assert wait_until(recorded, timeout=120), "the evaluation did not end"
+    curve.close()
+    (row,) = list(csv.DictReader(open(tmp_path / "curve.csv")))
+    assert int(row["crashes"]) > 300 and int(row["episodes"]) > 300, row
+    assert row["env_steps"] == "123" and (tmp_path / "best.pt").is_file()
+    assert not (tmp_path / "evaluating.json").exists() and "pipes per crash" in lines[-1]

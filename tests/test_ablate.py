@@ -1,0 +1,64 @@
+"""flappy-dist ablate: variants x seeds, each a real `flappy-dist run`, then one evaluation."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from flappy_dist.ablate import read_variants
+
+
+@pytest.mark.slow
+def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
+    variants = tmp_path / "variants.yaml"
+    variants.write_text("base: []\nthree-step: [learner.n_step=3]\n")
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
+        + ["--variants", str(variants), "--variant", "double", "learner.double=true"]
+        + ["--seeds", "1", "2", "--minutes", "0.1", "--eval-steps", "500"]
+        + ["--eval-every-minutes", "0.05", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    result = json.loads((out / "ablation.json").read_text())
+    runs = result["runs"]
+    assert [(r["variant"], r["seed"]) for r in runs] == [
+        (v, s) for v in ("base", "three-step", "double") for s in (1, 2)
+    ]
+    for run in runs:
+        assert "error" not in run, run
+        assert run["pipes"] >= 0 and run["crashes"] > 0  # an untrained bird crashes
+        assert run["updates_per_s"] > 0 and run["env_steps_per_s"] > 0
+        config = (out / f"{run['variant']}-s{run['seed']}" / "config.yaml").read_text()
+        assert f"seed: {run['seed']}" in config
+    assert "n_step: 3" in (out / "three-step-s1" / "config.yaml").read_text()
+    assert "| three-step | 2 |" in done.stdout and (out / "ablation.png").is_file()
+    again = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
+        + ["--variant", "base", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert again.returncode == 2 and "already holds runs ['base']" in again.stderr
+
+
+def test_a_variants_file_is_checked_with_a_message(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("base: learner.n_step=3\n")
+    with pytest.raises(ValueError, match="variant 'base': expected a list of key=value"):
+        read_variants(bad)
+    with pytest.raises(ValueError, match="cannot read .*nowhere.yaml"):
+        read_variants(tmp_path / "nowhere.yaml")
+    refused = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "ablate", "--variant", "x", "learner.n_step=0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "n_step must be >= 1" in refused.stderr
