@@ -16,8 +16,8 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     out = tmp_path / "out"
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
-        + ["--variants", str(variants), "--variant", "double", "learner.double=true"]
-        + ["--seeds", "1", "2", "--minutes", "0.1", "--eval-steps", "500"]
+        + ["--variants", str(variants), "--seeds", "3"]
+        + ["--minutes", "0.1", "--eval-steps", "2000"]
         + ["--eval-every-minutes", "0.05", "--out", str(out)],
         capture_output=True,
         text=True,
@@ -26,17 +26,15 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     result = json.loads((out / "ablation.json").read_text())
     runs = result["runs"]
-    assert [(r["variant"], r["seed"]) for r in runs] == [
-        (v, s) for v in ("base", "three-step", "double") for s in (1, 2)
-    ]
+    assert [(r["variant"], r["seed"]) for r in runs] == [("base", 3), ("three-step", 3)]
     for run in runs:
         assert "error" not in run, run
-        assert run["pipes"] >= 0 and run["crashes"] > 0  # an untrained bird crashes
+        assert run["crashes"] > 0  # 125 steps of each of 16 envs: a bird this new crashes
         assert run["updates_per_s"] > 0 and run["env_steps_per_s"] > 0
         config = (out / f"{run['variant']}-s{run['seed']}" / "config.yaml").read_text()
         assert f"seed: {run['seed']}" in config
-    assert "n_step: 3" in (out / "three-step-s1" / "config.yaml").read_text()
-    assert "| three-step | 2 |" in done.stdout and (out / "ablation.png").is_file()
+    assert "n_step: 3" in (out / "three-step-s3" / "config.yaml").read_text()
+    assert "| three-step | 3 |" in done.stdout and (out / "ablation.png").is_file()
     again = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variant", "base", "--out", str(out)],

@@ -181,7 +181,7 @@ def test_a_built_wheel_carries_the_configs_and_the_shipped_model(tmp_path):
         timeout=120,
     )
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["8", "16", "True", str(installed / "flappy_dist/configs")]
+    assert result.stdout.split() == ["4", "16", "True", str(installed / "flappy_dist/configs")]
 
 
 def test_a_learner_refuses_the_run_directory_of_another_run(tmp_path):
@@ -451,12 +451,16 @@ def test_a_learner_whose_config_does_not_match_the_servers_table_names_both(tmp_
             server.address,
             "--run-dir",
             str(tmp_path / "run"),
+            "--set",
+            "model.frames=8",
+            "--set",
+            "replay.tables.0.signature.stack=8",
         )
     finally:
         assert server.stop() == 0
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
-    assert "stacks 4 steps of 'obs'" in refused.stderr
-    assert "this learner's config has 8 of 'obs' (model.frames 8)" in refused.stderr
+    assert "stacks 4 steps of 'obs', 1 ahead" in refused.stderr
+    assert "this learner's config has 8 of 'obs' (model.frames 8), 4 ahead" in refused.stderr
 
 
 def test_makefile_knobs_reach_their_commands_and_make_help_lists_the_targets():
