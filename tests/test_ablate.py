@@ -37,7 +37,7 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     assert "| three-step | 3 |" in done.stdout and (out / "ablation.png").is_file()
     again = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
-        + ["--variant", "base", "--out", str(out)],
+        + ["--variant", "base", "--seeds", "3", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=120,
