@@ -647,7 +647,7 @@ def add_run_parser(roles) -> None:
         type=positive_int,
         default=60_000,
         help="env steps per evaluation, over 16 greedy envs, score limit 1000: a fixed cost "
-        "(~20 s of one core), reported as pipes per crash (default 60000)",
+        "(20,000 such steps took ~6 s here), reported as pipes per crash (default 60000)",
     )
     local.set_defaults(run=run_local)
 
@@ -748,7 +748,7 @@ def add_ablate_parser(roles) -> None:
         "--eval-steps",
         type=positive_int,
         default=200_000,
-        help="env steps of each run's final evaluation (default 200000: ~1 minute)",
+        help="env steps of each run's final evaluation (default 200000)",
     )
     ablation.add_argument(
         "--eval-every-minutes",
