@@ -1073,7 +1073,8 @@ def serve(args) -> int:
     names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in tables)
     served = f"; metrics on http://{args.host}:{metrics.server_port}/metrics" if metrics else ""
     print(f"replay server listening on {server.address}; tables: {names}{served}", flush=True)
-    stop.wait()
+    while not stop.wait(1.0):  # a wait with a timeout: a signal that another thread took
+        pass  # still runs its handler here within a second
     print("shutting down: cancelling waiting calls", flush=True)
     if metrics is not None:
         metrics.shutdown()

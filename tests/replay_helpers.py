@@ -1,6 +1,7 @@
 """A real replay server process for tests, and steps that say which step they are."""
 
 import pathlib
+import signal
 import subprocess
 import sys
 import time
@@ -52,6 +53,8 @@ class ServerProcess:
         self.process = subprocess.Popen(
             [
                 sys.executable,
+                "-X",
+                "faulthandler",  # SIGABRT prints every thread's stack (stop() on a hang)
                 "-m",
                 "flappy_dist",
                 "server",
@@ -79,7 +82,15 @@ class ServerProcess:
     def stop(self, timeout=15) -> int:
         if self.process.poll() is None:
             self.process.terminate()
-        return self.process.wait(timeout)
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.process.send_signal(signal.SIGABRT)
+            printed, _ = self.process.communicate(timeout=10)
+            raise AssertionError(
+                f"the server did not end within {timeout} s of SIGTERM; what it printed, "
+                f"its threads' stacks last:\n{printed[-20000:]}"
+            ) from None
 
 
 def step_obs(k: int) -> np.ndarray:

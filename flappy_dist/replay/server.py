@@ -53,6 +53,7 @@ ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
 SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
 EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
+LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
@@ -636,8 +637,9 @@ class ReplayServer:
             raise
         self.address = f"{host}:{self.port}"
 
-    def _run(self, coroutine):
-        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
+    def _run(self, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S):
+        """Run ``coroutine`` on the server's loop and wait for it at most ``timeout`` s."""
+        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result(timeout)
 
     async def _build(
         self, host, port, options, limits, checkpointer, max_message_bytes, auth, roles, tls
@@ -679,14 +681,24 @@ class ReplayServer:
         """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
         let the calls still running finish for ``grace`` s."""
         self._stopping.set()
-        self._run(self.health.enter_graceful_shutdown())
+        self._stop_step("the health service", self.health.enter_graceful_shutdown())
         for table in self.tables.values():
             table.close()
         if self.checkpoint_dir is not None:
             self.log(f"checkpoint written to {self.checkpoint()}")
-        self._run(self.grpc_server.stop(grace))
-        self._run(self._stop_expiry())
+        self._stop_step(
+            "the gRPC server", self.grpc_server.stop(grace), grace + LOOP_CALL_TIMEOUT_S
+        )
+        self._stop_step("the writer expiry", self._stop_expiry())
         self._close_loop()
+
+    def _stop_step(self, what: str, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S) -> None:
+        """One step of stop(): one that hangs is logged and left behind, so that the process
+        still ends (its checkpoint is written by then)."""
+        try:
+            self._run(coroutine, timeout)
+        except TimeoutError:
+            self.log(f"stopping {what} took over {timeout:g} s: left behind")
 
     async def _stop_expiry(self) -> None:
         self._expiry.cancel()
@@ -695,7 +707,10 @@ class ReplayServer:
 
     def _close_loop(self) -> None:
         self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join()
+        self._thread.join(LOOP_CALL_TIMEOUT_S)
+        if self._thread.is_alive():
+            self.log(f"the event loop did not stop within {LOOP_CALL_TIMEOUT_S:g} s: left behind")
+            return
         self._loop.close()
 
     def checkpoint(self):
