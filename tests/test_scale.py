@@ -36,6 +36,10 @@ async def open_streams(address: str, count: int):
     return channel, calls
 
 
+def server_threads(server: ServerProcess) -> int:
+    return len(list(pathlib.Path(f"/proc/{server.process.pid}/task").iterdir()))
+
+
 async def info_of(address: str) -> tuple[replay_pb2.ServerInfoResponse, float]:
     """ServerInfo and how long it took to answer, in seconds."""
     async with grpc.aio.insecure_channel(address) as channel:
@@ -50,26 +54,31 @@ def test_a_thousand_open_streams_hold_no_thread_and_stats_answers(tmp_path):
     server = ServerProcess(tmp_path, 10_000, BLOCKING)
 
     async def scenario():
+        await info_of(server.address)
+        idle = server_threads(server)
         channel, calls = await open_streams(server.address, 1000)
         try:
-            for _ in range(100):  # every stream reached the server and waits in the limiter
+            seen = None
+            for _ in range(100):  # every stream reached the server: two readings alike
                 info, _ = await info_of(server.address)
-                if info.writers == 1000 and info.tables[0].waiting_inserts >= 990:
+                reading = (info.writers, info.tables[0].size, info.tables[0].waiting_inserts)
+                if reading == seen and info.writers == 1000:
                     break
-                await asyncio.sleep(0.1)
+                seen = reading
+                await asyncio.sleep(0.2)
             latencies = [(await info_of(server.address))[1] for _ in range(20)]
-            return info, latencies
+            return info, latencies, idle, server_threads(server)
         finally:
             await channel.close()
 
     try:
-        info, latencies = asyncio.run(scenario())
+        info, latencies, idle, threads = asyncio.run(scenario())
         (table,) = info.tables
         assert info.writers == 1000
         assert table.size == 12 and table.waiting_inserts == 1000 - 6  # 6 chunks of 2 went in
         assert max(latencies) < 1.0, latencies
-        threads = len(list(pathlib.Path(f"/proc/{server.process.pid}/task").iterdir()))
-        assert threads < 30, f"the server runs {threads} threads for 1000 streams"
+        print(f"server threads: {idle} idle, {threads} with 1000 streams")
+        assert threads == idle, f"{idle} threads idle, {threads} for 1000 streams"
         with ReplayClient(server.address) as client:  # the streams' close freed everything
             assert wait_until(lambda: client.server_info().writers == 0, timeout=10)
             assert client.server_info().tables[0].waiting_inserts == 0

@@ -2,6 +2,7 @@
 requests built to hurt it, and random and mutated requests of every RPC."""
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -29,6 +30,8 @@ ALLOWED = {
     "ServerInfo": {"learner", "viewer"},
 }
 REFUSED = (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED)
+# a line of gRPC core's own log (severity, month, day, time), or absl's note before it
+GRPC_LOG_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d|absl::InitializeLog", re.MULTILINE)
 
 
 def flappy_dist(*args, **kwargs) -> subprocess.CompletedProcess:
@@ -281,11 +284,8 @@ def test_tls_and_mutual_tls_say_what_is_wrong(keys, tmp_path):
         with connect(mutual, tls_ca=ca, **client_cert) as client:
             assert client.server_info().auth.mutual_tls
         shown = flappy_dist("stats", "--server", tls.address, "--timeout", "2")
-        assert (
-            shown.returncode == 1
-            and "Traceback" not in shown.stderr
-            and "I1216" not in shown.stderr
-        )
+        assert shown.returncode == 1 and "Traceback" not in shown.stderr
+        assert not GRPC_LOG_LINE.search(shown.stderr), shown.stderr  # e.g. "E1217 13:05:01.2"
         assert "uses TLS" in shown.stderr
     finally:
         for server in (plain, tls, mutual):
