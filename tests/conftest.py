@@ -22,6 +22,17 @@ def no_server_outlives_its_test():
 
 
 @pytest.fixture
+def one_torch_thread():
+    """torch on one CPU thread for this test, as many as before after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def reference_env():
     """The authors' env, flappy-bird-gymnasium 0.4.0 (it hard-codes private zone 30)."""
     import flappy_bird_gymnasium  # noqa: F401  (registers FlappyBird-v0)

@@ -105,6 +105,14 @@ def write_episode(writer, length: int, start: int = 0) -> None:
     writer.end_episode()
 
 
+def all_items(client, batch_size=2000):
+    """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
+    sampler = client.sampler("experience", batch_size)
+    batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
+    sampler.close()
+    return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}
+
+
 def wait_until(predicate, timeout=10.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

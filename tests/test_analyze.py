@@ -100,8 +100,7 @@ def test_attention_weights_equal_a_reference_computation(layers):
 
 
 @pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-60min", "tiny"])
-def test_a_rows_q_values_are_the_same_bits_in_any_batch(spec):
-    torch.set_num_threads(1)
+def test_a_rows_q_values_are_the_same_bits_in_any_batch(spec, one_torch_thread):
     if spec == "tiny":
         model = tiny_model()
     else:

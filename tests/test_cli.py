@@ -501,11 +501,31 @@ def test_a_wrong_path_is_a_message_not_a_traceback(args, message):
 
 
 def test_eval_takes_a_run_directory_and_plays_its_best_checkpoint(tmp_path):
+    """best.pt (an untrained tiny model) is played, not the newest checkpoint (the shipped
+    model); without best.pt, the newest checkpoint is."""
+    import torch
+
+    from flappy_dist.agent.model import MotionTransformer
+    from flappy_dist.agent.weights import to_bytes
+    from flappy_dist.config import load
+
+    torch.manual_seed(0)
+    untrained = to_bytes(MotionTransformer(load("tests/tiny.yaml").model))
     (tmp_path / "checkpoints").mkdir()
-    (tmp_path / "best.pt").write_bytes(SHIPPED_MODEL.read_bytes())
-    shown = flappy_dist("eval", "--checkpoint", str(tmp_path), "--episodes", "2", "--json")
-    assert shown.returncode == 0, shown.stderr
-    assert len(json.loads(shown.stdout)["scores"]) == 2
+    (tmp_path / "checkpoints" / "learner-00000001.pt").write_bytes(SHIPPED_MODEL.read_bytes())
+    (tmp_path / "best.pt").write_bytes(untrained)
+    (tmp_path / "untrained.pt").write_bytes(untrained)
+
+    def played(checkpoint):
+        shown = flappy_dist("eval", "--checkpoint", str(checkpoint), "--episodes", "2", "--json")
+        assert shown.returncode == 0, shown.stderr
+        result = json.loads(shown.stdout)
+        return result["scores"], result["steps"]
+
+    best = played(tmp_path)
+    assert best == played(tmp_path / "untrained.pt")
+    (tmp_path / "best.pt").unlink()
+    assert played(tmp_path) == played(SHIPPED_MODEL) != best
 
 
 @pytest.mark.parametrize(

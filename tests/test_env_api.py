@@ -88,9 +88,15 @@ def test_invalid_action_is_rejected(action):
 
 @pytest.mark.parametrize("action", [0, 1, True, np.int64(1), np.array(0)])
 def test_integer_actions_are_accepted(action):
-    env = FlappyBirdEnv()
-    env.reset(seed=0)
-    env.step(action)
+    """Each spelling of 0 or 1 plays as that int: the same observation, reward and state."""
+    played, as_int = FlappyBirdEnv(), FlappyBirdEnv()
+    played.reset(seed=0)
+    as_int.reset(seed=0)
+    for _ in range(3):  # a flap moves the bird: 1 played as 0 would show in the LIDAR
+        obs, reward, terminated, truncated, _ = played.step(action)
+        want_obs, want_reward, *_ = as_int.step(int(action))
+        np.testing.assert_array_equal(obs, want_obs)
+        assert reward == want_reward and not terminated and not truncated
 
 
 def test_step_after_the_episode_ended_is_an_error():

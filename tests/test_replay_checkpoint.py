@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, wait_until, write_episode
+from replay_helpers import ServerProcess, all_items, wait_until, write_episode
 
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.client import ReplayClient, ReplayError
@@ -15,14 +15,6 @@ from flappy_dist.replay.client import ReplayClient, ReplayError
 def state(client):
     (t,) = client.server_info().tables
     return (t.size, t.inserts, t.samples, t.deletes, t.chunks, t.episodes, t.stored_bytes)
-
-
-def all_items(client, batch_size=2000):
-    """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
-    sampler = client.sampler("experience", batch_size)
-    batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
-    sampler.close()
-    return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}
 
 
 def fill(client):

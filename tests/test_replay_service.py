@@ -1,11 +1,14 @@
 """The replay server as a separate process, over real gRPC, with well- and ill-behaved clients."""
 
 import json
+import os
+import pathlib
 import re
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import grpc
@@ -14,6 +17,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from replay_helpers import (
     ServerProcess,
+    all_items,
     free_port,
     running,
     step_obs,
@@ -356,8 +360,13 @@ def test_a_writer_reconnects_when_the_server_comes_back(tmp_path):
         writer.close()
         assert writer.reconnects == 1
         (info,) = client.server_info().tables
-        assert info.size > 10  # the episode went on in the new server as a new episode
-        assert info.episodes_started == 1
+        # The episode went on in the new server as a new one from the first chunk it got
+        # (steps 8 to 11 of chunk_length 4): its windows padded with step 8's frame, none
+        # reaching back into the old server's steps.
+        assert info.size == 22 and info.episodes_started == 1 and writer.episodes_lost == 1
+        assert all_items(client) == {
+            (float(k), tuple(float(max(8, k - 3 + j)) for j in range(4))) for k in range(8, 30)
+        }
     finally:
         client.close()
         assert restarted.stop() == 0
@@ -375,15 +384,27 @@ def test_stats_watch_refreshes_with_rates_until_interrupted(server):
         "0.2",
     ]
     watcher = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    with ReplayClient(server.address) as client:
-        writer = client.writer("experience")
-        write_episode(writer, 50)
-        writer.close()
-    time.sleep(1.0)
-    watcher.send_signal(signal.SIGINT)
-    out, err = watcher.communicate(timeout=10)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(watcher.stdout), daemon=True)
+    reader.start()
+
+    def screens() -> int:
+        return sum("table experience" in line for line in list(lines))
+
+    try:
+        assert wait_until(lambda: screens() >= 1, timeout=30), "no first screen"
+        with ReplayClient(server.address) as client:
+            writer = client.writer("experience")
+            write_episode(writer, 50)
+            writer.close()
+        assert wait_until(lambda: screens() >= 3, timeout=10), "the screen was not refreshed"
+    finally:
+        watcher.send_signal(signal.SIGINT)
+        watcher.wait(10)
+        reader.join(10)
+        err = watcher.stderr.read()
     assert watcher.returncode == 0 and "Traceback" not in err
-    assert out.count("table experience") >= 2 and "inserts/s" in out
+    assert "inserts/s" in "".join(lines)
 
 
 SAMPLING_LEARNER = """
@@ -398,20 +419,37 @@ with ReplayClient(sys.argv[1]) as client:
 """
 
 
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time a process has used so far."""
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def test_the_sampler_process_of_a_learner_killed_with_9_ends(server):
     with ReplayClient(server.address) as client:
         client.reset("experience")
         writer = client.writer("experience", chunk_length=5)
         write_episode(writer, 30)
         writer.close()
-    learner = subprocess.Popen(
-        [sys.executable, "-c", SAMPLING_LEARNER, server.address], stdout=subprocess.PIPE, text=True
-    )
-    try:
-        child = int(learner.stdout.readline())
-        time.sleep(1.0)  # the child has filled the free slots by now and waits for one
-        assert running(child)
-    finally:
-        learner.kill()  # SIGKILL: the learner sets no stop and closes nothing
-        learner.wait()
+        sampled_before = client.server_info().tables[0].samples
+        learner = subprocess.Popen(
+            [sys.executable, "-c", SAMPLING_LEARNER, server.address],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            child = int(learner.stdout.readline())
+            readings = []  # the child fills the free slots and then waits: sampling stops
+
+            def settled() -> bool:
+                readings.append(client.server_info().tables[0].samples - sampled_before)
+                return len(readings) > 10 and len(set(readings[-10:])) == 1
+
+            assert wait_until(settled, timeout=20), readings
+            busy = cpu_seconds(child)
+            time.sleep(1.0)
+            assert running(child) and cpu_seconds(child) - busy < 0.1  # it waits, not spins
+        finally:
+            learner.kill()  # SIGKILL: the learner sets no stop and closes nothing
+            learner.wait()
     assert wait_until(lambda: not running(child), timeout=10)
