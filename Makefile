@@ -21,7 +21,7 @@ SCORE_LIMIT ?= 100
 FAULTS     ?= 40
 SEED       ?= 0
 
-.PHONY: help install test test-fast lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
+.PHONY: help install test test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
         run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos soak \
         k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
@@ -43,6 +43,11 @@ test: install          ## every test, slow ones included (what CI runs)
 
 test-fast: install     ## skip the tests marked slow
 	$(PY) -m pytest -q -m "not slow"
+
+FUZZ_EXAMPLES ?= 3000
+fuzz: install          ## the replay server's fuzz test on FUZZ_EXAMPLES new random requests (make test: 300 fixed ones)
+	FLAPPY_DIST_FUZZ=random FLAPPY_DIST_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q \
+	  tests/test_security.py -k random_and_mutated
 
 lint: install          ## ruff check and format --check
 	$(VENV)/bin/ruff check flappy_dist tests protos

@@ -29,6 +29,17 @@ replay:
 """
 
 
+def flappy_dist(*args, timeout=300, **kwargs) -> subprocess.CompletedProcess:
+    """``python -m flappy_dist ARGS`` to its end: its exit code, stdout and stderr."""
+    return subprocess.run(
+        [sys.executable, "-m", "flappy_dist", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **kwargs,
+    )
+
+
 class ServerProcess:
     """``flappy-dist server`` in its own process, on a free port of 127.0.0.1. One that a
     failed test left running is killed after it (conftest.py)."""

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from replay_helpers import running
+from replay_helpers import flappy_dist, running
 from torch.nn import functional as F
 
 from flappy_dist.agent import MotionTransformer, load_model
@@ -25,12 +25,6 @@ from flappy_dist.eval_figures import EvalFileError, load_series
 from flappy_dist.evaluate import q_values
 
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def flappy_dist(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "flappy_dist", *args], capture_output=True, text=True, timeout=300
-    )
 
 
 def tiny_model(layers: int = 1) -> MotionTransformer:

@@ -7,19 +7,9 @@ import subprocess
 import sys
 
 import pytest
-from replay_helpers import ServerProcess
+from replay_helpers import ServerProcess, flappy_dist
 
 from flappy_dist.cli import SHIPPED_MODEL
-
-
-def flappy_dist(*args, timeout=300, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "flappy_dist", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=cwd,
-    )
 
 
 @pytest.mark.parametrize(

@@ -33,9 +33,7 @@ def test_a_restarted_server_holds_what_it_held(tmp_path):
     server = ServerProcess(tmp_path, 50, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder))
     with ReplayClient(server.address) as client:
         fill(client)
-        client.set_params(b"weights" * 1000, version=9, metadata={"train_step": "90"})
-        items = all_items(client)
-        assert len(items) == 50  # FIFO kept the newest 50 of 72
+        client.set_params(b"old weights", version=8)
         path = subprocess.run(
             [sys.executable, "-m", "flappy_dist", "checkpoint", "--server", server.address],
             capture_output=True,
@@ -44,8 +42,16 @@ def test_a_restarted_server_holds_what_it_held(tmp_path):
             check=True,
         ).stdout.strip()
         assert path.endswith(checkpoint.SUFFIX)
+        # What only SIGTERM's checkpoint holds: 5 more steps, newer params
+        writer = client.writer("experience")
+        write_episode(writer, 5, start=8000)
+        writer.close()
+        client.set_params(b"weights" * 1000, version=9, metadata={"train_step": "90"})
+        items = all_items(client)
+        assert len(items) == 50  # FIFO kept the newest 50 of 77
         before = state(client)
     assert server.stop() == 0  # SIGTERM writes one more
+    assert len(list(folder.glob(f"*{checkpoint.SUFFIX}"))) == 2
     server = ServerProcess(tmp_path, 50, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder))
     try:
         assert any("restored checkpoint" in line for line in server.log)

@@ -18,6 +18,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from replay_helpers import (
     ServerProcess,
     all_items,
+    flappy_dist,
     free_port,
     running,
     step_obs,
@@ -36,6 +37,18 @@ def server(tmp_path):
     process = ServerProcess(tmp_path)
     yield process
     assert process.stop() == 0
+
+
+def test_health_exits_0_only_for_a_serving_server(server):
+    """The exit codes the Compose and Kubernetes probes act on."""
+    serving = flappy_dist("health", "--server", server.address)
+    assert serving.returncode == 0 and serving.stdout == f"{server.address}: SERVING\n"
+    gone = f"127.0.0.1:{free_port()}"
+    refused = flappy_dist("health", "--server", gone, "--timeout", "1")
+    assert refused.returncode == 1 and refused.stdout == "", refused
+    assert gone in refused.stderr and "Traceback" not in refused.stderr
+    wrong = flappy_dist("health", "--server", "no-port-here")
+    assert wrong.returncode == 2 and "Traceback" not in wrong.stderr, wrong
 
 
 def table_info(client):

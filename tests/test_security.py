@@ -11,7 +11,7 @@ import grpc
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from replay_helpers import ServerProcess, chunk, free_port, step_obs, write_episode
+from replay_helpers import ServerProcess, chunk, flappy_dist, free_port, step_obs, write_episode
 
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
@@ -29,19 +29,14 @@ ALLOWED = {
     "Reset": {"learner"},
     "ServerInfo": {"learner", "viewer"},
 }
-REFUSED = (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED)
+# What the allowed calls of call() answer: OK, but for these two (a server without
+# --checkpoint-dir, a table it does not have)
+ANSWERED = {
+    "Checkpoint": grpc.StatusCode.FAILED_PRECONDITION,
+    "Reset": grpc.StatusCode.NOT_FOUND,
+}
 # a line of gRPC core's own log (severity, month, day, time), or absl's note before it
 GRPC_LOG_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d|absl::InitializeLog", re.MULTILINE)
-
-
-def flappy_dist(*args, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "flappy_dist", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        **kwargs,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -143,12 +138,15 @@ def call(channel, method: str, token: str | None):
 
 def test_each_role_may_make_exactly_its_calls(locked):
     server, tokens = locked
+    viewer = Security(token=tokens["viewer"])
+    with ReplayClient(server.address, security=viewer) as client:
+        before = client.server_info().auth  # the module's server: other tests' refusals too
     with grpc.insecure_channel(server.address) as channel:
         for method, allowed in ALLOWED.items():
             for role in ROLES:
                 code, details = call(channel, method, tokens[role])
-                if role in allowed:
-                    assert code not in REFUSED, (method, role, details)
+                if role in allowed:  # past the check, each call answers as it would unlocked
+                    assert code == ANSWERED.get(method, grpc.StatusCode.OK), (method, details)
                 else:
                     assert code == grpc.StatusCode.PERMISSION_DENIED, (method, role, code)
                     assert f"{method}: the {role} role may not call it" in details
@@ -156,7 +154,7 @@ def test_each_role_may_make_exactly_its_calls(locked):
             assert code == grpc.StatusCode.UNAUTHENTICATED and "no token" in details, method
             code, details = call(channel, method, "not-a-token")
             assert code == grpc.StatusCode.UNAUTHENTICATED and "unknown token" in details
-    with ReplayClient(server.address, security=Security(token=tokens["viewer"])) as client:
+    with ReplayClient(server.address, security=viewer) as client:
         assert client.health() == "SERVING"
         auth = client.server_info().auth
     shown = flappy_dist(
@@ -168,7 +166,11 @@ def test_each_role_may_make_exactly_its_calls(locked):
     assert "security: tokens with roles, plaintext; refused: " in shown.stdout, shown.stderr
     denied = sum(len(ROLES) - len(allowed) for allowed in ALLOWED.values())
     assert auth.tokens and not auth.tls
-    assert (auth.unauthenticated, auth.permission_denied) == (2 * len(ALLOWED), denied)
+    refused = (
+        auth.unauthenticated - before.unauthenticated,
+        auth.permission_denied - before.permission_denied,
+    )
+    assert refused == (2 * len(ALLOWED), denied)
     with grpc.insecure_channel(server.address) as channel:  # probes need no token
         from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -451,8 +453,13 @@ def mutated(data: st.DataObject, method: str) -> bytes:
     return bytes(valid)
 
 
+# make test: the same 300 examples every run; `make fuzz`: FUZZ_EXAMPLES new random ones
+FUZZ_RANDOM = os.environ.get("FLAPPY_DIST_FUZZ") == "random"
+FUZZ_EXAMPLES = int(os.environ.get("FLAPPY_DIST_FUZZ_EXAMPLES", "300"))
+
+
 @pytest.mark.slow
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize=not FUZZ_RANDOM, database=None)
 @given(data=st.data())
 def test_random_and_mutated_requests_always_get_a_status_and_the_server_stays_up(locked, data):
     server, tokens = locked

@@ -64,10 +64,9 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
                 CONFIG,
                 "--run-dir",
                 str(run_dir),
-                "--set",
-                "learner.train_steps=300",
             ]
-            learner = start(tmp_path, "learner", *learn)
+            # a budget no machine ends before the SIGTERM below
+            learner = start(tmp_path, "learner", *learn, "--set", "learner.train_steps=1000000")
             assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
                 tmp_path, "learner"
             )
@@ -80,15 +79,23 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
             learner.send_signal(signal.SIGTERM)  # stopped mid-run: a checkpoint, actors go on
             assert learner.wait(60) == 0, log_of(tmp_path, "learner")
             stopped_at = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))["step"]
-            assert 100 <= stopped_at < 300
+            assert stopped_at >= 100
             version = client.server_info().params.version
             assert all(actor.poll() is None for actor in actors)
 
-            learner = start(tmp_path, "learner-resumed", *learn, "--resume")
+            budget = stopped_at + 200
+            learner = start(
+                tmp_path,
+                "learner-resumed",
+                *learn,
+                "--set",
+                f"learner.train_steps={budget}",
+                "--resume",
+            )
             assert learner.wait(180) == 0, log_of(tmp_path, "learner-resumed")
             assert f"at step {stopped_at:,}" in log_of(tmp_path, "learner-resumed")
             final = load_checkpoint(newest_checkpoint(run_dir / "checkpoints"))
-            assert final["step"] == 300
+            assert final["step"] == budget
             # The learner's last publication says stop: the actors finish by themselves.
             for i, actor in enumerate(actors):
                 assert actor.wait(60) == 0, log_of(tmp_path, f"actor-{i}")
@@ -99,7 +106,7 @@ def test_actors_and_a_learner_train_through_a_real_server(tmp_path):
             # The limiter's bounds held throughout: min_diff <= inserts * spi - samples <= max_diff.
             balance = table.inserts * table.samples_per_insert - table.samples
             assert table.min_diff <= balance <= table.max_diff, (table.inserts, table.samples)
-            assert table.samples >= 300 * 32  # every update drew a batch of 32
+            assert table.samples >= budget * 32  # every update drew a batch of 32
             episodes = info.episodes
             assert episodes.reported > 10 and episodes.actors == 2
             played_with = {e.param_version for e in episodes.recent}
