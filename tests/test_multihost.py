@@ -309,3 +309,34 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
                 process.wait(30)
             except subprocess.TimeoutExpired:
                 process.kill()
+
+
+def test_insecure_lets_a_server_listen_on_a_network_address():
+    """--insecure: a server on its host's network address, tokens off, reached from another
+    host (the refusal without it: test_security.py)."""
+    lab = Lab(f"fi{os.getpid() % 100000}", ("server", "client"), net=os.getpid() % 200 + 20)
+    server = None
+    try:
+        host = lab.address["server"]
+        server = subprocess.Popen(
+            ["ip", "netns", "exec", lab.ns("server"), sys.executable, "-m", "flappy_dist"]
+            + ["server", "--config", CONFIG, "--host", host, "--port", str(PORT), "--insecure"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        assert f"listening on {host}:{PORT}" in server.stdout.readline()
+        probe = subprocess.run(
+            ["ip", "netns", "exec", lab.ns("client"), sys.executable, "-m", "flappy_dist"]
+            + ["health", "--server", f"{host}:{PORT}", "--timeout", "10"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert probe.returncode == 0 and "SERVING" in probe.stdout, probe.stderr
+        assert stats(lab, "client", f"{host}:{PORT}", [])["auth"]["tokens"] is False
+    finally:
+        if server is not None:
+            server.terminate()
+            server.wait(30)
+        lab.close()

@@ -1,7 +1,9 @@
 """Checkpoints: a restarted server holds what it held; bad files are reported and skipped."""
 
+import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -99,6 +101,46 @@ def test_a_corrupt_or_truncated_newest_checkpoint_is_skipped(tmp_path):
         assert f"skipping checkpoint {truncated}: truncated" in log
         assert f"skipping checkpoint {newer}: checksum mismatch" in log
         assert f"restored checkpoint {good}" in log
+        with ReplayClient(server.address) as client:
+            assert state(client)[0] == 30
+    finally:
+        assert server.stop() == 0
+
+
+def test_a_server_killed_while_it_writes_a_checkpoint_restarts_from_the_one_before(tmp_path):
+    folder = tmp_path / "ckpt"
+    args = (tmp_path, 100_000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder))
+    server = ServerProcess(*args)
+    rng = np.random.default_rng(0)
+    with ReplayClient(server.address, timeout=60) as client:
+        writer = client.writer("experience")
+        write_episode(writer, 30)
+        writer.flush()
+        good = client.checkpoint()
+        writer.begin_episode(rng.random(180, dtype=np.float32))
+        for _ in range(60_000):  # ~43 MB that lz4 cannot shrink: a write that takes a while
+            writer.step(0, 0.0, False, rng.random(180, dtype=np.float32))
+        writer.close()
+        seen = threading.Event()
+
+        def kill_at_the_temporary_file():
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and not seen.is_set():
+                if any(name.endswith(".tmp") for name in os.listdir(folder)):
+                    server.process.kill()
+                    seen.set()
+
+        watcher = threading.Thread(target=kill_at_the_temporary_file)
+        watcher.start()
+        with pytest.raises(ReplayError):
+            client.checkpoint()  # killed while it writes
+        seen.set()
+        watcher.join()
+    server.process.wait(10)
+    assert [p.name for p in folder.glob("*.tmp")] != [], "the kill came after the write"
+    server = ServerProcess(*args)
+    try:
+        assert any(f"restored checkpoint {good}" in line for line in server.log), server.log
         with ReplayClient(server.address) as client:
             assert state(client)[0] == 30
     finally:

@@ -275,6 +275,28 @@ def test_sigterm_cancels_a_waiting_sampler_and_exits_cleanly(tmp_path):
     client.close()
 
 
+def test_a_sample_the_limiter_holds_past_its_deadline_ends_as_deadline_exceeded(tmp_path):
+    """Over real gRPC: the client's deadline ends the call held in the limiter, and the
+    server lets go of it (waiting_samples back to 0)."""
+    from flappy_dist.proto import replay_pb2_grpc
+
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 100}")
+    try:
+        with ReplayClient(server.address) as client:
+            stub = replay_pb2_grpc.ReplayStub(client.channel)
+            request = replay_pb2.SampleRequest(table="experience", batch_size=8, batches=1)
+            start = time.monotonic()
+            with pytest.raises(grpc.RpcError) as caught:
+                list(stub.SampleStream(request, timeout=1.0))
+            waited = time.monotonic() - start
+            assert caught.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+            assert 1.0 <= waited < 5.0, waited
+            assert wait_until(lambda: table_info(client).waiting_samples == 0, timeout=5)
+            assert table_info(client).blocked_sample_seconds >= 0.9
+    finally:
+        assert server.stop() == 0
+
+
 def test_stats_command(server):
     with ReplayClient(server.address) as client:
         writer = client.writer("experience")

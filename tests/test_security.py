@@ -59,6 +59,9 @@ def keys(tmp_path_factory):
         assert "sha256:" in made.stdout and "Traceback" not in made.stderr
         tokens[role] = (folder / f"{role}.token").read_text().strip()
         assert tokens[role] not in made.stdout  # written to the file, not shown
+    stored = (folder / "auth.yaml").read_text()  # hashes only: no token can be read back
+    assert stored.count("sha256:") == len(ROLES)
+    assert not any(token in stored for token in tokens.values())
     for name in ("tls", "other"):
         made = flappy_dist("certs", str(folder / name), "--hosts", "localhost,127.0.0.1")
         assert made.returncode == 0, made.stderr
@@ -285,6 +288,21 @@ def test_tls_and_mutual_tls_say_what_is_wrong(keys, tmp_path):
             connect(mutual, tls_ca=ca)
         with connect(mutual, tls_ca=ca, **client_cert) as client:
             assert client.server_info().auth.mutual_tls
+        foreign = {"tls_cert": f"{other[:-6]}client.pem", "tls_key": f"{other[:-6]}client.key"}
+        with pytest.raises(ReplayError, match="refused this client's certificate"):
+            connect(mutual, tls_ca=ca, **foreign)  # a client certificate of another CA
+        signed = flappy_dist(  # the CLI's flags: the same client certificate
+            "stats",
+            "--server",
+            mutual.address,
+            "--tls-ca",
+            ca,
+            "--tls-cert",
+            client_cert["tls_cert"],
+            "--tls-key",
+            client_cert["tls_key"],
+        )
+        assert signed.returncode == 0 and "table experience" in signed.stdout, signed.stderr
         shown = flappy_dist("stats", "--server", tls.address, "--timeout", "2")
         assert shown.returncode == 1 and "Traceback" not in shown.stderr
         assert not GRPC_LOG_LINE.search(shown.stderr), shown.stderr  # e.g. "E1217 13:05:01.2"
@@ -292,6 +310,22 @@ def test_tls_and_mutual_tls_say_what_is_wrong(keys, tmp_path):
     finally:
         for server in (plain, tls, mutual):
             assert server.stop() == 0
+
+
+def test_a_certificate_for_other_names_than_the_address_is_refused(tmp_path):
+    made = flappy_dist("certs", str(tmp_path / "elsewhere"), "--hosts", "example.invalid")
+    assert made.returncode == 0, made.stderr
+    keys = [f"--tls-{kind}" for kind in ("cert", "key")]
+    files = [str(tmp_path / "elsewhere" / name) for name in ("server.pem", "server.key")]
+    server = ServerProcess(
+        tmp_path, 100, "{min_size_to_sample: 1}", keys[0], files[0], keys[1], files[1]
+    )
+    try:
+        security = Security(tls_ca=str(tmp_path / "elsewhere/ca.pem"))
+        with pytest.raises(ReplayError, match="not valid for '127.0.0.1'.*made for other --hosts"):
+            ReplayClient(server.address, timeout=3, security=security)
+    finally:
+        assert server.stop() == 0
 
 
 def test_a_server_on_a_network_address_wants_tokens_or_insecure(tmp_path):
