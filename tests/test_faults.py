@@ -279,6 +279,26 @@ def test_the_supervisor_restarts_a_dying_child_then_gives_up_and_never_retries_a
     assert "--port" in problem  # the tail of its log says what was wrong
 
 
+def test_a_child_that_ran_stable_s_before_it_died_starts_its_count_again(tmp_path, monkeypatch):
+    """Deaths in a row count only while the child keeps dying young: one that ran STABLE_S
+    had recovered, so a run that loses a child now and then is never given up."""
+    from flappy_dist import launch
+
+    monkeypatch.setattr(launch, "MAX_BACKOFF_S", 0.01)
+    monkeypatch.setattr(launch, "STABLE_S", 1.0)  # each life below lasts ~2.5 s
+    lines = []
+    slow = launch.Child(
+        "learner", ["health", "--server", "127.0.0.1:1", "--timeout", "1.5"], tmp_path
+    )
+    deadline = time.monotonic() + 120
+    while slow.restarts < launch.MAX_RESTARTS + 2:
+        assert not launch._supervise([slow], lines.append), lines
+        assert slow.in_a_row <= 1 and time.monotonic() < deadline, lines
+        time.sleep(0.05)
+    slow.process.kill()
+    slow.process.wait()
+
+
 def test_retry_waits_out_an_absent_server_then_names_it_and_other_errors_pass_at_once():
     import grpc
 

@@ -1,6 +1,7 @@
 """The whole system in real processes: a replay server, two actors and a learner, over gRPC."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -174,6 +175,57 @@ def test_an_actor_says_what_holds_it_back_and_stops_at_sigterm_whatever_it_waits
         assert time.monotonic() - start_wait < 3, log_of(tmp_path, "actor")
     finally:
         for process in (actor, server):
+            if process.poll() is None:
+                process.kill()
+
+
+def test_an_actor_and_a_learner_give_up_on_a_lost_server_after_their_timeout(tmp_path):
+    """reconnect_timeout_s: past it each says which server it lost and exits 1 (the learner
+    with a checkpoint)."""
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    server = start(tmp_path, "server", "server", "--config", CONFIG, "--port", str(port))
+    common = ["--server", address, "--config", CONFIG]
+    learner = start(
+        tmp_path,
+        "learner",
+        "learner",
+        *common,
+        "--run-dir",
+        str(tmp_path / "run"),
+        "--set",
+        "learner.reconnect_timeout_s=3",
+        "--set",
+        "learner.train_steps=1000000",
+    )
+    # Two actors without --seed, each its own; the writer's timeout also bounds a wait for the
+    # rate limiter: 20 s, for a learner that takes its time to start.
+    actors = [
+        start(tmp_path, f"actor-{i}", "actor", *common, "--set", "actor.reconnect_timeout_s=20")
+        for i in range(2)
+    ]
+    try:
+        with ReplayClient(address, timeout=30) as client:
+            assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
+                tmp_path, "learner"
+            )
+        server.send_signal(signal.SIGKILL)
+        server.wait(10)
+        lost_at = time.monotonic()
+        actor_gave_up = f"lost replay server {address} and could not reconnect within 20 s"
+        gave_up = {"actor-0": actor_gave_up, "actor-1": actor_gave_up}
+        gave_up["learner"] = f"replay server {address} has been away for 3 s"
+        for name, process in zip(gave_up, [*actors, learner], strict=True):
+            assert process.wait(60) == 1, log_of(tmp_path, name)
+            assert time.monotonic() - lost_at < 45
+            said = log_of(tmp_path, name)
+            assert gave_up[name] in said and "Traceback" not in said, said
+        assert "before giving up" in log_of(tmp_path, "learner")
+        seeds = {re.search(r"envs, seed (\d+),", log_of(tmp_path, f"actor-{i}"))[1] for i in (0, 1)}
+        assert len(seeds) == 2  # drawn by each actor: other games
+        assert list((tmp_path / "run" / "checkpoints").glob("learner-*.pt"))
+    finally:
+        for process in (*actors, learner, server):
             if process.poll() is None:
                 process.kill()
 
