@@ -1,5 +1,6 @@
 """A real replay server process for tests, and steps that say which step they are."""
 
+import os
 import pathlib
 import signal
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from flappy_dist.launch import free_port
 from flappy_dist.proto import replay_pb2
@@ -27,6 +29,17 @@ replay:
           reward: {{dtype: float32}}
           terminal: {{dtype: bool}}
 """
+
+
+def require(available: bool, what: str) -> None:
+    """A test that needs a tool CI has (kubectl, root with ip netns): where it is missing, the
+    test fails and says what to install; FLAPPY_DIST_SKIP_MISSING=1 skips it instead."""
+    if available:
+        return
+    message = f"needs {what} (CI has it); FLAPPY_DIST_SKIP_MISSING=1 skips such tests"
+    if os.environ.get("FLAPPY_DIST_SKIP_MISSING") == "1":
+        pytest.skip(message)
+    pytest.fail(message, pytrace=False)
 
 
 def flappy_dist(*args, timeout=300, **kwargs) -> subprocess.CompletedProcess:

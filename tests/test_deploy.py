@@ -9,13 +9,18 @@ import subprocess
 import kubernetes_validate
 import pytest
 import yaml
+from replay_helpers import require
 
 from flappy_dist.cli import build_parser
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MOUNT = "/etc/flappy-dist-secrets/"  # where the pods mount the Secret
 KUBERNETES = "1.32.0"  # the schemas of the kubectl on these machines
-needs_kubectl = pytest.mark.skipif(shutil.which("kubectl") is None, reason="needs kubectl")
+
+
+@pytest.fixture
+def kubectl():
+    require(shutil.which("kubectl") is not None, "kubectl (a Kubernetes release's binary)")
 
 
 def render(path: str) -> list[dict]:
@@ -55,7 +60,7 @@ def containers(docs: list[dict]) -> dict[str, dict]:
     return found
 
 
-@needs_kubectl
+@pytest.mark.usefixtures("kubectl")
 @pytest.mark.parametrize("path", ["deploy/k8s", "deploy/k8s/overlays/gpu"])
 def test_kubernetes_manifests_render_and_validate(path):
     docs = render(path)
@@ -94,7 +99,7 @@ def secret_files(args: list[str], mount: str) -> set[str]:
     return {a.split("=", 1)[1][len(mount) :] for a in args if "=" + mount in a}
 
 
-@needs_kubectl
+@pytest.mark.usefixtures("kubectl")
 def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
     docs = render("deploy/k8s")
     (service,) = [d for d in docs if d["kind"] == "Service"]
@@ -182,7 +187,7 @@ def test_makefile_deploy_targets_reach_their_commands():
     assert dry("k8s-eval").strip() == "kubectl apply -k deploy/k8s/eval"
 
 
-@needs_kubectl
+@pytest.mark.usefixtures("kubectl")
 def test_the_eval_job_plays_every_shard_of_one_evaluation_once():
     (job,) = render("deploy/k8s/eval")
     kubernetes_validate.validate(job, KUBERNETES, strict=True)

@@ -17,6 +17,7 @@ import sys
 import time
 
 import pytest
+from replay_helpers import require
 
 SUBNET = "10.253.{}.{}"
 HOSTS = ("server", "learner", "actor1", "actor2", "actor3")
@@ -39,12 +40,12 @@ def netns_available() -> bool:
     return True
 
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(
-        not netns_available(), reason="needs root and `ip netns` (network namespaces)"
-    ),
-]
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(autouse=True)
+def namespaces():
+    require(netns_available(), "root and `ip netns` (network namespaces, iproute2)")
 
 
 class Lab:
