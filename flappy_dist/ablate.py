@@ -16,14 +16,16 @@ import json
 import math
 import pathlib
 import subprocess
-import sys
 import time
 
+from flappy_dist import children
 from flappy_dist.learner import load_checkpoint, newest_checkpoint
 
 EVAL_SEED = 2_000_000
 EVAL_ENVS = 16
 SCORE_LIMIT = 1000
+RUN_MARGIN_S = 900  # past a variant's minutes: its safety deadline, its last evaluation
+EVAL_TIMEOUT_S = 1800
 
 
 def read_variants(path: pathlib.Path) -> dict[str, list[str]]:
@@ -56,25 +58,38 @@ def run_dir_name(variant: str, seed: int) -> str:
 
 def train(config: str, sets: list[str], seed: int, minutes: float, run_dir, eval_every, log):
     """One ``flappy-dist run`` of the variant; its exit code."""
-    command = [sys.executable, "-m", "flappy_dist", "run", "--config", config, "--port", "0"]
+    command = ["run", "--config", config, "--port", "0"]
     for assignment in [*sets, f"learner.seed={seed}"]:
         command += ["--set", assignment]
     command += ["--seed", str(seed), "--minutes", f"{minutes:g}", "--run-dir", str(run_dir)]
     command += ["--eval-every-minutes", f"{eval_every:g}", "--eval-steps", "20000"]
-    log(f"ablate: {' '.join(command[3:])}")
+    log(f"ablate: {' '.join(command)}")
     with open(run_dir.parent / f"{run_dir.name}.out", "w") as out:
-        return subprocess.run(command, stdout=out, stderr=subprocess.STDOUT).returncode
+        process = children.start(command, stdout=out, stderr=subprocess.STDOUT)
+        try:  # a run ends itself (its budget, a safety deadline, its last evaluation)
+            return process.wait(60 * minutes + RUN_MARGIN_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            log(f"ablate: {run_dir.name} ran {RUN_MARGIN_S} s past its budget: killed")
+            return 1
 
 
 def evaluate(checkpoint: pathlib.Path, steps: int) -> dict:
     """``flappy-dist eval --steps`` of a checkpoint, as its JSON result."""
-    command = [sys.executable, "-m", "flappy_dist", "eval", "--checkpoint", str(checkpoint)]
-    command += ["--steps", str(steps), "--envs", str(EVAL_ENVS), "--seed", str(EVAL_SEED)]
+    command = ["eval", "--checkpoint", str(checkpoint), "--steps", str(steps)]
+    command += ["--envs", str(EVAL_ENVS), "--seed", str(EVAL_SEED)]
     command += ["--score-limit", str(SCORE_LIMIT), "--json"]
-    done = subprocess.run(command, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"evaluating {checkpoint} failed: {done.stderr.strip()[-500:]}")
-    return json.loads(done.stdout)
+    process = children.start(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = process.communicate(timeout=EVAL_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.communicate()
+        raise RuntimeError(f"evaluating {checkpoint} took over {EVAL_TIMEOUT_S} s") from None
+    if process.returncode != 0:
+        raise RuntimeError(f"evaluating {checkpoint} failed: {err.strip()[-500:]}")
+    return json.loads(out)
 
 
 def measure(run_dir: pathlib.Path, result: dict) -> dict:

@@ -28,6 +28,7 @@ import subprocess
 import sys
 import time
 
+from flappy_dist import children
 from flappy_dist.config import load
 from flappy_dist.launch import free_port
 from flappy_dist.learner import newest_checkpoint
@@ -69,7 +70,7 @@ class FaultResult:
         )
 
 
-def children(pid: int) -> dict[str, int]:
+def run_processes(pid: int) -> dict[str, int]:
     """The run's child processes by name (server, learner, actor-I), from /proc."""
     found = {}
     for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
@@ -115,7 +116,7 @@ class Chaos:
         self.config, self.run_dir = load(config, overrides), run_dir
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
-        command = [sys.executable, "-m", "flappy_dist", "run", "--config", str(config)]
+        command = ["run", "--config", str(config)]
         command += [arg for o in overrides for arg in ("--set", o)]
         command += ["--actors", str(actors), "--run-dir", str(run_dir)]
         command += ["--port", str(self.port), "--eval-every-minutes", "0"]
@@ -124,7 +125,7 @@ class Chaos:
         self.output = run_dir / "chaos-run.out"  # what `flappy-dist run` printed
         self.started = time.monotonic()
         with open(self.output, "w") as out:
-            self.run = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+            self.run = children.start(command, stdout=out, stderr=subprocess.STDOUT)
         self.memory: dict[str, list[tuple[float, float]]] = {}
         self._memory_at = 0.0
         self.client = self._connect()
@@ -167,7 +168,7 @@ class Chaos:
         if now - self._memory_at < MEMORY_EVERY_S:
             return
         self._memory_at = now
-        for name, pid in children(self.run.pid).items():
+        for name, pid in run_processes(self.run.pid).items():
             mb = resident_mb(pid)
             if mb is not None:
                 self.memory.setdefault(name, []).append((now - self.started, mb))
@@ -198,7 +199,7 @@ class Chaos:
         step_before = step_before or 0
         saved = newest_checkpoint(self.run_dir / "checkpoints")
         saved_step = int(saved.stem.split("-")[1]) if saved else 0
-        names = children(self.run.pid)
+        names = run_processes(self.run.pid)
         target = {
             "server": "server",
             "stall": "server",

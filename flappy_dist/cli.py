@@ -1049,8 +1049,11 @@ def serve(args) -> int:
             else None,
             log=lambda line: print(line, flush=True),
         )
-    except (ConfigError, AuthError, OSError) as error:
+    except (ConfigError, AuthError) as error:
         print(f"flappy-dist server: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"flappy-dist server: {error}{holder_of(args.host, args.port)}", file=sys.stderr)
         return 2
     metrics = None
     if args.metrics_port is not None:
@@ -1080,6 +1083,24 @@ def serve(args) -> int:
         metrics.shutdown()
     server.stop(grace=args.grace)
     return 0
+
+
+def holder_of(host: str, port: int) -> str:
+    """What holds a port we could not listen on, where it can be known: a flappy-dist replay
+    server (it answers health there), as words to add to the error; else ""."""
+    from flappy_dist.replay.client import ReplayClient, ReplayError
+
+    address = f"{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
+    try:
+        with ReplayClient(address, timeout=1.0) as client:
+            client.health()
+    except ReplayError as error:
+        if "token" not in str(error) and "TLS" not in str(error):
+            return ""  # nothing of ours there
+    return (
+        f"; a flappy-dist replay server answers there (`flappy-dist stats --server {address}`"
+        " shows it): stop it, or give another --port"
+    )
 
 
 def server_flags_problem(args) -> str | None:
@@ -1659,6 +1680,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     import os
 
+    from flappy_dist.children import end_with_parent
+
+    end_with_parent()
     # gRPC's C core logs every failed TLS handshake of a peer at INFO: the commands say it.
     os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
     args = build_parser().parse_args(argv)

@@ -17,10 +17,10 @@ import os
 import pathlib
 import shutil
 import subprocess
-import sys
 import threading
 import time
 
+from flappy_dist import children
 from flappy_dist.learner import newest_checkpoint
 
 EVAL_SEED = 1_000_000
@@ -127,11 +127,8 @@ class Curve:
         # into a file, not a pipe: a weak bird's JSON (every episode's record) outgrows a pipe's
         # buffer, and a child blocked on a full pipe never ends
         output = open(self.run_dir / "evaluating.json", "w+")  # noqa: SIM115 (read at its end)
-        process = subprocess.Popen(
+        process = children.start(
             [
-                sys.executable,
-                "-m",
-                "flappy_dist",
                 "eval",
                 "--checkpoint",
                 str(candidate),

@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 
+from flappy_dist import children
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
 from flappy_dist.replay.client import ReplayClient, ReplayError
@@ -71,8 +72,8 @@ class Child:
         if header:
             self.log_file.write(f"\n{header}\n")
             self.log_file.flush()
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "flappy_dist", *args],
+        self.process = children.start(
+            args,
             stdout=self.log_file,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # Ctrl-C reaches only the launcher, which stops in order

@@ -1,7 +1,11 @@
 """Faults: a broken stream, a server killed and restarted from a checkpoint. Whatever the server
 confirmed and checkpointed is there afterwards, once; no item's window mixes two episodes."""
 
+import contextlib
 import json
+import os
+import pathlib
+import signal
 import subprocess
 import sys
 import threading
@@ -9,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, free_port, step_obs, wait_until
+from replay_helpers import ServerProcess, free_port, running, step_obs, wait_until
 
 from flappy_dist.config import replay_config
 from flappy_dist.replay import audit
@@ -225,6 +229,48 @@ def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
         assert row["items_checked"] > 0 and row["items_lost"] == row["items_duplicated"] == 0
     assert result["run"]["finished"] and result["run"]["errors"] == 0
     assert result["run"]["restarts"].startswith("server 1, learner 1, actor-")
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid``, from /proc."""
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        for task in pathlib.Path(f"/proc/{parent}/task").glob("*/children"):
+            with contextlib.suppress(OSError):
+                todo += [int(child) for child in task.read_text().split()]
+        found.update(todo)
+    return found
+
+
+def test_a_run_killed_with_9_leaves_no_process_and_its_port_free(tmp_path):
+    port = free_port()
+    run = subprocess.Popen(
+        [sys.executable, "-m", "flappy_dist", "run", "--config", "tests/tiny.yaml"]
+        + ["--minutes", "5", "--port", str(port), "--run-dir", str(tmp_path / "run")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        with ReplayClient(f"127.0.0.1:{port}", timeout=60) as client:
+
+            def training() -> bool:
+                return int(client.server_info().params.metadata.get("train_step", "0")) > 0
+
+            assert wait_until(training, timeout=120)
+        below = descendants(run.pid)  # server, learner, its sampler, actor
+        assert len(below) >= 4, below
+    finally:
+        run.kill()
+        run.wait()
+    ended = wait_until(lambda: not any(running(pid) for pid in below), timeout=10)
+    left = [pid for pid in below if running(pid)]
+    for pid in left:  # a failed test leaves no orphan either
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    assert ended, f"{len(left)} processes of the killed run still running"
+    server = ServerProcess(tmp_path, port=port)  # the next run can have the port
+    assert server.stop() == 0
 
 
 def test_the_audit_tells_fifo_evictions_from_losses_changes_and_doubles():

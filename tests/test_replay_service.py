@@ -5,6 +5,7 @@ import os
 import pathlib
 import re
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -49,6 +50,20 @@ def test_health_exits_0_only_for_a_serving_server(server):
     assert gone in refused.stderr and "Traceback" not in refused.stderr
     wrong = flappy_dist("health", "--server", "no-port-here")
     assert wrong.returncode == 2 and "Traceback" not in wrong.stderr, wrong
+
+
+def test_a_taken_port_is_reported_with_what_holds_it(server):
+    taken = flappy_dist("server", "--config", "tests/tiny.yaml", "--port", str(server.port))
+    assert taken.returncode == 2 and "Traceback" not in taken.stderr
+    assert f"cannot listen on 127.0.0.1:{server.port}: the port is taken" in taken.stderr
+    assert "a flappy-dist replay server answers there" in taken.stderr
+    with socket.socket() as other:  # something else holds it: no guess
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        held = flappy_dist("server", "--config", "tests/tiny.yaml", "--port", str(port))
+    assert held.returncode == 2 and "the port is taken" in held.stderr
+    assert "flappy-dist replay server" not in held.stderr
 
 
 def table_info(client):

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from flappy_dist import children
 from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
@@ -54,18 +55,8 @@ def server_process(folder, max_size: int, stack: int = 16, args: tuple = (), hor
     config = pathlib.Path(folder) / "replay.yaml"
     config.write_text(CONFIG.format(max_size=max_size, stack=stack, horizon=horizon))
     port = free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "flappy_dist",
-            "server",
-            "--config",
-            str(config),
-            "--port",
-            str(port),
-            *args,
-        ],
+    server = children.start(
+        ["server", "--config", str(config), "--port", str(port), *args],
         stdout=subprocess.PIPE,
         text=True,
     )

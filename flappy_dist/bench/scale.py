@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from flappy_dist import children
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.bench.replay import record_episodes, server_process
 
@@ -185,9 +186,7 @@ def streams(levels, seconds: float, log) -> list[dict]:
 
 def _child(args: list[str], log_path: pathlib.Path) -> subprocess.Popen:
     log = open(log_path, "w")  # noqa: SIM115 (the child keeps it)
-    return subprocess.Popen(
-        [sys.executable, "-m", "flappy_dist", *args], stdout=log, stderr=subprocess.STDOUT
-    )
+    return children.start(args, stdout=log, stderr=subprocess.STDOUT)
 
 
 def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:

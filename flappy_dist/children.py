@@ -1,0 +1,36 @@
+"""Child processes of our commands (`run`, `chaos`, `bench`, the in-run evaluation) that end
+with their parent: one killed with -9 (an OOM kill, a closed terminal's hard kill) leaves no
+server, learner or actor behind holding ports and cores. The kernel sends each child SIGTERM
+when its parent dies (Linux's PR_SET_PDEATHSIG), and it stops as it does on a Ctrl-C of the
+parent: the learner and the server checkpoint first.
+
+The child asks for that itself, first thing in ``flappy-dist``'s main (``PARENT_VARIABLE``
+names the parent), not between fork and exec: nothing runs in a forked copy of a process
+with gRPC's threads."""
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+
+PARENT_VARIABLE = "FLAPPY_DIST_PARENT_PID"
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def start(args: list[str], **popen) -> subprocess.Popen:
+    """``python -m flappy_dist ARGS`` as a child that ends when this process does."""
+    env = {**popen.pop("env", os.environ), PARENT_VARIABLE: str(os.getpid())}
+    return subprocess.Popen([sys.executable, "-m", "flappy_dist", *args], env=env, **popen)
+
+
+def end_with_parent() -> None:
+    """In a child that ``start`` made: SIGTERM to it when its parent ends, and an exit now if
+    the parent has ended already. Elsewhere (a command a user started, or not on Linux)
+    nothing. The variable is not passed on to this process's own children."""
+    parent = os.environ.pop(PARENT_VARIABLE, None)
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != int(parent):  # it died before the request: no signal will come
+        sys.exit(f"flappy-dist: the process that started this one ({parent}) has ended")
