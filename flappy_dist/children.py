@@ -20,15 +20,23 @@ PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 def start(args: list[str], **popen) -> subprocess.Popen:
     """``python -m flappy_dist ARGS`` as a child that ends when this process does."""
+    return start_program([sys.executable, "-m", "flappy_dist", *args], **popen)
+
+
+def start_program(argv: list[str], **popen) -> subprocess.Popen:
+    """A child program that calls ``end_with_parent()`` first: it ends when this process does."""
     env = {**popen.pop("env", os.environ), PARENT_VARIABLE: str(os.getpid())}
-    return subprocess.Popen([sys.executable, "-m", "flappy_dist", *args], env=env, **popen)
+    return subprocess.Popen(argv, env=env, **popen)
 
 
-def end_with_parent() -> None:
-    """In a child that ``start`` made: SIGTERM to it when its parent ends, and an exit now if
-    the parent has ended already. Elsewhere (a command a user started, or not on Linux)
-    nothing. The variable is not passed on to this process's own children."""
-    parent = os.environ.pop(PARENT_VARIABLE, None)
+def end_with_parent(parent: int | None = None) -> None:
+    """In a child: SIGTERM to it when its parent ends, and an exit now if the parent has ended
+    already. ``parent``: the parent's pid (a multiprocessing worker gives its
+    ``parent_process().pid``); default: the one ``start`` named, if any (a command a user
+    started: nothing). Not on Linux: nothing. The variable is not passed on to this process's
+    own children."""
+    named = os.environ.pop(PARENT_VARIABLE, None)
+    parent = parent if parent is not None else named
     if parent is None or not sys.platform.startswith("linux"):
         return
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)

@@ -91,6 +91,7 @@ def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.nd
 
 def write_all(address: str, data_path: str, chunk_length: int, results, security=None):
     """Writer process: every recorded game as an episode; reports items/s and flush latency."""
+    children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
 
     data = np.load(data_path)
@@ -128,6 +129,7 @@ def write_all(address: str, data_path: str, chunk_length: int, results, security
 
 def sample_for(address: str, seconds: float, batch_size: int, results, security=None):
     """Sampler process: batches for ``seconds``; reports sampled items per second."""
+    children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
 
     with ReplayClient(address, 30, security) as client:
@@ -234,15 +236,21 @@ class PeerError(RuntimeError):
 def reverb(data_path: str, items: int, sample_seconds: float, python: str, log) -> dict:
     """The Reverb peer's figures for the same recorded frames (its venv's ``python``)."""
     print("the same on Reverb 0.14.0 ...", file=log, flush=True)
-    run = subprocess.run(
+    run = children.start_program(
         [python, str(PEER), data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000)],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=3600,
     )
+    try:
+        out, err = run.communicate(timeout=3600)
+    except subprocess.TimeoutExpired:
+        run.kill()
+        run.communicate()
+        raise PeerError("the Reverb peer ran over an hour: killed") from None
     if run.returncode != 0:
-        raise PeerError(f"the Reverb peer failed (exit {run.returncode}):\n{run.stderr[-3000:]}")
-    return json.loads(run.stdout.strip().splitlines()[-1])
+        raise PeerError(f"the Reverb peer failed (exit {run.returncode}):\n{err[-3000:]}")
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def secure(folder) -> tuple[tuple, object]:

@@ -21,6 +21,7 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))  # for bench/proc.py only
 
+from flappy_dist import children  # noqa: E402
 from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes  # noqa: E402
 
 STACK = 16
@@ -38,6 +39,7 @@ def signature(tf):
 
 
 def serve(max_size: int, ports) -> None:
+    children.end_with_parent(mp.parent_process().pid)
     import reverb
     import tensorflow as tf
 
@@ -55,6 +57,7 @@ def serve(max_size: int, ports) -> None:
 
 
 def write_all(address: str, data_path: str, results) -> None:
+    children.end_with_parent(mp.parent_process().pid)
     import numpy as np
     import reverb
 
@@ -98,6 +101,7 @@ def write_all(address: str, data_path: str, results) -> None:
 
 
 def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
+    children.end_with_parent(mp.parent_process().pid)
     import reverb
 
     dataset = reverb.TrajectoryDataset.from_table_signature(
@@ -158,5 +162,6 @@ def measure(data_path: str, seconds: float, batch_size: int, max_size: int) -> d
 
 
 if __name__ == "__main__":
+    children.end_with_parent()
     path, seconds, batch = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
     print(json.dumps(measure(path, seconds, batch, max_size=int(sys.argv[4]))))

@@ -103,6 +103,7 @@ async def _write_streams(address, streams, seconds, first_id, chunks, opened, go
 def stream_load(address, streams, seconds, first_id, data_path, opened, go, results) -> None:
     """Process: ``streams`` insert streams; each sends a chunk, then all write for ``seconds``
     once ``go`` is set."""
+    children.end_with_parent(mp.parent_process().pid)
     frames = np.load(data_path)["frames"]
     chunks = [_columns(frames[e, :CHUNK]) for e in range(len(frames))]
     coroutine = _write_streams(address, streams, seconds, first_id, chunks, opened, go, results)
