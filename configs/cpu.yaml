@@ -38,6 +38,7 @@ learner:
   tau: 0.005
   publish_every_updates: 100
   checkpoint_every_updates: 4000
+  checkpoint_every_s: 60   # and at least once a minute: a killed learner loses little
   log_every_updates: 100
   seed: 1                # the networks' initialisation: runs of one seed start alike
 replay:

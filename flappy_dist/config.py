@@ -347,6 +347,9 @@ class LearnerConfig:
     tau: float = 0.005  # EMA (target network) step after every update
     publish_every_updates: int = 100  # updates between publications of the EMA weights
     checkpoint_every_updates: int = 5000  # updates between checkpoints (and one at the end)
+    # and one at least this often (seconds), the first 10 s after the first batch, so that a
+    # killed learner loses little whatever its speed (null: by updates only)
+    checkpoint_every_s: float | None = 60.0
     log_every_updates: int = 100  # updates between TensorBoard points and progress lines
     prefetch: int = 4  # batches the sampler thread keeps ready
     threads: int = 1  # torch CPU threads for the train step
@@ -368,6 +371,8 @@ class LearnerConfig:
         if self.train_minutes is not None and not self.train_minutes > 0:
             raise ValueError(f"train_minutes must be > 0 or null, got {self.train_minutes}")
         _positive(self, "reconnect_timeout_s")
+        if self.checkpoint_every_s is not None:
+            _positive(self, "checkpoint_every_s")
         _positive(self, "log_every_updates", "prefetch", "threads", "n_step")
         _one_of("device", self.device, ("auto", "cpu", "cuda"))
         _between("gamma", self.gamma, 0.0, 1.0)

@@ -43,6 +43,7 @@ class TableMismatch(RuntimeError):
 
 
 KEEP_CHECKPOINTS = 3
+FIRST_CHECKPOINT_S = 10.0  # the first checkpoint by time (learner.checkpoint_every_s)
 SAMPLE_TIMEOUT_S = 600.0  # the rate limiter may hold sampling back this long (actors warming up)
 POLL_S = 0.5  # how often a waiting learner looks at its stop flag
 
@@ -404,6 +405,7 @@ def train(
         sampler = open_sampler()
         waited = 0.0
         clock = None  # the training time runs from the first batch on
+        save_at = math.inf  # a checkpoint by time: FIRST_CHECKPOINT_S after the first batch
         try:
             while not learner.done() and not stop.is_set():
                 if clock is not None:
@@ -427,12 +429,17 @@ def train(
                     continue
                 waited = 0.0
                 retry.succeeded()
-                clock = clock or time.monotonic()
+                if clock is None:
+                    clock = time.monotonic()
+                    if cfg.checkpoint_every_s is not None:
+                        save_at = clock + min(FIRST_CHECKPOINT_S, cfg.checkpoint_every_s)
                 metrics = learner.train_step(batch)
                 if learner.step % cfg.publish_every_updates == 0:
                     publish()
-                if learner.step % cfg.checkpoint_every_updates == 0:
+                if learner.step % cfg.checkpoint_every_updates == 0 or clock >= save_at:
                     learner.save(folder)
+                    if cfg.checkpoint_every_s is not None:
+                        save_at = clock + cfg.checkpoint_every_s
                 if learner.step % cfg.log_every_updates == 0 or learner.step == 1:
                     info = retry.call(client.server_info, what="ServerInfo")
                     progress.update(

@@ -197,6 +197,8 @@ def test_an_actor_and_a_learner_give_up_on_a_lost_server_after_their_timeout(tmp
         "learner.reconnect_timeout_s=3",
         "--set",
         "learner.train_steps=1000000",
+        "--set",  # checkpoints by time only: the first 10 s after the first batch
+        "learner.checkpoint_every_updates=1000000",
     )
     # Two actors without --seed, each its own; the writer's timeout also bounds a wait for the
     # rate limiter: 20 s, for a learner that takes its time to start.
@@ -209,6 +211,9 @@ def test_an_actor_and_a_learner_give_up_on_a_lost_server_after_their_timeout(tmp
             assert wait_until(lambda: train_step(client) >= 100, timeout=120), log_of(
                 tmp_path, "learner"
             )
+        checkpoints = tmp_path / "run" / "checkpoints"
+        by_time = wait_until(lambda: list(checkpoints.glob("learner-*.pt")), timeout=30)
+        assert by_time, log_of(tmp_path, "learner")
         server.send_signal(signal.SIGKILL)
         server.wait(10)
         lost_at = time.monotonic()
