@@ -23,7 +23,7 @@ SEED       ?= 0
 
 .PHONY: help install test test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
         run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos soak \
-        k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
+        k8s-configs k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | expand -t 16
@@ -151,9 +151,11 @@ k8s-secrets:           ## the Secret flappy-dist-secrets from SECRETS, in the cu
 	kubectl create secret generic flappy-dist-secrets --from-file=$(SECRETS) \
 	  --dry-run=client -o yaml | kubectl apply -f -
 
-KUSTOMIZE := kubectl kustomize --load-restrictor LoadRestrictionsNone
+k8s-configs:           ## copy configs/ into deploy/k8s/base/configs/ (the ConfigMap's files; a test checks them)
+	cp configs/cpu.yaml configs/paper.yaml configs/gpu.yaml deploy/k8s/base/configs/
+
 k8s-render:            ## the Kubernetes manifests (deploy/k8s; OVERLAY=gpu for a GPU learner)
-	$(KUSTOMIZE) deploy/k8s$(if $(OVERLAY),/overlays/$(OVERLAY))
+	kubectl kustomize deploy/k8s$(if $(OVERLAY),/overlays/$(OVERLAY))
 
 k8s-eval:              ## the paper's 500 uncapped episodes as a Kubernetes Job of 50 shards (deploy/k8s/eval)
 	kubectl apply -k deploy/k8s/eval

@@ -25,7 +25,7 @@ def kubectl():
 
 def render(path: str) -> list[dict]:
     shown = subprocess.run(
-        ["kubectl", "kustomize", "--load-restrictor", "LoadRestrictionsNone", str(ROOT / path)],
+        ["kubectl", "kustomize", str(ROOT / path)],  # no flag: as `kubectl apply -k` reads it
         capture_output=True,
         text=True,
         timeout=60,
@@ -58,6 +58,16 @@ def containers(docs: list[dict]) -> dict[str, dict]:
             for container in doc["spec"]["template"]["spec"]["containers"]:
                 found[doc["metadata"]["name"]] = container
     return found
+
+
+def test_the_configmaps_files_are_the_repositorys_configs():
+    """deploy/k8s/base/configs/ (inside the kustomization, for plain `kubectl apply -k`) holds
+    what configs/ does: after changing a config, `make k8s-configs`."""
+    copies = sorted(p.name for p in (ROOT / "deploy/k8s/base/configs").iterdir())
+    assert copies == ["cpu.yaml", "gpu.yaml", "paper.yaml"]
+    for name in copies:
+        copy = (ROOT / "deploy/k8s/base/configs" / name).read_text()
+        assert copy == (ROOT / "configs" / name).read_text(), f"{name}: run make k8s-configs"
 
 
 @pytest.mark.usefixtures("kubectl")

@@ -1,4 +1,6 @@
-# The base: server, learner, actors and the ConfigMap of configs/ (rendered through ../).
+# The base: server, learner, actors and the ConfigMap of configs/: copies inside this folder
+# (`make k8s-configs` makes them from the repository's configs/; a test keeps them equal), so
+# that plain `kubectl kustomize` / `kubectl apply -k` render it.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
@@ -11,9 +13,9 @@ resources:
 configMapGenerator:
   - name: flappy-dist-configs
     files:
-      - ../../../configs/cpu.yaml
-      - ../../../configs/paper.yaml
-      - ../../../configs/gpu.yaml
+      - configs/cpu.yaml
+      - configs/paper.yaml
+      - configs/gpu.yaml
 images:
   - name: flappy-dist
     newName: flappy-dist

@@ -1,6 +1,6 @@
 # The base with the learner on a GPU node: the CUDA image (deploy/Dockerfile with
 # TORCH_INDEX_URL of a CUDA build), one nvidia.com/gpu, --device cuda.
-#   kubectl kustomize --load-restrictor LoadRestrictionsNone deploy/k8s/overlays/gpu
+#   kubectl kustomize deploy/k8s/overlays/gpu   (kubectl apply -k deploy/k8s/overlays/gpu)
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:

@@ -1,0 +1,60 @@
+# A small motion transformer and a recipe that learns on 2 CPU cores (docs/results.md, chosen by
+# `flappy-dist ablate` on 2026-12-17): 62k parameters over T = 4 frames, batch 128, an
+# exploration ladder, 4-step returns, learning rate 1e-3 and 8 samples per insert; a budget of
+# 60 minutes. At 7 minutes: 19.2 pipes per crash; with T = 8 and 5-step returns 2.7.
+model:
+  frames: 4               # T = 4 (8: 33 updates/s and 2.7 pipes per crash at 7 minutes; 4: 51, 19.2)
+  embed_dim: 64
+  num_heads: 4
+  head_dim: 16
+  num_layers: 1
+  ff_mult: 4
+  reduction: avg
+  dropout: 0.0
+actor:
+  envs: 16
+  private_zone: 15
+  warmup_steps: 1000
+  exploration: ladder     # each env of the fleet its own temperature (decay: 0 pipes per crash
+  temp_init: 0.2          # at 7 minutes, the ladder 2.7): geometric 0.2 ... 0.002 over the
+  temp_min: 0.002         # fleet's envs, the last one greedy
+  ladder_greedy: 1
+  param_pull_steps: 400
+  chunk_length: 64
+learner:
+  batch_size: 128        # twice the updates of 256 for the same samples/s: learnt faster
+  threads: 1             # served, one trains as fast as two and leaves a core to the server
+                         # and actors (docs/benchmarks.md)
+  train_minutes: 60      # the budget: the cosine spans it whatever the machine's speed
+  train_steps: null      # (`run --train-steps N` gives a budget of updates instead)
+  learning_rate: 0.001   # 3e-4: 1.5 pipes per crash at 7 minutes, 1e-3: 2.7
+  warmup_steps: 1000
+  weight_decay: 0.0001
+  global_clipnorm: 1.0
+  gamma: 0.99
+  n_step: 4              # 4-step returns, at most T (at T = 8, 1-step: 1.1 pipes per crash at
+                         # 7 minutes, 5-step: 2.7)
+  double: false
+  tau: 0.005
+  publish_every_updates: 100
+  checkpoint_every_updates: 4000
+  checkpoint_every_s: 60   # and at least once a minute: a killed learner loses little
+  log_every_updates: 100
+  seed: 1                # the networks' initialisation: runs of one seed start alike
+replay:
+  # with --checkpoint-dir (flappy-dist run gives one): a checkpoint this often, in seconds
+  # (a 200k-item table: ~60 MB, well under a second)
+  checkpoint_every_s: 60
+  tables:
+    - name: experience
+      max_size: 200000
+      # 8 samples per insert (32, the paper's: 0 pipes per crash at 7 minutes): 16 env steps
+      # per update of 128, which one actor of 16 envs plays on a fraction of a core
+      rate_limiter: {samples_per_insert: 8, min_size_to_sample: 1000, error_buffer: 800}
+      signature:
+        stack: 4
+        fields:
+          obs: {dtype: float32, shape: [180]}
+          action: {dtype: int64}
+          reward: {dtype: float32}
+          terminal: {dtype: bool}
