@@ -1025,7 +1025,7 @@ def serve(args) -> int:
     import threading
 
     from flappy_dist.config import ConfigError, replay_config
-    from flappy_dist.replay.auth import AuthError, Roles
+    from flappy_dist.replay.auth import AuthError
     from flappy_dist.replay.server import ReplayServer, TlsFiles
 
     problem = server_flags_problem(args)
@@ -1043,7 +1043,7 @@ def serve(args) -> int:
             max_message_bytes=args.max_message_mb << 20,
             checkpoint_dir=args.checkpoint_dir,
             checkpoint_every_s=args.checkpoint_every_seconds or replay.limits.checkpoint_every_s,
-            roles=Roles.load(args.auth_file) if args.auth_file else None,
+            auth_file=args.auth_file,
             tls=TlsFiles(args.tls_cert, args.tls_key, args.tls_client_ca)
             if args.tls_cert
             else None,
@@ -1072,6 +1072,7 @@ def serve(args) -> int:
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
+    signal.signal(signal.SIGHUP, lambda *_: server.reload_auth())  # tokens rotated: read them
     server.start()
     names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in tables)
     served = f"; metrics on http://{args.host}:{metrics.server_port}/metrics" if metrics else ""
@@ -1167,7 +1168,9 @@ def add_server_parser(roles) -> None:
         "--auth-file",
         metavar="FILE",
         help="YAML of role -> token hashes (actor, learner, viewer): every call but health "
-        "needs a token whose role allows it (default: no tokens; loopback only, or --insecure)",
+        "needs a token whose role allows it; read again on SIGHUP and when it changes (a "
+        "removed token's open calls end; a bad file keeps the tokens in force) (default: no "
+        "tokens; loopback only, or --insecure)",
     )
     server.add_argument(
         "--tls-cert", metavar="PEM", help="serve TLS with this certificate (default: plaintext)"

@@ -2,19 +2,32 @@
 requests built to hurt it, and random and mutated requests of every RPC."""
 
 import os
+import queue
 import re
+import signal
 import subprocess
 import sys
+import threading
 import time
 
 import grpc
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from replay_helpers import ServerProcess, chunk, flappy_dist, free_port, step_obs, write_episode
+from replay_helpers import (
+    ServerProcess,
+    chunk,
+    flappy_dist,
+    free_port,
+    step_obs,
+    wait_until,
+    write_episode,
+)
 
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.auth import token_hash
 from flappy_dist.replay.client import ReplayClient, ReplayError, Security
 
 ROLES = ("actor", "learner", "viewer")
@@ -181,6 +194,65 @@ def test_each_role_may_make_exactly_its_calls(locked):
             health_pb2.HealthCheckRequest(), timeout=5
         )
         assert answer.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_a_removed_token_is_refused_and_its_open_stream_ended_without_a_restart(keys, tmp_path):
+    folder, tokens = keys
+    auth = tmp_path / "auth.yaml"
+    full = (folder / "auth.yaml").read_text()
+    auth.write_text(full)
+    server = ServerProcess(tmp_path, 100, "{min_size_to_sample: 1}", "--auth-file", str(auth))
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(server.process.stdout), daemon=True)
+    reader.start()
+    learner = ReplayClient(server.address, security=Security(token=tokens["learner"]))
+    try:
+        actor = [("authorization", f"Bearer {tokens['actor']}")]
+        channel = grpc.insecure_channel(server.address)
+        stub = replay_pb2_grpc.ReplayStub(channel)
+        held = queue.Queue()  # an actor's stream, open and idle after one chunk
+        held.put(chunk(1))
+        stream = stub.InsertStream(iter(held.get, None), metadata=actor, timeout=60)
+        assert next(stream).items_inserted == 2
+        assert learner.server_info().tables[0].size == 2
+
+        without_actor = yaml.safe_dump({**yaml.safe_load(full), "actor": []})
+        auth.write_text(without_actor)
+        revoked = time.monotonic()
+        with pytest.raises(grpc.RpcError) as ended:
+            next(stream)  # the open stream is ended, not left to the next chunk
+        assert ended.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert "token revoked" in ended.value.details()
+        assert time.monotonic() - revoked < 5
+        code, details = call(channel, "GetParams", tokens["actor"])
+        assert code == grpc.StatusCode.UNAUTHENTICATED and "unknown token" in details
+        assert learner.server_info().tables[0].size == 2  # the table untouched
+
+        auth.write_text("actor: [not-a-hash]\n")  # a bad file: the tokens before stay
+        assert wait_until(lambda: any("stay in force" in line for line in lines), timeout=5)
+        assert call(channel, "ServerInfo", tokens["learner"])[0] == grpc.StatusCode.OK
+
+        # SIGHUP reads a change that the file's size and time do not show
+        auth.write_text(without_actor)
+        assert wait_until(lambda: sum("read again" in line for line in lines) == 2, timeout=5)
+        assert call(channel, "ServerInfo", tokens["viewer"])[0] == grpc.StatusCode.OK
+        shown = auth.stat()  # the viewer's token replaced in place: same size, same time
+        auth.write_text(without_actor.replace(token_hash(tokens["viewer"]), token_hash("x")))
+        os.utime(auth, ns=(shown.st_atime_ns, shown.st_mtime_ns))
+        time.sleep(2.0)  # the poll (every 1 s) sees nothing new
+        assert sum("read again" in line for line in lines) == 2
+        server.process.send_signal(signal.SIGHUP)
+        assert wait_until(lambda: sum("read again" in line for line in lines) == 3, timeout=5)
+        code, details = call(channel, "ServerInfo", tokens["viewer"])
+        assert code == grpc.StatusCode.UNAUTHENTICATED and "unknown token" in details
+        channel.close()
+    finally:
+        learner.close()
+        assert server.stop() == 0
+    log = "".join(lines)
+    assert "tokens actor 0, learner 1, viewer 1 (before: actor 1, learner 1, viewer 1)" in log
+    assert "1 removed or moved, 1 of their open calls ended" in log
+    assert not any(token in log for token in tokens.values())
 
 
 def test_refusals_are_logged_with_the_peer_and_never_the_token(keys, tmp_path):

@@ -11,7 +11,9 @@ to the SHA-256 hashes of its tokens::
 
 ``flappy-dist token new --role actor`` prints a new token and the line to add. Clients send the
 token as gRPC metadata ``authorization: Bearer <token>``. The server keeps hashes only, compares
-them in constant time, and never logs a token. Health checks need no token (probes).
+them in constant time, and never logs a token. Health checks need no token (probes). The server
+reads the file again on SIGHUP and when it changes (replay/server.py): a removed token is
+refused from its next call, and the calls it has open are ended.
 """
 
 import dataclasses
@@ -51,6 +53,7 @@ class Verdict:
     role: str | None
     code: str | None  # "UNAUTHENTICATED" or "PERMISSION_DENIED"
     message: str
+    digest: str | None = None  # the token's hash (never the token), once it is known
 
 
 class Roles:
@@ -58,6 +61,14 @@ class Roles:
 
     def __init__(self, hashes: dict[str, list[str]]):
         self._hashes = [(role, h.encode()) for role, found in hashes.items() for h in found]
+        self.role_of_digest = {h: role for role, found in hashes.items() for h in found}
+
+    def counts(self) -> str:
+        """Tokens per role, as words for a log line (never a token or a hash)."""
+        per_role = {role: 0 for role in ROLES}
+        for role in self.role_of_digest.values():
+            per_role[role] += 1
+        return ", ".join(f"{role} {n}" for role, n in per_role.items())
 
     @classmethod
     def load(cls, path) -> "Roles":
@@ -106,12 +117,13 @@ class Roles:
                 f"{name}: no token (metadata "
                 f"'{METADATA}: Bearer <token>'): give --token-file or FLAPPY_DIST_TOKEN",
             )
-        role = self.role_of(str(values[0])[len("Bearer ") :])
+        token = str(values[0])[len("Bearer ") :]
+        role = self.role_of(token)
         if role is None:
             return Verdict(None, "UNAUTHENTICATED", f"{name}: unknown token")
         if service != SERVICE or name not in ROLES[role]:
             return Verdict(role, "PERMISSION_DENIED", f"{name}: the {role} role may not call it")
-        return Verdict(role, None, "")
+        return Verdict(role, None, "", token_hash(token))
 
 
 def _is_hash(value) -> bool:

@@ -23,6 +23,7 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import math
+import os
 import pathlib
 import threading
 import time
@@ -35,7 +36,7 @@ from grpc_health.v1.health import aio as health_aio
 from flappy_dist.config import ServerLimits
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay import checkpoint
-from flappy_dist.replay.auth import Roles
+from flappy_dist.replay.auth import AuthError, Roles, Verdict
 from flappy_dist.replay.chunk_codec import ChunkError
 from flappy_dist.replay.episodes import MAX_TEXT, EpisodeLog
 from flappy_dist.replay.fleet import Fleet
@@ -53,6 +54,7 @@ ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
 SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
 EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
+AUTH_POLL_S = 1.0  # how often the server looks whether --auth-file changed
 LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
@@ -171,18 +173,83 @@ def method_handlers(service) -> grpc.GenericRpcHandler:
     return grpc.method_handlers_generic_handler(SERVICE, handlers)
 
 
+def _behavior(handler):
+    """The function behind an RpcMethodHandler, whichever of the four kinds it is."""
+    return next(
+        f
+        for f in (handler.unary_unary, handler.unary_stream, handler.stream_unary)
+        + (handler.stream_stream,)
+        if f is not None
+    )
+
+
 class AuthInterceptor(grpc.aio.ServerInterceptor):
     """Lets a call through only if its token's role allows its method (health is open);
-    counts the refusals in ``auth`` (an AuthInfo) and logs them with the peer's address."""
+    counts the refusals in ``auth`` (an AuthInfo) and logs them with the peer's address.
+    ``replace`` puts new roles in force and ends the open calls of tokens they no longer
+    hold (UNAUTHENTICATED)."""
 
     def __init__(self, roles: Roles, auth: replay_pb2.AuthInfo, log):
         self.roles, self.auth, self.log = roles, auth, log
+        self._open: dict[asyncio.Task, tuple[str, str]] = {}  # call -> (its token's hash, role)
+        self._revoked: set[asyncio.Task] = set()
+
+    def replace(self, roles: Roles) -> int:
+        """Put ``roles`` in force; end the open calls whose token they lack or give another
+        role. Returns how many calls it ended. Runs on the server's loop."""
+        self.roles = roles
+        ended = [
+            task
+            for task, (digest, role) in self._open.items()
+            if roles.role_of_digest.get(digest) != role
+        ]
+        for task in ended:
+            self._revoked.add(task)
+            task.cancel()
+        return len(ended)
+
+    def _guarded(self, handler, verdict: Verdict):
+        """``handler`` with its call registered under its token while it runs."""
+        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
+        behavior = _behavior(handler)
+        key = (verdict.digest, verdict.role)
+
+        @contextlib.asynccontextmanager
+        async def registered(context):
+            task = asyncio.current_task()
+            self._open[task] = key
+            try:
+                yield
+            except asyncio.CancelledError:
+                if task not in self._revoked:
+                    raise
+                await context.abort(grpc.StatusCode.UNAUTHENTICATED, "token revoked")
+            finally:
+                self._open.pop(task, None)
+                self._revoked.discard(task)
+
+        if handler.response_streaming:
+
+            async def call(request, context):
+                async with registered(context):
+                    async for response in behavior(request, context):
+                        yield response
+
+        else:
+
+            async def call(request, context):
+                async with registered(context):
+                    return await behavior(request, context)
+
+        return make(call, handler.request_deserializer, handler.response_serializer)
 
     async def intercept_service(self, continuation, details):
         handler = await continuation(details)
         verdict = self.roles.check(details.method, details.invocation_metadata or ())
-        if verdict.code is None or handler is None:
-            return handler
+        if handler is None or (verdict.code is None and verdict.digest is None):
+            return handler  # no such method, or a health check
+        if verdict.code is None:
+            return self._guarded(handler, verdict)
         field = verdict.code.lower()
         setattr(self.auth, field, getattr(self.auth, field) + 1)
         refused = self.auth.unauthenticated + self.auth.permission_denied
@@ -584,6 +651,17 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         )
 
 
+def _file_state(path) -> tuple | None:
+    """What tells a changed file: its inode, size and modification time (None: no file)."""
+    if path is None:
+        return None
+    try:
+        status = os.stat(path)
+    except OSError:
+        return None
+    return (status.st_ino, status.st_size, status.st_mtime_ns)
+
+
 class ReplayServer:
     """The gRPC server with its tables, health service and graceful stop. Its event loop runs
     in a thread of its own; the methods here are called from any other thread."""
@@ -598,7 +676,7 @@ class ReplayServer:
         max_params_bytes: int = 1 << 30,
         checkpoint_dir=None,
         checkpoint_every_s: float | None = None,
-        roles: Roles | None = None,
+        auth_file=None,
         tls: TlsFiles | None = None,
         log=print,
     ):
@@ -607,6 +685,9 @@ class ReplayServer:
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_every_s = checkpoint_every_s
         self.log = log
+        self.auth_file = auth_file
+        roles = Roles.load(auth_file) if auth_file is not None else None  # AuthError: refused
+        self._auth_seen = _file_state(auth_file)
         self._stopping = threading.Event()
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
@@ -647,7 +728,8 @@ class ReplayServer:
         self.service = ReplayService(
             self.tables, self.params, limits, self._loop, checkpointer, max_message_bytes, auth
         )
-        interceptors = [AuthInterceptor(roles, auth, self.log)] if roles is not None else []
+        self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
+        interceptors = [self.interceptor] if roles is not None else []
         self.grpc_server = grpc.aio.server(options=options, interceptors=interceptors)
         self.grpc_server.add_generic_rpc_handlers((method_handlers(self.service),))
         self.health = health_aio.HealthServicer()
@@ -669,6 +751,8 @@ class ReplayServer:
     async def _start(self) -> None:
         await self.grpc_server.start()
         self._expiry = asyncio.ensure_future(self.service.expire_awaiting_writers())
+        if self.auth_file is not None:
+            self._auth_watch = asyncio.ensure_future(self._watch_auth_file())
         for name in ("", SERVICE):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
@@ -701,9 +785,40 @@ class ReplayServer:
             self.log(f"stopping {what} took over {timeout:g} s: left behind")
 
     async def _stop_expiry(self) -> None:
-        self._expiry.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._expiry
+        for task in (self._expiry, getattr(self, "_auth_watch", None)):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+
+    def reload_auth(self) -> None:
+        """Read --auth-file again now (SIGHUP); from any thread."""
+        if self.auth_file is not None:
+            self._loop.call_soon_threadsafe(self._reload_auth)
+
+    async def _watch_auth_file(self) -> None:
+        """Read the auth file again whenever it changes (looked at every AUTH_POLL_S)."""
+        while True:
+            await asyncio.sleep(AUTH_POLL_S)
+            if _file_state(self.auth_file) != self._auth_seen:
+                self._reload_auth()
+
+    def _reload_auth(self) -> None:
+        """Put the auth file's tokens in force, ending removed tokens' open calls; a file that
+        cannot be read keeps the tokens in force. Logs counts, never a token."""
+        self._auth_seen = _file_state(self.auth_file)
+        try:
+            roles = Roles.load(self.auth_file)
+        except AuthError as error:
+            self.log(f"{error}; the tokens read before stay in force")
+            return
+        before = self.interceptor.roles
+        removed = len(set(before.role_of_digest.items()) - set(roles.role_of_digest.items()))
+        ended = self.interceptor.replace(roles)
+        self.log(
+            f"auth file {self.auth_file} read again: tokens {roles.counts()} (before: "
+            f"{before.counts()}); {removed} removed or moved, {ended} of their open calls ended"
+        )
 
     def _close_loop(self) -> None:
         self._loop.call_soon_threadsafe(self._loop.stop)
