@@ -57,6 +57,7 @@ class FaultResult:
     counters_off: int = 0
     evicted: int = 0  # FIFO deletes meanwhile: not losses
     learner_went_back: bool = False  # a learner that came back before its last checkpoint
+    updates_lost: int = 0  # a killed learner's: published before the fault - where it resumed
     note: str = ""
 
     @property
@@ -237,6 +238,7 @@ class Chaos:
         result.recover_s = None if waited is None else time.monotonic() - hit
         if kind == "learner" and lowest[0] is not None:
             result.learner_went_back = lowest[0] < saved_step
+            result.updates_lost = max(0, step_before - lowest[0])
         after_items = self.items() if result.recovered else None
         if after_items is None:
             result.recovered = False
@@ -363,6 +365,7 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
             "items_duplicated": sum(r.items_duplicated for r in rows),
             "recover_p50_s": round(statistics.median(times), 1) if times else None,
             "recover_max_s": round(times[-1], 1) if times else None,
+            "updates_lost_max": max((r.updates_lost for r in rows), default=0),
         }
     return {
         "faults": by_kind,
@@ -383,7 +386,7 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
 def print_report(report: dict, out=sys.stdout) -> None:
     print(
         f"{'fault':8} {'injected':>8} {'survived':>8} {'checked':>8} {'lost':>5} "
-        f"{'doubled':>7} {'recover p50':>11} {'max':>6}",
+        f"{'doubled':>7} {'recover p50':>11} {'max':>6} {'updates lost':>12}",
         file=out,
     )
     for kind, row in report["faults"].items():
@@ -391,7 +394,8 @@ def print_report(report: dict, out=sys.stdout) -> None:
         top = "-" if row["recover_max_s"] is None else f"{row['recover_max_s']:.1f} s"
         print(
             f"{kind:8} {row['injected']:>8} {row['survived']:>8} {row['items_checked']:>8} "
-            f"{row['items_lost']:>5} {row['items_duplicated']:>7} {p50:>11} {top:>6}",
+            f"{row['items_lost']:>5} {row['items_duplicated']:>7} {p50:>11} {top:>6} "
+            f"{row['updates_lost_max']:>12,}",
             file=out,
         )
     run = report["run"]

@@ -229,6 +229,9 @@ def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
         assert row["items_checked"] > 0 and row["items_lost"] == row["items_duplicated"] == 0
     assert result["run"]["finished"] and result["run"]["errors"] == 0
     assert result["run"]["restarts"].startswith("server 1, learner 1, actor-")
+    # tiny.yaml checkpoints every 50 updates: a killed learner loses fewer (fewer than 100 if
+    # it died while writing one)
+    assert 0 <= result["faults"]["learner"]["updates_lost_max"] < 100
 
 
 def descendants(pid: int) -> set[int]:
