@@ -507,7 +507,8 @@ def test_eval_takes_a_run_directory_and_plays_its_best_checkpoint(tmp_path):
     (tmp_path / "untrained.pt").write_bytes(untrained)
 
     def played(checkpoint):
-        shown = flappy_dist("eval", "--checkpoint", str(checkpoint), "--episodes", "2", "--json")
+        args = ["--checkpoint", str(checkpoint), "--episodes", "2", "--score-limit", "50"]
+        shown = flappy_dist("eval", *args, "--json")
         assert shown.returncode == 0, shown.stderr
         result = json.loads(shown.stdout)
         return result["scores"], result["steps"]
