@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+from replay_helpers import wait_until
 
 from flappy_dist.replay.rate_limiter import (
     Cancelled,
@@ -131,10 +132,15 @@ def test_blocked_insert_wakes_when_the_sampler_moves():
             return rl.wait_to_insert(timeout=5)
 
     thread, result = run_in_thread(insert)
+
+    def waiting() -> bool:
+        with cond:
+            return rl.waiting_inserts == 1
+
+    assert wait_until(waiting, timeout=5)  # it is in the wait, holding nothing
     time.sleep(0.1)
-    assert thread.is_alive()  # blocked, not spinning through
     with cond:
-        assert rl.waiting_inserts == 1
+        assert result == {} and rl.waiting_inserts == 1  # still there: blocked, no answer
         rl.record(samples=64)  # 64 samples make room for 2 inserts
     thread.join(2)
     assert result == {"value": 2}
