@@ -1688,8 +1688,8 @@ def main(argv=None) -> int:
     end_with_parent()
     # gRPC's C core logs every failed TLS handshake of a peer at INFO: the commands say it.
     os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         return args.run(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -1698,6 +1698,3 @@ def main(argv=None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         return 141
 
-
-if __name__ == "__main__":
-    sys.exit(main())
