@@ -312,6 +312,30 @@ def test_a_sample_the_limiter_holds_past_its_deadline_ends_as_deadline_exceeded(
         assert server.stop() == 0
 
 
+def test_a_batch_that_could_outgrow_the_message_limit_is_refused_and_the_largest_allowed_arrives(
+    tmp_path,
+):
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--max-message-mb", "1")
+    try:
+        with ReplayClient(server.address) as client:
+            rng = np.random.default_rng(0)  # random frames: lz4 cannot shrink them
+            writer = client.writer("experience")
+            writer.begin_episode(rng.random(180, dtype=np.float32))
+            for _ in range(400):
+                writer.step(0, 0.0, False, rng.random(180, dtype=np.float32))
+            writer.close()
+            with pytest.raises(ReplayError) as refused:
+                client.sampler("experience", batch_size=1000, timeout=10).next()
+            assert refused.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+            most = int(re.search(r"ask for at most (\d+) items", str(refused.value))[1])
+            assert 100 < most < 1000, most
+            sampler = client.sampler("experience", batch_size=most, timeout=10)
+            assert sampler.next()["obs"].shape == (most, 4, 180)  # fits in 1 MiB, bytes and all
+            sampler.close()
+    finally:
+        assert server.stop() == 0
+
+
 def test_stats_command(server):
     with ReplayClient(server.address) as client:
         writer = client.writer("experience")
