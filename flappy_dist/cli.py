@@ -783,8 +783,9 @@ def add_plot_parser(roles) -> None:
     plot = roles.add_parser(
         "plot",
         help="render a run's learning curve (RUN_DIR/curve.csv) to a PNG",
-        description="Mean and max greedy score of the run's periodic evaluations against wall "
-        "time and env steps, as RUN_DIR/curve.png (needs matplotlib: the plot extra).",
+        description="Pipes per crash (with its 95% interval) of the run's periodic greedy "
+        "evaluations against wall time and env steps, as RUN_DIR/curve.png (needs "
+        "matplotlib: the plot extra).",
     )
     plot.add_argument("run_dir", metavar="RUN_DIR", help="a directory made by flappy-dist run")
     plot.add_argument("--out", help="the PNG to write (default RUN_DIR/curve.png)")

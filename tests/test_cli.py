@@ -421,7 +421,7 @@ def test_make_play_uses_the_shipped_model_which_flies(tmp_path):
     with Image.open(out) as gif:
         assert gif.size == (288, 512)
     # eval's default is the same model. Trained, it passes pipes where a random policy dies
-    # at step 50 (SPEC section 1): most of 20 episodes reach the limit of 10 pipes (17 here).
+    # at step 50 (SPEC section 1): most of 20 episodes reach the limit of 10 pipes (20 here).
     played = flappy_dist(
         "eval", "--episodes", "20", "--score-limit", "10", "--seed", "77", "--json"
     )
