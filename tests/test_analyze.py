@@ -141,7 +141,9 @@ def test_the_still_moments_are_when_the_bird_enters_crosses_and_leaves_the_gap()
 
 
 def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
-    common = ("eval", "--episodes", "16", "--score-limit", "25", "--seed", "11", "--json")
+    # seed 33: the shipped model crashes in episodes 1, 8, 9 and 10 and plays the rest to 25
+    # (shard 1/8, played on the authors' env too, holds episodes 1 and 9)
+    common = ("eval", "--episodes", "16", "--score-limit", "25", "--seed", "33", "--json")
     runs = {}
     for name, extra in {"one": [], "reference": ["--reference", "--shard", "1/8"]}.items():
         result = flappy_dist(*common, *extra)
