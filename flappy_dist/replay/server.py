@@ -688,6 +688,7 @@ class ReplayServer:
         self.auth_file = auth_file
         roles = Roles.load(auth_file) if auth_file is not None else None  # AuthError: refused
         self._auth_seen = _file_state(auth_file)
+        self._auth_watch: asyncio.Future | None = None
         self._stopping = threading.Event()
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
@@ -773,7 +774,7 @@ class ReplayServer:
         self._stop_step(
             "the gRPC server", self.grpc_server.stop(grace), grace + LOOP_CALL_TIMEOUT_S
         )
-        self._stop_step("the writer expiry", self._stop_expiry())
+        self._stop_step("the server's timers", self._stop_timers())
         self._close_loop()
 
     def _stop_step(self, what: str, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S) -> None:
@@ -784,8 +785,8 @@ class ReplayServer:
         except TimeoutError:
             self.log(f"stopping {what} took over {timeout:g} s: left behind")
 
-    async def _stop_expiry(self) -> None:
-        for task in (self._expiry, getattr(self, "_auth_watch", None)):
+    async def _stop_timers(self) -> None:
+        for task in (self._expiry, self._auth_watch):
             if task is not None:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
@@ -793,7 +794,7 @@ class ReplayServer:
 
     def reload_auth(self) -> None:
         """Read --auth-file again now (SIGHUP); from any thread."""
-        if self.auth_file is not None:
+        if self.auth_file is not None and not self._stopping.is_set():
             self._loop.call_soon_threadsafe(self._reload_auth)
 
     async def _watch_auth_file(self) -> None:
