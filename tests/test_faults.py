@@ -267,11 +267,16 @@ def test_a_run_killed_with_9_leaves_no_process_and_its_port_free(tmp_path):
         run.kill()
         run.wait()
     ended = wait_until(lambda: not any(running(pid) for pid in below), timeout=10)
-    left = [pid for pid in below if running(pid)]
+    left = {}
+    for pid in below:
+        with contextlib.suppress(OSError):
+            if running(pid):
+                left[pid] = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
     for pid in left:  # a failed test leaves no orphan either
         with contextlib.suppress(OSError):
             os.kill(pid, signal.SIGKILL)
-    assert ended, f"{len(left)} processes of the killed run still running"
+    logs = {log.name: log.read_text()[-1500:] for log in (tmp_path / "run/logs").glob("*.log")}
+    assert ended, f"still running 10 s after the kill: {left}; the run's logs: {logs}"
     server = ServerProcess(tmp_path, port=port)  # the next run can have the port
     assert server.stop() == 0
 

@@ -25,6 +25,8 @@ from flappy_dist.replay.codebook import ESCAPE
 from flappy_dist.replay.decode import codebook_tensor, decode_windows, to_device
 from flappy_dist.replay.table import CodedBatch
 
+CHILD_STOP_S = 1.0  # how long ProcessSampler.close waits for its child before killing it
+
 
 class Sampler:
     """Batches of a table as tensors on ``device``, fetched and decoded by a background thread
@@ -192,9 +194,11 @@ class ProcessSampler:
             self._slots, self._horizon = item  # the shared tensors and the horizon, sent once
 
     def close(self) -> None:
+        """Stop the child; one still waiting for the server after CHILD_STOP_S (a sample the
+        limiter or a stopping server holds) is killed: it holds nothing but prefetched batches."""
         self._stop.set()
         self._free.put(-1)  # wakes a child that waits for a slot
-        self._process.join(timeout=5)
+        self._process.join(timeout=CHILD_STOP_S)
         if self._process.is_alive():
             self._process.kill()
             self._process.join(timeout=5)
