@@ -1096,8 +1096,8 @@ def holder_of(host: str, port: int) -> str:
     try:
         with ReplayClient(address, timeout=1.0) as client:
             client.health()
-    except ReplayError as error:
-        if "token" not in str(error) and "TLS" not in str(error):
+    except ReplayError as error:  # health needs no token: only our TLS server refuses it
+        if "uses TLS" not in str(error):
             return ""  # nothing of ours there
     return (
         f"; a flappy-dist replay server answers there (`flappy-dist stats --server {address}`"
@@ -1698,4 +1698,3 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # `flappy-dist ... | head`: the reader has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         return 141
-

@@ -175,12 +175,8 @@ def method_handlers(service) -> grpc.GenericRpcHandler:
 
 def _behavior(handler):
     """The function behind an RpcMethodHandler, whichever of the four kinds it is."""
-    return next(
-        f
-        for f in (handler.unary_unary, handler.unary_stream, handler.stream_unary)
-        + (handler.stream_stream,)
-        if f is not None
-    )
+    kinds = (handler.unary_unary, handler.unary_stream, handler.stream_unary, handler.stream_stream)
+    return next(f for f in kinds if f is not None)
 
 
 class AuthInterceptor(grpc.aio.ServerInterceptor):
