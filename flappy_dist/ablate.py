@@ -201,7 +201,7 @@ def table(rows: list[dict]) -> str:
 
 def plot(out: pathlib.Path, rows: list[dict]) -> pathlib.Path:
     """Each run's in-run curve (pipes per crash against minutes), a panel per variant."""
-    from flappy_dist.plot import pyplot
+    from flappy_dist.analysis.plot import pyplot
 
     plt = pyplot()
     names = list(dict.fromkeys(r["variant"] for r in rows))

@@ -25,13 +25,16 @@ import grpc
 import numpy as np
 import torch
 
+from flappy_dist import published
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann, fleet_rungs, ladder, temperature
 from flappy_dist.agent.weights import from_bytes
 from flappy_dist.config import Config
 from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.replay.client import ReplayClient, ReplayError, Security, WriterCancelled
+from flappy_dist.replay.client import ReplayClient, Security
+from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.writer import Writer, WriterCancelled
 
 LOG_EVERY_S = 10.0  # progress lines
 REPORT_EVERY_S = 2.0  # the actor's status and its finished episodes, to the server
@@ -87,7 +90,8 @@ class Actor:
     def _play(self, client: ReplayClient) -> None:
         cfg, n = self.config.actor, self.envs
         rng = np.random.default_rng(self.seed)
-        self.writer = writer = client.writer(
+        self.writer = writer = Writer(
+            client,
             cfg.table,
             cfg.chunk_length,
             max_in_flight=max(8, n),
@@ -171,17 +175,17 @@ class Actor:
 
     def _pull(self, client: ReplayClient) -> None:
         try:
-            newer = client.get_params(newer_than=self.version)
+            newer = published.pull(client, self.version)
         except ReplayError as error:  # a server restarting: try again at the next pull
             self.log(f"actor {self.name}: no weights this time ({error})")
             return
         if newer is None:
             return
-        version, blob, metadata = newer
+        params, blob = newer
         self.model.load_state_dict(from_bytes(blob).state_dict())
-        self.version = version
-        if metadata.get("stop") == "1":
-            self.log(f"actor {self.name}: the learner asked to stop (version {version})")
+        self.version = params.version
+        if params.stop:
+            self.log(f"actor {self.name}: the learner asked to stop (version {params.version})")
             self.stop.set()
 
     def _report_periodically(self, client: ReplayClient) -> None:
@@ -221,7 +225,7 @@ class Actor:
             return
         if finished:
             self.recent_scores = [e["score"] for e in finished]
-        if params.metadata.get("stop") == "1" and not self.stop.is_set():
+        if published.parse(params).stop and not self.stop.is_set():
             self.log(f"actor {self.name}: the learner asked to stop (version {params.version})")
             self.stop.set()
 

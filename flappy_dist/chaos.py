@@ -28,12 +28,12 @@ import subprocess
 import sys
 import time
 
-from flappy_dist import children
+from flappy_dist import children, published
 from flappy_dist.config import load
-from flappy_dist.launch import free_port
 from flappy_dist.learner import newest_checkpoint
 from flappy_dist.replay import audit
-from flappy_dist.replay.client import ReplayClient, ReplayError
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.protocol import ReplayError
 
 KINDS = ("server", "learner", "actor", "stall")
 RECOVER_TIMEOUT_S = 180.0
@@ -115,7 +115,7 @@ def slope_per_hour(points: list[tuple[float, float]]) -> float | None:
 class Chaos:
     def __init__(self, config, overrides, actors, run_dir: pathlib.Path, minutes=None):
         self.config, self.run_dir = load(config, overrides), run_dir
-        self.port = free_port()
+        self.port = children.free_port()
         self.address = f"127.0.0.1:{self.port}"
         command = ["run", "--config", str(config)]
         command += [arg for o in overrides for arg in ("--set", o)]
@@ -162,7 +162,8 @@ class Chaos:
         info = self.info()
         if info is None:
             return None, 0
-        return int(info.params.metadata.get("train_step", "0")), info.params.version
+        params = published.parse(info.params)
+        return params.train_step, params.version
 
     def _sample_memory(self) -> None:
         now = time.monotonic()

@@ -11,11 +11,19 @@ with gRPC's threads."""
 import ctypes
 import os
 import signal
+import socket
 import subprocess
 import sys
 
 PARENT_VARIABLE = "FLAPPY_DIST_PARENT_PID"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def free_port() -> int:
+    """A port of 127.0.0.1 that is free now, for a child server to listen on."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def start(args: list[str], **popen) -> subprocess.Popen:

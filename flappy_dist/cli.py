@@ -190,7 +190,7 @@ def run_eval(args) -> int:
     import torch
 
     from flappy_dist.agent import WeightsError, load_model
-    from flappy_dist.evaluate import ALL_EPISODES, Progress, evaluate, shard_ids
+    from flappy_dist.analysis.evaluate import ALL_EPISODES, Progress, evaluate, shard_ids
 
     torch.set_num_threads(args.threads)
     problem = args.out and output_problem(args.out)
@@ -768,7 +768,7 @@ def time_stamped_run_dir() -> str:
 
 
 def run_plot(args) -> int:
-    from flappy_dist.plot import plot_curve
+    from flappy_dist.analysis.plot import plot_curve
 
     try:
         out = plot_curve(pathlib.Path(args.run_dir), pathlib.Path(args.out) if args.out else None)
@@ -794,7 +794,7 @@ def add_plot_parser(roles) -> None:
 
 def run_analyze(args) -> int:
     from flappy_dist.agent import WeightsError
-    from flappy_dist.eval_figures import EvalFileError
+    from flappy_dist.analysis.eval_figures import EvalFileError
 
     if not args.checkpoint and not args.eval:
         print(
@@ -828,7 +828,7 @@ def run_analyze(args) -> int:
 
 
 def analyze_eval_files(paths: list[str], out: pathlib.Path) -> list[pathlib.Path]:
-    from flappy_dist.eval_figures import describe, draw_crashes, draw_scores, load_series
+    from flappy_dist.analysis.eval_figures import describe, draw_crashes, draw_scores, load_series
 
     series = load_series(paths)
     for s in series:
@@ -846,7 +846,7 @@ def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:
     import torch
 
     from flappy_dist.agent import load_model
-    from flappy_dist.analyze import analyze_model
+    from flappy_dist.analysis.analyze import analyze_model
 
     torch.set_num_threads(1)
     model = load_model(args.checkpoint)
@@ -924,7 +924,7 @@ def run_play(args) -> int:
     import torch
 
     from flappy_dist.agent import WeightsError, load_model
-    from flappy_dist.play import play
+    from flappy_dist.analysis.play import play
 
     torch.set_num_threads(1)
     problem = output_problem(args.out)

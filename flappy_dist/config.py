@@ -39,7 +39,13 @@ import yaml
 
 from flappy_dist.replay.chunk_codec import Field
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
-from flappy_dist.replay.table import Signature, TableConfig
+from flappy_dist.replay.spec import (
+    STACKED,
+    ServerLimits,
+    Signature,
+    TableConfig,
+    transition_problem,
+)
 
 
 class ConfigError(ValueError):
@@ -151,7 +157,7 @@ def _signature(value, where: str) -> Signature:
     try:
         return Signature(
             tuple(parsed),
-            stacked=value.get("stacked", "obs"),
+            stacked=value.get("stacked", STACKED),
             stack=_int(value.get("stack", 16), f"{where}.stack", 1),
             horizon=_int(value.get("horizon", 1), f"{where}.horizon", 1),
         )
@@ -186,30 +192,6 @@ def _table(value, where: str) -> TableConfig:
         if isinstance(error, ConfigError):
             raise
         raise ConfigError(f"{where}: {error}") from None
-
-
-@dataclasses.dataclass(frozen=True)
-class ServerLimits:
-    """What one replay server holds at once (past a limit a client gets RESOURCE_EXHAUSTED),
-    how long it keeps a gone writer's episodes, and how often it checkpoints."""
-
-    max_streams: int = 4096  # insert and sample streams open at once (each costs a few KB)
-    max_pending_insert_bytes: int = 256 << 20  # insert requests received, not yet in a table
-    max_batch_size: int = 4096  # items one sample request may ask for in a batch
-    # A writer whose stream broke may come back and go on with its open episodes this long
-    # (seconds); then they end. An actor's writer tries to reconnect for 600 s.
-    writer_grace_s: float = 600.0
-    # With --checkpoint-dir: write a checkpoint this often (seconds); null: only at a stop and
-    # on request. `server --checkpoint-every-seconds` overrides it.
-    checkpoint_every_s: float | None = None
-
-    def __post_init__(self):
-        if not self.writer_grace_s > 0:
-            raise ValueError(f"writer_grace_s must be > 0, got {self.writer_grace_s}")
-        if self.checkpoint_every_s is not None and not self.checkpoint_every_s > 0:
-            raise ValueError(
-                f"checkpoint_every_s must be > 0 or null, got {self.checkpoint_every_s}"
-            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -520,6 +502,9 @@ def _config(data: dict, path) -> Config:
         table = getattr(config, role).table
         if table not in names:
             raise ConfigError(f"{path}: {role}.table: {table!r} is not a table; tables: {names}")
+        problem = transition_problem(next(t for t in config.tables if t.name == table).signature)
+        if problem:
+            raise ConfigError(f"{path}: {role}.table {table!r}: {problem}")
     stack = next(t for t in config.tables if t.name == config.learner.table).signature.stack
     if stack != config.model.frames:
         raise ConfigError(

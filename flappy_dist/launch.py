@@ -23,16 +23,17 @@ the run failed or was interrupted, the last checkpoint is then evaluated for cur
 
 import collections
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 
-from flappy_dist import children
+from flappy_dist import children, published
+from flappy_dist.children import free_port
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
-from flappy_dist.replay.client import ReplayClient, ReplayError
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.protocol import ReplayError
 
 STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
 TICK_S = 0.5  # how often the children are looked at
@@ -46,12 +47,6 @@ SERVER_CHECKPOINT_EVERY_S = 60.0  # when the config sets no replay.checkpoint_ev
 # A learner with a budget of M minutes of training finishes by itself a little after M
 # minutes of the run (its start, the actors' warm-up); past this much more the run stops it.
 LEARNER_GRACE_S = 120.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Child:
@@ -291,9 +286,9 @@ def _time_up(minutes: float | None) -> str | None:
 def _progress_line(info, then: float, before) -> str:
     """Rates over the window since ``before`` (the info at time ``then``)."""
     table = info.tables[0]
-    step = int(info.params.metadata.get("train_step", "0"))
+    step = published.parse(info.params).train_step
     elapsed = max(time.monotonic() - then, 1e-9)
-    updates = (step - int(before.params.metadata.get("train_step", "0"))) / elapsed
+    updates = (step - published.parse(before.params).train_step) / elapsed
     env_steps = (table.inserts - before.tables[0].inserts) / elapsed
     ratio = table.samples / max(1, table.inserts)
     recent = [e.score for e in info.episodes.recent][-20:]

@@ -27,6 +27,7 @@ import time
 import torch
 from torch.nn import functional as F
 
+from flappy_dist import published
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.weights import model_record, to_bytes
 from flappy_dist.config import Config
@@ -80,11 +81,11 @@ def n_step_target(
 def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
     """The learner's batches: on the CPU from a sampler process (a sampler thread would slow the
     train step), on a GPU from a thread that decodes on the device."""
-    from flappy_dist.replay.sampler import ProcessSampler
+    from flappy_dist.replay.sampler import ProcessSampler, Sampler
 
     if device.type == "cpu":
         return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)
-    return client.sampler(cfg.table, cfg.batch_size, cfg.prefetch, timeout, device)
+    return Sampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout, device)
 
 
 def pick_device(name: str) -> torch.device:
@@ -338,25 +339,9 @@ def check_table(info, config: Config, address: str) -> None:
         )
 
 
-def train(
-    address: str,
-    config: Config,
-    device: torch.device,
-    run_dir: pathlib.Path,
-    resume: bool,
-    stop,
-    timeout: float = 30.0,
-    log=print,
-    security=None,
-) -> Learner:
-    """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set;
-    ``timeout`` for connecting and every unary call; ``security`` (a replay.client.Security):
-    the token and TLS files to connect with. While the server is away (restarting, a cut link)
-    every call is retried and the sample stream reopened, for up to
-    ``learner.reconnect_timeout_s``; then a checkpoint, and ReplayError."""
-    from flappy_dist.replay.client import ReplayClient, ReplayError, Retry
-
-    cfg = config.learner
+def resumed_learner(config: Config, device, run_dir: pathlib.Path, resume: bool, log) -> Learner:
+    """A new Learner, or with ``resume`` the run's newest checkpoint's; RunDirInUse for a run
+    folder that holds another run's checkpoints, another model's, or a finished run."""
     learner = Learner(config, device)
     folder = run_dir / "checkpoints"
     path = newest_checkpoint(folder)
@@ -375,8 +360,9 @@ def train(
             raise RunDirInUse(
                 f"the run in {run_dir} finished at step {state['step']:,} after "
                 f"{learner.trained_s / 60:.1f} minutes of training (its budget: "
-                f"{budget_text(cfg)}): raise learner.train_steps or learner.train_minutes "
-                "(--set learner.train_steps=N) to train on, or use a fresh --run-dir"
+                f"{budget_text(config.learner)}): raise learner.train_steps or "
+                "learner.train_minutes (--set learner.train_steps=N) to train on, or use a "
+                "fresh --run-dir"
             )
         log(f"learner: resumed from {path} at step {learner.step:,}")
     elif path is not None:  # its checkpoints would be mixed with, and pruned with, ours
@@ -384,6 +370,99 @@ def train(
             f"{folder} holds the checkpoints of an earlier run (the newest: {path.name}): give "
             "--resume to continue that run, or a fresh --run-dir"
         )
+    return learner
+
+
+class Batches:
+    """The learner's sample stream, opened again when it breaks while the server is away (for
+    up to learner.reconnect_timeout_s, ``retry``'s); TimeoutError when no batch came for
+    SAMPLE_TIMEOUT_S."""
+
+    def __init__(self, client, cfg, device: torch.device, retry):
+        self.client, self.cfg, self.device, self.retry = client, cfg, device, retry
+        self.sampler = open_learner_sampler(client, cfg, device, SAMPLE_TIMEOUT_S)
+        self.waited = 0.0
+
+    def poll(self) -> dict | None:
+        """The next batch, or None after POLL_S without one."""
+        from flappy_dist.replay.protocol import ReplayError
+
+        try:
+            batch = self.sampler.poll(POLL_S)
+        except ReplayError as error:  # the stream broke: open another once the server is back
+            self.sampler.close()
+            self.retry.failed(error, "sampling")
+            self.sampler = open_learner_sampler(
+                self.client, self.cfg, self.device, SAMPLE_TIMEOUT_S
+            )
+            return None
+        if batch is None:
+            self.waited += POLL_S
+            if self.waited >= SAMPLE_TIMEOUT_S:
+                raise TimeoutError(
+                    f"no batch from {self.client.address} for {SAMPLE_TIMEOUT_S:g} s: are "
+                    "actors writing to it?"
+                )
+            return None
+        self.waited = 0.0
+        self.retry.succeeded()
+        return batch
+
+    def close(self) -> None:
+        self.sampler.close()
+
+
+class TrainingClock:
+    """The training time, counted into ``learner.trained_s`` from the first batch on (a budget
+    in minutes spans it), and when a checkpoint is due by time (learner.checkpoint_every_s:
+    FIRST_CHECKPOINT_S after the first batch, then every so often)."""
+
+    def __init__(self, learner: Learner):
+        self.learner, self.every_s = learner, learner.config.learner.checkpoint_every_s
+        self.now: float | None = None
+        self.save_at = math.inf
+
+    def tick(self) -> None:
+        if self.now is not None:
+            now = time.monotonic()
+            self.learner.trained_s += now - self.now
+            self.now = now
+
+    def batch_came(self) -> None:
+        if self.now is None:
+            self.now = time.monotonic()
+            if self.every_s is not None:
+                self.save_at = self.now + min(FIRST_CHECKPOINT_S, self.every_s)
+
+    def save_due(self) -> bool:
+        return self.now >= self.save_at
+
+    def saved(self) -> None:
+        if self.every_s is not None:
+            self.save_at = self.now + self.every_s
+
+
+def train(
+    address: str,
+    config: Config,
+    device: torch.device,
+    run_dir: pathlib.Path,
+    resume: bool,
+    stop,
+    timeout: float = 30.0,
+    log=print,
+    security=None,
+) -> Learner:
+    """Train against a replay server until ``train_steps`` or ``stop`` (an Event) is set;
+    ``timeout`` for connecting and every unary call; ``security`` (a replay.client.Security):
+    the token and TLS files to connect with. While the server is away (restarting, a cut link)
+    every call is retried and the sample stream reopened, for up to
+    ``learner.reconnect_timeout_s``; then a checkpoint, and ReplayError."""
+    from flappy_dist.replay.client import ReplayClient, Retry
+    from flappy_dist.replay.protocol import ReplayError
+
+    cfg, folder = config.learner, run_dir / "checkpoints"
+    learner = resumed_learner(config, device, run_dir, resume, log)
     with ReplayClient(address, timeout, security) as client:
         retry = Retry(address, cfg.reconnect_timeout_s, lambda line: log(f"learner: {line}"), stop)
         info = retry.call(client.server_info, what="ServerInfo")
@@ -391,75 +470,40 @@ def train(
         # Versions must rise past whatever the server holds (a learner started again).
         learner.version = max(learner.version, info.params.version)
 
-        def publish(stopping: bool = False) -> None:
+        def publish(stop: bool = False) -> None:
             learner.version += 1
-            metadata = {"train_step": str(learner.step), "stop": "1" if stopping else "0"}
-            blob = learner.published_weights()
-            retry.call(client.set_params, blob, learner.version, metadata, what="publishing")
-
-        def open_sampler():
-            return open_learner_sampler(client, cfg, learner.device, SAMPLE_TIMEOUT_S)
+            weights = (learner.published_weights(), learner.version, learner.step, stop)
+            retry.call(published.publish, client, *weights, what="publishing")
 
         publish()
         progress = Progress(run_dir, budget_text(cfg), cfg.table, log)
-        sampler = open_sampler()
-        waited = 0.0
-        clock = None  # the training time runs from the first batch on
-        save_at = math.inf  # a checkpoint by time: FIRST_CHECKPOINT_S after the first batch
+        batches, clock = Batches(client, cfg, learner.device, retry), TrainingClock(learner)
         try:
             while not learner.done() and not stop.is_set():
-                if clock is not None:
-                    now = time.monotonic()
-                    learner.trained_s += now - clock
-                    clock = now
-                try:
-                    batch = sampler.poll(POLL_S)
-                except ReplayError as error:  # the stream broke: open another once back
-                    sampler.close()
-                    retry.failed(error, "sampling")
-                    sampler = open_sampler()
-                    continue
+                clock.tick()
+                batch = batches.poll()
                 if batch is None:
-                    waited += POLL_S
-                    if waited >= SAMPLE_TIMEOUT_S:
-                        raise TimeoutError(
-                            f"no batch from {address} for {SAMPLE_TIMEOUT_S:g} s: are actors "
-                            "writing to it?"
-                        )
                     continue
-                waited = 0.0
-                retry.succeeded()
-                if clock is None:
-                    clock = time.monotonic()
-                    if cfg.checkpoint_every_s is not None:
-                        save_at = clock + min(FIRST_CHECKPOINT_S, cfg.checkpoint_every_s)
-                metrics = learner.train_step(batch)
-                if learner.step % cfg.publish_every_updates == 0:
+                clock.batch_came()
+                metrics, step = learner.train_step(batch), learner.step
+                if step % cfg.publish_every_updates == 0:
                     publish()
-                if learner.step % cfg.checkpoint_every_updates == 0 or clock >= save_at:
+                if step % cfg.checkpoint_every_updates == 0 or clock.save_due():
                     learner.save(folder)
-                    if cfg.checkpoint_every_s is not None:
-                        save_at = clock + cfg.checkpoint_every_s
-                if learner.step % cfg.log_every_updates == 0 or learner.step == 1:
+                    clock.saved()
+                if step % cfg.log_every_updates == 0 or step == 1:
                     info = retry.call(client.server_info, what="ServerInfo")
-                    progress.update(
-                        learner.step,
-                        learner.progress(),
-                        metrics,
-                        info,
-                        cfg.batch_size,
-                        learner.version,
-                        retry.retries,
-                    )
+                    shown = (learner.progress(), metrics, info, cfg.batch_size, learner.version)
+                    progress.update(step, *shown, retry.retries)
         except ReplayError:  # the server stayed away: keep what was learnt
             log(f"learner: checkpoint {learner.save(folder)} before giving up")
             raise
         finally:
-            sampler.close()
+            batches.close()
             progress.close()
         done = learner.done()
         path = learner.save(folder)  # first: the one thing a stop must not lose
-        publish(stopping=done)
+        publish(stop=done)
         log(
             f"learner: {'finished' if done else 'stopped'} at step {learner.step:,} after "
             f"{learner.trained_s / 60:.1f} minutes of training; checkpoint {path}"

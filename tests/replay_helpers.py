@@ -10,9 +10,10 @@ import time
 import numpy as np
 import pytest
 
-from flappy_dist.launch import free_port
+from flappy_dist.children import free_port
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
+from flappy_dist.replay.sampler import Sampler
 
 SMALL_CONFIG = """
 replay:
@@ -131,7 +132,7 @@ def write_episode(writer, length: int, start: int = 0) -> None:
 
 def all_items(client, batch_size=2000):
     """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
-    sampler = client.sampler("experience", batch_size)
+    sampler = Sampler(client, "experience", batch_size)
     batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
     sampler.close()
     return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}

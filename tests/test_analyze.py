@@ -17,12 +17,12 @@ from replay_helpers import flappy_dist, running
 from torch.nn import functional as F
 
 from flappy_dist.agent import MotionTransformer, load_model
-from flappy_dist.analyze import embedding_similarity, gap_moments, record_episode
+from flappy_dist.analysis.analyze import embedding_similarity, gap_moments, record_episode
 from flappy_dist.config import load
 from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_WIDTH, PLAYER_X
 from flappy_dist.env.game import FlappyBirdGame
-from flappy_dist.eval_figures import EvalFileError, load_series
-from flappy_dist.evaluate import q_values
+from flappy_dist.analysis.eval_figures import EvalFileError, load_series
+from flappy_dist.analysis.evaluate import q_values
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -250,7 +250,7 @@ def test_the_analysed_and_the_played_episode_are_the_one_eval_plays(tmp_path):
 def test_the_gif_grows_to_hold_many_layers_and_long_memories(tmp_path):
     from PIL import Image
 
-    from flappy_dist.analyze import write_gif
+    from flappy_dist.analysis.analyze import write_gif
 
     torch.manual_seed(0)
     config = dataclasses.replace(load("tests/tiny.yaml").model, num_layers=12, frames=64)

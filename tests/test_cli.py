@@ -524,7 +524,7 @@ def test_eval_takes_a_run_directory_and_plays_its_best_checkpoint(tmp_path):
     [(0, 0.0, 3.689), (1, 0.02532, 5.572), (10, 4.795, 18.39), (150, 126.9, 176.0)],
 )
 def test_pipes_per_crash_and_its_interval_from_the_count_of_crashes(crashes, low, high):
-    from flappy_dist.evaluate import pipes_per_crash
+    from flappy_dist.analysis.evaluate import pipes_per_crash
 
     ratio, lo, hi = pipes_per_crash(1000, crashes)
     assert ratio == (None if crashes == 0 else 1000 / crashes)
@@ -533,7 +533,7 @@ def test_pipes_per_crash_and_its_interval_from_the_count_of_crashes(crashes, low
 
 
 def test_pipes_per_crash_past_the_exact_range_stays_close_to_it():
-    from flappy_dist.evaluate import _poisson_interval
+    from flappy_dist.analysis.evaluate import _poisson_interval
 
     low, high = _poisson_interval(201)  # the square-root normal interval
     assert low == pytest.approx(174.2, rel=5e-3) and high == pytest.approx(230.7, rel=5e-3)

@@ -6,9 +6,8 @@ import torch
 
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
-from flappy_dist.replay.codebook import ESCAPE, Codebook
+from flappy_dist.replay.codebook import ESCAPE, Codebook, CodedBatch
 from flappy_dist.replay.decode import codebook_tensor, decode, decode_windows, decode_with_torch
-from flappy_dist.replay.table import CodedBatch
 
 
 def decoded(book: Codebook, coded, rows: int) -> np.ndarray:

@@ -18,6 +18,8 @@ from replay_helpers import ServerProcess, free_port, running, step_obs, wait_unt
 from flappy_dist.config import replay_config
 from flappy_dist.replay import audit
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.writer import Writer
 
 STACK = 4  # SMALL_CONFIG's
 
@@ -55,7 +57,7 @@ def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path
     direct = ReplayClient(server.address, timeout=20)
     client = ReplayClient(f"127.0.0.1:{port}", timeout=20)
     try:
-        writer = client.writer("experience", chunk_length=4, max_in_flight=4)
+        writer = Writer(client, "experience", chunk_length=4, max_in_flight=4)
         done = threading.Event()
 
         def play():
@@ -73,7 +75,7 @@ def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path
         link.wait()
         assert wait_until(lambda: direct.server_info().limits.episodes_awaiting_writer == 1)
         link = proxy(port, server.address)
-        sampler = direct.sampler("experience", batch_size=1, timeout=30)
+        sampler = Sampler(direct, "experience", batch_size=1, timeout=30)
         while not done.is_set():  # sampling lets the limiter admit the rest
             sampler.next()
         sampler.close()
@@ -98,7 +100,7 @@ def test_after_a_kill_the_checkpointed_items_are_back_and_the_episode_goes_on_an
     server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", ckpt)
     client = ReplayClient(server.address, timeout=20)
     try:
-        writer = client.writer("experience", chunk_length=4)
+        writer = Writer(client, "experience", chunk_length=4)
         writer.begin_episode(step_obs(0))
         for k in range(20):
             writer.step(0, float(k), False, step_obs(k + 1))
@@ -118,7 +120,7 @@ def test_after_a_kill_the_checkpointed_items_are_back_and_the_episode_goes_on_an
         assert writer.reconnects == 1 and writer.episodes_lost == 1
         (info,) = client.server_info().tables
         assert info.episodes_lost >= 1 and info.episodes_started == 2
-        sampler = client.sampler("experience", batch_size=512)
+        sampler = Sampler(client, "experience", batch_size=512)
         assert_windows_are_whole(sampler.next())
         sampler.close()
         tables = replay_config(tmp_path / "replay.yaml").tables
@@ -138,7 +140,7 @@ def test_an_episode_whose_writer_stays_away_ends_after_the_grace(tmp_path):
     try:
         with ReplayClient(server.address, timeout=20) as client:
             assert client.server_info().limits.writer_grace_s == 1.5
-            writer = client.writer("experience", chunk_length=4)
+            writer = Writer(client, "experience", chunk_length=4)
             writer.begin_episode(step_obs(0))
             for k in range(10):
                 writer.step(0, float(k), False, step_obs(k + 1))
@@ -156,8 +158,9 @@ FLOOD = """
 import sys, threading, time
 import numpy as np
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.writer import Writer
 client = ReplayClient(sys.argv[1], timeout=60)
-writers = [client.writer("experience", chunk_length=64, name=f"flood-{i}") for i in range(64)]
+writers = [Writer(client, "experience", chunk_length=64, name=f"flood-{i}") for i in range(64)]
 def flood(writer):
     rng = np.random.default_rng()
     while True:
@@ -356,7 +359,8 @@ def test_a_child_that_ran_stable_s_before_it_died_starts_its_count_again(tmp_pat
 def test_retry_waits_out_an_absent_server_then_names_it_and_other_errors_pass_at_once():
     import grpc
 
-    from flappy_dist.replay.client import ReplayError, Retry
+    from flappy_dist.replay.client import Retry
+    from flappy_dist.replay.protocol import ReplayError
 
     lines = []
     retry = Retry("10.0.0.9:8000", timeout=1.0, log=lines.append)

@@ -11,7 +11,9 @@ from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import ProcessSampler
-from flappy_dist.replay.table import InvalidInsert, Signature, Table, TableConfig
+from flappy_dist.replay.spec import Signature, TableConfig
+from flappy_dist.replay.table import InvalidInsert, Table
+from flappy_dist.replay.writer import Writer
 from tests.replay_helpers import ServerProcess, step_obs
 
 STACK, GAMMA = 4, 0.9
@@ -168,7 +170,7 @@ def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path):
     server = ServerProcess(tmp_path, horizon=3)
     try:
         with ReplayClient(server.address, timeout=10) as client:
-            writer = client.writer("experience", chunk_length=4, horizon=3)
+            writer = Writer(client, "experience", chunk_length=4, horizon=3)
             writer.begin_episode(step_obs(0), env=0)
             writer.begin_episode(step_obs(100), env=1)
             for k in range(10):

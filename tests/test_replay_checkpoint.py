@@ -11,7 +11,9 @@ import pytest
 from replay_helpers import ServerProcess, all_items, wait_until, write_episode
 
 from flappy_dist.replay import checkpoint
-from flappy_dist.replay.client import ReplayClient, ReplayError
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.writer import Writer
 
 
 def state(client):
@@ -20,7 +22,7 @@ def state(client):
 
 
 def fill(client):
-    writer = client.writer("experience", chunk_length=8)
+    writer = Writer(client, "experience", chunk_length=8)
     write_episode(writer, 40)
     write_episode(writer, 25, start=1000)
     writer.begin_episode(np.full(180, 5000, np.float32))  # an episode still open
@@ -45,7 +47,7 @@ def test_a_restarted_server_holds_what_it_held(tmp_path):
         ).stdout.strip()
         assert path.endswith(checkpoint.SUFFIX)
         # What only SIGTERM's checkpoint holds: 5 more steps, newer params
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 5, start=8000)
         writer.close()
         client.set_params(b"weights" * 1000, version=9, metadata={"train_step": "90"})
@@ -64,7 +66,7 @@ def test_a_restarted_server_holds_what_it_held(tmp_path):
             assert all_items(client) == items
             version, blob, metadata = client.get_params(0)
             assert (version, blob, metadata) == (9, b"weights" * 1000, {"train_step": "90"})
-            writer = client.writer("experience")  # and it takes new data
+            writer = Writer(client, "experience")  # and it takes new data
             write_episode(writer, 5, start=7000)
             writer.close()
             assert state(client)[1] == restored[1] + 5
@@ -78,11 +80,11 @@ def test_a_corrupt_or_truncated_newest_checkpoint_is_skipped(tmp_path):
         tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(folder)
     )
     with ReplayClient(server.address) as client:
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 30)
         writer.close()
         good = client.checkpoint()
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 30, start=100)
         writer.close()
         newer = client.checkpoint()
@@ -113,7 +115,7 @@ def test_a_server_killed_while_it_writes_a_checkpoint_restarts_from_the_one_befo
     server = ServerProcess(*args)
     rng = np.random.default_rng(0)
     with ReplayClient(server.address, timeout=60) as client:
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 30)
         writer.flush()
         good = client.checkpoint()

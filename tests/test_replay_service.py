@@ -29,8 +29,10 @@ from replay_helpers import (
 
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
-from flappy_dist.replay.client import ReplayClient, ReplayError
-from flappy_dist.replay.sampler import ProcessSampler
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.sampler import ProcessSampler, Sampler
+from flappy_dist.replay.writer import Writer
 
 
 @pytest.fixture
@@ -76,13 +78,13 @@ def test_items_come_back_as_the_windows_that_were_written(server, kind):
     """The sampler thread, and the CPU learner's sampler process (batches in shared memory)."""
     with ReplayClient(server.address) as client:
         client.reset("experience")  # the module's server: the other kind's run left items
-        writer = client.writer("experience", chunk_length=5)
+        writer = Writer(client, "experience", chunk_length=5)
         write_episode(writer, 30)
         write_episode(writer, 7, start=1000)
         writer.close()
         assert writer.items_confirmed == 37
         if kind == "thread":
-            sampler = client.sampler("experience", batch_size=64)
+            sampler = Sampler(client, "experience", batch_size=64)
         else:
             sampler = ProcessSampler(client, "experience", 64, prefetch=2, timeout=30)
         batch = {name: tensor.numpy().copy() for name, tensor in sampler.next().items()}
@@ -100,7 +102,7 @@ def test_items_come_back_as_the_windows_that_were_written(server, kind):
 
 def test_unknown_table_is_not_found_and_names_the_tables(server):
     with ReplayClient(server.address) as client:
-        writer = client.writer("nope", chunk_length=2)
+        writer = Writer(client, "nope", chunk_length=2)
         writer.begin_episode(step_obs(0))
         with pytest.raises(ReplayError) as caught:
             for k in range(10):
@@ -191,8 +193,9 @@ KILLED_WRITER = textwrap.dedent(
     sys.path.insert(0, "tests")
     from replay_helpers import step_obs
     from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.writer import Writer
     client = ReplayClient(sys.argv[1])
-    writer = client.writer("experience", chunk_length=4)
+    writer = Writer(client, "experience", chunk_length=4)
     writer.begin_episode(step_obs(0))
     for k in range(20):
         writer.step(0, float(k), False, step_obs(k + 1))
@@ -215,7 +218,7 @@ def test_the_server_survives_a_killed_writer_and_keeps_what_it_confirmed(server)
         assert wait_until(lambda: client.server_info().writers == 0)
         info = table_info(client)
         assert info.size == 19 and info.episodes == 1  # nothing lost, nothing half-written
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 10, start=500)
         writer.close()
         assert table_info(client).size == 29
@@ -227,8 +230,9 @@ BLOCKED_WRITER = textwrap.dedent(
     sys.path.insert(0, "tests")
     from replay_helpers import write_episode
     from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.writer import Writer
     client = ReplayClient(sys.argv[1], timeout=600)
-    writer = client.writer("experience", chunk_length=4)
+    writer = Writer(client, "experience", chunk_length=4)
     write_episode(writer, 50)
     writer.flush()  # held back after 20 items: waits here, stream open, until killed
     """
@@ -279,7 +283,7 @@ def test_health_check_serves(server):
 def test_sigterm_cancels_a_waiting_sampler_and_exits_cleanly(tmp_path):
     server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 100}")
     client = ReplayClient(server.address)
-    sampler = client.sampler("experience", batch_size=8, timeout=30)
+    sampler = Sampler(client, "experience", batch_size=8, timeout=30)
     assert wait_until(lambda: table_info(client).waiting_samples == 1)
     start = time.monotonic()
     assert server.stop() == 0
@@ -319,17 +323,17 @@ def test_a_batch_that_could_outgrow_the_message_limit_is_refused_and_the_largest
     try:
         with ReplayClient(server.address) as client:
             rng = np.random.default_rng(0)  # random frames: lz4 cannot shrink them
-            writer = client.writer("experience")
+            writer = Writer(client, "experience")
             writer.begin_episode(rng.random(180, dtype=np.float32))
             for _ in range(400):
                 writer.step(0, 0.0, False, rng.random(180, dtype=np.float32))
             writer.close()
             with pytest.raises(ReplayError) as refused:
-                client.sampler("experience", batch_size=1000, timeout=10).next()
+                Sampler(client, "experience", batch_size=1000, timeout=10).next()
             assert refused.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
             most = int(re.search(r"ask for at most (\d+) items", str(refused.value))[1])
             assert 100 < most < 1000, most
-            sampler = client.sampler("experience", batch_size=most, timeout=10)
+            sampler = Sampler(client, "experience", batch_size=most, timeout=10)
             assert sampler.next()["obs"].shape == (most, 4, 180)  # fits in 1 MiB, bytes and all
             sampler.close()
     finally:
@@ -338,7 +342,7 @@ def test_a_batch_that_could_outgrow_the_message_limit_is_refused_and_the_largest
 
 def test_stats_command(server):
     with ReplayClient(server.address) as client:
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 12)
         writer.close()
     run = [sys.executable, "-m", "flappy_dist", "stats", "--server", server.address]
@@ -420,7 +424,7 @@ def test_a_writer_reconnects_when_the_server_comes_back(tmp_path):
     server = ServerProcess(tmp_path)
     port = server.port
     client = ReplayClient(server.address, timeout=20)
-    writer = client.writer("experience", chunk_length=4)
+    writer = Writer(client, "experience", chunk_length=4)
     writer.begin_episode(step_obs(0))
     for k in range(10):
         writer.step(0, float(k), False, step_obs(k + 1))
@@ -468,7 +472,7 @@ def test_stats_watch_refreshes_with_rates_until_interrupted(server):
     try:
         assert wait_until(lambda: screens() >= 1, timeout=30), "no first screen"
         with ReplayClient(server.address) as client:
-            writer = client.writer("experience")
+            writer = Writer(client, "experience")
             write_episode(writer, 50)
             writer.close()
         assert wait_until(lambda: screens() >= 3, timeout=10), "the screen was not refreshed"
@@ -502,7 +506,7 @@ def cpu_seconds(pid: int) -> float:
 def test_the_sampler_process_of_a_learner_killed_with_9_ends(server):
     with ReplayClient(server.address) as client:
         client.reset("experience")
-        writer = client.writer("experience", chunk_length=5)
+        writer = Writer(client, "experience", chunk_length=5)
         write_episode(writer, 30)
         writer.close()
         sampled_before = client.server_info().tables[0].samples

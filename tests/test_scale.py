@@ -17,6 +17,8 @@ from replay_helpers import ServerProcess, chunk, free_port, step_obs, wait_until
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.writer import Writer
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # spi 1, min_size 10, error_buffer 2: with nothing sampling, inserts block at 12 items.
@@ -140,7 +142,7 @@ def test_one_writer_carries_the_episodes_of_many_envs_over_one_stream(tmp_path):
     server = ServerProcess(tmp_path)
     try:
         with ReplayClient(server.address) as client:
-            writer = client.writer("experience", chunk_length=3, name="test-actor:1")
+            writer = Writer(client, "experience", chunk_length=3, name="test-actor:1")
             lengths = {0: 11, 1: 4, 2: 8}  # env e writes obs 1000 * e + step
             for env in lengths:
                 writer.begin_episode(step_obs(1000 * env), env=env)
@@ -158,7 +160,7 @@ def test_one_writer_carries_the_episodes_of_many_envs_over_one_stream(tmp_path):
                     assert [(a.name, a.streams) for a in info.actors] == [("test-actor:1", 1)]
             writer.close()
             assert writer.items_confirmed == sum(lengths.values())
-            sampler = client.sampler("experience", batch_size=200)
+            sampler = Sampler(client, "experience", batch_size=200)
             batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
             sampler.close()
             (table,) = client.server_info().tables

@@ -28,7 +28,9 @@ from replay_helpers import (
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.auth import token_hash
-from flappy_dist.replay.client import ReplayClient, ReplayError, Security
+from flappy_dist.replay.client import ReplayClient, Security
+from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.writer import Writer
 
 ROLES = ("actor", "learner", "viewer")
 # Who may call what: the contract of the auth issue, written out (not read from the code).
@@ -102,7 +104,7 @@ def locked(keys, tmp_path_factory):
         str(folder / "auth.yaml"),
     )
     with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         write_episode(writer, 30)
         writer.close()
     yield server, tokens
@@ -613,7 +615,7 @@ def test_the_fuzzed_server_still_serves(locked):
     with ReplayClient(server.address, security=Security(token=tokens["learner"])) as client:
         assert client.health() == "SERVING"
         assert client.server_info().tables[0].name == "experience"
-        writer = client.writer("experience")
+        writer = Writer(client, "experience")
         writer.begin_episode(step_obs(0))
         writer.step(0, 0.0, True, step_obs(1))
         writer.close()

@@ -7,13 +7,8 @@ from flappy_dist.replay import checkpoint
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
 from flappy_dist.replay.codebook import Codebook
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
-from flappy_dist.replay.table import (
-    EpisodeLost,
-    InvalidInsert,
-    Signature,
-    Table,
-    TableConfig,
-)
+from flappy_dist.replay.spec import Signature, TableConfig
+from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
 
 STACK = 4
 SIGNATURE = Signature(

@@ -33,6 +33,7 @@ from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.learner import Learner, open_learner_sampler, pick_device
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.writer import Writer
 
 ACTOR_ENVS = (1, 16, 64)
 
@@ -49,7 +50,7 @@ def timed(step, seconds: float) -> float:
 
 def fill(address: str, data: dict, horizon: int = 1) -> None:
     with ReplayClient(address, timeout=60) as client:
-        writer = client.writer("experience", chunk_length=64, horizon=horizon)
+        writer = Writer(client, "experience", chunk_length=64, horizon=horizon)
         frames, actions = data["frames"], data["actions"]
         for e in range(len(frames)):
             writer.begin_episode(frames[e, 0])

@@ -25,7 +25,6 @@ from flappy_dist import children
 from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
-from flappy_dist.launch import free_port
 
 REVERB_PYTHON = ".venv-reverb/bin/python"  # made by `make bench-peers`
 PEER = pathlib.Path(__file__).with_name("reverb_peer.py")
@@ -54,7 +53,7 @@ def server_process(folder, max_size: int, stack: int = 16, args: tuple = (), hor
     it after."""
     config = pathlib.Path(folder) / "replay.yaml"
     config.write_text(CONFIG.format(max_size=max_size, stack=stack, horizon=horizon))
-    port = free_port()
+    port = children.free_port()
     server = children.start(
         ["server", "--config", str(config), "--port", str(port), *args],
         stdout=subprocess.PIPE,
@@ -93,6 +92,7 @@ def write_all(address: str, data_path: str, chunk_length: int, results, security
     """Writer process: every recorded game as an episode; reports items/s and flush latency."""
     children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.writer import Writer
 
     data = np.load(data_path)
     frames, actions, rewards, terminals = (
@@ -102,7 +102,7 @@ def write_all(address: str, data_path: str, chunk_length: int, results, security
         data["terminals"],
     )
     with ReplayClient(address, 30, security) as client:
-        writer = client.writer("experience", chunk_length=chunk_length)
+        writer = Writer(client, "experience", chunk_length=chunk_length)
         start = time.perf_counter()
         for e in range(len(frames)):
             writer.begin_episode(frames[e, 0])
@@ -131,9 +131,10 @@ def sample_for(address: str, seconds: float, batch_size: int, results, security=
     """Sampler process: batches for ``seconds``; reports sampled items per second."""
     children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
-        sampler = client.sampler("experience", batch_size, prefetch=4)
+        sampler = Sampler(client, "experience", batch_size, prefetch=4)
         sampler.next()  # the stream is open and the table has items
         start, batches = time.perf_counter(), 0
         while time.perf_counter() - start < seconds:

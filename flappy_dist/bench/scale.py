@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from flappy_dist import children
+from flappy_dist import children, published
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.bench.replay import record_episodes, server_process
 
@@ -192,7 +192,7 @@ def _child(args: list[str], log_path: pathlib.Path) -> subprocess.Popen:
 
 def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:
     """Server, ``actors`` actors and a learner for ``seconds`` once all are playing."""
-    from flappy_dist.launch import free_port
+    from flappy_dist.children import free_port
     from flappy_dist.replay.client import ReplayClient
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -212,7 +212,7 @@ def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:
                 while True:
                     info = client.server_info()
                     playing = sum(a.env_steps > 0 for a in info.actors)
-                    step = int(info.params.metadata.get("train_step", "0"))
+                    step = published.parse(info.params).train_step
                     if playing == actors and step > 0:
                         break
                     if time.monotonic() > deadline:
@@ -223,7 +223,7 @@ def fleet(config: str, actors: int, envs: int, seconds: float, log) -> dict:
                 def seen(info) -> None:
                     steps = {a.name: a.env_steps for a in info.actors}
                     samples.append(
-                        (time.monotonic(), steps, int(info.params.metadata["train_step"]))
+                        (time.monotonic(), steps, published.parse(info.params).train_step)
                     )
 
                 stop, latencies = threading.Event(), []

@@ -16,7 +16,8 @@ import collections
 import dataclasses
 
 from flappy_dist.replay import checkpoint
-from flappy_dist.replay.table import Table, TableConfig
+from flappy_dist.replay.spec import TableConfig
+from flappy_dist.replay.table import Table
 
 
 @dataclasses.dataclass

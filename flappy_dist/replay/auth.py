@@ -24,13 +24,12 @@ import secrets
 
 import yaml
 
-SERVICE = "flappy_dist.v1.Replay"
-HEALTH = "grpc.health.v1.Health"
+from flappy_dist.replay.protocol import HEALTH_SERVICE, SERVICE, TOKEN_METADATA
+
 VIEWER = {"ServerInfo"}
 ACTOR = {"InsertStream", "GetParams", "ReportEpisodes"}
 LEARNER = ACTOR | VIEWER | {"SampleStream", "SetParams", "Checkpoint", "Reset"}
 ROLES = {"actor": ACTOR, "learner": LEARNER, "viewer": VIEWER}
-METADATA = "authorization"
 PREFIX = "sha256:"
 
 
@@ -107,15 +106,15 @@ class Roles:
         """May a call of ``method`` ('/flappy_dist.v1.Replay/InsertStream') with these
         metadata go ahead?"""
         service, _, name = method.strip("/").partition("/")
-        if service == HEALTH:
+        if service == HEALTH_SERVICE:
             return Verdict(None, None, "health checks are open")
-        values = [v for k, v in metadata if k == METADATA]
+        values = [v for k, v in metadata if k == TOKEN_METADATA]
         if not values or not str(values[0]).startswith("Bearer "):
             return Verdict(
                 None,
                 "UNAUTHENTICATED",
                 f"{name}: no token (metadata "
-                f"'{METADATA}: Bearer <token>'): give --token-file or FLAPPY_DIST_TOKEN",
+                f"'{TOKEN_METADATA}: Bearer <token>'): give --token-file or FLAPPY_DIST_TOKEN",
             )
         token = str(values[0])[len("Bearer ") :]
         role = self.role_of(token)

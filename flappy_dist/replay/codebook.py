@@ -39,6 +39,22 @@ class CodedRows:
         return len(self.mask) + len(self.codes) + len(self.escapes) + self.code_ends.nbytes + ends
 
 
+@dataclass
+class CodedBatch:
+    """A batch as sent: each item's ``window`` rows (its stack + horizon steps t - stack + 1 ..
+    t + horizon, step 0 repeated before the episode's start and an ended episode's last step
+    after its end), coded, in item order (``mask``, ``codes``, ``escapes`` as in CodedRows),
+    and ``fields``, the other fields at each item's steps t .. t + horizon - 1."""
+
+    mask: bytes
+    codes: bytes
+    escapes: bytes
+    items: int
+    window: int
+    fields: dict[str, np.ndarray]
+    horizon: int = 1
+
+
 def _unsigned(dtype: np.dtype) -> np.dtype:
     """The unsigned integer type whose bit patterns stand for ``dtype``'s values."""
     return np.dtype(f"<u{dtype.itemsize}")

@@ -20,10 +20,10 @@ import torch
 import torch.multiprocessing
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay.client import ReplayError, _error, from_tensor
-from flappy_dist.replay.codebook import ESCAPE
+from flappy_dist.replay.codebook import ESCAPE, CodedBatch
 from flappy_dist.replay.decode import codebook_tensor, decode_windows, to_device
-from flappy_dist.replay.table import CodedBatch
+from flappy_dist.replay.protocol import ReplayError, from_tensor, replay_error
+from flappy_dist.replay.spec import NEXT_STACKED, STACKED
 
 CHILD_STOP_S = 1.0  # how long ProcessSampler.close waits for its child before killing it
 
@@ -40,7 +40,10 @@ class Sampler:
     torch ops on a stream of the sampler's own.
     """
 
-    def __init__(self, client, table: str, batch_size: int, prefetch: int, timeout, device="cpu"):
+    def __init__(
+        self, client, table: str, batch_size: int, prefetch: int = 4, timeout=None, device="cpu"
+    ):
+        timeout = client.timeout if timeout is None else timeout
         self.client, self.timeout = client, timeout
         self.device = torch.device(device)
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
@@ -68,7 +71,7 @@ class Sampler:
                     self._queue.put(batch)
         except grpc.RpcError as error:
             if not self._closing:
-                self._queue.put(_error(self.client.address, error))
+                self._queue.put(replay_error(self.client.address, error))
         except ReplayError as error:
             self._call.cancel()
             self._queue.put(error)
@@ -130,7 +133,7 @@ class Sampler:
 def as_batch(frames: torch.Tensor, fields: dict, horizon: int) -> dict[str, torch.Tensor]:
     """A batch from its windows (B, stack + horizon, ...): obs ends at step t, next_obs at
     t + horizon."""
-    return {"obs": frames[:, :-horizon], "next_obs": frames[:, horizon:], **fields}
+    return {STACKED: frames[:, :-horizon], NEXT_STACKED: frames[:, horizon:], **fields}
 
 
 class ProcessSampler:
@@ -238,8 +241,8 @@ def _serve_batches(
                     if batch is None:
                         continue
                     horizon = sampler.horizon
-                    frames = torch.cat([batch["obs"], batch["next_obs"][:, -horizon:]], dim=1)
-                    fields = {k: v for k, v in batch.items() if k not in ("obs", "next_obs")}
+                    frames = torch.cat([batch[STACKED], batch[NEXT_STACKED][:, -horizon:]], dim=1)
+                    fields = {k: v for k, v in batch.items() if k not in (STACKED, NEXT_STACKED)}
                     if shared is None:
                         shared = [
                             (

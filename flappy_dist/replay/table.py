@@ -33,9 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flappy_dist.replay.chunk_codec import Field, decode_column
-from flappy_dist.replay.codebook import Codebook, CodedRows
-from flappy_dist.replay.rate_limiter import RateLimiter, RateLimiterConfig
+from flappy_dist.replay.chunk_codec import decode_column
+from flappy_dist.replay.codebook import Codebook, CodedBatch, CodedRows
+from flappy_dist.replay.rate_limiter import RateLimiter
+from flappy_dist.replay.spec import TableConfig
 
 
 class InvalidInsert(ValueError):
@@ -45,68 +46,6 @@ class InvalidInsert(ValueError):
 class EpisodeLost(InvalidInsert):
     """The table lacks the steps before this chunk, or ended the episode for a writer that went
     away: nothing was stored; the writer should begin a new episode."""
-
-
-@dataclass(frozen=True)
-class Signature:
-    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of;
-    ``horizon``: the steps an item looks ahead (its window ends at t + horizon)."""
-
-    fields: tuple[Field, ...]
-    stacked: str = "obs"
-    stack: int = 16
-    horizon: int = 1
-
-    def __post_init__(self):
-        names = [f.name for f in self.fields]
-        if len(set(names)) != len(names):
-            raise ValueError(f"signature fields must have distinct names, got {names}")
-        if self.stacked not in names:
-            raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
-        if self.stack < 1:
-            raise ValueError(f"stack must be >= 1, got {self.stack}")
-        if not 1 <= self.horizon <= self.stack:
-            raise ValueError(
-                f"horizon must be >= 1 and at most the stack ({self.stack}), got {self.horizon}"
-            )
-
-    @property
-    def window(self) -> int:
-        """Rows each item reads: its stack, then horizon more."""
-        return self.stack + self.horizon
-
-    def field(self, name: str) -> Field:
-        return next(f for f in self.fields if f.name == name)
-
-    def described(self) -> dict[str, str]:
-        """Each field as 'dtype[shape]', e.g. {'obs': 'float32[180]', 'action': 'int64[]'}."""
-        return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
-
-
-@dataclass(frozen=True)
-class TableConfig:
-    name: str
-    max_size: int
-    rate_limiter: RateLimiterConfig
-    signature: Signature
-    sampler: str = "uniform"
-    remover: str = "fifo"
-    max_times_sampled: int = 0  # an item sampled this often is deleted; 0: never
-
-    def __post_init__(self):
-        if self.max_times_sampled < 0:
-            raise ValueError(
-                f"table {self.name!r}: max_times_sampled must be >= 0 (0: no limit), "
-                f"got {self.max_times_sampled}"
-            )
-        if self.max_size < 1:
-            raise ValueError(f"table {self.name!r}: max_size must be >= 1, got {self.max_size}")
-        if self.sampler != "uniform":
-            raise ValueError(
-                f"table {self.name!r}: sampler {self.sampler!r} unknown: use 'uniform'"
-            )
-        if self.remover != "fifo":
-            raise ValueError(f"table {self.name!r}: remover {self.remover!r} unknown: use 'fifo'")
 
 
 @dataclass(eq=False, slots=True)
@@ -527,7 +466,7 @@ class Table:
         fields = {name: column[positions] for name, column in self._item_fields.items()}
         return Draw(len(positions), pieces, fields)
 
-    def assemble(self, draw: "Draw") -> "CodedBatch":
+    def assemble(self, draw: "Draw") -> CodedBatch:
         """The bytes that drawn items read: each item's stack + horizon rows, coded, in item order
         (no lock: chunks are immutable)."""
         mask_bytes, escape_bytes = self.codebook.mask_bytes, self.codebook.dtype.itemsize
@@ -549,7 +488,7 @@ class Table:
             self.signature.horizon,
         )
 
-    def windows(self, batch: "CodedBatch") -> np.ndarray:
+    def windows(self, batch: CodedBatch) -> np.ndarray:
         """A batch's rows decoded here: (batch, stack + horizon, *shape)."""
         import torch  # tests and audits decode here; the server never does
 
@@ -559,7 +498,7 @@ class Table:
         codebook = codebook_tensor(self.codebook.values(), torch.device("cpu"))
         return decode_windows(batch, codebook, field.dtype, field.shape).numpy()
 
-    def stack(self, batch: "CodedBatch") -> dict[str, np.ndarray]:
+    def stack(self, batch: CodedBatch) -> dict[str, np.ndarray]:
         """A batch decoded here: ``stacked`` (the window ending at t) and ``next_<stacked>``
         (the one ending at t + horizon), each (batch, stack, *shape), the other fields
         (batch, *shape), or (batch, horizon, *shape) when horizon > 1."""
@@ -757,19 +696,3 @@ class Draw:
     items: int
     pieces: list
     fields: dict[str, np.ndarray]
-
-
-@dataclass
-class CodedBatch:
-    """A batch as sent: each item's ``window`` rows (its stack + horizon steps t - stack + 1 ..
-    t + horizon, step 0 repeated before the episode's start and an ended episode's last step
-    after its end), coded, in item order (``mask``, ``codes``, ``escapes`` as in CodedRows),
-    and ``fields``, the other fields at each item's steps t .. t + horizon - 1."""
-
-    mask: bytes
-    codes: bytes
-    escapes: bytes
-    items: int
-    window: int
-    fields: dict[str, np.ndarray]
-    horizon: int = 1

@@ -15,8 +15,8 @@ import pathlib
 import numpy as np
 
 from flappy_dist.env.constants import PIPE_GAP, PIPE_WIDTH
-from flappy_dist.evaluate import CAUSES, summary
-from flappy_dist.plot import pyplot
+from flappy_dist.analysis.evaluate import CAUSES, summary
+from flappy_dist.analysis.plot import pyplot
 
 UPPER_END_PX = 5  # a crash this close under the upper pipe's bottom end counts as "at its end"
 SERIES_KEYS = ("checkpoint", "reference_env", "seed", "score_limit", "private_zone")
@@ -29,7 +29,7 @@ class EvalFileError(ValueError):
 @dataclasses.dataclass
 class Series:
     label: str
-    result: dict  # flappy_dist.evaluate.summary of every episode, plus SERIES_KEYS
+    result: dict  # flappy_dist.analysis.evaluate.summary of every episode, plus SERIES_KEYS
     shards: list[str]  # "K/N" of each part
 
     @property

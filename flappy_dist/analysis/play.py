@@ -9,7 +9,7 @@ from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
 from flappy_dist.env import FlappyBirdEnv
-from flappy_dist.evaluate import q_values
+from flappy_dist.analysis.evaluate import q_values
 
 
 @torch.no_grad()

@@ -1,0 +1,594 @@
+"""The replay service's handlers (replay.proto's Replay), the token check in front of them and
+the limits every request is checked against before any work. They run on the server's event
+loop (replay/server.py owns it, the ports and the timers).
+
+Every handler turns the table's errors into gRPC status codes and leaves the server running:
+NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
+untouched), DEADLINE_EXCEEDED when the rate limiter held a call past its timeout, CANCELLED
+when the server shuts down. Items are created whole, so nothing half-written stays. A writer
+that goes away leaves its open episodes waiting for it ``writer_grace_s``: it reconnects and
+resends what was not confirmed (the table stores nothing twice) and its episodes go on; after
+the grace they end. An episode the table cannot continue is answered ``episode_lost``. Limits
+(``ServerLimits``: open streams, insert bytes pending) answer RESOURCE_EXHAUSTED naming the
+limit, and ServerInfo answers whatever the streams are doing.
+"""
+
+import asyncio
+import concurrent.futures
+import contextlib
+import math
+import time
+
+import grpc
+
+from flappy_dist.proto import replay_pb2, replay_pb2_grpc
+from flappy_dist.replay.auth import Roles, Verdict
+from flappy_dist.replay.chunk_codec import ChunkError
+from flappy_dist.replay.episodes import MAX_TEXT, EpisodeLog
+from flappy_dist.replay.fleet import Fleet
+from flappy_dist.replay.params import ParamStore
+from flappy_dist.replay.protocol import (
+    ACTOR_METADATA,
+    MAX_MESSAGE_BYTES,
+    PARAMS_PIECE_BYTES,
+    SERVICE,
+    fill_tensor,
+)
+from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
+from flappy_dist.replay.spec import ServerLimits
+from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
+
+DEFAULT_TIMEOUT_S = 10.0
+MAX_TIMEOUT_S = 3600.0  # the longest a call may ask to wait for the rate limiter
+ACTIVE_S = 60.0  # an actor that reported within this long counts as active
+SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
+EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
+MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
+MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
+MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
+
+
+def wait_limit(timeout_s: float) -> float:
+    """The wait a request asked for: DEFAULT_TIMEOUT_S if it gave none (or no number),
+    at most MAX_TIMEOUT_S."""
+    if not math.isfinite(timeout_s) or timeout_s <= 0:
+        return DEFAULT_TIMEOUT_S
+    return min(timeout_s, MAX_TIMEOUT_S)
+
+
+class _CodebookSent:
+    """How much of its table's codebook one sample stream has sent."""
+
+    size = 0
+
+
+def _bytes_field(number: int, data: bytes) -> bytes:
+    """A length-delimited protobuf field, serialized: its key, its length, its bytes."""
+    key, length = (number << 3) | 2, len(data)
+    varint = bytearray()
+    while length >= 0x80:
+        varint.append(length & 0x7F | 0x80)
+        length >>= 7
+    varint.append(length)
+    return b"".join((bytes([key]), varint, data))
+
+
+_BIG_FIELDS = {
+    name: replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
+    for name in ("mask", "codes", "escapes")
+}
+
+
+def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
+    """A SampleResponse, serialized. The megabyte of coded rows is appended as serialized
+    fields rather than set on the message, which would copy it twice more (set, serialize)."""
+    batch = table.assemble(draw)
+    size = table.codebook.size  # after the draw: every code in the batch is below it
+    sig = table.signature
+    head = replay_pb2.SampleResponse(
+        items=batch.items,
+        window=batch.window,
+        horizon=batch.horizon,
+        row_shape=sig.field(sig.stacked).shape,
+        codebook_start=sent.size,
+    )
+    fill_tensor(head.codebook, table.codebook.values(sent.size, size))
+    sent.size = size
+    for name, values in batch.fields.items():
+        fill_tensor(head.fields[name], values)
+    parts = [head.SerializeToString()]
+    for name, number in _BIG_FIELDS.items():
+        if data := getattr(batch, name):
+            parts.append(_bytes_field(number, data))
+    return b"".join(parts)
+
+
+class _Wakeup:
+    """Wakes the coroutines waiting on one table's rate limiter. The table calls ``notify``
+    from whichever thread changed it; the waiters live on the event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self._loop = loop
+        self.event = asyncio.Event()
+        self.waiters = 0
+
+    def notify(self) -> None:
+        if self.waiters:
+            self._loop.call_soon_threadsafe(self._set)
+
+    def _set(self) -> None:
+        self.event.set()
+        self.event = asyncio.Event()
+
+
+_HANDLERS = {
+    (False, False): grpc.unary_unary_rpc_method_handler,
+    (False, True): grpc.unary_stream_rpc_method_handler,
+    (True, False): grpc.stream_unary_rpc_method_handler,
+    (True, True): grpc.stream_stream_rpc_method_handler,
+}
+LOGGED_REFUSALS = 100  # refusals logged one by one; after that, one in every 1,000
+
+
+def method_handlers(service) -> grpc.GenericRpcHandler:
+    """The service's handlers as replay_pb2_grpc makes them, except that SampleStream's
+    responses go out as the bytes its handler serialized (``sample_response``)."""
+    handlers = {}
+    for method in replay_pb2.DESCRIPTOR.services_by_name["Replay"].methods:
+        request = getattr(replay_pb2, method.input_type.name)
+        response = getattr(replay_pb2, method.output_type.name)
+        serializer = None if method.name == "SampleStream" else response.SerializeToString
+        make = _HANDLERS[method.client_streaming, method.server_streaming]
+        handlers[method.name] = make(getattr(service, method.name), request.FromString, serializer)
+    return grpc.method_handlers_generic_handler(SERVICE, handlers)
+
+
+def _behavior(handler):
+    """The function behind an RpcMethodHandler, whichever of the four kinds it is."""
+    kinds = (handler.unary_unary, handler.unary_stream, handler.stream_unary, handler.stream_stream)
+    return next(f for f in kinds if f is not None)
+
+
+class AuthInterceptor(grpc.aio.ServerInterceptor):
+    """Lets a call through only if its token's role allows its method (health is open);
+    counts the refusals in ``auth`` (an AuthInfo) and logs them with the peer's address.
+    ``replace`` puts new roles in force and ends the open calls of tokens they no longer
+    hold (UNAUTHENTICATED)."""
+
+    def __init__(self, roles: Roles, auth: replay_pb2.AuthInfo, log):
+        self.roles, self.auth, self.log = roles, auth, log
+        self._open: dict[asyncio.Task, tuple[str, str]] = {}  # call -> (its token's hash, role)
+        self._revoked: set[asyncio.Task] = set()
+
+    def replace(self, roles: Roles) -> int:
+        """Put ``roles`` in force; end the open calls whose token they lack or give another
+        role. Returns how many calls it ended. Runs on the server's loop."""
+        self.roles = roles
+        ended = [
+            task
+            for task, (digest, role) in self._open.items()
+            if roles.role_of_digest.get(digest) != role
+        ]
+        for task in ended:
+            self._revoked.add(task)
+            task.cancel()
+        return len(ended)
+
+    def _guarded(self, handler, verdict: Verdict):
+        """``handler`` with its call registered under its token while it runs."""
+        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
+        behavior = _behavior(handler)
+        key = (verdict.digest, verdict.role)
+
+        @contextlib.asynccontextmanager
+        async def registered(context):
+            task = asyncio.current_task()
+            self._open[task] = key
+            try:
+                yield
+            except asyncio.CancelledError:
+                if task not in self._revoked:
+                    raise
+                await context.abort(grpc.StatusCode.UNAUTHENTICATED, "token revoked")
+            finally:
+                self._open.pop(task, None)
+                self._revoked.discard(task)
+
+        if handler.response_streaming:
+
+            async def call(request, context):
+                async with registered(context):
+                    async for response in behavior(request, context):
+                        yield response
+
+        else:
+
+            async def call(request, context):
+                async with registered(context):
+                    return await behavior(request, context)
+
+        return make(call, handler.request_deserializer, handler.response_serializer)
+
+    async def intercept_service(self, continuation, details):
+        handler = await continuation(details)
+        verdict = self.roles.check(details.method, details.invocation_metadata or ())
+        if handler is None or (verdict.code is None and verdict.digest is None):
+            return handler  # no such method, or a health check
+        if verdict.code is None:
+            return self._guarded(handler, verdict)
+        field = verdict.code.lower()
+        setattr(self.auth, field, getattr(self.auth, field) + 1)
+        refused = self.auth.unauthenticated + self.auth.permission_denied
+        code = getattr(grpc.StatusCode, verdict.code)
+
+        async def refuse(request, context):
+            if refused <= LOGGED_REFUSALS or refused % 1000 == 0:
+                self.log(f"refused {verdict.code} from {context.peer()}: {verdict.message}")
+            await context.abort(code, verdict.message)
+
+        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
+        return make(refuse, handler.request_deserializer, handler.response_serializer)
+
+
+class ReplayService(replay_pb2_grpc.ReplayServicer):
+    """The handlers; every method runs on the server's event loop."""
+
+    def __init__(
+        self,
+        tables: dict[str, Table],
+        params: ParamStore,
+        limits: ServerLimits,
+        loop: asyncio.AbstractEventLoop,
+        checkpointer=None,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+        auth: replay_pb2.AuthInfo | None = None,
+    ):
+        self.tables = tables
+        self.params = params
+        self.limits = limits
+        self.max_message_bytes = max_message_bytes
+        self.auth = auth or replay_pb2.AuthInfo()  # the interceptor counts refusals in it
+        self.checkpointer = checkpointer  # None: no --checkpoint-dir
+        self.started = time.monotonic()
+        self.writers = 0
+        self.samplers = 0
+        self.pending_insert_bytes = 0
+        self.refused_streams = 0
+        self.refused_inserts = 0
+        self.episodes = EpisodeLog()
+        self.fleet = Fleet()
+        # (table, episode id) -> loop time its writer's stream broke: the episode waits for it
+        self.awaiting_writer: dict[tuple[str, int], float] = {
+            (name, episode): loop.time()  # a restored table's open episodes, too
+            for name, table in tables.items()
+            for episode in table.open_episodes()
+        }
+        self.episodes_abandoned = 0
+        # (table, episode id) -> the open-episode set of the stream that wrote it last: a
+        # stream that breaks leaves only its own episodes awaiting (not one a writer that
+        # reconnected goes on with on a new stream while the old one lingers)
+        self._writing: dict[tuple[str, int], set] = {}
+        self._loop = loop
+        self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
+        self._wakeups = {}
+        for name, table in tables.items():
+            self._wakeups[name] = wakeup = _Wakeup(loop)
+            table.on_change(wakeup.notify)
+
+    async def _table(self, name: str, context) -> Table:
+        table = self.tables.get(name)
+        if table is None:
+            await context.abort(
+                grpc.StatusCode.NOT_FOUND,
+                f"no table {name[:MAX_TEXT]!r} on this server; its tables: {sorted(self.tables)}",
+            )
+        return table
+
+    @contextlib.asynccontextmanager
+    async def _stream(self, kind: str, context):
+        """Count an open stream of ``kind`` ('writers' or 'samplers'), within max_streams."""
+        if self.writers + self.samplers >= self.limits.max_streams:
+            self.refused_streams += 1
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"this server already holds its limit of {self.limits.max_streams} open streams "
+                "(replay.max_streams in its config): raise it, or run fewer actors per server",
+            )
+        setattr(self, kind, getattr(self, kind) + 1)
+        try:
+            yield
+        finally:
+            setattr(self, kind, getattr(self, kind) - 1)
+
+    async def _wait(self, table: Table, ready, timeout: float, inserting: bool) -> None:
+        """Await ``ready()``, a non-blocking attempt, until it succeeds: DeadlineExceeded after
+        ``timeout`` s, Cancelled once the table closes. A client that goes away cancels the
+        handler's task, and with it this wait."""
+        limiter = table.limiter
+        limiter.check_open(inserting)
+        if ready():
+            return
+        wakeup = self._wakeups[table.config.name]
+        deadline = self._loop.time() + timeout
+        wakeup.waiters += 1
+        try:
+            with limiter.waiting(inserting):
+                while True:
+                    event = wakeup.event  # before trying: a change after the try sets it
+                    if ready():
+                        return
+                    limiter.check_open(inserting)
+                    remaining = deadline - self._loop.time()
+                    if remaining <= 0:
+                        raise limiter.timed_out(inserting, timeout)
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await asyncio.wait_for(event.wait(), remaining)
+        finally:
+            wakeup.waiters -= 1
+
+    async def InsertStream(self, requests, context):
+        actor = dict(context.invocation_metadata()).get(ACTOR_METADATA, "")
+        open_episodes: set[tuple[str, int]] = set()
+        async with self._stream("writers", context):
+            if actor:
+                self.fleet.stream_opened(actor)
+            try:
+                async for request in requests:
+                    table = await self._table(request.table, context)
+                    size = request.ByteSize()
+                    limit = self.limits.max_pending_insert_bytes
+                    if self.pending_insert_bytes + size > limit:
+                        self.refused_inserts += 1
+                        await context.abort(
+                            grpc.StatusCode.RESOURCE_EXHAUSTED,
+                            f"the server holds {self.pending_insert_bytes:,} bytes of inserts "
+                            f"waiting for its tables; this request of {size:,} would pass its "
+                            f"limit of {limit:,} (replay.max_pending_insert_bytes)",
+                        )
+                    self.pending_insert_bytes += size
+                    try:
+                        yield await self._insert(table, request, open_episodes, context)
+                    finally:
+                        self.pending_insert_bytes -= size
+            finally:
+                broke = self._loop.time()
+                for key in open_episodes:  # they wait for the writer to come back
+                    if self._writing.get(key) is open_episodes:
+                        del self._writing[key]
+                        self.awaiting_writer[key] = broke
+                if actor:
+                    self.fleet.stream_closed(actor)
+
+    async def _insert(
+        self, table: Table, request, open_episodes: set, context
+    ) -> replay_pb2.InsertResponse:
+        horizon = table.signature.horizon  # an episode's end brings its last horizon items
+        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + horizon:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and {horizon} "
+                f"item(s) more than its steps (the table's horizon); this one: {request.steps} "
+                f"steps, {len(request.items)} items",
+            )
+        key = (request.table, request.episode_id)
+        self.awaiting_writer.pop(key, None)  # its writer is back
+        open_episodes.add(key)
+        self._writing[key] = open_episodes
+        try:
+            pending = table.begin_insert(
+                request.episode_id,
+                request.first_step,
+                request.steps,
+                {column.name: column.data for column in request.columns},
+                list(request.items),
+                end_of_episode=request.end_of_episode,
+            )
+        except EpisodeLost:
+            open_episodes.discard(key)
+            self._writing.pop(key, None)
+            table.end_episode(request.episode_id)  # what it holds stays; it takes no more
+            return replay_pb2.InsertResponse(request_id=request.request_id, episode_lost=True)
+        except (ChunkError, InvalidInsert) as error:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        try:
+            if not pending.done:
+                ready = lambda: table.advance(pending)  # noqa: E731
+                await self._wait(table, ready, wait_limit(request.timeout_s), True)
+        except DeadlineExceeded as error:
+            await context.abort(
+                grpc.StatusCode.DEADLINE_EXCEEDED,
+                f"{error}; {pending.created} of {len(pending.items)} items inserted",
+            )
+        except Cancelled as error:
+            await context.abort(grpc.StatusCode.CANCELLED, str(error))
+        finally:
+            table.finish(pending)
+        if request.end_of_episode:
+            open_episodes.discard(key)
+            self._writing.pop(key, None)
+        return replay_pb2.InsertResponse(
+            request_id=request.request_id, items_inserted=pending.created
+        )
+
+    async def expire_awaiting_writers(self) -> None:
+        """End the episodes whose writer has been gone longer than writer_grace_s."""
+        while True:
+            await asyncio.sleep(EXPIRE_EVERY_S)
+            too_old = self._loop.time() - self.limits.writer_grace_s
+            for key, since in list(self.awaiting_writer.items()):
+                if since < too_old:
+                    del self.awaiting_writer[key]
+                    self.tables[key[0]].end_episode(key[1])
+                    self.episodes_abandoned += 1
+
+    async def _batch(self, table: Table, request, sent) -> bytes:
+        """Wait for the rate limiter, draw a batch, and build its response in the pool."""
+        drawn = None
+
+        def draw() -> bool:
+            nonlocal drawn
+            drawn = table.try_draw(request.batch_size)
+            return drawn is not None
+
+        await self._wait(table, draw, wait_limit(request.timeout_s), False)
+        return await self._loop.run_in_executor(self._pool, sample_response, table, drawn, sent)
+
+    async def SampleStream(self, request, context):
+        table = await self._table(request.table, context)
+        if not 1 <= request.batch_size <= self.limits.max_batch_size:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"batch_size must be from 1 to {self.limits.max_batch_size} "
+                f"(replay.max_batch_size), got {request.batch_size}",
+            )
+        size = request.batch_size * table.max_item_bytes
+        if size > self.max_message_bytes:
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"a batch of {request.batch_size} items may take {size:,} bytes, over this "
+                f"server's message limit of {self.max_message_bytes:,} (--max-message-mb): "
+                f"ask for at most {self.max_message_bytes // table.max_item_bytes} items",
+            )
+        async with self._stream("samplers", context):
+            # One batch ahead: the next is drawn and built while this one is on its way (a
+            # closed stream leaves one drawn batch unsent, counted by the limiter).
+            codebook = _CodebookSent()
+            sent, pending = 0, asyncio.ensure_future(self._batch(table, request, codebook))
+            try:
+                while True:
+                    try:
+                        response = await pending
+                    except DeadlineExceeded as error:
+                        await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
+                    except Cancelled as error:
+                        await context.abort(grpc.StatusCode.CANCELLED, str(error))
+                    sent += 1
+                    more = request.batches == 0 or sent < request.batches
+                    if more:
+                        pending = asyncio.ensure_future(self._batch(table, request, codebook))
+                    yield response
+                    if not more:
+                        return
+            finally:
+                pending.cancel()
+
+    async def ServerInfo(self, request, context):
+        return self.info()
+
+    def info(self) -> replay_pb2.ServerInfoResponse:
+        """Everything ServerInfo answers (the metrics read it too, from their thread)."""
+        version, size, age, metadata = self.params.info()
+        reported, recent, rungs = self.episodes.info()
+        return replay_pb2.ServerInfoResponse(
+            tables=[replay_pb2.TableInfo(**t.stats()) for t in self.tables.values()],
+            params=replay_pb2.ParamsInfo(
+                version=version, size_bytes=size, age_seconds=age, metadata=metadata
+            ),
+            writers=self.writers,
+            samplers=self.samplers,
+            uptime_seconds=time.monotonic() - self.started,
+            episodes=replay_pb2.EpisodesInfo(
+                reported=reported,
+                actors=self.fleet.active(ACTIVE_S),
+                recent=recent,
+                rungs=rungs,
+            ),
+            actors=[replay_pb2.ActorStatus(**a) for a in self.fleet.info()],
+            limits=replay_pb2.ServerLimits(
+                max_streams=self.limits.max_streams,
+                max_pending_insert_bytes=self.limits.max_pending_insert_bytes,
+                pending_insert_bytes=self.pending_insert_bytes,
+                refused_streams=self.refused_streams,
+                refused_inserts=self.refused_inserts,
+                max_batch_size=self.limits.max_batch_size,
+                writer_grace_s=self.limits.writer_grace_s,
+                episodes_awaiting_writer=len(self.awaiting_writer),
+                episodes_abandoned=self.episodes_abandoned,
+            ),
+            auth=self.auth,
+        )
+
+    async def Reset(self, request, context):
+        (await self._table(request.table, context)).reset()
+        return replay_pb2.ResetResponse()
+
+    async def Checkpoint(self, request, context):
+        if self.checkpointer is None:
+            await context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                "this server keeps no checkpoints: start it with --checkpoint-dir",
+            )
+        path = await self._loop.run_in_executor(None, self.checkpointer)
+        return replay_pb2.CheckpointResponse(path=str(path))
+
+    async def SetParams(self, pieces, context):
+        first, data = None, bytearray()
+        async for piece in pieces:
+            if first is None:
+                first = piece
+                if piece.total_bytes > self.params.max_bytes:
+                    await context.abort(
+                        grpc.StatusCode.RESOURCE_EXHAUSTED,
+                        f"a parameter blob of {piece.total_bytes} bytes is over this server's "
+                        f"limit of {self.params.max_bytes}",
+                    )
+                texts = [*piece.metadata.keys(), *piece.metadata.values()]
+                if len(piece.metadata) > MAX_METADATA or max(map(len, texts), default=0) > MAX_TEXT:
+                    await context.abort(
+                        grpc.StatusCode.INVALID_ARGUMENT,
+                        f"parameter metadata may hold {MAX_METADATA} entries of at most "
+                        f"{MAX_TEXT} characters each",
+                    )
+            elif piece.version not in (0, first.version):
+                await context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"one SetParams stream carries one version: a piece of version "
+                    f"{piece.version} came after pieces of version {first.version}",
+                )
+            data += piece.data
+            if len(data) > first.total_bytes:
+                await context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"the pieces hold more than the {first.total_bytes} bytes announced",
+                )
+        if first is None or len(data) != first.total_bytes:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"incomplete parameter blob: {len(data)} of "
+                f"{first.total_bytes if first else '?'} bytes arrived",
+            )
+        self.params.set(first.version, bytes(data), dict(first.metadata))
+        return replay_pb2.SetParamsResponse(version=first.version)
+
+    async def GetParams(self, request, context):
+        newer = self.params.newer_than(request.newer_than)
+        if newer is None:
+            return
+        version, blob, metadata = newer
+        for start in range(0, max(len(blob), 1), PARAMS_PIECE_BYTES):
+            yield replay_pb2.ParamsPiece(
+                version=version if start == 0 else 0,
+                total_bytes=len(blob) if start == 0 else 0,
+                metadata=metadata if start == 0 else {},
+                data=blob[start : start + PARAMS_PIECE_BYTES],
+            )
+
+    async def ReportEpisodes(self, request, context):
+        if len(request.episodes) > MAX_REPORT_EPISODES or len(request.status.name) > MAX_TEXT:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"a report carries at most {MAX_REPORT_EPISODES} episodes and an actor name of "
+                f"at most {MAX_TEXT} characters",
+            )
+        try:
+            self.episodes.add(request.episodes)
+        except ValueError as error:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        if request.status.name:
+            self.fleet.report(request.status, context.peer())
+        version, size, age, metadata = self.params.info()
+        return replay_pb2.ReportEpisodesResponse(
+            params=replay_pb2.ParamsInfo(
+                version=version, size_bytes=size, age_seconds=age, metadata=metadata
+            )
+        )

@@ -1,0 +1,123 @@
+"""The contracts of replay: what one transition holds, a table's signature and config, and a
+server's limits. config.py builds these from YAML; the writer (what it sends), the table (what it
+stores) and the sampler (what a batch holds) derive from them. Nothing here imports the rest of
+flappy_dist.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flappy_dist.replay.chunk_codec import Field
+from flappy_dist.replay.rate_limiter import RateLimiterConfig
+
+# One step k of an episode as an actor writes it: the observation at k, then the action taken,
+# the reward it brought and whether it ended the episode. Items stack STACKED over several
+# steps; a sampled batch holds it as STACKED (ending at step t) and NEXT_STACKED (ending at
+# t + horizon), and the other fields at steps t .. t + horizon - 1.
+TRANSITION = {
+    "obs": np.dtype(np.float32),
+    "action": np.dtype(np.int64),
+    "reward": np.dtype(np.float32),
+    "terminal": np.dtype(bool),
+}
+STACKED = "obs"
+NEXT_STACKED = f"next_{STACKED}"
+
+
+def transition_problem(signature: "Signature") -> str | None:
+    """Why a table's signature cannot hold the transitions actors write, or None."""
+    found = {f.name: f.dtype for f in signature.fields}
+    if found != TRANSITION or signature.stacked != STACKED:
+        wanted = ", ".join(f"{name}: {dtype}" for name, dtype in TRANSITION.items())
+        return (
+            f"its signature must hold the fields actors write ({wanted}), stacking "
+            f"{STACKED!r}; it has {signature.described()}, stacking {signature.stacked!r}"
+        )
+    return None
+
+
+@dataclass(frozen=True)
+class Signature:
+    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of;
+    ``horizon``: the steps an item looks ahead (its window ends at t + horizon)."""
+
+    fields: tuple[Field, ...]
+    stacked: str = STACKED
+    stack: int = 16
+    horizon: int = 1
+
+    def __post_init__(self):
+        names = [f.name for f in self.fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f"signature fields must have distinct names, got {names}")
+        if self.stacked not in names:
+            raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
+        if self.stack < 1:
+            raise ValueError(f"stack must be >= 1, got {self.stack}")
+        if not 1 <= self.horizon <= self.stack:
+            raise ValueError(
+                f"horizon must be >= 1 and at most the stack ({self.stack}), got {self.horizon}"
+            )
+
+    @property
+    def window(self) -> int:
+        """Rows each item reads: its stack, then horizon more."""
+        return self.stack + self.horizon
+
+    def field(self, name: str) -> Field:
+        return next(f for f in self.fields if f.name == name)
+
+    def described(self) -> dict[str, str]:
+        """Each field as 'dtype[shape]', e.g. {'obs': 'float32[180]', 'action': 'int64[]'}."""
+        return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    name: str
+    max_size: int
+    rate_limiter: RateLimiterConfig
+    signature: Signature
+    sampler: str = "uniform"
+    remover: str = "fifo"
+    max_times_sampled: int = 0  # an item sampled this often is deleted; 0: never
+
+    def __post_init__(self):
+        if self.max_times_sampled < 0:
+            raise ValueError(
+                f"table {self.name!r}: max_times_sampled must be >= 0 (0: no limit), "
+                f"got {self.max_times_sampled}"
+            )
+        if self.max_size < 1:
+            raise ValueError(f"table {self.name!r}: max_size must be >= 1, got {self.max_size}")
+        if self.sampler != "uniform":
+            raise ValueError(
+                f"table {self.name!r}: sampler {self.sampler!r} unknown: use 'uniform'"
+            )
+        if self.remover != "fifo":
+            raise ValueError(f"table {self.name!r}: remover {self.remover!r} unknown: use 'fifo'")
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """What one replay server holds at once (past a limit a client gets RESOURCE_EXHAUSTED),
+    how long it keeps a gone writer's episodes, and how often it checkpoints."""
+
+    max_streams: int = 4096  # insert and sample streams open at once (each costs a few KB)
+    max_pending_insert_bytes: int = 256 << 20  # insert requests received, not yet in a table
+    max_batch_size: int = 4096  # items one sample request may ask for in a batch
+    # A writer whose stream broke may come back and go on with its open episodes this long
+    # (seconds); then they end. An actor's writer tries to reconnect for 600 s.
+    writer_grace_s: float = 600.0
+    # With --checkpoint-dir: write a checkpoint this often (seconds); null: only at a stop and
+    # on request. `server --checkpoint-every-seconds` overrides it.
+    checkpoint_every_s: float | None = None
+
+    def __post_init__(self):
+        if not self.writer_grace_s > 0:
+            raise ValueError(f"writer_grace_s must be > 0, got {self.writer_grace_s}")
+        if self.checkpoint_every_s is not None and not self.checkpoint_every_s > 0:
+            raise ValueError(
+                f"checkpoint_every_s must be > 0 or null, got {self.checkpoint_every_s}"
+            )
