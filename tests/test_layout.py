@@ -1,0 +1,131 @@
+"""The code's layout as DESIGN.md draws it: imports run one way, with no circle; replay
+imports nothing above it; the client never loads the server; modules stay readable in size."""
+
+import ast
+import pathlib
+
+import pytest
+
+PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "flappy_dist"
+MAX_LINES = 750  # any hand-written module
+MAX_CLI_LINES = 450  # a file of the command line
+
+
+def module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def modules() -> dict[str, pathlib.Path]:
+    return {module_name(p): p for p in PACKAGE.rglob("*.py") if "proto" not in p.parts}
+
+
+def imports_of(path: pathlib.Path, known: set[str]) -> set[str]:
+    """The flappy_dist modules a file imports, at the top or inside functions."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            # `from flappy_dist import children` imports the module flappy_dist.children
+            submodules = [f"{node.module}.{a.name}" for a in node.names]
+            names = [n for n in submodules if n in known] or [node.module]
+        else:
+            continue
+        found |= {n for n in names if n in known}
+    return found - {"flappy_dist"}
+
+
+def graph() -> dict[str, set[str]]:
+    """Each module's imports, but of its own packages (Python loads those first anyway)."""
+    known = set(modules())
+    return {
+        name: {i for i in imports_of(path, known) if not f"{name}.".startswith(f"{i}.")}
+        for name, path in modules().items()
+    }
+
+
+GRAPH = graph()
+
+
+def test_no_import_circle():
+    done, path = set(), []
+
+    def visit(name):
+        if name in path:
+            circle = path[path.index(name) :] + [name]
+            pytest.fail("import circle: " + " -> ".join(circle))
+        if name in done:
+            return
+        path.append(name)
+        for imported in sorted(GRAPH[name]):
+            visit(imported)
+        path.pop()
+        done.add(name)
+
+    for name in sorted(GRAPH):
+        visit(name)
+
+
+# Top to bottom: a module may import its own layer and those below it, never one above.
+LAYERS = [
+    ("__main__", "cli"),
+    ("ablate", "chaos", "launch", "curve", "bench", "analysis"),  # commands beyond one process
+    ("actor", "learner"),  # the processes
+    ("agent", "published", "children"),
+    ("config",),
+    ("replay", "env"),
+    ("proto",),
+]
+
+
+def layer_of(name: str) -> int:
+    inner = name.removeprefix("flappy_dist.")
+    for i, layer in enumerate(LAYERS):
+        if any(inner == part or inner.startswith(f"{part}.") for part in layer):
+            return i
+    raise AssertionError(f"{name} is in no layer of LAYERS: give it one")
+
+
+def test_imports_run_down_the_layers():
+    for name, imported in GRAPH.items():
+        if name == "flappy_dist":
+            continue
+        up = sorted(i for i in imported if layer_of(i) < layer_of(name))
+        assert not up, f"{name} imports {up}, a layer above it"
+
+
+def test_replay_imports_nothing_above_it():
+    for name, imported in GRAPH.items():
+        if name.startswith("flappy_dist.replay"):
+            above = {i for i in imported if not i.startswith("flappy_dist.replay")}
+            assert not above, f"{name} imports {sorted(above)}: replay must not know them"
+
+
+def reached(name: str) -> set[str]:
+    seen, todo = set(), [name]
+    while todo:
+        for imported in GRAPH[todo.pop()] - seen:
+            seen.add(imported)
+            todo.append(imported)
+    return seen
+
+
+def test_the_actor_side_never_loads_the_server_or_the_sampler():
+    for side in ("flappy_dist.replay.client", "flappy_dist.replay.writer"):
+        loaded = reached(side)
+        for heavy in ("flappy_dist.replay.server", "flappy_dist.replay.service"):
+            assert heavy not in loaded, f"{side} loads {heavy}"
+        assert "flappy_dist.replay.sampler" not in loaded, f"{side} loads the sampler (torch)"
+        assert "flappy_dist.replay.table" not in loaded, f"{side} loads the table"
+
+
+def test_the_sampler_does_not_load_the_table():
+    assert "flappy_dist.replay.table" not in reached("flappy_dist.replay.sampler")
+
+
+def test_modules_stay_readable_in_size():
+    for name, path in modules().items():
+        lines = len(path.read_text().splitlines())
+        limit = MAX_CLI_LINES if name.startswith("flappy_dist.cli") else MAX_LINES
+        assert lines <= limit, f"{path} has {lines} lines, over {limit}: cut it where it reads"
