@@ -9,8 +9,9 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
       tables:
         - name: experience
           max_size: 1000000
-          sampler: uniform          # the only sampler
-          remover: fifo             # the only remover
+          sampler: uniform          # uniform, fifo, lifo, prioritized, max_heap, min_heap
+          remover: fifo             # which item a full table deletes: the same six
+          priority_exponent: 1.0    # a of prioritized: item i drawn with p_i^a / sum p^a
           max_times_sampled: 0      # delete an item once sampled this often; 0: never
           rate_limiter: {samples_per_insert: 32, min_size_to_sample: 1000, error_buffer: 3200}
           signature:
@@ -172,6 +173,7 @@ def _table(value, where: str) -> TableConfig:
         "sampler",
         "remover",
         "max_times_sampled",
+        "priority_exponent",
         "rate_limiter",
         "signature",
     }
@@ -186,6 +188,9 @@ def _table(value, where: str) -> TableConfig:
             remover=value.get("remover", "fifo"),
             max_times_sampled=_int(
                 value.get("max_times_sampled", 0), f"{where}.max_times_sampled", 0
+            ),
+            priority_exponent=_number(
+                value.get("priority_exponent", 1.0), f"{where}.priority_exponent"
             ),
         )
     except ValueError as error:

@@ -19,7 +19,7 @@ SMALL_CONFIG = """
 replay:
   tables:
     - name: experience
-      max_size: {max_size}
+      max_size: {max_size}{selection}
       rate_limiter: {rate_limiter}
       signature:
         stack: 4
@@ -68,10 +68,13 @@ class ServerProcess:
         *args,
         port=None,
         horizon=1,
+        selection="",
     ):
         config = tmp_path / "replay.yaml"
         config.write_text(
-            SMALL_CONFIG.format(max_size=max_size, rate_limiter=rate_limiter, horizon=horizon)
+            SMALL_CONFIG.format(
+                max_size=max_size, rate_limiter=rate_limiter, horizon=horizon, selection=selection
+            )
         )
         self.port = port or free_port()
         self.address = f"127.0.0.1:{self.port}"

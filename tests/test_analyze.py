@@ -18,11 +18,11 @@ from torch.nn import functional as F
 
 from flappy_dist.agent import MotionTransformer, load_model
 from flappy_dist.analysis.analyze import embedding_similarity, gap_moments, record_episode
+from flappy_dist.analysis.eval_figures import EvalFileError, load_series
+from flappy_dist.analysis.evaluate import q_values
 from flappy_dist.config import load
 from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_WIDTH, PLAYER_X
 from flappy_dist.env.game import FlappyBirdGame
-from flappy_dist.analysis.eval_figures import EvalFileError, load_series
-from flappy_dist.analysis.evaluate import q_values
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from flappy_dist.learner import n_step_target
+from flappy_dist.replay import readback
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
@@ -102,7 +103,7 @@ def test_the_n_step_target_of_every_item_is_the_brute_force_sum(horizon):
         insert(table, episode, horizon, chunk=3)
     expected = {(e.id, t) for e in episodes for t in e.items(horizon)}
     assert table.size == len(expected)
-    batch = table.sample(4000)
+    batch = readback.sample(table, 4000)
     seen = set()
     for i in range(4000):
         episode = episodes[int(batch["obs"][i, -1, 0]) // 1000 - 1]
@@ -141,7 +142,7 @@ def test_fifo_eviction_keeps_the_newest_items_whole_windows_and_fields():
         insert(table, episode, horizon, chunk=4)
     every = [(e.id, t) for e in episodes for t in e.items(horizon)]
     assert table.size == 25
-    batch = table.sample(3000)
+    batch = readback.sample(table, 3000)
     seen = {(int(s) // 1000, int(s) % 1000) for s in batch["obs"][:, -1, 0]}
     assert seen == set(every[-25:])  # the oldest went first
     for i in range(3000):  # windows still read from the chunks kept for them

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flappy_dist.replay import checkpoint
+from flappy_dist.replay import checkpoint, readback
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
 from flappy_dist.replay.codebook import Codebook
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
@@ -81,7 +81,7 @@ def test_items_are_the_transitions_with_padded_windows(chunk):
     for episode, length in lengths.items():
         insert_episode(table, episode, length, chunk)
     assert table.size == sum(lengths.values())  # every transition, the first ones included
-    batch = table.sample(500, timeout=1)
+    batch = readback.sample(table, 500, timeout=1)
     assert batch["obs"].shape == (500, STACK, 180) and batch["obs"].dtype == np.float32
     assert batch["next_obs"].shape == (500, STACK, 180)
     assert batch["action"].shape == (500,) and batch["terminal"].dtype == bool
@@ -97,7 +97,7 @@ def test_fifo_eviction_keeps_the_newest_items_and_frees_their_chunks():
     insert_episode(table, 1, 40, chunk=4)
     stats = table.stats()
     assert (stats["size"], stats["inserts"], stats["deletes"]) == (10, 40, 30)
-    batch = table.sample(200, timeout=1)
+    batch = readback.sample(table, 200, timeout=1)
     assert set(batch["action"].tolist()) == set(range(30, 40))
     check_batch(batch, {1: 40})
     # Items 30..39 read steps 27..40: chunks [24..27] to [40]; the older ones are freed.
@@ -117,7 +117,9 @@ def test_chunks_of_an_open_episode_wait_for_its_future_items():
     table = make_table(max_size=2)
     table.insert(1, 0, 6, columns(steps_of(1, 0, 6, 100)), items=[0, 1, 2, 3, 4], timeout=1)
     table.insert(1, 6, 1, columns(steps_of(1, 6, 1, 100)), items=[5], timeout=1)
-    check_batch(table.sample(50, timeout=1), {1: 100})  # item 5 reads steps 2..6 of chunk 1
+    check_batch(
+        readback.sample(table, 50, timeout=1), {1: 100}
+    )  # item 5 reads steps 2..6 of chunk 1
 
 
 def stats_without_time(table):
@@ -196,7 +198,7 @@ def test_a_resent_chunk_is_stored_once_and_creates_only_its_missing_items():
     assert table.size == 11 and table.stats()["duplicate_items"] == 3
     with pytest.raises(InvalidInsert, match="overlaps the stored steps 0..11"):
         table.insert(1, 10, 3, columns(steps_of(1, 10, 3, 20)), [], timeout=1)
-    check_batch(table.sample(200, timeout=1), {1: 8})
+    check_batch(readback.sample(table, 200, timeout=1), {1: 8})
 
 
 def test_a_chunk_past_a_gap_or_of_an_abandoned_episode_is_lost():
@@ -227,31 +229,31 @@ def test_the_paper_limiter_stops_an_unsampled_table_at_1100_items():
         table.insert(1, 0, 1201, cols, items=list(range(1200)), timeout=0.2)
     assert caught.value.inserted == 1100 and table.size == 1100
     assert table.stats()["blocked_insert_seconds"] > 0.15  # most of the 0.2 s timeout
-    table.sample(6400, timeout=1)  # the most the error buffer allows now
+    readback.sample(table, 6400, timeout=1)  # the most the error buffer allows now
     with pytest.raises(DeadlineExceeded, match="sample waited 0.1 s"):
-        table.sample(1, timeout=0.1)
+        readback.sample(table, 1, timeout=0.1)
 
 
 def test_sampling_waits_for_min_size_and_close_cancels():
     table = make_table(limiter=RateLimiterConfig.min_size(10))
     insert_episode(table, 1, 9, chunk=5)
     with pytest.raises(DeadlineExceeded):
-        table.sample(1, timeout=0.05)
+        readback.sample(table, 1, timeout=0.05)
     table.close()
     with pytest.raises(Cancelled):
-        table.sample(1, timeout=1)
+        readback.sample(table, 1, timeout=1)
 
 
 def test_items_sampled_max_times_sampled_times_are_deleted():
     table = make_table(max_times_sampled=1)
     insert_episode(table, 1, 10, chunk=4)
-    seen = [int(table.sample(1, timeout=1)["action"][0]) for _ in range(10)]
+    seen = [int(readback.sample(table, 1, timeout=1)["action"][0]) for _ in range(10)]
     assert sorted(seen) == list(range(10))  # each item once, then gone
     stats = table.stats()
     assert (stats["size"], stats["deletes"], stats["samples"]) == (0, 10, 10)
     assert stats["chunks"] == 0 and stats["episodes"] == 0  # everything freed
     with pytest.raises(DeadlineExceeded):
-        table.sample(1, timeout=0.05)
+        readback.sample(table, 1, timeout=0.05)
 
 
 def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
@@ -264,7 +266,7 @@ def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
         table.insert(1, first, n, columns(steps_of(1, first, n, 10**6)), items, timeout=1)
         first += n
         if table.size:
-            check_batch(table.sample(int(rng.integers(1, 4)), timeout=1), {1: 10**6})
+            check_batch(readback.sample(table, int(rng.integers(1, 4)), timeout=1), {1: 10**6})
         stats = table.stats()
         assert stats["size"] <= 6 and stats["size"] == stats["inserts"] - stats["deletes"]
         sampled_away |= stats["inserts"] >= 6 and stats["size"] < 6  # not by FIFO
@@ -282,10 +284,10 @@ def test_coded_rows_and_the_codebook_survive_a_checkpoint(tmp_path):
         insert_episode(table, episode, length, chunk=20)
     stats = table.stats()
     assert stats["codebook_values"] == 400 and stats["escaped_values"] > 0
-    check_batch(table.sample(3000, timeout=1), lengths)
+    check_batch(readback.sample(table, 3000, timeout=1), lengths)
     path = checkpoint.write(tmp_path, [table.snapshot()], (0, b"", {}))
     (snap,), _ = checkpoint.read(path)
     restored = make_table(max_size=5000)
     restored.restore(snap)
     assert stats_without_time(restored) == stats_without_time(table)
-    check_batch(restored.sample(3000, timeout=1), lengths)
+    check_batch(readback.sample(restored, 3000, timeout=1), lengths)

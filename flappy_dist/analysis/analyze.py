@@ -23,10 +23,10 @@ import torch
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
-from flappy_dist.env import FlappyBirdEnv
-from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_VEL_X, PIPE_WIDTH, PLAYER_X
 from flappy_dist.analysis.evaluate import q_values
 from flappy_dist.analysis.plot import pyplot
+from flappy_dist.env import FlappyBirdEnv
+from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_VEL_X, PIPE_WIDTH, PLAYER_X
 
 GIF_STEPS_PER_FRAME = 2  # 15 frames per second, as `flappy-dist play`
 MOMENTS = ("entering", "in", "leaving")

@@ -14,9 +14,9 @@ import pathlib
 
 import numpy as np
 
-from flappy_dist.env.constants import PIPE_GAP, PIPE_WIDTH
 from flappy_dist.analysis.evaluate import CAUSES, summary
 from flappy_dist.analysis.plot import pyplot
+from flappy_dist.env.constants import PIPE_GAP, PIPE_WIDTH
 
 UPPER_END_PX = 5  # a crash this close under the upper pipe's bottom end counts as "at its end"
 SERIES_KEYS = ("checkpoint", "reference_env", "seed", "score_limit", "private_zone")

@@ -8,8 +8,8 @@ import torch
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
-from flappy_dist.env import FlappyBirdEnv
 from flappy_dist.analysis.evaluate import q_values
+from flappy_dist.env import FlappyBirdEnv
 
 
 @torch.no_grad()

@@ -15,7 +15,7 @@ class Column(_message.Message):
     def __init__(self, name: _Optional[str] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class InsertRequest(_message.Message):
-    __slots__ = ("table", "episode_id", "first_step", "steps", "columns", "items", "end_of_episode", "request_id", "timeout_s")
+    __slots__ = ("table", "episode_id", "first_step", "steps", "columns", "items", "end_of_episode", "request_id", "timeout_s", "priorities")
     TABLE_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     FIRST_STEP_FIELD_NUMBER: _ClassVar[int]
@@ -25,6 +25,7 @@ class InsertRequest(_message.Message):
     END_OF_EPISODE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    PRIORITIES_FIELD_NUMBER: _ClassVar[int]
     table: str
     episode_id: int
     first_step: int
@@ -34,7 +35,8 @@ class InsertRequest(_message.Message):
     end_of_episode: bool
     request_id: int
     timeout_s: float
-    def __init__(self, table: _Optional[str] = ..., episode_id: _Optional[int] = ..., first_step: _Optional[int] = ..., steps: _Optional[int] = ..., columns: _Optional[_Iterable[_Union[Column, _Mapping]]] = ..., items: _Optional[_Iterable[int]] = ..., end_of_episode: _Optional[bool] = ..., request_id: _Optional[int] = ..., timeout_s: _Optional[float] = ...) -> None: ...
+    priorities: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, table: _Optional[str] = ..., episode_id: _Optional[int] = ..., first_step: _Optional[int] = ..., steps: _Optional[int] = ..., columns: _Optional[_Iterable[_Union[Column, _Mapping]]] = ..., items: _Optional[_Iterable[int]] = ..., end_of_episode: _Optional[bool] = ..., request_id: _Optional[int] = ..., timeout_s: _Optional[float] = ..., priorities: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class InsertResponse(_message.Message):
     __slots__ = ("request_id", "items_inserted", "episode_lost")
@@ -104,7 +106,7 @@ class ServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -142,6 +144,15 @@ class TableInfo(_message.Message):
     CODEBOOK_VALUES_FIELD_NUMBER: _ClassVar[int]
     ESCAPED_VALUES_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
+    SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    REMOVER_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_EXPONENT_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_MIN_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_MEAN_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_MAX_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    DELETED_BY_KEY_FIELD_NUMBER: _ClassVar[int]
+    UNKNOWN_KEYS_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -172,7 +183,16 @@ class TableInfo(_message.Message):
     codebook_values: int
     escaped_values: int
     horizon: int
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
+    sampler: str
+    remover: str
+    priority_exponent: float
+    priority_min: float
+    priority_mean: float
+    priority_max: float
+    priority_updates: int
+    deleted_by_key: int
+    unknown_keys: int
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ..., sampler: _Optional[str] = ..., remover: _Optional[str] = ..., priority_exponent: _Optional[float] = ..., priority_min: _Optional[float] = ..., priority_mean: _Optional[float] = ..., priority_max: _Optional[float] = ..., priority_updates: _Optional[int] = ..., deleted_by_key: _Optional[int] = ..., unknown_keys: _Optional[int] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")
@@ -328,6 +348,28 @@ class ReportEpisodesResponse(_message.Message):
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     params: ParamsInfo
     def __init__(self, params: _Optional[_Union[ParamsInfo, _Mapping]] = ...) -> None: ...
+
+class MutatePrioritiesRequest(_message.Message):
+    __slots__ = ("table", "keys", "priorities", "delete_keys")
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    KEYS_FIELD_NUMBER: _ClassVar[int]
+    PRIORITIES_FIELD_NUMBER: _ClassVar[int]
+    DELETE_KEYS_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    keys: _containers.RepeatedScalarFieldContainer[int]
+    priorities: _containers.RepeatedScalarFieldContainer[float]
+    delete_keys: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, table: _Optional[str] = ..., keys: _Optional[_Iterable[int]] = ..., priorities: _Optional[_Iterable[float]] = ..., delete_keys: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class MutatePrioritiesResponse(_message.Message):
+    __slots__ = ("updated", "deleted", "unknown")
+    UPDATED_FIELD_NUMBER: _ClassVar[int]
+    DELETED_FIELD_NUMBER: _ClassVar[int]
+    UNKNOWN_FIELD_NUMBER: _ClassVar[int]
+    updated: int
+    deleted: int
+    unknown: int
+    def __init__(self, updated: _Optional[int] = ..., deleted: _Optional[int] = ..., unknown: _Optional[int] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("table",)

@@ -74,6 +74,11 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.FromString,
                 _registered_method=True)
+        self.MutatePriorities = channel.unary_unary(
+                '/flappy_dist.v1.Replay/MutatePriorities',
+                request_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
+                response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
+                _registered_method=True)
 
 
 class ReplayServicer:
@@ -135,6 +140,13 @@ class ReplayServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def MutatePriorities(self, request, context):
+        """The learner sets the priorities of sampled items (by key) and deletes items.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ReplayServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -177,6 +189,11 @@ def add_ReplayServicer_to_server(servicer, server):
                     servicer.ReportEpisodes,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.SerializeToString,
+            ),
+            'MutatePriorities': grpc.unary_unary_rpc_method_handler(
+                    servicer.MutatePriorities,
+                    request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.FromString,
+                    response_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -395,6 +412,33 @@ class Replay:
             '/flappy_dist.v1.Replay/ReportEpisodes',
             flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesRequest.SerializeToString,
             flappy__dist_dot_proto_dot_replay__pb2.ReportEpisodesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def MutatePriorities(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flappy_dist.v1.Replay/MutatePriorities',
+            flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
+            flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
             options,
             channel_credentials,
             insecure,

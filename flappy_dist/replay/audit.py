@@ -15,7 +15,7 @@ of order, and its missing items would count as lost.
 import collections
 import dataclasses
 
-from flappy_dist.replay import checkpoint
+from flappy_dist.replay import checkpoint, readback
 from flappy_dist.replay.spec import TableConfig
 from flappy_dist.replay.table import Table
 
@@ -54,7 +54,7 @@ def read_items(path, tables: list[TableConfig]) -> dict[str, TableItems]:
         table = Table(configs[snap["name"]])
         table.restore(snap)
         found[snap["name"]] = TableItems(
-            snap["name"], table.digests(), snap["inserts"], snap["deletes"]
+            snap["name"], readback.digests(table), snap["inserts"], snap["deletes"]
         )
     return found
 

@@ -28,7 +28,7 @@ from flappy_dist.replay.protocol import HEALTH_SERVICE, SERVICE, TOKEN_METADATA
 
 VIEWER = {"ServerInfo"}
 ACTOR = {"InsertStream", "GetParams", "ReportEpisodes"}
-LEARNER = ACTOR | VIEWER | {"SampleStream", "SetParams", "Checkpoint", "Reset"}
+LEARNER = ACTOR | VIEWER | {"SampleStream", "SetParams", "Checkpoint", "Reset", "MutatePriorities"}
 ROLES = {"actor": ACTOR, "learner": LEARNER, "viewer": VIEWER}
 PREFIX = "sha256:"
 

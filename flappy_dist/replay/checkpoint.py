@@ -56,7 +56,7 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
         records += 1
         for snap in snapshots:
-            kept_apart = ("episodes", "items", "item_fields", "codebook")
+            kept_apart = ("episodes", "items", "item_fields", "item_selection", "codebook")
             meta = {k: v for k, v in snap.items() if k not in kept_apart}
             meta["codebook"] = snap["codebook"].dtype.str
             _record(out, b"TABL", _json(meta), snap["codebook"].tobytes())
@@ -74,6 +74,7 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
                     records += 1
             ids, steps, times = snap["items"]
             columns = {"episode": ids, "step": steps, "times_sampled": times}
+            columns |= {f"selection:{n}": v for n, v in snap.get("item_selection", {}).items()}
             arrays = {**columns, **{f"value:{n}": v for n, v in snap["item_fields"].items()}}
             _arrays_record(out, b"ITEM", {}, arrays)
             records += 1
@@ -183,6 +184,11 @@ def read(path) -> tuple[list[dict], tuple]:
             _, arrays = _read_arrays(payload)
             snapshots[-1]["items"] = (arrays["episode"], arrays["step"], arrays["times_sampled"])
             snapshots[-1]["item_fields"] = _values(arrays)
+            selection = {
+                n.split(":")[1]: v for n, v in arrays.items() if n.startswith("selection:")
+            }
+            if selection:  # checkpoints before priorities (2026-12-17) have none
+                snapshots[-1]["item_selection"] = selection
         elif kind == b"PARA":
             meta, blob = _split_json(payload)
             params = (meta["version"], bytes(blob), meta["metadata"])

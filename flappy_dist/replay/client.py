@@ -245,6 +245,20 @@ class ReplayClient:
             dict(pieces[0].metadata),
         )
 
+    def mutate_priorities(
+        self, table: str, updates: dict[int, float], deletes=()
+    ) -> tuple[int, int, int]:
+        """Set the priorities of items by key (a sampled batch's "key") and delete items;
+        returns (updated, deleted, unknown): keys the table no longer holds are skipped."""
+        request = replay_pb2.MutatePrioritiesRequest(
+            table=table,
+            keys=list(updates),
+            priorities=list(updates.values()),
+            delete_keys=list(deletes),
+        )
+        answer = self._call(self.stub.MutatePriorities, request)
+        return answer.updated, answer.deleted, answer.unknown
+
     def report_episodes(
         self, episodes: list[dict], status: dict | None = None
     ) -> replay_pb2.ParamsInfo:

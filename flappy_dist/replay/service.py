@@ -46,6 +46,7 @@ EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
+MAX_MUTATIONS = 1 << 16  # keys one MutatePriorities request may carry (updates and deletes)
 
 
 def wait_limit(timeout_s: float) -> float:
@@ -382,6 +383,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 {column.name: column.data for column in request.columns},
                 list(request.items),
                 end_of_episode=request.end_of_episode,
+                priorities=list(request.priorities) or None,
             )
         except EpisodeLost:
             open_episodes.discard(key)
@@ -572,6 +574,25 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 metadata=metadata if start == 0 else {},
                 data=blob[start : start + PARAMS_PIECE_BYTES],
             )
+
+    async def MutatePriorities(self, request, context):
+        table = await self._table(request.table, context)
+        count = len(request.keys) + len(request.delete_keys)
+        if count > MAX_MUTATIONS:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"a MutatePriorities request carries at most {MAX_MUTATIONS:,} keys (updates and "
+                f"deletes); this one: {count:,}: send them in several",
+            )
+        try:
+            updated, deleted, unknown = table.mutate_priorities(
+                request.keys, request.priorities, request.delete_keys
+            )
+        except ValueError as error:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+        return replay_pb2.MutatePrioritiesResponse(
+            updated=updated, deleted=deleted, unknown=unknown
+        )
 
     async def ReportEpisodes(self, request, context):
         if len(request.episodes) > MAX_REPORT_EPISODES or len(request.status.name) > MAX_TEXT:

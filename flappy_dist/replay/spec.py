@@ -4,12 +4,14 @@ stores) and the sampler (what a batch holds) derive from them. Nothing here impo
 flappy_dist.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import Field
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
+from flappy_dist.replay.selectors import KINDS
 
 # One step k of an episode as an actor writes it: the observation at k, then the action taken,
 # the reward it brought and whether it ended the episode. Items stack STACKED over several
@@ -23,6 +25,15 @@ TRANSITION = {
 }
 STACKED = "obs"
 NEXT_STACKED = f"next_{STACKED}"
+# What a sampled batch carries of each item besides its fields (Reverb's SampleInfo): its key
+# (for MutatePriorities), the probability it had of being drawn, its priority, and the table's
+# size then (with the probability: importance weights).
+SAMPLE_INFO = {
+    "key": np.dtype(np.int64),
+    "probability": np.dtype(np.float64),
+    "priority": np.dtype(np.float64),
+    "table_size": np.dtype(np.int64),
+}
 
 
 def transition_problem(signature: "Signature") -> str | None:
@@ -51,6 +62,9 @@ class Signature:
         names = [f.name for f in self.fields]
         if len(set(names)) != len(names):
             raise ValueError(f"signature fields must have distinct names, got {names}")
+        reserved = sorted(set(names) & set(SAMPLE_INFO))
+        if reserved:
+            raise ValueError(f"signature fields may not be named {reserved}: batches carry them")
         if self.stacked not in names:
             raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
         if self.stack < 1:
@@ -82,6 +96,7 @@ class TableConfig:
     sampler: str = "uniform"
     remover: str = "fifo"
     max_times_sampled: int = 0  # an item sampled this often is deleted; 0: never
+    priority_exponent: float = 1.0  # a of the prioritized selector: p^a / sum p^a
 
     def __post_init__(self):
         if self.max_times_sampled < 0:
@@ -91,12 +106,17 @@ class TableConfig:
             )
         if self.max_size < 1:
             raise ValueError(f"table {self.name!r}: max_size must be >= 1, got {self.max_size}")
-        if self.sampler != "uniform":
+        for role in ("sampler", "remover"):
+            kind = getattr(self, role)
+            if kind not in KINDS:
+                raise ValueError(
+                    f"table {self.name!r}: {role} {kind!r} unknown: use one of {', '.join(KINDS)}"
+                )
+        if not (math.isfinite(self.priority_exponent) and self.priority_exponent >= 0):
             raise ValueError(
-                f"table {self.name!r}: sampler {self.sampler!r} unknown: use 'uniform'"
+                f"table {self.name!r}: priority_exponent must be a number >= 0, got "
+                f"{self.priority_exponent}"
             )
-        if self.remover != "fifo":
-            raise ValueError(f"table {self.name!r}: remover {self.remover!r} unknown: use 'fifo'")
 
 
 @dataclass(frozen=True)

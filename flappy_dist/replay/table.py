@@ -27,7 +27,6 @@ sample and delete notifies it.
 """
 
 import bisect
-import hashlib
 import threading
 from dataclasses import dataclass, field
 
@@ -36,6 +35,8 @@ import numpy as np
 from flappy_dist.replay.chunk_codec import decode_column
 from flappy_dist.replay.codebook import Codebook, CodedBatch, CodedRows
 from flappy_dist.replay.rate_limiter import RateLimiter
+from flappy_dist.replay.ring import Ring
+from flappy_dist.replay.selectors import DETERMINISTIC, Priorities, check_priorities
 from flappy_dist.replay.spec import TableConfig
 
 
@@ -93,25 +94,16 @@ class Table:
         self._cond = _Condition()
         self.limiter = RateLimiter(config.rate_limiter, self._cond)
         self._rng = np.random.default_rng(seed)
-        # Items live in a ring in insertion order (FIFO). Items deleted for max_times_sampled
-        # leave dead slots, so the ring then has room for twice max_size and is compacted when
-        # it fills.
-        capacity = config.max_size * (2 if config.max_times_sampled else 1)
-        self._item_episode = np.empty(capacity, dtype=object)
-        self._item_step = np.zeros(capacity, dtype=np.int32)
-        self._times_sampled = np.zeros(capacity, dtype=np.int32)
-        # each item's other fields at its steps t .. t + horizon - 1, so that a batch gathers
-        # them in one go
-        horizon = self.signature.horizon
-        self._item_fields = {
-            f.name: np.zeros((capacity, *([horizon] if horizon > 1 else []), *f.shape), f.dtype)
-            for f in self.signature.fields
-            if f.name != self.signature.stacked
-        }
-        self._alive = np.zeros(capacity, dtype=bool)
-        self._head = 0  # ring position of the oldest slot
-        self._slots = 0  # slots in use, dead ones included
-        self._size = 0  # live items
+        # Where the config deletes items out of insertion order, the ring has room for twice
+        # max_size (it is compacted when it fills), else once.
+        out_of_order = config.remover != "fifo" or config.max_times_sampled
+        capacity = config.max_size * (2 if out_of_order else 1)
+        kinds = {config.sampler, config.remover}
+        self.priorities = Priorities(capacity, kinds, config.priority_exponent)
+        self._ring = Ring(capacity, self.signature, self.priorities, config.max_times_sampled)
+        self.priority_updates = 0  # priorities set by MutatePriorities
+        self.deleted_by_key = 0
+        self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
         self._episodes: dict[int, _Episode] = {}
         stacked = self.signature.field(self.signature.stacked)
         self.codebook = Codebook(stacked.dtype, int(np.prod(stacked.shape, dtype=np.int64)))
@@ -134,6 +126,7 @@ class Table:
         items: list[int],
         end_of_episode: bool = False,
         timeout: float = 10.0,
+        priorities: list[float] | None = None,
     ) -> int:
         """Store ``steps`` steps of an episode, then create ``items`` (transition steps).
 
@@ -142,9 +135,12 @@ class Table:
         stores nothing and creates only its items not created yet. Items wait for the rate
         limiter up to ``timeout`` s in total; on DeadlineExceeded or Cancelled,
         ``error.inserted`` tells how many were created. Returns the number of items created
-        (all of them).
+        (all of them). ``priorities``: one per item, or None for the largest priority the
+        table has seen (1 at first).
         """
-        pending = self.begin_insert(episode_id, first_step, steps, columns, items, end_of_episode)
+        pending = self.begin_insert(
+            episode_id, first_step, steps, columns, items, end_of_episode, priorities
+        )
         try:
             if not pending.done:
                 with self._cond:
@@ -164,11 +160,21 @@ class Table:
         columns: dict[str, bytes],
         items: list[int],
         end_of_episode: bool = False,
+        priorities: list[float] | None = None,
     ) -> "PendingInsert":
         """The first half of ``insert``, which never waits: check and store the chunk. Then
         ``advance`` creates the items as the rate limiter admits them, and ``finish`` closes
         the insert, whatever happened in between."""
         checked = self._check_chunk(columns, steps) if steps else None
+        if priorities is not None and len(priorities) != len(items):
+            raise InvalidInsert(
+                f"{len(priorities)} priorities for {len(items)} items: give one per item, or none"
+            )
+        if priorities is not None:
+            try:
+                check_priorities(priorities)
+            except ValueError as error:
+                raise InvalidInsert(str(error)) from None
         with self._cond:
             episode = self._episodes.get(episode_id)
             stored = episode.next_step if episode else 0
@@ -180,9 +186,10 @@ class Table:
                 )
             if resent:
                 self.duplicate_chunks += 1
-                kept = [t for t in items if t >= episode.next_item]
+                kept = [i for i, t in enumerate(items) if t >= episode.next_item]
                 self.duplicate_items += len(items) - len(kept)
-                items = kept
+                items = [items[i] for i in kept]
+                priorities = None if priorities is None else [priorities[i] for i in kept]
             elif steps and first_step != stored:
                 self.episodes_lost += 1
                 raise EpisodeLost(
@@ -207,7 +214,7 @@ class Table:
                 self._store(
                     episode, _Chunk(first_step, steps, self.codebook.encode(stacked), values)
                 )
-            return PendingInsert(episode, items, end_of_episode)
+            return PendingInsert(episode, items, end_of_episode, priorities)
 
     def advance(self, pending: "PendingInsert") -> bool:
         """Create as many of the pending items as the rate limiter admits now, without waiting;
@@ -216,8 +223,12 @@ class Table:
             remaining = len(pending.items) - pending.created
             allowed = min(self.limiter.insertable(), remaining)
             if allowed:
-                batch = pending.items[pending.created : pending.created + allowed]
-                deleted = sum(self._add_item(pending.episode, t) for t in batch)
+                part = slice(pending.created, pending.created + allowed)
+                given = pending.priorities[part] if pending.priorities else [None] * allowed
+                deleted = sum(
+                    self._add_item(pending.episode, t, priority)
+                    for t, priority in zip(pending.items[part], given, strict=True)
+                )
                 pending.created += allowed
                 self.limiter.record(inserts=allowed, deletes=deleted)
             return pending.done
@@ -298,19 +309,16 @@ class Table:
         end: its chunks are then the episode's last)."""
         return max(0, t - self.signature.stack + 1), t + self.signature.horizon
 
-    def _add_item(self, episode: _Episode, t: int) -> int:
-        """Append item t; a full table first deletes its oldest item (FIFO). Returns deletes."""
+    def _add_item(self, episode: _Episode, t: int, priority: float | None = None) -> int:
+        """Append item t (``priority`` None: the largest seen); a full table first deletes
+        the item its remover picks. Returns deletes."""
         deleted = 0
-        if self._size == self.config.max_size:
-            self._delete_oldest()
+        if self._ring.size == self.config.max_size:
+            self._evict()
             deleted = 1
-        if self._slots == len(self._alive):
-            self._compact()
-        position = (self._head + self._slots) % len(self._alive)
+        priority = self.priorities.max_seen if priority is None else priority
+        position = self._ring.append(episode, t, priority)
         horizon = self.signature.horizon
-        if horizon > 1:  # steps past the episode's end stay zero
-            for column in self._item_fields.values():
-                column[position] = 0
         for i in episode.chunk_range(*self._window(t)):
             chunk = episode.chunks[i]
             chunk.refs += 1
@@ -319,7 +327,7 @@ class Table:
             lo, hi = max(t, chunk.first_step), min(t + horizon, chunk.end)  # steps of its fields
             if lo < hi:
                 a, b = lo - chunk.first_step, hi - chunk.first_step
-                for name, column in self._item_fields.items():
+                for name, column in self._ring.fields.items():
                     if horizon == 1:
                         column[position] = chunk.values[name][a]
                     else:
@@ -331,47 +339,24 @@ class Table:
                 self.stored_bytes += chunk.nbytes
                 self.raw_bytes += self._raw_bytes(chunk)
         episode.next_item = t + 1
-        self._item_episode[position] = episode
-        self._item_step[position] = t
-        if self.config.max_times_sampled:  # else never touched: its pages stay unmapped
-            self._times_sampled[position] = 0
-        self._alive[position] = True
-        self._slots += 1
-        self._size += 1
         return deleted
 
+    def _evict(self) -> None:
+        """Delete the item that the table's remover picks."""
+        if self.config.remover == "fifo":
+            self._delete_oldest()
+        else:
+            self._delete(int(self._select(self.config.remover, 1)[0][0]))
+
     def _delete_oldest(self) -> None:
-        while not self._alive[self._head]:  # slots of items already deleted
-            self._head = (self._head + 1) % len(self._alive)
-            self._slots -= 1
-        self._delete(self._head)
-        self._head = (self._head + 1) % len(self._alive)
-        self._slots -= 1
+        self._delete(self._ring.oldest())
+        self._ring.drop_head()
 
     def _delete(self, position: int) -> None:
-        episode = self._item_episode[position]
-        t = int(self._item_step[position])
-        self._item_episode[position] = None
-        self._alive[position] = False
-        self._size -= 1
+        episode, t = self._ring.remove(position)
         for i in episode.chunk_range(*self._window(t)):
             episode.chunks[i].refs -= 1
         self._release(episode)
-
-    def _live_positions(self) -> np.ndarray:
-        """Ring positions of the live items, oldest first."""
-        positions = (self._head + np.arange(self._slots)) % len(self._alive)
-        return positions if self._size == self._slots else positions[self._alive[positions]]
-
-    def _compact(self) -> None:
-        """Move the live items to the front of the ring, in order."""
-        live = self._live_positions()
-        arrays = (self._item_episode, self._item_step, self._times_sampled, self._alive)
-        for array in (*arrays, *self._item_fields.values()):
-            array[: len(live)] = array[live]
-        self._item_episode[len(live) :] = None
-        self._alive[len(live) :] = False
-        self._head, self._slots = 0, len(live)
 
     def _release(self, episode: _Episode) -> None:
         """Free the leading chunks that no item references and no future item can."""
@@ -391,58 +376,77 @@ class Table:
 
     # --- sampling ----------------------------------------------------------------------------
 
-    def sample(self, batch_size: int, timeout: float = 10.0) -> dict[str, np.ndarray]:
-        """``batch_size`` items drawn uniformly, with replacement, as arrays (see ``stack``):
-        waits for the rate limiter up to ``timeout`` s."""
+    def draw(self, batch_size: int, timeout: float = 10.0) -> "Draw":
+        """``try_draw``, waiting for the rate limiter up to ``timeout`` s."""
         drawn = None
 
-        def draw() -> bool:
+        def ready() -> bool:
             nonlocal drawn
             drawn = self.try_draw(batch_size)
             return drawn is not None
 
         with self._cond:
-            self.limiter.wait(draw, timeout, False)
-        return self.stack(self.assemble(drawn))
+            self.limiter.wait(ready, timeout, False)
+        return drawn
 
-    def try_draw(self, batch_size: int) -> list | None:
-        """Draw ``batch_size`` items if the rate limiter admits them now (None if not), for
-        ``assemble``; never waits."""
+    def try_draw(self, batch_size: int) -> "Draw | None":
+        """Draw ``batch_size`` items by the table's sampler if the rate limiter admits them now
+        (None if not), for ``assemble``; never waits. A batch draws with replacement, and items
+        spent (max_times_sampled) go after it; a deterministic sampler (fifo, lifo, a heap)
+        with max_times_sampled draws one item at a time, so that a spent one goes at once."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
             if not self.limiter.can_sample(batch_size):
                 return None
-            draws = self._rng.integers(0, self._size, batch_size)
-            if self._size == self._slots:  # no dead slots: no need to list the live ones
-                positions = (self._head + draws) % len(self._alive)
-            else:
-                positions = self._live_positions()[draws]
-            draw = self._read_plan(positions)
-            self.limiter.record(samples=batch_size, deletes=self._count_samples(positions))
-            return draw
+            kind = self.config.sampler
+            draws, deleted = [], 0
+            one_by_one = kind in DETERMINISTIC and self.config.max_times_sampled
+            for _ in range(batch_size if one_by_one else 1):
+                positions, probabilities = self._select(kind, 1 if one_by_one else batch_size)
+                draws.append(self._read_plan(positions, probabilities))
+                deleted += self._count_samples(positions)
+            self.limiter.record(samples=batch_size, deletes=deleted)
+            return draws[0] if len(draws) == 1 else Draw.joined(draws)
+
+    def _select(self, kind: str, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(positions, probabilities) of ``count`` items picked by selector ``kind``."""
+        if kind == "prioritized":
+            drawn = self.priorities.draw(count, self._rng)
+            if drawn is not None:
+                return drawn
+        if kind in ("uniform", "prioritized"):  # prioritized with every priority 0: uniform
+            return self._ring.uniform(count, self._rng), np.full(count, 1.0 / self._ring.size)
+        if kind == "fifo":
+            position = self._ring.oldest()
+        elif kind == "lifo":
+            position = self._ring.newest()
+        else:
+            position = self.priorities.top(kind)
+        return np.full(count, position), np.ones(count)
 
     def _count_samples(self, positions: np.ndarray) -> int:
         """Count the samples of each item; delete those sampled max_times_sampled times."""
         limit = self.config.max_times_sampled
         if not limit:
             return 0
-        np.add.at(self._times_sampled, positions, 1)
-        spent = np.unique(positions[self._times_sampled[positions] >= limit])
+        np.add.at(self._ring.times_sampled, positions, 1)
+        spent = np.unique(positions[self._ring.times_sampled[positions] >= limit])
         for position in spent.tolist():
             self._delete(position)
         return len(spent)
 
-    def _read_plan(self, positions: np.ndarray) -> "Draw":
+    def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
         """What the items at ``positions`` read: the (rows, first row, end row) pieces of chunks
         that hold their windows' stack + horizon rows, in item order (a window that reaches
         before step 0 repeats step 0's row, one past an ended episode's last step repeats that
-        step's row), and their fields."""
+        step's row), and their fields; drawn with ``probabilities``, also what a batch carries
+        of each (spec.SAMPLE_INFO)."""
         stack, horizon = self.signature.stack, self.signature.horizon
         pieces = []
         append = pieces.append
         for episode, t in zip(
-            self._item_episode[positions].tolist(), self._item_step[positions].tolist(), strict=True
+            self._ring.episode[positions].tolist(), self._ring.step[positions].tolist(), strict=True
         ):
             lo, end = t - stack + 1, t + horizon + 1  # steps lo .. t + horizon
             if lo < 0:
@@ -463,7 +467,12 @@ class Table:
             if past_end > 0:
                 last = episode.chunks[-1]
                 pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
-        fields = {name: column[positions] for name, column in self._item_fields.items()}
+        fields = {name: column[positions] for name, column in self._ring.fields.items()}
+        if probabilities is not None:
+            fields["key"] = self._ring.key[positions]
+            fields["probability"] = probabilities
+            fields["priority"] = self.priorities.values[positions]
+            fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
         return Draw(len(positions), pieces, fields)
 
     def assemble(self, draw: "Draw") -> CodedBatch:
@@ -488,52 +497,51 @@ class Table:
             self.signature.horizon,
         )
 
-    def windows(self, batch: CodedBatch) -> np.ndarray:
-        """A batch's rows decoded here: (batch, stack + horizon, *shape)."""
-        import torch  # tests and audits decode here; the server never does
-
-        from flappy_dist.replay.decode import codebook_tensor, decode_windows
-
-        field = self.signature.field(self.signature.stacked)
-        codebook = codebook_tensor(self.codebook.values(), torch.device("cpu"))
-        return decode_windows(batch, codebook, field.dtype, field.shape).numpy()
-
-    def stack(self, batch: CodedBatch) -> dict[str, np.ndarray]:
-        """A batch decoded here: ``stacked`` (the window ending at t) and ``next_<stacked>``
-        (the one ending at t + horizon), each (batch, stack, *shape), the other fields
-        (batch, *shape), or (batch, horizon, *shape) when horizon > 1."""
-        sig = self.signature
-        frames = self.windows(batch)
-        return {
-            sig.stacked: frames[:, : sig.stack],
-            f"next_{sig.stacked}": frames[:, sig.horizon :],
-            **batch.fields,
-        }
-
-    def digests(self, batch: int = 4096) -> list[tuple[int, int, bytes]]:
-        """(episode id, step t, digest of what a sample of it holds) for every live item,
-        oldest first: what a checkpoint audit compares. The digest covers the item's stack +
-        horizon rows and its other fields."""
+    def live_items(self, batch: int = 4096) -> list[tuple[list[tuple[int, int]], "Draw"]]:
+        """Every live item, oldest first, ``batch`` at a time: (episode id, step t) of each, and
+        what they read (for ``assemble``), taken at one instant."""
         with self._cond:
-            positions = self._live_positions()
-            keys = [(self._item_episode[p].id, int(self._item_step[p])) for p in positions]
-            draws = [self._read_plan(positions[s : s + batch]) for s in range(0, len(keys), batch)]
-        found = []
-        for start, draw in zip(range(0, len(keys), batch), draws, strict=True):
-            coded = self.assemble(draw)
-            frames = self.windows(coded)
-            for i, (episode, t) in enumerate(keys[start : start + batch]):
-                digest = hashlib.blake2b(frames[i].tobytes(), digest_size=16)
-                for name in sorted(coded.fields):
-                    digest.update(coded.fields[name][i].tobytes())
-                found.append((episode, t, digest.digest()))
-        return found
+            positions = self._ring.live()
+            found = []
+            for start in range(0, len(positions), batch):
+                part = positions[start : start + batch]
+                keys = [(self._ring.episode[p].id, int(self._ring.step[p])) for p in part]
+                found.append((keys, self._read_plan(part)))
+            return found
+
+    # --- priorities -------------------------------------------------------------------------
+
+    def mutate_priorities(self, keys, priorities, deletes=()) -> tuple[int, int, int]:
+        """Set the priorities of the items of ``keys``, then delete the items of ``deletes``;
+        keys the table does not hold (deleted already) are skipped and counted. ValueError for
+        a priority that is not a finite number >= 0, before any change. Returns (updated,
+        deleted, unknown)."""
+        keys = np.asarray(keys, dtype=np.int64).reshape(-1)
+        priorities = np.asarray(priorities, dtype=np.float64).reshape(-1)
+        if len(keys) != len(priorities):
+            raise ValueError(f"{len(priorities)} priorities for {len(keys)} keys: give one each")
+        check_priorities(priorities)
+        deletes = np.asarray(deletes, dtype=np.int64).reshape(-1)
+        with self._cond:
+            positions = self._ring.positions_of(keys)
+            found = positions >= 0
+            self.priorities.set(positions[found], priorities[found])
+            doomed = self._ring.positions_of(deletes)
+            doomed = np.unique(doomed[doomed >= 0])
+            for position in doomed.tolist():
+                self._delete(position)
+            unknown = len(keys) - int(found.sum()) + len(deletes) - len(doomed)
+            self.priority_updates += int(found.sum())
+            self.deleted_by_key += len(doomed)
+            self.unknown_keys += unknown
+            self.limiter.record(deletes=len(doomed))
+            return int(found.sum()), len(doomed), unknown
 
     # --- the rest ----------------------------------------------------------------------------
 
     @property
     def size(self) -> int:
-        return self._size
+        return self._ring.size
 
     @property
     def max_item_bytes(self) -> int:
@@ -550,7 +558,7 @@ class Table:
             rl, c = self.limiter, self.limiter.config
             return {
                 "name": self.config.name,
-                "size": self._size,
+                "size": self._ring.size,
                 "max_size": self.config.max_size,
                 "inserts": rl.inserts,
                 "samples": rl.samples,
@@ -579,14 +587,25 @@ class Table:
                 "horizon": self.signature.horizon,
                 "stacked": self.signature.stacked,
                 "fields": self.signature.described(),
+                "sampler": self.config.sampler,
+                "remover": self.config.remover,
+                "priority_exponent": self.config.priority_exponent,
+                **dict(
+                    zip(
+                        ("priority_min", "priority_mean", "priority_max"),
+                        self.priorities.summary(self._ring.live()),
+                        strict=True,
+                    )
+                ),
+                "priority_updates": self.priority_updates,
+                "deleted_by_key": self.deleted_by_key,
+                "unknown_keys": self.unknown_keys,
             }
 
     def reset(self) -> None:
         """Drop every item, chunk and episode and zero the limiter's counters."""
         with self._cond:
-            self._item_episode[:] = None
-            self._alive[:] = False
-            self._head = self._slots = self._size = 0
+            self._ring.reset()
             self._episodes.clear()  # the codebook stays: it only grows
             self.stored_bytes = self.raw_bytes = self.chunks_stored = 0
             rl = self.limiter
@@ -597,8 +616,8 @@ class Table:
         """Everything a checkpoint needs, taken at one instant (chunks are immutable)."""
         with self._cond:
             rl = self.limiter
-            positions = self._live_positions()
-            item_episodes = np.array([self._item_episode[p].id for p in positions], np.int64)
+            positions = self._ring.live()
+            item_episodes = np.array([self._ring.episode[p].id for p in positions], np.int64)
             return {
                 "name": self.config.name,
                 "inserts": rl.inserts,
@@ -620,10 +639,17 @@ class Table:
                 ],
                 "items": (
                     item_episodes,
-                    self._item_step[positions].copy(),
-                    self._times_sampled[positions].copy(),
+                    self._ring.step[positions].copy(),
+                    self._ring.times_sampled[positions].copy(),
                 ),
-                "item_fields": {n: c[positions].copy() for n, c in self._item_fields.items()},
+                "item_fields": {n: c[positions].copy() for n, c in self._ring.fields.items()},
+                "item_selection": {
+                    "key": self._ring.key[positions].copy(),
+                    "priority": self.priorities.values[positions].copy(),
+                    "tick": self.priorities.saved_ticks(positions),
+                },
+                "next_key": self._ring.next_key,
+                "max_priority": self.priorities.max_seen,
             }
 
     def restore(self, snap: dict) -> None:
@@ -635,12 +661,20 @@ class Table:
                 episode = self._open_episode(saved["id"])
                 for first_step, steps, rows, values in saved["chunks"]:
                     self._store(episode, _Chunk(first_step, steps, rows, values))
-            for episode_id, t, times in zip(*snap["items"], strict=True):
-                self._add_item(self._episodes[int(episode_id)], int(t))
-                if times:
-                    self._times_sampled[(self._head + self._slots - 1) % len(self._alive)] = times
-            for name, column in self._item_fields.items():  # chunks may have let theirs go
-                column[: self._slots] = snap["item_fields"][name]
+            episodes, steps, times = snap["items"]
+            for episode_id, t in zip(episodes.tolist(), steps.tolist(), strict=True):
+                self._add_item(self._episodes[episode_id], t)
+            held = np.arange(self._ring.slots)  # the items, in order from slot 0
+            if self.config.max_times_sampled:
+                self._ring.times_sampled[held] = times
+            for name, column in self._ring.fields.items():  # chunks may have let theirs go
+                column[held] = snap["item_fields"][name]
+            saved = snap.get("item_selection")  # older checkpoints: keys in order, priority 1
+            if saved is not None:
+                self._ring.key[held] = saved["key"]
+                self.priorities.restore(held, saved["priority"], saved["tick"])
+            self._ring.next_key = snap.get("next_key", self._ring.next_key)
+            self.priorities.max_seen = snap.get("max_priority", 1.0)
             for saved in snap["episodes"]:
                 episode = self._episodes[saved["id"]]
                 episode.next_step, episode.next_item = saved["next_step"], saved["next_item"]
@@ -682,6 +716,7 @@ class PendingInsert:
     episode: _Episode
     items: list[int]
     end_of_episode: bool
+    priorities: list[float] | None = None  # one per item; None: the table's default
     created: int = 0
 
     @property
@@ -696,3 +731,8 @@ class Draw:
     items: int
     pieces: list
     fields: dict[str, np.ndarray]
+
+    @staticmethod
+    def joined(draws: list["Draw"]) -> "Draw":
+        fields = {n: np.concatenate([d.fields[n] for d in draws]) for n in draws[0].fields}
+        return Draw(sum(d.items for d in draws), [p for d in draws for p in d.pieces], fields)

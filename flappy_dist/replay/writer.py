@@ -37,6 +37,8 @@ class _Episode:
     next_step: int = 0  # first step not sent yet
     next_item: int = 0  # first transition not created yet
     terminated: bool = False  # a step ended it with terminal=True
+    prioritized: bool | None = None  # its steps come with priorities (known from the first)
+    priorities: list = dataclasses.field(default_factory=list)  # of transitions next_item..
 
 
 class Writer:
@@ -153,10 +155,19 @@ class Writer:
             self.end_episode(env)
         self._episodes[env] = _Episode(next(self._episode_ids), [{STACKED: np.asarray(obs)}])
 
-    def step(self, action, reward, terminal, next_obs, env: int = 0) -> None:
+    def step(self, action, reward, terminal, next_obs, env: int = 0, priority=None) -> None:
+        """One transition of env's episode; ``priority``: its item's (None: the table's
+        largest so far), given for every step of an episode or for none."""
         episode = self._episodes.get(env)
         if episode is None:
             raise RuntimeError(f"step() before begin_episode() of env {env}: start one first")
+        given = priority is not None
+        if episode.prioritized is None:
+            episode.prioritized = given
+        elif episode.prioritized != given:
+            raise ValueError(f"env {env}: give every step of an episode a priority, or none")
+        if given:
+            episode.priorities.append(float(priority))
         last = episode.steps[-1]
         last["action"], last["reward"], last["terminal"] = action, reward, terminal
         episode.terminated = episode.terminated or bool(terminal)
@@ -205,7 +216,9 @@ class Writer:
             end_of_episode=end,
             request_id=next(self._ids),
             timeout_s=self.timeout,
+            priorities=episode.priorities[: max(0, items_end - episode.next_item)],
         )
+        del episode.priorities[: len(request.priorities)]
         episode.next_step = stored
         episode.next_item = max(episode.next_item, items_end)
         episode.steps = episode.steps[count:]
@@ -236,8 +249,10 @@ class Writer:
             again.CopyFrom(request)
             again.episode_id, again.first_step = new_id, request.first_step - offset
             again.request_id = next(self._ids)
-            del again.items[:]
-            again.items.extend(t - offset for t in request.items if t >= offset)
+            kept = [i for i, t in enumerate(request.items) if t >= offset]
+            del again.items[:], again.priorities[:]
+            again.items.extend(request.items[i] - offset for i in kept)
+            again.priorities.extend(request.priorities[i] for i in kept if request.priorities)
             self._put(again)
         for episode in self._episodes.values():
             if episode.id in renamed:

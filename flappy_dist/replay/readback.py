@@ -1,0 +1,53 @@
+"""A table's items read back and decoded in this process: what tests and the checkpoint audit
+look at. The server never decodes (it sends coded rows); this module brings torch in."""
+
+import hashlib
+
+import numpy as np
+import torch
+
+from flappy_dist.replay.codebook import CodedBatch
+from flappy_dist.replay.decode import codebook_tensor, decode_windows
+from flappy_dist.replay.table import Table
+
+
+def windows(table: Table, batch: CodedBatch) -> np.ndarray:
+    """A batch's rows decoded: (batch, stack + horizon, *shape)."""
+    field = table.signature.field(table.signature.stacked)
+    codebook = codebook_tensor(table.codebook.values(), torch.device("cpu"))
+    return decode_windows(batch, codebook, field.dtype, field.shape).numpy()
+
+
+def stack(table: Table, batch: CodedBatch) -> dict[str, np.ndarray]:
+    """A batch decoded: ``stacked`` (the window ending at t) and ``next_<stacked>`` (the one
+    ending at t + horizon), each (batch, stack, *shape), the other fields (batch, *shape), or
+    (batch, horizon, *shape) when horizon > 1."""
+    sig = table.signature
+    frames = windows(table, batch)
+    return {
+        sig.stacked: frames[:, : sig.stack],
+        f"next_{sig.stacked}": frames[:, sig.horizon :],
+        **batch.fields,
+    }
+
+
+def sample(table: Table, batch_size: int, timeout: float = 10.0) -> dict[str, np.ndarray]:
+    """``batch_size`` items drawn by the table's sampler, as arrays (see ``stack``): waits for
+    the rate limiter up to ``timeout`` s."""
+    return stack(table, table.assemble(table.draw(batch_size, timeout)))
+
+
+def digests(table: Table, batch: int = 4096) -> list[tuple[int, int, bytes]]:
+    """(episode id, step t, digest of what a sample of it holds) for every live item, oldest
+    first: what a checkpoint audit compares. The digest covers the item's stack + horizon rows
+    and its signature's other fields."""
+    found = []
+    for keys, draw in table.live_items(batch):
+        coded = table.assemble(draw)
+        frames = windows(table, coded)
+        for i, (episode, t) in enumerate(keys):
+            digest = hashlib.blake2b(frames[i].tobytes(), digest_size=16)
+            for name in sorted(coded.fields):
+                digest.update(coded.fields[name][i].tobytes())
+            found.append((episode, t, digest.digest()))
+    return found

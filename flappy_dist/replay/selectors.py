@@ -1,0 +1,205 @@
+"""Which item a table samples or removes next: Reverb's selectors over the table's item slots.
+
+``uniform``, ``fifo`` and ``lifo`` need nothing but the table's ring of slots in insertion
+order; ``prioritized`` (probability p^a / sum p^a, ``priority_exponent`` a; a priority of 0 is
+never drawn, unless every priority is 0: then uniformly) keeps a ``SumTree`` of the weights,
+and ``max_heap`` / ``min_heap`` (the item of the largest / smallest priority; of equal ones, the
+one whose priority was set first) an ``ExtremeTree``. Both trees are complete binary trees in
+one array, leaves at [leaves, 2 * leaves): a batch of B slots is drawn, or set, in
+O(log n) NumPy steps over all B at once, and every parent is recomputed from its two
+children, so no rounding error builds up.
+"""
+
+import numpy as np
+
+KINDS = ("uniform", "fifo", "lifo", "prioritized", "max_heap", "min_heap")
+DETERMINISTIC = ("fifo", "lifo", "max_heap", "min_heap")  # the same item until it changes
+
+
+def check_priorities(priorities) -> None:
+    """ValueError unless every priority is a finite number >= 0."""
+    values = np.asarray(priorities, dtype=np.float64)
+    bad = values[~(np.isfinite(values) & (values >= 0))]
+    if len(bad):
+        raise ValueError(f"priorities must be finite numbers >= 0, got {bad[0]}")
+
+
+def _leaves(capacity: int) -> int:
+    return 1 << max(0, (capacity - 1).bit_length())
+
+
+def _parents(nodes: np.ndarray) -> np.ndarray:
+    """The distinct parents of ``nodes`` (tree indices), in order."""
+    return np.unique(nodes >> 1)
+
+
+class SumTree:
+    """Non-negative weights of slots 0 .. capacity - 1; draws slots in proportion to them."""
+
+    def __init__(self, capacity: int):
+        self.leaves = _leaves(capacity)
+        self.depth = self.leaves.bit_length() - 1
+        self.tree = np.zeros(2 * self.leaves)  # tree[1]: the total; tree[leaves + s]: slot s
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def weights(self, slots: np.ndarray) -> np.ndarray:
+        return self.tree[self.leaves + slots]
+
+    def set(self, slots: np.ndarray, weights: np.ndarray) -> None:
+        nodes = self.leaves + np.asarray(slots, dtype=np.int64)
+        self.tree[nodes] = weights
+        tree = self.tree
+        for _ in range(self.depth):
+            nodes = _parents(nodes)
+            tree[nodes] = tree[2 * nodes] + tree[2 * nodes + 1]
+
+    def draw(self, uniforms: np.ndarray) -> np.ndarray:
+        """The slots that ``uniforms`` (each in [0, 1)) pick, a slot of weight w with
+        probability w / total; the total must be > 0."""
+        tree = self.tree
+        target = uniforms * tree[1]
+        nodes = np.ones(len(uniforms), dtype=np.int64)
+        for _ in range(self.depth):
+            left = 2 * nodes
+            left_sum = tree[left]
+            # right when the target lies past the left sum, and the right holds any weight
+            # (rounding cannot then end on a slot of weight 0)
+            right = (target >= left_sum) & (tree[left + 1] > 0)
+            target = np.where(right, target - left_sum, target)
+            nodes = left + right
+        return nodes - self.leaves
+
+
+class ExtremeTree:
+    """The slot of the smallest key (ties: the smallest tick); an empty slot's key is +inf."""
+
+    def __init__(self, capacity: int):
+        self.leaves = _leaves(capacity)
+        self.depth = self.leaves.bit_length() - 1
+        self.keys = np.full(self.leaves, np.inf)
+        self.ticks = np.zeros(self.leaves, dtype=np.int64)
+        self.best = np.zeros(2 * self.leaves, dtype=np.int64)  # node -> its subtree's slot
+        self.best[self.leaves :] = np.arange(self.leaves)
+        for level in range(self.depth - 1, -1, -1):
+            nodes = np.arange(1 << level, 2 << level)
+            self.best[nodes] = self.best[2 * nodes]
+
+    def top(self) -> int | None:
+        slot = int(self.best[1])
+        return None if self.keys[slot] == np.inf else slot
+
+    def set(self, slots: np.ndarray, keys: np.ndarray, ticks: np.ndarray) -> None:
+        slots = np.asarray(slots, dtype=np.int64)
+        self.keys[slots], self.ticks[slots] = keys, ticks
+        nodes, best, keys, ticks = self.leaves + slots, self.best, self.keys, self.ticks
+        for _ in range(self.depth):
+            nodes = _parents(nodes)
+            left, right = best[2 * nodes], best[2 * nodes + 1]
+            k_left, k_right = keys[left], keys[right]
+            take_right = (k_right < k_left) | ((k_right == k_left) & (ticks[right] < ticks[left]))
+            best[nodes] = np.where(take_right, right, left)
+
+
+class Priorities:
+    """Each slot's priority, and the trees that a table's sampler and remover need: a SumTree
+    of p^a for ``prioritized``, an ExtremeTree for each heap. ``max_seen`` is the largest
+    priority set so far: the default of an item inserted without one (prioritized DQN's).
+
+    ``set`` and ``clear`` take effect at once in ``values``; the trees catch up in one batch
+    when next read (``flush``): a chunk's items, and the items they push out, cost one pass."""
+
+    def __init__(self, capacity: int, kinds: set[str], exponent: float):
+        self.values = np.zeros(capacity)
+        self.exponent = exponent
+        self.max_seen = 1.0
+        self.sum = SumTree(capacity) if "prioritized" in kinds else None
+        self.heaps = {
+            kind: ExtremeTree(capacity) for kind in ("max_heap", "min_heap") if kind in kinds
+        }
+        # when each slot's priority was set: a heap's ties go to the earliest
+        self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
+        self._tick = 0
+        self._dirty: dict[int, bool] = {}  # slot -> live, for the trees' next flush
+
+    def set(self, slots, priorities) -> None:
+        """Give ``slots`` their priorities: an insert or an update."""
+        slots = np.asarray(slots, dtype=np.int64).reshape(-1)
+        priorities = np.asarray(priorities, dtype=np.float64).reshape(-1)
+        self.values[slots] = priorities
+        if self.heaps:
+            self.ticks[slots] = np.arange(self._tick, self._tick + len(slots))
+            self._tick += len(slots)
+        if len(priorities):
+            self.max_seen = max(self.max_seen, float(priorities.max()))
+        if self.sum is not None or self.heaps:
+            self._dirty.update(dict.fromkeys(slots.tolist(), True))
+
+    def clear(self, slots) -> None:
+        """Empty ``slots``: their items were deleted."""
+        slots = np.asarray(slots, dtype=np.int64).reshape(-1)
+        self.values[slots] = 0
+        if self.sum is not None or self.heaps:
+            self._dirty.update(dict.fromkeys(slots.tolist(), False))
+
+    def flush(self) -> None:
+        """Bring the trees up to date with ``values``."""
+        if not self._dirty:
+            return
+        slots = np.fromiter(self._dirty, dtype=np.int64, count=len(self._dirty))
+        live = np.fromiter(self._dirty.values(), dtype=bool, count=len(self._dirty))
+        self._dirty.clear()
+        priorities = self.values[slots]
+        if self.sum is not None:
+            weights = np.where(priorities == 0, 0.0, np.power(priorities, self.exponent))
+            self.sum.set(slots, np.where(live, weights, 0.0))
+        for kind, tree in self.heaps.items():
+            keys = np.where(live, -priorities if kind == "max_heap" else priorities, np.inf)
+            tree.set(slots, keys, self.ticks[slots])
+
+    def draw(self, count: int, rng: np.random.Generator):
+        """(slots, probabilities) of ``count`` prioritized draws; None if every weight is 0.
+        p^a counts 0 for a priority of 0 whatever a (Reverb's rule: 0 is never drawn)."""
+        self.flush()
+        total = self.sum.total
+        if total <= 0:
+            return None
+        slots = self.sum.draw(rng.random(count))
+        return slots, self.sum.weights(slots) / total
+
+    def top(self, kind: str) -> int | None:
+        """The slot a heap gives: the largest priority (max_heap) or smallest (min_heap)."""
+        self.flush()
+        return self.heaps[kind].top()
+
+    def summary(self, slots: np.ndarray) -> tuple[float, float, float]:
+        """(min, mean, max) priority of ``slots``; zeros for none."""
+        if not len(slots):
+            return 0.0, 0.0, 0.0
+        values = self.values[slots]
+        return float(values.min()), float(values.mean()), float(values.max())
+
+    def compact(self, live: np.ndarray) -> None:
+        """The items of slots ``live`` move to slots 0 .. len(live) - 1, in order."""
+        priorities, ticks = self.values[live].copy(), self.saved_ticks(live)
+        self.clear(live)
+        self.restore(np.arange(len(live)), priorities, ticks)
+
+    def restore(self, slots: np.ndarray, priorities: np.ndarray, ticks: np.ndarray) -> None:
+        """Set ``slots`` as saved: their priorities and when they were set (heap ties)."""
+        tick = self._tick
+        self.set(slots, priorities)
+        if self.heaps:
+            self.ticks[slots] = ticks
+            self._tick = max(tick, int(ticks.max()) + 1 if len(ticks) else 0)
+
+    def saved_ticks(self, slots: np.ndarray) -> np.ndarray:
+        """What ``restore`` needs besides the priorities (zeros without a heap)."""
+        return self.ticks[slots].copy() if self.heaps else np.zeros(len(slots), np.int64)
+
+    def reset(self) -> None:
+        self.clear(np.arange(len(self.values)))
+        self.flush()
+        self.max_seen, self._tick = 1.0, 0
