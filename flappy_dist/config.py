@@ -242,6 +242,16 @@ def _tables(data: dict, path) -> list[TableConfig]:
                 except ValueError as error:
                     raise ConfigError(f"{path}: learner.n_step: {error}") from None
                 parsed[i] = dataclasses.replace(table, signature=signature)
+    # With learner.prioritized, the learner's table samples by priority, with its exponent.
+    prioritized = learner.get("prioritized")
+    if isinstance(prioritized, dict):
+        exponent = _prioritized(prioritized, f"{path}: learner.prioritized").priority_exponent
+        parsed = [
+            dataclasses.replace(t, sampler="prioritized", priority_exponent=exponent)
+            if t.name == name
+            else t
+            for t in parsed
+        ]
     names = [t.name for t in parsed]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: replay.tables: table names must differ, got {names}")
@@ -310,6 +320,27 @@ class ActorConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PrioritizedConfig:
+    """Prioritized replay (arXiv 1511.05952): the learner's table draws item i with probability
+    P(i) = p_i^a / sum p^a (a: ``priority_exponent``); after each update the item's
+    |TD error| + ``epsilon`` goes back as its priority, and its loss is weighed by
+    (N P(i))^-b / max (b: the importance exponent, from ``importance_start`` to
+    ``importance_end`` over the budget)."""
+
+    priority_exponent: float = 0.6
+    importance_start: float = 0.4
+    importance_end: float = 1.0
+    epsilon: float = 1e-3
+
+    def __post_init__(self):
+        _between("priority_exponent", self.priority_exponent, 0.0, 10.0)
+        _between("importance_exponent", self.importance_start, 0.0, 1.0)
+        _between("importance_exponent", self.importance_end, 0.0, 1.0)
+        if not self.epsilon > 0:
+            raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerConfig:
     """The train step of SPEC section 2 and how often the learner publishes and saves."""
 
@@ -331,6 +362,9 @@ class LearnerConfig:
     # double DQN (arXiv 1509.06461): the online network picks the next action, the EMA network
     # values it (false: the EMA network's max, as the paper)
     double: bool = False
+    # prioritized replay ({priority_exponent, importance_exponent: [start, end], epsilon}:
+    # PrioritizedConfig); null: uniform
+    prioritized: PrioritizedConfig | None = None
     tau: float = 0.005  # EMA (target network) step after every update
     publish_every_updates: int = 100  # updates between publications of the EMA weights
     checkpoint_every_updates: int = 5000  # updates between checkpoints (and one at the end)
@@ -494,11 +528,46 @@ def load(path, overrides: typing.Sequence[str] = ()) -> Config:
     return _config(_data(path, overrides), path)
 
 
+def _prioritized(value, where: str) -> "PrioritizedConfig":
+    keys = {"priority_exponent", "importance_exponent", "epsilon"}
+    value = _mapping(value, where, keys, set())
+    exponent = value.get("importance_exponent", [0.4, 1.0])
+    if not isinstance(exponent, list):
+        exponent = [exponent, exponent]
+    if len(exponent) != 2:
+        raise ConfigError(
+            f"{where}.importance_exponent: expected a number or [start, end], got {exponent!r}"
+        )
+    try:
+        return PrioritizedConfig(
+            _number(value.get("priority_exponent", 0.6), f"{where}.priority_exponent"),
+            *(_number(e, f"{where}.importance_exponent") for e in exponent),
+            _number(value.get("epsilon", 1e-3), f"{where}.epsilon"),
+        )
+    except ValueError as error:
+        if isinstance(error, ConfigError):
+            raise
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def _learner(value, where: str) -> "LearnerConfig":
+    """The learner section; ``prioritized`` (a mapping, or null) read apart."""
+    if not isinstance(value, dict) or "prioritized" not in value:
+        return _dataclass_section(LearnerConfig, value, where)
+    value = dict(value)
+    prioritized = value.pop("prioritized")
+    if prioritized is not None:
+        prioritized = _prioritized(prioritized, f"{where}.prioritized")
+    return dataclasses.replace(
+        _dataclass_section(LearnerConfig, value, where), prioritized=prioritized
+    )
+
+
 def _config(data: dict, path) -> Config:
     config = Config(
         model=_dataclass_section(ModelConfig, data.get("model"), f"{path}: model"),
         actor=_dataclass_section(ActorConfig, data.get("actor"), f"{path}: actor"),
-        learner=_dataclass_section(LearnerConfig, data.get("learner"), f"{path}: learner"),
+        learner=_learner(data.get("learner"), f"{path}: learner"),
         tables=tuple(_tables(data, path)),
         limits=_limits(data, path),
     )

@@ -78,6 +78,14 @@ def n_step_target(
     return returns + gamma**n * alive[:, -1] * next_q
 
 
+def importance_weights(probability, table_size, exponent: float) -> torch.Tensor:
+    """(N P(i))^-b of each drawn item, over the batch's largest (so weights are <= 1)."""
+    probability = torch.as_tensor(probability, dtype=torch.float64)
+    size = torch.as_tensor(table_size, dtype=torch.float64)
+    weights = (size * probability) ** -exponent
+    return (weights / weights.max()).float()
+
+
 def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
     """The learner's batches: on the CPU from a sampler process (a sampler thread would slow the
     train step), on a GPU from a thread that decodes on the device."""
@@ -126,6 +134,7 @@ class Learner:
         self.step = 0
         self.trained_s = 0.0  # time spent training (the clock of a train_minutes budget)
         self.version = 0  # of the last weights published
+        self.new_priorities: torch.Tensor | None = None  # |TD error| + epsilon of the last batch
 
     def progress(self, warmup: int = 0) -> float:
         """How far through its budget the run is, 1 when done: the larger of the share of
@@ -168,7 +177,16 @@ class Learner:
                 else:
                     next_q = next_values.amax(dim=1)
         target = n_step_target(reward, terminal, next_q, cfg.gamma)
-        loss = log_cosh(target - q).mean()
+        errors = target - q
+        metrics = {}
+        if cfg.prioritized is None:
+            loss = log_cosh(errors).mean()
+        else:  # importance weights undo the prioritized draw's bias
+            exponent = self.importance_exponent()
+            weights = importance_weights(batch["probability"], batch["table_size"], exponent)
+            loss = (weights.to(to) * log_cosh(errors)).mean()
+            self.new_priorities = errors.detach().abs().cpu() + cfg.prioritized.epsilon
+            metrics["importance_exponent"] = exponent
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(
@@ -186,7 +204,15 @@ class Learner:
             "q_mean": q.mean().item(),
             "grad_norm": grad_norm.item(),
             "learning_rate": rate,
+            **metrics,
         }
+
+    def importance_exponent(self) -> float:
+        """b of the importance weights now: from start to end over the budget."""
+        p = self.config.learner.prioritized
+        return p.importance_start + (p.importance_end - p.importance_start) * min(
+            1.0, self.progress()
+        )
 
     def published_weights(self) -> bytes:
         return to_bytes(self.ema)
@@ -338,6 +364,13 @@ def check_table(info, config: Config, address: str) -> None:
             "and the learner the same --config"
         )
 
+    if config.learner.prioritized is not None and theirs.sampler != "prioritized":
+        raise TableMismatch(
+            f"learner.prioritized needs table {name!r} to sample by priority; at {address} it "
+            f"samples {theirs.sampler or 'uniform'}: give the server and the learner the same "
+            "--config"
+        )
+
 
 def resumed_learner(config: Config, device, run_dir: pathlib.Path, resume: bool, log) -> Learner:
     """A new Learner, or with ``resume`` the run's newest checkpoint's; RunDirInUse for a run
@@ -407,6 +440,11 @@ class Batches:
         self.waited = 0.0
         self.retry.succeeded()
         return batch
+
+    def prioritize(self, batch: dict, priorities: torch.Tensor) -> None:
+        """Send the items' new priorities back, without waiting (the sampler's thread or
+        process does)."""
+        self.sampler.update_priorities(batch["key"], priorities)
 
     def close(self) -> None:
         self.sampler.close()
@@ -486,6 +524,8 @@ def train(
                     continue
                 clock.batch_came()
                 metrics, step = learner.train_step(batch), learner.step
+                if cfg.prioritized is not None:
+                    batches.prioritize(batch, learner.new_priorities)
                 if step % cfg.publish_every_updates == 0:
                     publish()
                 if step % cfg.checkpoint_every_updates == 0 or clock.save_due():

@@ -95,9 +95,10 @@ def test_the_train_step_learns_a_fixed_target():
     assert last < 0.2 * first
 
 
-def hand_step(learner, batch, n_step: int = 1, double: bool = False):
+def hand_step(learner, batch, n_step: int = 1, double: bool = False, weights=None):
     """One train step written out from the definitions, on copies of the learner's networks:
-    the loss, the online network's gradient after the global clip, the EMA network after."""
+    the loss (each row's weighed by ``weights``, if given), the online network's gradient
+    after the global clip, the EMA network after; and each row's |TD error|."""
     cfg = learner.config.learner
     online, ema = copy.deepcopy(learner.model), copy.deepcopy(learner.ema)
     obs, next_obs = torch.as_tensor(batch["obs"]), torch.as_tensor(batch["next_obs"])
@@ -120,8 +121,10 @@ def hand_step(learner, batch, n_step: int = 1, double: bool = False):
         targets.append(y)
     q = online(obs)[torch.arange(len(obs)), torch.as_tensor(actions)]
     x = torch.tensor(targets, dtype=torch.float64) - q.double()
-    loss = torch.log(torch.cosh(x)).mean()
+    rows = torch.log(torch.cosh(x))
+    loss = (rows if weights is None else rows * torch.as_tensor(weights)).mean()
     loss.backward()
+    hand_step.errors = x.detach().abs().numpy()
     grads = [p.grad.double() for p in online.parameters()]
     norm = torch.sqrt(sum((g**2).sum() for g in grads)).item()
     scale = min(1.0, cfg.global_clipnorm / (norm + 1e-6))
@@ -170,6 +173,28 @@ def test_the_train_step_is_the_td_target_the_ema_update_and_the_clip(n_step, dou
         not torch.equal(a, b)
         for a, b in zip(learner.model.parameters(), online_before.parameters(), strict=True)
     )
+
+
+def test_a_prioritized_step_weighs_rows_by_importance_and_gives_new_priorities():
+    """(N P(i))^-b / max weighs each row's loss, b at its start (nothing trained yet); the new
+    priorities are |TD error| + epsilon. Uniform draws (P = 1/N) weigh every row 1."""
+    settings = "{priority_exponent: 0.6, importance_exponent: [0.5, 1.0], epsilon: 0.01}"
+    config = load("tests/tiny.yaml", [f"learner.prioritized={settings}"])
+    assert config.tables[0].sampler == "prioritized"
+    assert config.tables[0].priority_exponent == 0.6
+    learner = Learner(config, torch.device("cpu"))
+    batch = next(batches(config, 1))
+    b = len(batch["obs"])
+    probability = np.random.default_rng(1).dirichlet(np.ones(b))
+    batch |= {"probability": probability, "table_size": np.full(b, 500, np.int64)}
+    weights = (500 * probability) ** -0.5
+    loss, grads, _, _ = hand_step(learner, batch, weights=weights / weights.max())
+    assert learner.train_step(batch)["loss"] == pytest.approx(loss, rel=1e-5)
+    np.testing.assert_allclose(learner.new_priorities.numpy(), hand_step.errors + 0.01, rtol=1e-5)
+    uniform = Learner(config, torch.device("cpu"))
+    batch["probability"] = np.full(b, 1 / 500)
+    unweighed, _, _, _ = hand_step(uniform, batch)
+    assert uniform.train_step(batch)["loss"] == pytest.approx(unweighed, rel=1e-5)
 
 
 def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):

@@ -267,3 +267,36 @@ def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):
                 writer.step(0, 0.0, False, step_obs(2))
     finally:
         assert server.stop() == 0
+
+
+def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
+    """ProcessSampler.update_priorities returns at once; its child sends them: soon every
+    item but one has priority 0, and batches hold only that one."""
+    from replay_helpers import wait_until, write_episode
+
+    from flappy_dist.replay.sampler import ProcessSampler
+
+    server = ServerProcess(tmp_path, 1000, selection="\n      sampler: prioritized")
+    try:
+        with ReplayClient(server.address) as client:
+            writer = Writer(client, "experience", chunk_length=4)
+            write_episode(writer, 20)
+            writer.close()
+            sampler = ProcessSampler(client, "experience", 64, prefetch=2, timeout=30)
+            try:
+                sampler.next()
+                keys = np.arange(20)
+                sampler.update_priorities(keys, np.where(keys == 7, 3.0, 0.0))
+                info = lambda: next(t for t in client.server_info().tables)  # noqa: E731
+                assert wait_until(lambda: info().priority_updates == 20)
+                assert (info().priority_max, info().priority_min) == (3.0, 0.0)
+                stale = 0  # the batches drawn before still come
+                while set(sampler.next()["key"].tolist()) != {7}:
+                    stale += 1
+                    assert stale < 1000
+                for _ in range(5):
+                    assert set(sampler.next()["key"].tolist()) == {7}
+            finally:
+                sampler.close()
+    finally:
+        assert server.stop() == 0

@@ -25,7 +25,7 @@ class ServerCollector:
             "table_max_size": ("gauge", "the table's max_size", "max_size"),
             "table_inserts": ("counter", "items inserted since the table began", "inserts"),
             "table_samples": ("counter", "items sampled (a batch of 256 counts 256)", "samples"),
-            "table_deletes": ("counter", "items deleted (FIFO or max_times_sampled)", "deletes"),
+            "table_deletes": ("counter", "items deleted (by the remover, max_times_sampled or key)", "deletes"),
             "table_stored_bytes": ("gauge", "coded bytes of the chunks held", "stored_bytes"),
             "table_codebook_values": (
                 "gauge",
@@ -47,6 +47,19 @@ class ServerCollector:
                 "counter",
                 "chunks of episodes the table could not continue",
                 "episodes_lost",
+            ),
+            "table_priority_min": ("gauge", "the smallest priority of an item", "priority_min"),
+            "table_priority_mean": ("gauge", "the items' mean priority", "priority_mean"),
+            "table_priority_max": ("gauge", "the largest priority of an item", "priority_max"),
+            "table_priority_updates": (
+                "counter",
+                "priorities set by MutatePriorities",
+                "priority_updates",
+            ),
+            "table_unknown_keys": (
+                "counter",
+                "MutatePriorities keys the table did not hold",
+                "unknown_keys",
             ),
         }
         for name, (kind, doc, key) in tables.items():

@@ -44,8 +44,9 @@ class Sampler:
         self, client, table: str, batch_size: int, prefetch: int = 4, timeout=None, device="cpu"
     ):
         timeout = client.timeout if timeout is None else timeout
-        self.client, self.timeout = client, timeout
+        self.client, self.table, self.timeout = client, table, timeout
         self.device = torch.device(device)
+        self.priorities: PriorityUpdates | None = None  # from the first update_priorities on
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
         request = replay_pb2.SampleRequest(table=table, batch_size=batch_size, timeout_s=timeout)
         self._call = client.stub.SampleStream(request)
@@ -124,10 +125,61 @@ class Sampler:
                 tensor.record_stream(torch.cuda.current_stream(self.device))
         return item
 
+    def update_priorities(self, keys, priorities) -> None:
+        """New priorities of sampled items (by their "key"), sent by a thread of their own."""
+        if self.priorities is None:
+            self.priorities = PriorityUpdates(self.client, self.table)
+        self.priorities.put(keys, priorities)
+
     def close(self) -> None:
         self._closing = True
         self._call.cancel()
         self._thread.join(timeout=5)
+        if self.priorities is not None:
+            self.priorities.close()
+
+
+class PriorityUpdates:
+    """Priorities sent back to the server (MutatePriorities) by a thread of their own, so that
+    the learner never waits for it: what comes while a call is under way goes in the next one
+    (a key's newest priority wins). A call that fails is counted (``failed``, in keys) and its
+    priorities dropped: the items keep their old ones."""
+
+    def __init__(self, client, table: str):
+        self.client, self.table = client, table
+        self.sent = self.failed = 0
+        self._pending: dict[int, float] = {}
+        self._closed = False
+        self._lock = threading.Condition()
+        self._thread = threading.Thread(target=self._send, daemon=True, name="priorities")
+        self._thread.start()
+
+    def put(self, keys, priorities) -> None:
+        keys, priorities = np.asarray(keys).tolist(), np.asarray(priorities).tolist()
+        with self._lock:
+            self._pending.update(zip(keys, priorities, strict=True))
+            self._lock.notify()
+
+    def _send(self) -> None:
+        while True:
+            with self._lock:
+                while not self._pending and not self._closed:
+                    self._lock.wait()
+                if not self._pending:
+                    return
+                updates, self._pending = self._pending, {}
+            try:
+                self.client.mutate_priorities(self.table, updates)
+                self.sent += len(updates)
+            except ReplayError:
+                self.failed += len(updates)
+
+    def close(self, timeout: float = CHILD_STOP_S) -> None:
+        """Send what is pending (for up to ``timeout`` s), then stop."""
+        with self._lock:
+            self._closed = True
+            self._lock.notify()
+        self._thread.join(timeout)
 
 
 def as_batch(frames: torch.Tensor, fields: dict, horizon: int) -> dict[str, torch.Tensor]:
@@ -147,6 +199,7 @@ class ProcessSampler:
         # Pipes and a SimpleQueue, not Queues: those start a feeder thread in the learner.
         self._ready, ready = context.Pipe(duplex=False)  # the shared tensors once, then slots
         self._free = context.SimpleQueue()  # slots the child may fill again; -1: stop
+        updates, self._updates = context.Pipe(duplex=False)  # (keys, priorities) to the child
         for slot in range(prefetch + 2):  # prefetch filled, one in use, one being filled
             self._free.put(slot)
         self._slots = None
@@ -155,7 +208,7 @@ class ProcessSampler:
         self._process = context.Process(
             target=_serve_batches,
             args=(client.address, client.timeout, client.security, table, batch_size, prefetch)
-            + (timeout, prefetch + 2, ready, self._free, self._stop),
+            + (timeout, prefetch + 2, ready, self._free, self._stop, updates),
             daemon=True,
             name="sampler",
         )
@@ -196,9 +249,14 @@ class ProcessSampler:
                 return as_batch(frames, fields, self._horizon)
             self._slots, self._horizon = item  # the shared tensors and the horizon, sent once
 
+    def update_priorities(self, keys, priorities) -> None:
+        """New priorities of sampled items (by their "key"): the child sends them."""
+        self._updates.send((np.array(keys), np.asarray(priorities)))
+
     def close(self) -> None:
         """Stop the child; one still waiting for the server after CHILD_STOP_S (a sample the
         limiter or a stopping server holds) is killed: it holds nothing but prefetched batches."""
+        self._updates.close()
         self._stop.set()
         self._free.put(-1)  # wakes a child that waits for a slot
         self._process.join(timeout=CHILD_STOP_S)
@@ -219,9 +277,11 @@ def _serve_batches(
     ready,
     free,
     stop,
+    updates,
 ):
     """The sampler process: a ``Sampler``'s batches copied into shared slots, their numbers
-    sent to ``ready`` until ``stop`` is set; a ReplayError is sent there too, and ends it."""
+    sent to ``ready`` until ``stop`` is set; a ReplayError is sent there too, and ends it.
+    Priorities from ``updates`` go to the server as they come."""
     from flappy_dist.replay.client import ReplayClient
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the learner's to handle
@@ -235,6 +295,13 @@ def _serve_batches(
     try:
         with ReplayClient(address, connect_timeout, security) as client:
             sampler = Sampler(client, table, batch_size, prefetch, timeout)
+
+            def forward_priorities() -> None:
+                with contextlib.suppress(EOFError, OSError):  # the learner closed its end
+                    while True:
+                        sampler.update_priorities(*updates.recv())
+
+            threading.Thread(target=forward_priorities, daemon=True).start()
             try:
                 while wanted():
                     batch = sampler.poll(0.5)

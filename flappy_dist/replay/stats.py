@@ -129,6 +129,12 @@ def format_info(info: dict, rates: dict | None = None) -> str:
             f"  resent by writers that reconnected: {t['duplicate_chunks']:,} chunks "
             f"({t['duplicate_items']:,} items) it had already; {t['episodes_lost']:,} chunks "
             "of episodes it could not continue (sent on as new episodes)",
+            f"  sampler {t['sampler'] or 'uniform'}"
+            + (f" (exponent {t['priority_exponent']:g})" if t["sampler"] == "prioritized" else "")
+            + f", remover {t['remover'] or 'fifo'}; priorities min {t['priority_min']:.4g}, "
+            f"mean {t['priority_mean']:.4g}, max {t['priority_max']:.4g}; "
+            f"{t['priority_updates']:,} set, {t['deleted_by_key']:,} items deleted by key, "
+            f"{t['unknown_keys']:,} keys not held",
         ]
         if rates and t["name"] in rates:
             r = rates[t["name"]]
