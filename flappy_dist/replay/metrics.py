@@ -25,7 +25,11 @@ class ServerCollector:
             "table_max_size": ("gauge", "the table's max_size", "max_size"),
             "table_inserts": ("counter", "items inserted since the table began", "inserts"),
             "table_samples": ("counter", "items sampled (a batch of 256 counts 256)", "samples"),
-            "table_deletes": ("counter", "items deleted (by the remover, max_times_sampled or key)", "deletes"),
+            "table_deletes": (
+                "counter",
+                "items deleted (by the remover, max_times_sampled or key)",
+                "deletes",
+            ),
             "table_stored_bytes": ("gauge", "coded bytes of the chunks held", "stored_bytes"),
             "table_codebook_values": (
                 "gauge",
