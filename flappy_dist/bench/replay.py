@@ -29,11 +29,13 @@ from flappy_dist.env.scripted import ScriptedPolicy
 REVERB_PYTHON = ".venv-reverb/bin/python"  # made by `make bench-peers`
 PEER = pathlib.Path(__file__).with_name("reverb_peer.py")
 BATCH = 256
+UPDATE_KEYS = 256  # keys per MutatePriorities call (a learner's batch)
 CONFIG = """
 replay:
   tables:
     - name: experience
       max_size: {max_size}
+      sampler: {sampler}
       rate_limiter: {{min_size_to_sample: 1}}
       signature:
         stack: {stack}
@@ -47,12 +49,15 @@ replay:
 
 
 @contextlib.contextmanager
-def server_process(folder, max_size: int, stack: int = 16, args: tuple = (), horizon: int = 1):
+def server_process(
+    folder, max_size: int, stack: int = 16, args: tuple = (), horizon: int = 1, sampler="uniform"
+):
     """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
     nothing throttles a measurement) and ``args``; yields (the process, its address), stops
     it after."""
     config = pathlib.Path(folder) / "replay.yaml"
-    config.write_text(CONFIG.format(max_size=max_size, stack=stack, horizon=horizon))
+    text = CONFIG.format(max_size=max_size, stack=stack, horizon=horizon, sampler=sampler)
+    config.write_text(text)
     port = children.free_port()
     server = children.start(
         ["server", "--config", str(config), "--port", str(port), *args],
@@ -146,10 +151,39 @@ def sample_for(address: str, seconds: float, batch_size: int, results, security=
     results.put({"items": batches * batch_size, "seconds": elapsed})
 
 
-def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security, log) -> dict:
-    """The figures of one server (started with ``args``) and clients (with ``security``)."""
+def update_for(address: str, seconds: float, keys_per_call: int, results, security=None):
+    """Priority updater process: MutatePriorities calls of ``keys_per_call`` keys of sampled
+    items, random priorities, for ``seconds``; reports priority updates per second."""
+    children.end_with_parent(mp.parent_process().pid)
+    from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.sampler import Sampler
+
+    with ReplayClient(address, 30, security) as client:
+        sampler = Sampler(client, "experience", 4096, prefetch=1)
+        keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(4)]))
+        sampler.close()
+        rng = np.random.default_rng(0)
+        calls = [
+            dict(zip(rng.choice(keys, keys_per_call, replace=False).tolist(),
+                     (0.1 + rng.random(keys_per_call)).tolist(), strict=True))
+            for _ in range(64)
+        ]  # fmt: skip
+        start, done = time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            client.mutate_priorities("experience", calls[done % len(calls)])
+            done += 1
+        elapsed = time.perf_counter() - start
+    results.put({"updates": done * keys_per_call, "seconds": elapsed})
+
+
+def measure(
+    tmp, data_path, items, sample_seconds, chunk_length, args, security, log, sampler="uniform"
+) -> dict:
+    """The figures of one server (started with ``args``, its table sampling by ``sampler``)
+    and clients (with ``security``); with the prioritized sampler, priority updates/s too."""
     ctx = mp.get_context("spawn")
-    with server_process(tmp, 2 * items + 100_000, args=args) as (server, address):
+    max_size = 2 * items + 100_000
+    with server_process(tmp, max_size, args=args, sampler=sampler) as (server, address):
         results = ctx.Queue()
         from flappy_dist.replay.client import ReplayClient
 
@@ -165,11 +199,20 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
             info = client.server_info().tables[0]
             rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
             fill_items = filled["items"]
-            print(
-                f"  {fill_items / filled['seconds']:,.0f} inserts/s; sampling ...",
-                file=log,
-                flush=True,
-            )
+            print(f"  {fill_items / filled['seconds']:,.0f} inserts/s", file=log, flush=True)
+            updated = None
+            if sampler == "prioritized":  # random priorities first: sampling then meets them
+                updater = ctx.Process(
+                    target=update_for,
+                    args=(address, sample_seconds, UPDATE_KEYS, results, security),
+                )
+                updater.start()
+                updated = results.get(timeout=600)
+                updater.join()
+                rate = updated["updates"] / updated["seconds"]
+                print(f"  {rate:,.0f} priority updates/s", file=log, flush=True)
+            cpu_sampling = proc_cpu_seconds(server.pid)
+            print("  sampling ...", file=log, flush=True)
             sampler = ctx.Process(
                 target=sample_for, args=(address, sample_seconds, BATCH, results, security)
             )
@@ -215,7 +258,7 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
         "bytes_per_item": round(bytes_per_item),
         "stored_bytes_per_item": round(info.stored_bytes / info.size),
         "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / inserted, 1),
-        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu1) / sampled["items"], 1),
+        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu_sampling) / sampled["items"], 1),
         "mixed_inserts_per_s": round(mixed_w["items"] / mixed_w["seconds"]),
         "mixed_samples_per_s": round(mixed_s["items"] / mixed_s["seconds"]),
         "flush_p50_us": round(filled["flush_p50_us"]),
@@ -223,22 +266,38 @@ def measure(tmp, data_path, items, sample_seconds, chunk_length, args, security,
         "param_pull_ms": round(1e3 * float(np.median(pull)), 2),
         "items": inserted,
         "chunk_length": chunk_length,
+        "sampler": sampler,
+        **(
+            {"priority_updates_per_s": round(updated["updates"] / updated["seconds"])}
+            if updated
+            else {}
+        ),
     }
 
 
 RATIOS = ("inserts_per_s", "samples_per_s", "mixed_inserts_per_s", "mixed_samples_per_s")
-PEER_RATIOS = (*RATIOS, "bytes_per_item", "server_cpu_us_per_insert", "server_cpu_us_per_sample")
+PEER_RATIOS = (
+    *RATIOS,
+    "bytes_per_item",
+    "server_cpu_us_per_insert",
+    "server_cpu_us_per_sample",
+    "priority_updates_per_s",  # with the prioritized sampler
+)
 
 
 class PeerError(RuntimeError):
     """The peer's venv is missing, or its run failed."""
 
 
-def reverb(data_path: str, items: int, sample_seconds: float, python: str, log) -> dict:
-    """The Reverb peer's figures for the same recorded frames (its venv's ``python``)."""
+def reverb(
+    data_path: str, items: int, sample_seconds: float, python: str, log, sampler="uniform"
+) -> dict:
+    """The Reverb peer's figures for the same recorded frames (its venv's ``python``), its
+    table sampling by ``sampler`` (Reverb's Uniform or Prioritized selector)."""
     print("the same on Reverb 0.14.0 ...", file=log, flush=True)
+    args = [data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000), sampler]
     run = children.start_program(
-        [python, str(PEER), data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000)],
+        [python, str(PEER), *args, str(UPDATE_KEYS)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -279,9 +338,11 @@ def run(
     peer=None,
     peer_python=REVERB_PYTHON,
     log=sys.stderr,
+    sampler="uniform",
 ) -> dict:
-    """The figures on plaintext; with ``tls``, also over TLS with a token, and with ``peer``
-    ("reverb"), Reverb's, each side by side with the ratios."""
+    """The figures on plaintext, the table sampling by ``sampler`` (uniform, prioritized);
+    with ``tls``, also over TLS with a token, and with ``peer`` ("reverb"), Reverb's, each
+    side by side with the ratios."""
     if peer == "reverb" and not pathlib.Path(peer_python).exists():
         raise PeerError(
             f"no Reverb venv at {peer_python}: `make bench-peers` builds .venv-reverb "
@@ -292,18 +353,18 @@ def run(
         data_path = os.path.join(tmp, "episodes.npz")
         np.savez(data_path, **record_episodes(envs, steps))
         figures = (tmp, data_path, envs * steps, sample_seconds, chunk_length)
-        plain = measure(*figures, (), None, log)
+        plain = measure(*figures, (), None, log, sampler)
         result = {"flappy_dist": plain}
         if tls:
             print("the same over TLS, with a token ...", file=log, flush=True)
-            secured = measure(*figures, *secure(tmp), log)
+            secured = measure(*figures, *secure(tmp), log, sampler)
             result["tls_with_token"] = secured
             result["tls_vs_plaintext"] = {k: round(secured[k] / plain[k], 3) for k in RATIOS}
         if peer == "reverb":
-            theirs = reverb(data_path, envs * steps, sample_seconds, peer_python, log)
+            theirs = reverb(data_path, envs * steps, sample_seconds, peer_python, log, sampler)
             result["reverb"] = theirs
             result["flappy_dist_vs_reverb"] = {
-                k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS
+                k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS if k in plain and k in theirs
             }
     return result if len(result) > 1 else plain
 

@@ -27,6 +27,7 @@ from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes  # noqa: E40
 STACK = 16
 TABLE = "experience"
 FLUSH_EVERY = 64  # items; our writer sends chunks of 64 steps
+PRIORITY_EXPONENT = 1.0  # our bench table's (the config's default)
 
 
 def signature(tf):
@@ -38,14 +39,19 @@ def signature(tf):
     }
 
 
-def serve(max_size: int, ports) -> None:
+def serve(max_size: int, sampler: str, ports) -> None:
     children.end_with_parent(mp.parent_process().pid)
     import reverb
     import tensorflow as tf
 
+    selector = (
+        reverb.selectors.Prioritized(PRIORITY_EXPONENT)
+        if sampler == "prioritized"
+        else reverb.selectors.Uniform()
+    )
     table = reverb.Table(
         TABLE,
-        sampler=reverb.selectors.Uniform(),
+        sampler=selector,
         remover=reverb.selectors.Fifo(),
         max_size=max_size,
         rate_limiter=reverb.rate_limiters.MinSize(1),
@@ -118,10 +124,37 @@ def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
     results.put({"kind": "sampler", "items": count * batch_size, "seconds": elapsed})
 
 
-def measure(data_path: str, seconds: float, batch_size: int, max_size: int) -> dict:
+def update_for(address: str, seconds: float, keys_per_call: int, results) -> None:
+    """Priority updates of sampled items' keys, ``keys_per_call`` per call, as ours."""
+    children.end_with_parent(mp.parent_process().pid)
+    import numpy as np
+    import reverb
+
+    client = reverb.Client(address)
+    keys = set()
+    for sample in client.sample(TABLE, num_samples=16384, emit_timesteps=False):
+        keys.add(int(sample.info.key))
+    keys = np.array(sorted(keys), dtype=np.uint64)
+    rng = np.random.default_rng(0)
+    calls = [
+        dict(zip(rng.choice(keys, keys_per_call, replace=False).tolist(),
+                 (0.1 + rng.random(keys_per_call)).tolist(), strict=True))
+        for _ in range(64)
+    ]  # fmt: skip
+    start, done = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        client.mutate_priorities(TABLE, updates=calls[done % len(calls)])
+        done += 1
+    results.put({"kind": "updater", "updates": done * keys_per_call,
+                 "seconds": time.perf_counter() - start})  # fmt: skip
+
+
+def measure(
+    data_path: str, seconds: float, batch_size: int, max_size: int, sampler: str, keys: int
+) -> dict:
     ctx = mp.get_context("spawn")
     ports, results = ctx.Queue(), ctx.Queue()
-    server = ctx.Process(target=serve, args=(max_size, ports), daemon=True)
+    server = ctx.Process(target=serve, args=(max_size, sampler, ports), daemon=True)
     server.start()
     try:
         address = f"localhost:{ports.get(timeout=120)}"
@@ -132,10 +165,17 @@ def measure(data_path: str, seconds: float, batch_size: int, max_size: int) -> d
         filled = results.get(timeout=3600)
         writer.join()
         rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
-        sampler = ctx.Process(target=sample_for, args=(address, seconds, batch_size, results))
-        sampler.start()
+        updated = None
+        if sampler == "prioritized":
+            updater = ctx.Process(target=update_for, args=(address, seconds, keys, results))
+            updater.start()
+            updated = results.get(timeout=3600)
+            updater.join()
+        cpu_sampling = proc_cpu_seconds(server.pid)
+        reader = ctx.Process(target=sample_for, args=(address, seconds, batch_size, results))
+        reader.start()
         sampled = results.get(timeout=3600)
-        sampler.join()
+        reader.join()
         cpu2 = proc_cpu_seconds(server.pid)
         mixed = [
             ctx.Process(target=write_all, args=(address, data_path, results)),
@@ -154,14 +194,21 @@ def measure(data_path: str, seconds: float, batch_size: int, max_size: int) -> d
         "samples_per_s": round(sampled["items"] / sampled["seconds"]),
         "bytes_per_item": round((rss1 - rss0) / filled["items"]),
         "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / filled["items"], 1),
-        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu1) / sampled["items"], 1),
+        "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu_sampling) / sampled["items"], 1),
         "mixed_inserts_per_s": round(both["writer"]["items"] / both["writer"]["seconds"]),
         "mixed_samples_per_s": round(both["sampler"]["items"] / both["sampler"]["seconds"]),
         "items": filled["items"],
+        "sampler": sampler,
+        **(
+            {"priority_updates_per_s": round(updated["updates"] / updated["seconds"])}
+            if updated
+            else {}
+        ),
     }
 
 
 if __name__ == "__main__":
     children.end_with_parent()
     path, seconds, batch = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-    print(json.dumps(measure(path, seconds, batch, max_size=int(sys.argv[4]))))
+    max_size, sampler, keys = int(sys.argv[4]), sys.argv[5], int(sys.argv[6])
+    print(json.dumps(measure(path, seconds, batch, max_size, sampler, keys)))
