@@ -14,9 +14,9 @@ from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import Sampler
-from flappy_dist.replay.selectors import ExtremeTree, SumTree
 from flappy_dist.replay.spec import TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
+from flappy_dist.replay.trees import ExtremeTree, SumTree
 from flappy_dist.replay.writer import Writer
 
 

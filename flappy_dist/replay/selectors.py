@@ -2,12 +2,9 @@
 
 ``uniform``, ``fifo`` and ``lifo`` need nothing but the table's ring of slots in insertion
 order; ``prioritized`` (probability p^a / sum p^a, ``priority_exponent`` a; a priority of 0 is
-never drawn, unless every priority is 0: then uniformly) keeps a ``SumTree`` of the weights,
-and ``max_heap`` / ``min_heap`` (the item of the largest / smallest priority; of equal ones, the
-one whose priority was set first) an ``ExtremeTree``. Both trees are complete binary trees in
-one array, leaves at [leaves, 2 * leaves): a batch of B slots is drawn, or set, in
-O(log n) NumPy steps over all B at once, and every parent is recomputed from its two
-children, so no rounding error builds up.
+never drawn, unless every priority is 0: then uniformly) keeps a sum tree of the weights, and
+``max_heap`` / ``min_heap`` (the item of the largest / smallest priority; of equal ones, the
+one whose priority was set first) an extreme tree (replay/trees.py).
 """
 
 import numpy as np
@@ -24,85 +21,6 @@ def check_priorities(priorities) -> None:
         raise ValueError(f"priorities must be finite numbers >= 0, got {bad[0]}")
 
 
-def _leaves(capacity: int) -> int:
-    return 1 << max(0, (capacity - 1).bit_length())
-
-
-def _parents(nodes: np.ndarray) -> np.ndarray:
-    """The distinct parents of ``nodes`` (tree indices), in order."""
-    return np.unique(nodes >> 1)
-
-
-class SumTree:
-    """Non-negative weights of slots 0 .. capacity - 1; draws slots in proportion to them."""
-
-    def __init__(self, capacity: int):
-        self.leaves = _leaves(capacity)
-        self.depth = self.leaves.bit_length() - 1
-        self.tree = np.zeros(2 * self.leaves)  # tree[1]: the total; tree[leaves + s]: slot s
-
-    @property
-    def total(self) -> float:
-        return float(self.tree[1])
-
-    def weights(self, slots: np.ndarray) -> np.ndarray:
-        return self.tree[self.leaves + slots]
-
-    def set(self, slots: np.ndarray, weights: np.ndarray) -> None:
-        nodes = self.leaves + np.asarray(slots, dtype=np.int64)
-        self.tree[nodes] = weights
-        tree = self.tree
-        for _ in range(self.depth):
-            nodes = _parents(nodes)
-            tree[nodes] = tree[2 * nodes] + tree[2 * nodes + 1]
-
-    def draw(self, uniforms: np.ndarray) -> np.ndarray:
-        """The slots that ``uniforms`` (each in [0, 1)) pick, a slot of weight w with
-        probability w / total; the total must be > 0."""
-        tree = self.tree
-        target = uniforms * tree[1]
-        nodes = np.ones(len(uniforms), dtype=np.int64)
-        for _ in range(self.depth):
-            left = 2 * nodes
-            left_sum = tree[left]
-            # right when the target lies past the left sum, and the right holds any weight
-            # (rounding cannot then end on a slot of weight 0)
-            right = (target >= left_sum) & (tree[left + 1] > 0)
-            target = np.where(right, target - left_sum, target)
-            nodes = left + right
-        return nodes - self.leaves
-
-
-class ExtremeTree:
-    """The slot of the smallest key (ties: the smallest tick); an empty slot's key is +inf."""
-
-    def __init__(self, capacity: int):
-        self.leaves = _leaves(capacity)
-        self.depth = self.leaves.bit_length() - 1
-        self.keys = np.full(self.leaves, np.inf)
-        self.ticks = np.zeros(self.leaves, dtype=np.int64)
-        self.best = np.zeros(2 * self.leaves, dtype=np.int64)  # node -> its subtree's slot
-        self.best[self.leaves :] = np.arange(self.leaves)
-        for level in range(self.depth - 1, -1, -1):
-            nodes = np.arange(1 << level, 2 << level)
-            self.best[nodes] = self.best[2 * nodes]
-
-    def top(self) -> int | None:
-        slot = int(self.best[1])
-        return None if self.keys[slot] == np.inf else slot
-
-    def set(self, slots: np.ndarray, keys: np.ndarray, ticks: np.ndarray) -> None:
-        slots = np.asarray(slots, dtype=np.int64)
-        self.keys[slots], self.ticks[slots] = keys, ticks
-        nodes, best, keys, ticks = self.leaves + slots, self.best, self.keys, self.ticks
-        for _ in range(self.depth):
-            nodes = _parents(nodes)
-            left, right = best[2 * nodes], best[2 * nodes + 1]
-            k_left, k_right = keys[left], keys[right]
-            take_right = (k_right < k_left) | ((k_right == k_left) & (ticks[right] < ticks[left]))
-            best[nodes] = np.where(take_right, right, left)
-
-
 class Priorities:
     """Each slot's priority, and the trees that a table's sampler and remover need: a SumTree
     of p^a for ``prioritized``, an ExtremeTree for each heap. ``max_seen`` is the largest
@@ -115,10 +33,13 @@ class Priorities:
         self.values = np.zeros(capacity)
         self.exponent = exponent
         self.max_seen = 1.0
-        self.sum = SumTree(capacity) if "prioritized" in kinds else None
-        self.heaps = {
-            kind: ExtremeTree(capacity) for kind in ("max_heap", "min_heap") if kind in kinds
-        }
+        heaps = [kind for kind in ("max_heap", "min_heap") if kind in kinds]
+        self.sum, self.heaps = None, {}
+        if "prioritized" in kinds or heaps:  # numba's import: only for tables with a tree
+            from flappy_dist.replay.trees import ExtremeTree, SumTree
+
+            self.sum = SumTree(capacity) if "prioritized" in kinds else None
+            self.heaps = {kind: ExtremeTree(capacity) for kind in heaps}
         # when each slot's priority was set: a heap's ties go to the earliest
         self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
         self._tick = 0

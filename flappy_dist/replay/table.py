@@ -526,16 +526,18 @@ class Table:
             positions = self._ring.positions_of(keys)
             found = positions >= 0
             self.priorities.set(positions[found], priorities[found])
-            doomed = self._ring.positions_of(deletes)
-            doomed = np.unique(doomed[doomed >= 0])
-            for position in doomed.tolist():
-                self._delete(position)
-            unknown = len(keys) - int(found.sum()) + len(deletes) - len(doomed)
-            self.priority_updates += int(found.sum())
+            updated, doomed = int(found.sum()), []
+            if len(deletes):
+                doomed = self._ring.positions_of(deletes)
+                doomed = np.unique(doomed[doomed >= 0]).tolist()
+                for position in doomed:
+                    self._delete(position)
+                self.limiter.record(deletes=len(doomed))
+            unknown = len(keys) - updated + len(deletes) - len(doomed)
+            self.priority_updates += updated
             self.deleted_by_key += len(doomed)
             self.unknown_keys += unknown
-            self.limiter.record(deletes=len(doomed))
-            return int(found.sum()), len(doomed), unknown
+            return updated, len(doomed), unknown
 
     # --- the rest ----------------------------------------------------------------------------
 
