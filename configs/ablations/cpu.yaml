@@ -11,3 +11,5 @@ spi-32:
   - "replay.tables.0.rate_limiter={samples_per_insert: 32, min_size_to_sample: 1000, error_buffer: 3200}"
 double: [learner.double=true]
 frames-8: [model.frames=8, replay.tables.0.signature.stack=8]
+prioritized:  # prioritized replay: a = 0.6, b from 0.4 to 1 over the budget
+  - "learner.prioritized={priority_exponent: 0.6, importance_exponent: [0.4, 1.0], epsilon: 0.001}"

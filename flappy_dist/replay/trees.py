@@ -61,6 +61,8 @@ class SumTree:
     def __init__(self, capacity: int):
         self.leaves = _leaves(capacity)
         self.tree = np.zeros(2 * self.leaves)  # tree[1]: the total; tree[leaves + s]: slot s
+        self.set([], [])  # compiled (or loaded from numba's cache) now, not at the first call
+        self.draw(np.zeros(0))
 
     @property
     def total(self) -> float:
@@ -93,6 +95,7 @@ class ExtremeTree:
         self.best[self.leaves :] = np.arange(self.leaves)
         for node in range(self.leaves - 1, 0, -1):  # all +inf: the leftmost slot
             self.best[node] = self.best[2 * node]
+        self.set([], [], [])  # compiled (or loaded from numba's cache) now
 
     def top(self) -> int | None:
         slot = int(self.best[1])
