@@ -1,5 +1,6 @@
 """The flappy-dist command, run as a user runs it."""
 
+import importlib
 import json
 import math
 import pathlib
@@ -10,6 +11,7 @@ import pytest
 from replay_helpers import ServerProcess, flappy_dist
 
 from flappy_dist.cli import SHIPPED_MODEL
+from flappy_dist.cli.main import EXIT_CODES
 
 
 @pytest.mark.parametrize(
@@ -39,6 +41,14 @@ from flappy_dist.cli import SHIPPED_MODEL
 def test_help(args):
     result = flappy_dist(*args)
     assert result.returncode == 0 and "usage: flappy-dist" in result.stdout
+
+
+def test_every_error_main_reports_names_a_class():
+    """main.py names the errors it reports rather than import them (torch, grpc): a class moved
+    or renamed must fail here, not turn its one-line message into a traceback."""
+    for name in EXIT_CODES:
+        module, _, cls = name.rpartition(".")
+        assert issubclass(getattr(importlib.import_module(module), cls), Exception), name
 
 
 def test_bench_env_help_explains_every_flag():

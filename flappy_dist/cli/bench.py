@@ -1,0 +1,204 @@
+"""``flappy-dist bench TARGET``: speed of the env, the replay server, a fleet and the learner."""
+
+import json
+
+from flappy_dist.cli.options import CommandError, add_json_argument, nonnegative_int, positive_int
+
+
+def bench_env(args) -> int:
+    from flappy_dist.bench import env
+
+    result = env.run(args.steps, args.vector_steps, args.envs, args.seed)
+    print(json.dumps(result) if args.json else env.format_table(result))
+    return 0
+
+
+def add_env_parser(targets, name: str):
+    env = targets.add_parser(
+        name,
+        help="steps/s of our single and vector env against the reference env, on one core",
+        description="Steps/s of FlappyBirdEnv and FlappyBirdVectorEnv against "
+        "flappy-bird-gymnasium 0.4.0, measured side by side in one process pinned to one core, "
+        "all driven by the scripted policy that survives for hundreds of pipes.",
+    )
+    add_json_argument(env)
+    env.add_argument(
+        "--steps",
+        type=positive_int,
+        default=3000,
+        help="env steps for the reference and the single env (default 3000)",
+    )
+    env.add_argument(
+        "--vector-steps",
+        type=positive_int,
+        default=200,
+        help="vector env steps, each stepping every env (default 200)",
+    )
+    env.add_argument(
+        "--envs", type=positive_int, default=256, help="envs in the vector env (default 256)"
+    )
+    env.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    return env
+
+
+def bench_replay(args) -> int:
+    from flappy_dist.bench import replay
+
+    result = replay.run(
+        args.games,
+        args.steps,
+        args.sample_seconds,
+        args.chunk_length,
+        args.tls,
+        args.peer,
+        args.peer_python,
+    )
+    print(json.dumps(result) if args.json else replay.format_table(result))
+    return 0
+
+
+def add_replay_parser(targets, name: str):
+    replay = targets.add_parser(
+        name,
+        help="replay server speed and memory: server, writer and sampler in three processes",
+        description="Fill a replay server with items of real LIDAR frames, sample batches of 256, "
+        "then both at once; server memory and CPU per item from /proc; 4.3 MB parameter push/pull.",
+    )
+    add_json_argument(replay)
+    replay.add_argument(
+        "--games",
+        type=positive_int,
+        default=64,
+        help="recorded games, one episode each (default 64)",
+    )
+    replay.add_argument(
+        "--steps",
+        type=positive_int,
+        default=1600,
+        help="transitions per game (default 1600: 102,400 items)",
+    )
+    replay.add_argument(
+        "--sample-seconds",
+        type=float,
+        default=10.0,
+        help="how long to sample, alone and mixed (default 10)",
+    )
+    replay.add_argument(
+        "--chunk-length",
+        type=positive_int,
+        default=64,
+        help="steps per chunk the writer sends (default 64)",
+    )
+    replay.add_argument(
+        "--tls",
+        action="store_true",
+        help="measure again over TLS with a token, and print both and their ratios",
+    )
+    replay.add_argument(
+        "--peer",
+        choices=["reverb"],
+        help="run the same workload on a peer right after (reverb: DeepMind Reverb 0.14.0) and "
+        "print both and their ratios",
+    )
+    replay.add_argument(
+        "--peer-python",
+        default=".venv-reverb/bin/python",
+        help="the Python of the peer's venv (default .venv-reverb/bin/python, which "
+        "`make bench-peers` builds)",
+    )
+    return replay
+
+
+def bench_scale(args) -> int:
+    from flappy_dist.bench import scale
+    from flappy_dist.config import load
+
+    load(args.config)  # before any process starts
+    result = scale.run(
+        args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
+    )
+    print(json.dumps(result) if args.json else scale.format_table(result))
+    return 0
+
+
+def add_scale_parser(targets, name: str):
+    grow = targets.add_parser(
+        name,
+        help="one server against 1 to 1,024 insert streams, then a fleet of real actors",
+        description="Insert streams at once (from up to 4 processes): inserts/s, chunk round "
+        "trip p50/p99, server memory per stream, ServerInfo latency meanwhile. Then ACTORS "
+        "actor processes and a learner on CONFIG: each actor's env steps/s and longest stall, "
+        "the learner's updates/s.",
+    )
+    add_json_argument(grow)
+    grow.add_argument(
+        "--streams",
+        type=positive_int,
+        nargs="+",
+        default=[1, 16, 64, 256, 1024],
+        help="stream counts to measure (default 1 16 64 256 1024)",
+    )
+    grow.add_argument(
+        "--seconds", type=float, default=5.0, help="seconds per stream count (default 5)"
+    )
+    grow.add_argument(
+        "--config",
+        default="cpu",
+        help="the fleet's config: model, table, limiter (default cpu)",
+    )
+    grow.add_argument(
+        "--actors",
+        type=nonnegative_int,
+        default=16,
+        help="actor processes in the fleet (default 16; 0: no fleet)",
+    )
+    grow.add_argument(
+        "--actor-envs", type=positive_int, default=4, help="envs per actor (default 4)"
+    )
+    grow.add_argument(
+        "--fleet-seconds",
+        type=float,
+        default=60.0,
+        help="how long the fleet is measured once every actor plays (default 60)",
+    )
+    return grow
+
+
+def bench_learner(args) -> int:
+    from flappy_dist.bench import learner
+
+    try:
+        result = learner.run(args.configs, args.seconds, args.device)
+    except ValueError as error:  # a ConfigError, or --device cuda without a GPU
+        raise CommandError(str(error), 2) from None
+    print(json.dumps(result) if args.json else learner.format_table(result))
+    return 0
+
+
+def add_learner_parser(targets, name: str):
+    learn = targets.add_parser(
+        name,
+        help="learner updates/s on batches in memory against batches from a real server",
+        description="Per config: train-step updates/s on batches held in memory (bare) and fed "
+        "by a replay server in another process through the prefetching sampler (served), their "
+        "ratio, and the actor loop's env steps/s with inference at 1, 16 and 64 envs.",
+    )
+    add_json_argument(learn)
+    learn.add_argument(
+        "--configs",
+        nargs="+",
+        default=["cpu", "paper"],
+        help="configs to measure, by name or path (default: cpu paper)",
+    )
+    learn.add_argument(
+        "--seconds",
+        type=float,
+        default=20.0,
+        help="seconds per measurement (bare, served; a third of it per actor size) (default 20)",
+    )
+    learn.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        help="where the learner trains (default: each config's learner.device)",
+    )
+    return learn

@@ -1,0 +1,205 @@
+"""Runs made to compare or to break: ablate (variants x seeds) and chaos (seeded faults)."""
+
+import pathlib
+import sys
+
+from flappy_dist.cli.options import (
+    CommandError,
+    add_config_arguments,
+    load_config,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    time_stamped_run_dir,
+)
+
+
+def run_ablate(args) -> int:
+    from flappy_dist import ablate
+    from flappy_dist.config import DEFAULT, ConfigError
+
+    args.config = args.config or DEFAULT
+    variants = {}
+    try:
+        if args.variants:
+            variants.update(ablate.read_variants(pathlib.Path(args.variants)))
+    except ValueError as error:
+        raise CommandError(str(error), 2) from None
+    for name, *sets in args.variant or []:
+        variants[name] = sets
+    common = list(args.set)  # the command's own --set: every variant's too
+    variants = {name: [*common, *sets] for name, sets in variants.items()}
+    if not variants:
+        raise CommandError("give --variant NAME [KEY=VALUE ...] or --variants FILE", 2)
+    for name, sets in variants.items():  # every variant's config checked before any run
+        bad = CommandError(f"variant {name!r}: bad --set in {sets}", 2)
+        if any("=" not in s for s in sets):
+            raise bad
+        args.set = [*sets, "learner.seed=0"]
+        try:
+            load_config(args)
+        except ConfigError as error:  # what is wrong, then (from main) which variant has it
+            print(f"flappy-dist ablate: {error}", file=sys.stderr)
+            raise bad from None
+    out = pathlib.Path(args.out or time_stamped_run_dir() + "-ablate")
+    taken = [n for n in variants for s in args.seeds if (out / ablate.run_dir_name(n, s)).exists()]
+    if taken:
+        raise CommandError(f"{out} already holds runs {taken}: give a fresh --out", 2)
+    rows = ablate.ablate(
+        args.config,
+        variants,
+        args.seeds,
+        args.minutes,
+        out,
+        args.eval_steps,
+        args.eval_every_minutes,
+        log=lambda line: print(line, flush=True),
+    )
+    print(ablate.table(rows))
+    try:
+        print(f"wrote {out / 'ablation.json'} and {ablate.plot(out, rows)}")
+    except RuntimeError as error:  # no matplotlib: the table and the JSON are there
+        print(f"wrote {out / 'ablation.json'}; no figure: {error}")
+    return 1 if any("error" in r for r in rows) else 0
+
+
+def add_ablate_parser(roles, name: str):
+    ablation = roles.add_parser(
+        name,
+        help="train named variants of a config x seeds for the same minutes, one after "
+        "another, and compare their last checkpoints on one step budget",
+        description="Each variant is a list of --set overrides of --config. Every variant x "
+        "seed is a `flappy-dist run` of --minutes into OUT/VARIANT-sSEED, then its last "
+        "checkpoint plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
+        "Prints a table (pipes per crash with its 95% interval, mean, median, updates/s, env "
+        "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
+    )
+    add_config_arguments(ablation)
+    ablation.add_argument(
+        "--variant",
+        nargs="+",
+        action="append",
+        metavar=("NAME", "KEY=VALUE"),
+        help="a variant: its name, then its --set overrides (none: the config as it is); "
+        "repeat for each, e.g. --variant base --variant n3 learner.n_step=3",
+    )
+    ablation.add_argument(
+        "--variants",
+        metavar="FILE.yaml",
+        help="variants from a YAML mapping of names to lists of KEY=VALUE "
+        "(configs/ablations/cpu.yaml), before any --variant",
+    )
+    ablation.add_argument(
+        "--seeds",
+        type=nonnegative_int,
+        nargs="+",
+        default=[1],
+        help="seeds of every variant: learner.seed and the actors' games (default 1)",
+    )
+    ablation.add_argument(
+        "--minutes",
+        type=positive_float,
+        default=10.0,
+        help="training minutes of each run (default 10)",
+    )
+    ablation.add_argument(
+        "--eval-steps",
+        type=positive_int,
+        default=200_000,
+        help="env steps of each run's final evaluation (default 200000)",
+    )
+    ablation.add_argument(
+        "--eval-every-minutes",
+        type=positive_float,
+        default=2.0,
+        help="in-run evaluations (20,000 steps each) this often, for the curves and the "
+        "minutes to the first pipe (default 2)",
+    )
+    ablation.add_argument("--out", help="where the runs go (default runs/YYYYMMDD-HHMMSS-ablate)")
+    return ablation
+
+
+def run_chaos_command(args) -> int:
+    from flappy_dist import chaos
+
+    load_config(args)
+    run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir() + "-chaos")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise CommandError(f"{run_dir} is not empty: give a fresh --run-dir", 2)
+    kinds = tuple(args.kinds.split(","))
+    unknown = set(kinds) - set(chaos.KINDS)
+    if unknown:
+        raise CommandError(
+            f"unknown fault kinds {sorted(unknown)}; known: {','.join(chaos.KINDS)}", 2
+        )
+    try:
+        report = chaos.run_chaos(
+            args.config,
+            args.set,
+            args.actors,
+            args.faults,
+            args.seed,
+            run_dir,
+            (args.min_gap_seconds, args.max_gap_seconds),
+            args.stall_seconds,
+            kinds,
+            60 * args.finish_minutes,
+            args.minutes,
+        )
+    except KeyboardInterrupt:  # on stdout, with where the stopped run's files are
+        print(f"flappy-dist chaos: interrupted; the run stopped, its files: {run_dir}")
+        return 130
+    chaos.print_report(report)
+    if args.json:
+        chaos.to_json(report, args.json)
+    run = report["run"]
+    good = report["all_survived"] and run["exit_code"] == 0 and run["finished"]
+    return 0 if good and not run["errors"] else 1
+
+
+def add_chaos_parser(roles, name: str):
+    chaos = roles.add_parser(
+        name,
+        help="a training run hit by seeded faults (kill -9 of each process, a stalled server); "
+        "checks what survived",
+        description="Start `flappy-dist run`, then at random moments (seeded: --seed replays a "
+        "failure) kill -9 the server, the learner or an actor, or stall the server; after each "
+        "fault check that every item checkpointed before it is back unchanged, none twice, the "
+        "table's counters add up, the learner did not go back past its checkpoint, and how "
+        "long training took to resume. Then let the run finish its train steps. Samples every "
+        "process's memory each minute (with --faults 0: a soak). Exit 0 if all held.",
+    )
+    add_config_arguments(chaos)
+    chaos.add_argument("--actors", type=positive_int, default=2, help="actors (default 2)")
+    chaos.add_argument(
+        "--faults", type=int, default=8, help="faults to inject (default 8; 0: a soak)"
+    )
+    chaos.add_argument("--seed", type=int, default=0, help="seeds the faults' order and moments")
+    chaos.add_argument(
+        "--kinds",
+        default="server,learner,actor,stall",
+        help="fault kinds, in turn in a seeded order (default server,learner,actor,stall)",
+    )
+    chaos.add_argument(
+        "--min-gap-seconds", type=float, default=5.0, help="least time between faults (default 5)"
+    )
+    chaos.add_argument(
+        "--max-gap-seconds", type=float, default=15.0, help="most time between faults (default 15)"
+    )
+    chaos.add_argument(
+        "--stall-seconds", type=float, default=15.0, help="how long a stall lasts (default 15)"
+    )
+    chaos.add_argument(
+        "--finish-minutes",
+        type=float,
+        default=30.0,
+        help="after the faults, how long the run may take to finish its train steps (default 30)",
+    )
+    chaos.add_argument(
+        "--minutes",
+        type=float,
+        help="end the run after this many minutes (a soak) rather than at its train steps",
+    )
+    chaos.add_argument("--run-dir", help="the run's directory (default runs/DATE-TIME-chaos)")
+    chaos.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    return chaos
