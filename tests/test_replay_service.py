@@ -395,6 +395,18 @@ def test_a_bad_config_is_a_message_not_a_traceback(tmp_path, config, message):
     assert message in result.stderr
 
 
+def test_a_taken_metrics_port_is_a_message_not_a_traceback():
+    """The server stops again cleanly (it had not started its timers yet)."""
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        taken = str(other.getsockname()[1])
+        args = ("--port", str(free_port()), "--metrics-port", taken)
+        result = flappy_dist("server", "--config", "tests/tiny.yaml", *args, timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert f"cannot serve metrics on 127.0.0.1:{taken}" in result.stderr
+
+
 def test_a_taken_port_is_a_message_not_a_traceback(server, tmp_path):
     path = tmp_path / "replay.yaml"
     run = [

@@ -106,6 +106,7 @@ class ReplayServer:
         roles = Roles.load(auth_file) if auth_file is not None else None  # AuthError: refused
         self._auth_seen = _file_state(auth_file)
         self._auth_watch: asyncio.Future | None = None
+        self._expiry: asyncio.Future | None = None  # both set by start()
         self._stopping = threading.Event()
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
