@@ -213,12 +213,12 @@ def measure(
                 print(f"  {rate:,.0f} priority updates/s", file=log, flush=True)
             cpu_sampling = proc_cpu_seconds(server.pid)
             print("  sampling ...", file=log, flush=True)
-            sampler = ctx.Process(
+            reader = ctx.Process(
                 target=sample_for, args=(address, sample_seconds, BATCH, results, security)
             )
-            sampler.start()
+            reader.start()
             sampled = results.get(timeout=600)
-            sampler.join()
+            reader.join()
             cpu2 = proc_cpu_seconds(server.pid)
             print(
                 f"  {sampled['items'] / sampled['seconds']:,.0f} samples/s; mixed ...",
