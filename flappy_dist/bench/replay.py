@@ -159,8 +159,8 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
-        sampler = Sampler(client, "experience", 4096, prefetch=1)
-        keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(4)]))
+        sampler = Sampler(client, "experience", 2048, prefetch=1)
+        keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(8)]))
         sampler.close()
         rng = np.random.default_rng(0)
         calls = [
