@@ -93,7 +93,7 @@ def test_attention_weights_equal_a_reference_computation(layers):
     torch.testing.assert_close(attention[0].sum(-1), torch.ones(3, 2, 4))
 
 
-@pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-60min", "tiny"])
+@pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-100min", "tiny"])
 def test_a_rows_q_values_are_the_same_bits_in_any_batch(spec, one_torch_thread):
     if spec == "tiny":
         model = tiny_model()
@@ -141,9 +141,11 @@ def test_the_still_moments_are_when_the_bird_enters_crosses_and_leaves_the_gap()
 
 
 def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
-    # seed 33: the shipped model crashes in episodes 1, 8, 9 and 10 and plays the rest to 25
+    # seed 33: the model shipped on 2026-12-17 (kept in tests/data: the shipped one now rarely
+    # crashes within 25 pipes) crashes in episodes 1, 8, 9 and 10 and plays the rest to 25
     # (shard 1/8, played on the authors' env too, holds episodes 1 and 9)
-    common = ("eval", "--episodes", "16", "--score-limit", "25", "--seed", "33", "--json")
+    common = ("eval", "--checkpoint", "tests/data/cpu-60min-2026-12-17.pt", "--episodes", "16")
+    common += ("--score-limit", "25", "--seed", "33", "--json")
     runs = {}
     for name, extra in {"one": [], "reference": ["--reference", "--shard", "1/8"]}.items():
         result = flappy_dist(*common, *extra)

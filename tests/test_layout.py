@@ -5,6 +5,7 @@ import ast
 import pathlib
 
 import pytest
+import tomllib
 
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "flappy_dist"
 MAX_LINES = 750  # any hand-written module
@@ -129,3 +130,15 @@ def test_modules_stay_readable_in_size():
         lines = len(path.read_text().splitlines())
         limit = MAX_CLI_LINES if name.startswith("flappy_dist.cli") else MAX_LINES
         assert lines <= limit, f"{path} has {lines} lines, over {limit}: cut it where it reads"
+
+
+def test_the_wheel_lists_every_package():
+    """pyproject.toml names the packages one by one: a new folder must be added there, or the
+    wheel (and the Docker image) goes without it."""
+    listed = set(
+        tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["setuptools"][
+            "packages"
+        ]
+    )
+    folders = {module_name(p) for p in PACKAGE.rglob("__init__.py")}
+    assert folders <= listed, f"add {sorted(folders - listed)} to pyproject.toml's packages"
