@@ -250,8 +250,10 @@ class ProcessSampler:
             self._slots, self._horizon = item  # the shared tensors and the horizon, sent once
 
     def update_priorities(self, keys, priorities) -> None:
-        """New priorities of sampled items (by their "key"): the child sends them."""
-        self._updates.send((np.array(keys), np.asarray(priorities)))
+        """New priorities of sampled items (by their "key"): the child sends them. A child
+        that has ended drops them (the next ``poll`` says why it ended)."""
+        with contextlib.suppress(BrokenPipeError):
+            self._updates.send((np.array(keys), np.asarray(priorities)))
 
     def close(self) -> None:
         """Stop the child; one still waiting for the server after CHILD_STOP_S (a sample the

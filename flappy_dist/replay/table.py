@@ -1,4 +1,6 @@
-"""A replay table: FIFO items over compressed, reference-counted chunks of episode steps.
+"""A replay table: items over compressed, reference-counted chunks of episode steps, held in
+the slots of a ring (replay/ring.py), sampled and removed by the table's selectors (uniform,
+fifo, lifo, prioritized, heaps: replay/selectors.py).
 
 Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the
 signature (``Signature``). The stacked field's rows are kept coded against the table's
