@@ -48,7 +48,11 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
     """Write a checkpoint of table snapshots (``Table.snapshot()``) and params; return its path."""
     directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    name = time.strftime("%Y%m%dT%H%M%S") + f"-{time.time_ns() % 10**9:09d}{SUFFIX}"
+    # one clock reading: a name of two readings that straddle a second sorted before the
+    # checkpoint written just before it, and a restart restored that older one
+    now = time.time_ns()
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(now // 10**9))
+    name = f"{stamp}-{now % 10**9:09d}{SUFFIX}"
     final = directory / name
     temporary = directory / f".{name}.tmp"
     records = 0
