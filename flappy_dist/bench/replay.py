@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from flappy_dist import children
-from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes
+from flappy_dist.bench.proc import priority_updates_for, proc_cpu_seconds, proc_rss_bytes
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.env.scripted import ScriptedPolicy
 
@@ -162,18 +162,13 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
         sampler = Sampler(client, "experience", 2048, prefetch=1)
         keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(8)]))
         sampler.close()
-        rng = np.random.default_rng(0)
-        calls = [
-            dict(zip(rng.choice(keys, keys_per_call, replace=False).tolist(),
-                     (0.1 + rng.random(keys_per_call)).tolist(), strict=True))
-            for _ in range(64)
-        ]  # fmt: skip
-        start, done = time.perf_counter(), 0
-        while time.perf_counter() - start < seconds:
-            client.mutate_priorities("experience", calls[done % len(calls)])
-            done += 1
-        elapsed = time.perf_counter() - start
-    results.put({"updates": done * keys_per_call, "seconds": elapsed})
+        timed = priority_updates_for(
+            seconds,
+            keys.tolist(),
+            keys_per_call,
+            lambda updates: client.mutate_priorities("experience", updates),
+        )
+    results.put(timed)
 
 
 def measure(

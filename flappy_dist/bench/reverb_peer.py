@@ -22,7 +22,11 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))  # for bench/proc.py only
 
 from flappy_dist import children  # noqa: E402
-from flappy_dist.bench.proc import proc_cpu_seconds, proc_rss_bytes  # noqa: E402
+from flappy_dist.bench.proc import (  # noqa: E402
+    priority_updates_for,
+    proc_cpu_seconds,
+    proc_rss_bytes,
+)
 
 STACK = 16
 TABLE = "experience"
@@ -127,26 +131,19 @@ def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
 def update_for(address: str, seconds: float, keys_per_call: int, results) -> None:
     """Priority updates of sampled items' keys, ``keys_per_call`` per call, as ours."""
     children.end_with_parent(mp.parent_process().pid)
-    import numpy as np
     import reverb
 
     client = reverb.Client(address)
     keys = set()
     for sample in client.sample(TABLE, num_samples=16384, emit_timesteps=False):
         keys.add(int(sample.info.key))
-    keys = np.array(sorted(keys), dtype=np.uint64)
-    rng = np.random.default_rng(0)
-    calls = [
-        dict(zip(rng.choice(keys, keys_per_call, replace=False).tolist(),
-                 (0.1 + rng.random(keys_per_call)).tolist(), strict=True))
-        for _ in range(64)
-    ]  # fmt: skip
-    start, done = time.perf_counter(), 0
-    while time.perf_counter() - start < seconds:
-        client.mutate_priorities(TABLE, updates=calls[done % len(calls)])
-        done += 1
-    results.put({"kind": "updater", "updates": done * keys_per_call,
-                 "seconds": time.perf_counter() - start})  # fmt: skip
+    timed = priority_updates_for(
+        seconds,
+        sorted(keys),
+        keys_per_call,
+        lambda updates: client.mutate_priorities(TABLE, updates=updates),
+    )
+    results.put({"kind": "updater", **timed})
 
 
 def measure(
