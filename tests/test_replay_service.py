@@ -1,5 +1,6 @@
 """The replay server as a separate process, over real gRPC, with well- and ill-behaved clients."""
 
+import contextlib
 import json
 import os
 import pathlib
@@ -32,7 +33,7 @@ from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.sampler import ProcessSampler, Sampler
-from flappy_dist.replay.writer import Writer
+from flappy_dist.replay.writer import Writer, WriterCancelled
 
 
 @pytest.fixture
@@ -193,7 +194,7 @@ KILLED_WRITER = textwrap.dedent(
     sys.path.insert(0, "tests")
     from replay_helpers import step_obs
     from flappy_dist.replay.client import ReplayClient
-    from flappy_dist.replay.writer import Writer
+    from flappy_dist.replay.writer import Writer, WriterCancelled
     client = ReplayClient(sys.argv[1])
     writer = Writer(client, "experience", chunk_length=4)
     writer.begin_episode(step_obs(0))
@@ -230,7 +231,7 @@ BLOCKED_WRITER = textwrap.dedent(
     sys.path.insert(0, "tests")
     from replay_helpers import write_episode
     from flappy_dist.replay.client import ReplayClient
-    from flappy_dist.replay.writer import Writer
+    from flappy_dist.replay.writer import Writer, WriterCancelled
     client = ReplayClient(sys.argv[1], timeout=600)
     writer = Writer(client, "experience", chunk_length=4)
     write_episode(writer, 50)
@@ -261,6 +262,53 @@ def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_
     finally:
         for writer in writers:
             writer.kill()
+        assert server.stop() == 0
+
+
+def test_a_writer_the_limiter_rations_takes_a_step_per_admitted_item(tmp_path):
+    """While a chunk waits, the server reports each admission, and each admitted item is room
+    for one more step: a rationed actor moves a step at a time, never a chunk's burst."""
+    # spi 1, min_size 1, error_buffer 10: 11 items go in, then one per item sampled.
+    limiter = "{samples_per_insert: 1, min_size_to_sample: 1, error_buffer: 10}"
+    server = ServerProcess(tmp_path, 1000, limiter)
+    stop, steps = threading.Event(), []
+    try:
+        with ReplayClient(server.address, timeout=30) as client:
+            # room: 2 chunks of 16 steps and one of 17 for the env, kept or waiting
+            writer = Writer(client, "experience", chunk_length=16, max_in_flight=2, cancel=stop)
+
+            def play():
+                writer.begin_episode(step_obs(0))
+                with contextlib.suppress(WriterCancelled):
+                    for k in range(500):
+                        writer.step(0, 0.0, False, step_obs(k + 1))
+                        steps.append(k)
+
+            player = threading.Thread(target=play)
+            player.start()
+
+            def held() -> bool:
+                before = len(steps)
+                time.sleep(0.5)
+                return len(steps) == before and table_info(client).waiting_inserts == 1
+
+            assert wait_until(held, timeout=30)
+            assert table_info(client).inserts == 11
+            # 49 kept or waiting (the first observation among them) and 11 admitted, and the
+            # first chunk's 16 steps make 15 items (its last step's window ends in chunk 2)
+            held_at = len(steps)
+            assert held_at == 49 + 11 - 1 + 1
+            one = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1)
+            for admitted in range(1, 41):  # a chunk is 16 items: two and a half of them
+                assert len(list(client.stub.SampleStream(one, timeout=10))) == 1
+                assert wait_until(lambda a=admitted: len(steps) == held_at + a, timeout=5), (
+                    admitted,
+                    len(steps) - held_at,
+                )
+            assert table_info(client).inserts == 11 + 40
+    finally:
+        stop.set()
+        player.join(10)
         assert server.stop() == 0
 
 

@@ -39,14 +39,16 @@ class InsertRequest(_message.Message):
     def __init__(self, table: _Optional[str] = ..., episode_id: _Optional[int] = ..., first_step: _Optional[int] = ..., steps: _Optional[int] = ..., columns: _Optional[_Iterable[_Union[Column, _Mapping]]] = ..., items: _Optional[_Iterable[int]] = ..., end_of_episode: _Optional[bool] = ..., request_id: _Optional[int] = ..., timeout_s: _Optional[float] = ..., priorities: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class InsertResponse(_message.Message):
-    __slots__ = ("request_id", "items_inserted", "episode_lost")
+    __slots__ = ("request_id", "items_inserted", "episode_lost", "progress")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     ITEMS_INSERTED_FIELD_NUMBER: _ClassVar[int]
     EPISODE_LOST_FIELD_NUMBER: _ClassVar[int]
+    PROGRESS_FIELD_NUMBER: _ClassVar[int]
     request_id: int
     items_inserted: int
     episode_lost: bool
-    def __init__(self, request_id: _Optional[int] = ..., items_inserted: _Optional[int] = ..., episode_lost: _Optional[bool] = ...) -> None: ...
+    progress: bool
+    def __init__(self, request_id: _Optional[int] = ..., items_inserted: _Optional[int] = ..., episode_lost: _Optional[bool] = ..., progress: _Optional[bool] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
     __slots__ = ("table", "batch_size", "timeout_s", "batches")

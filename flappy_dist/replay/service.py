@@ -166,9 +166,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         role. Returns how many calls it ended. Runs on the server's loop."""
         self.roles = roles
         ended = [
-            task
-            for task, (digest, role) in self._open.items()
-            if roles.role_of_digest.get(digest) != role
+            task for task, (digest, role) in self._open.items() if not roles.holds(digest, role)
         ]
         for task in ended:
             self._revoked.add(task)
@@ -271,6 +269,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self._writing: dict[tuple[str, int], set] = {}
         self._loop = loop
         self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
+        # One chunk's work at a time, chunks in arrival order, each turn in a loop iteration of
+        # its own: a call of another kind (ServerInfo, health, params) waits behind one chunk,
+        # not behind a chunk of every busy stream (asyncio.Lock wakes its waiters in order).
+        self._turn = asyncio.Lock()
         self._wakeups = {}
         for name, table in tables.items():
             self._wakeups[name] = wakeup = _Wakeup(loop)
@@ -348,7 +350,8 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                         )
                     self.pending_insert_bytes += size
                     try:
-                        yield await self._insert(table, request, open_episodes, context)
+                        async for response in self._insert(table, request, open_episodes, context):
+                            yield response
                     finally:
                         self.pending_insert_bytes -= size
             finally:
@@ -360,9 +363,10 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 if actor:
                     self.fleet.stream_closed(actor)
 
-    async def _insert(
-        self, table: Table, request, open_episodes: set, context
-    ) -> replay_pb2.InsertResponse:
+    async def _insert(self, table: Table, request, open_episodes: set, context):
+        """The answers to one chunk: a progress report each time the rate limiter admits some of
+        its items while it waits, then its own answer. The wait may last ``timeout_s`` without
+        an item admitted."""
         horizon = table.signature.horizon  # an episode's end brings its last horizon items
         if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + horizon:
             await context.abort(
@@ -376,26 +380,39 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         open_episodes.add(key)
         self._writing[key] = open_episodes
         try:
-            pending = table.begin_insert(
-                request.episode_id,
-                request.first_step,
-                request.steps,
-                {column.name: column.data for column in request.columns},
-                list(request.items),
-                end_of_episode=request.end_of_episode,
-                priorities=list(request.priorities) or None,
-            )
+            async with self._turn:  # the chunk's decoding and the items the limiter admits now
+                pending = table.begin_insert(
+                    request.episode_id,
+                    request.first_step,
+                    request.steps,
+                    {column.name: column.data for column in request.columns},
+                    list(request.items),
+                    end_of_episode=request.end_of_episode,
+                    priorities=list(request.priorities) or None,
+                )
+                if not table.limiter.closed:  # closed: _wait below says so
+                    table.advance(pending)
         except EpisodeLost:
             open_episodes.discard(key)
             self._writing.pop(key, None)
             table.end_episode(request.episode_id)  # what it holds stays; it takes no more
-            return replay_pb2.InsertResponse(request_id=request.request_id, episode_lost=True)
+            yield replay_pb2.InsertResponse(request_id=request.request_id, episode_lost=True)
+            return
         except (ChunkError, InvalidInsert) as error:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
         try:
-            if not pending.done:
-                ready = lambda: table.advance(pending)  # noqa: E731
-                await self._wait(table, ready, wait_limit(request.timeout_s), True)
+            reported = 0
+            while not pending.done:
+                if pending.created > reported:
+                    reported = pending.created
+                    yield replay_pb2.InsertResponse(
+                        request_id=request.request_id, items_inserted=reported, progress=True
+                    )
+
+                def admitted(before=pending.created) -> bool:  # all, or some since before
+                    return table.advance(pending) or pending.created > before
+
+                await self._wait(table, admitted, wait_limit(request.timeout_s), True)
         except DeadlineExceeded as error:
             await context.abort(
                 grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -408,7 +425,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         if request.end_of_episode:
             open_episodes.discard(key)
             self._writing.pop(key, None)
-        return replay_pb2.InsertResponse(
+        yield replay_pb2.InsertResponse(
             request_id=request.request_id, items_inserted=pending.created
         )
 

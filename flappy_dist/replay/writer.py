@@ -51,9 +51,12 @@ class Writer:
     ahead); at the end of an episode that terminated, its last items too (their windows repeat
     the last step and their terminal flag ends the return), while an episode cut short (a score
     limit, a stop) keeps its last horizon - 1 steps out, as they cannot be bootstrapped right.
-    At most ``max_in_flight`` chunks wait for the server's confirmation: the rate
-    limiter's backpressure reaches the caller as a wait (up to the writer's timeout) in
-    ``step``. ``name`` (an actor's) travels with the stream, so the server's fleet counts it.
+    The steps not yet admitted to the table (kept here or sent and waiting for the rate
+    limiter) are at most ``max_in_flight`` chunks' worth beyond a chunk per env: the server
+    reports each admission while a chunk waits, so the limiter's backpressure reaches the
+    caller as a wait in ``step`` of about one admitted item, never a chunk's burst (up to
+    the writer's timeout without an admission). ``name`` (an actor's) travels with the
+    stream, so the server's fleet counts it.
 
     Nothing is lost, nothing doubled: every chunk is kept until the server confirms it. If the
     server goes away (or restarts), the writer reconnects with backoff, for up to the writer's
@@ -99,6 +102,9 @@ class Writer:
         self._lock = threading.Condition()  # guards what the confirmation thread changes:
         self._unconfirmed: collections.deque = collections.deque()  # requests sent, in order
         self._lost: list = []  # requests answered episode_lost, in order
+        self._kept = 0  # steps held in self._episodes, not sent yet
+        self._unadmitted = 0  # items of the unconfirmed requests the table has not admitted
+        self._head_admitted = 0  # of them, those of the oldest request (progress reports)
         self._open_stream()
 
     def _open_stream(self) -> None:
@@ -115,7 +121,14 @@ class Writer:
         try:
             for response in call:
                 with self._lock:
-                    request = self._unconfirmed.popleft()  # answers come in request order
+                    if response.progress:  # of the oldest request: answers come in order
+                        self._unadmitted -= response.items_inserted - self._head_admitted
+                        self._head_admitted = response.items_inserted
+                        self._lock.notify_all()
+                        continue
+                    request = self._unconfirmed.popleft()
+                    self._unadmitted -= len(request.items) - self._head_admitted
+                    self._head_admitted = 0
                     self.items_confirmed += response.items_inserted
                     if response.episode_lost:
                         self._lost.append(request)
@@ -146,6 +159,9 @@ class Writer:
                 delay = min(2 * delay, 2.0)
         self._open_stream()
         self.reconnects += 1
+        with self._lock:  # the new stream starts every unconfirmed request afresh
+            self._unadmitted = sum(len(request.items) for request in self._unconfirmed)
+            self._head_admitted = 0
         for request in list(self._unconfirmed):  # the old stream's thread has ended
             self._requests.put(request)
             self.resent += 1
@@ -154,6 +170,7 @@ class Writer:
         if env in self._episodes:
             self.end_episode(env)
         self._episodes[env] = _Episode(next(self._episode_ids), [{STACKED: np.asarray(obs)}])
+        self._kept += 1
 
     def step(self, action, reward, terminal, next_obs, env: int = 0, priority=None) -> None:
         """One transition of env's episode; ``priority``: its item's (None: the table's
@@ -161,6 +178,14 @@ class Writer:
         episode = self._episodes.get(env)
         if episode is None:
             raise RuntimeError(f"step() before begin_episode() of env {env}: start one first")
+        if self._kept + self._unadmitted >= self._room():
+            self._wait_until(
+                lambda: self._kept + self._unadmitted < self._room(),
+                lambda: (
+                    f"replay server {self.client.address} admitted no item for "
+                    f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
+                ),
+            )
         given = priority is not None
         if episode.prioritized is None:
             episode.prioritized = given
@@ -172,6 +197,7 @@ class Writer:
         last["action"], last["reward"], last["terminal"] = action, reward, terminal
         episode.terminated = episode.terminated or bool(terminal)
         episode.steps.append({STACKED: np.asarray(next_obs)})
+        self._kept += 1
         if len(episode.steps) > self.chunk_length:
             self._send(episode, self.chunk_length, end=False)
 
@@ -188,8 +214,8 @@ class Writer:
 
     def _send(self, episode: _Episode, count: int, end: bool) -> None:
         """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
-        self._wait_until(
-            lambda: len(self._unconfirmed) < self._max_in_flight,
+        self._wait_until(  # a bound for chunks of few items; the room in step() comes first
+            lambda: len(self._unconfirmed) < 2 * (self._max_in_flight + len(self._episodes)),
             lambda: (
                 f"replay server {self.client.address} confirmed nothing for "
                 f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
@@ -222,11 +248,20 @@ class Writer:
         episode.next_step = stored
         episode.next_item = max(episode.next_item, items_end)
         episode.steps = episode.steps[count:]
+        self._kept -= count
         self._put(request)
+
+    def _room(self) -> int:
+        """How many steps may wait for admission: max_in_flight chunks, and a chunk (and the
+        step that awaits its action) per env, so that what the envs keep never fills it."""
+        return self._max_in_flight * self.chunk_length + len(self._episodes) * (
+            self.chunk_length + 1
+        )
 
     def _put(self, request) -> None:
         with self._lock:
             self._unconfirmed.append(request)
+            self._unadmitted += len(request.items)
         self._requests.put(request)
 
     def _begin_lost_episodes_anew(self) -> None:
