@@ -43,6 +43,7 @@ ALLOWED = {
     "Checkpoint": {"learner"},
     "Reset": {"learner"},
     "ServerInfo": {"learner", "viewer"},
+    "MutatePriorities": {"learner"},
 }
 # What the allowed calls of call() answer: OK, but for these two (a server without
 # --checkpoint-dir, a table it does not have)
@@ -145,6 +146,11 @@ def call(channel, method: str, token: str | None):
         ),
         "ServerInfo": lambda: stub.ServerInfo(
             replay_pb2.ServerInfoRequest(), metadata=metadata, timeout=10
+        ),
+        "MutatePriorities": lambda: stub.MutatePriorities(
+            replay_pb2.MutatePrioritiesRequest(table="experience", keys=[1 << 60], priorities=[1]),
+            metadata=metadata,
+            timeout=10,
         ),
     }
     try:
@@ -255,6 +261,62 @@ def test_a_removed_token_is_refused_and_its_open_stream_ended_without_a_restart(
     assert "tokens actor 0, learner 1, viewer 1 (before: actor 1, learner 1, viewer 1)" in log
     assert "1 removed or moved, 1 of their open calls ended" in log
     assert not any(token in log for token in tokens.values())
+
+
+def test_an_expired_token_is_refused_and_its_open_stream_ended(keys, tmp_path):
+    folder, tokens = keys
+    expires = int(time.time()) + 6  # whole seconds; the server starts and takes a chunk first
+    made = flappy_dist(
+        "token",
+        "new",
+        "--role",
+        "actor",
+        "--expires",
+        time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime(expires)),
+        "--auth-file",
+        str(tmp_path / "auth.yaml"),
+        "--out",
+        str(tmp_path / "actor.token"),
+    )
+    assert made.returncode == 0, made.stderr
+    assert re.search(r"- \{hash: sha256:[0-9a-f]{64}, expires: \d{4}-\d\d-\d\dT", made.stdout)
+    actor = (tmp_path / "actor.token").read_text().strip()
+    auth = yaml.safe_load((tmp_path / "auth.yaml").read_text())
+    auth["viewer"] = [token_hash(tokens["viewer"])]  # never expires
+    (tmp_path / "auth.yaml").write_text(yaml.safe_dump(auth))
+    server = ServerProcess(
+        tmp_path, 100, "{min_size_to_sample: 1}", "--auth-file", str(tmp_path / "auth.yaml")
+    )
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(server.process.stdout), daemon=True)
+    reader.start()
+    try:
+        channel = grpc.insecure_channel(server.address)
+        stub = replay_pb2_grpc.ReplayStub(channel)
+        held = queue.Queue()  # the actor's stream, open and idle after one chunk
+        held.put(chunk(1))
+        metadata = [("authorization", f"Bearer {actor}")]
+        stream = stub.InsertStream(iter(held.get, None), metadata=metadata, timeout=60)
+        assert next(stream).items_inserted == 2
+        assert time.time() < expires, "the server took too long to start for this test"
+        with pytest.raises(grpc.RpcError) as ended:
+            next(stream)  # ended by the server once the token expired
+        assert ended.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert "token revoked" in ended.value.details()
+        assert expires <= time.time() < expires + 5
+        code, details = call(channel, "GetParams", actor)
+        assert code == grpc.StatusCode.UNAUTHENTICATED and "the token expired at" in details
+        assert call(channel, "ServerInfo", tokens["viewer"])[0] == grpc.StatusCode.OK
+        channel.close()
+    finally:
+        assert server.stop() == 0
+    log = "".join(lines)
+    assert "tokens expired: 1 of their open calls ended" in log and actor not in log
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"actor:\n  - {{hash: {token_hash(actor)}, expires: soon}}\n")
+    refused = flappy_dist("server", "--config", "tests/tiny.yaml", "--auth-file", str(bad))
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "expires must be a date or time like 2027-01-31T00:00:00Z" in refused.stderr
 
 
 def test_refusals_are_logged_with_the_peer_and_never_the_token(keys, tmp_path):

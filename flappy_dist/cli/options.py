@@ -2,6 +2,7 @@
 the error that ends a command."""
 
 import argparse
+import datetime
 import math
 import os
 import pathlib
@@ -46,6 +47,22 @@ def nonnegative_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def expiry(text: str) -> datetime.datetime:
+    """A time to come, from an ISO date or time (UTC unless it names a zone)."""
+    try:
+        value = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected an ISO date or time like 2027-01-31 or 2027-01-31T12:00:00+01:00, "
+            f"got {text!r}"
+        ) from None
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=datetime.timezone.utc)
+    if value.timestamp() <= time.time():
+        raise argparse.ArgumentTypeError(f"{text} is past: give a time to come")
     return value
 
 

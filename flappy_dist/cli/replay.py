@@ -12,6 +12,7 @@ from flappy_dist.cli.options import (
     add_json_argument,
     add_server_arguments,
     client_security,
+    expiry,
     port_number,
     positive_int,
 )
@@ -253,12 +254,13 @@ def add_stats_parser(roles, name: str):
 
 
 def new_token(args) -> int:
-    from flappy_dist.replay.auth import AuthError, add_token, new_token, token_hash
+    from flappy_dist.replay.auth import AuthError, add_token, auth_entry, new_token, token_hash
 
     token = new_token()
+    entry = auth_entry(token_hash(token), args.expires)
     try:
         if args.auth_file:
-            add_token(args.auth_file, args.role, token_hash(token))
+            add_token(args.auth_file, args.role, entry)
         if args.out:
             fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(fd, "w") as f:
@@ -273,6 +275,8 @@ def new_token(args) -> int:
     else:
         print(f"wrote the {args.role} token to {args.out} (mode 600)")
     line = f"  - {token_hash(token)}"
+    if args.expires:
+        line = f"  - {{hash: {token_hash(token)}, expires: {entry['expires']:%Y-%m-%dT%H:%M:%SZ}}}"
     if args.auth_file:
         print(f"added under {args.role}: in {args.auth_file}:\n{line}")
     else:
@@ -294,6 +298,14 @@ def add_token_parser(roles, name: str):
     token.add_argument("--out", metavar="FILE", help="write the token to FILE (mode 600)")
     token.add_argument(
         "--auth-file", metavar="FILE", help="also add its hash to this auth file (made if new)"
+    )
+    token.add_argument(
+        "--expires",
+        metavar="WHEN",
+        type=expiry,
+        help="the token is refused from WHEN on, an ISO date or time (2027-01-31, "
+        "2027-01-31T12:00:00+01:00; UTC unless it names a zone), and its open calls end "
+        "(default: it never expires)",
     )
     return token
 

@@ -216,11 +216,14 @@ class ReplayServer:
             self._loop.call_soon_threadsafe(self._reload_auth)
 
     async def _watch_auth_file(self) -> None:
-        """Read the auth file again whenever it changes (looked at every AUTH_POLL_S)."""
+        """Read the auth file again whenever it changes, and end the open calls of tokens
+        that expired (looked at every AUTH_POLL_S)."""
         while True:
             await asyncio.sleep(AUTH_POLL_S)
             if _file_state(self.auth_file) != self._auth_seen:
                 self._reload_auth()
+            elif ended := self.interceptor.replace(self.interceptor.roles):
+                self.log(f"tokens expired: {ended} of their open calls ended")
 
     def _reload_auth(self) -> None:
         """Put the auth file's tokens in force, ending removed tokens' open calls; a file that

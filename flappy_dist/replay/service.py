@@ -162,8 +162,8 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         self._revoked: set[asyncio.Task] = set()
 
     def replace(self, roles: Roles) -> int:
-        """Put ``roles`` in force; end the open calls whose token they lack or give another
-        role. Returns how many calls it ended. Runs on the server's loop."""
+        """Put ``roles`` in force; end the open calls whose token they lack, give another
+        role, or that has expired. Returns how many calls it ended. Runs on the server's loop."""
         self.roles = roles
         ended = [
             task for task, (digest, role) in self._open.items() if not roles.holds(digest, role)
