@@ -38,11 +38,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@
 
-test: install          ## every test, slow ones included (what CI runs)
-	$(PY) -m pytest -q
+# Tests run in TEST_JOBS processes at once (pytest-xdist; 0: one process, in file order).
+TEST_JOBS ?= 3
+test: install          ## every test, slow ones included (what CI runs), TEST_JOBS at once
+	$(PY) -m pytest -q -n $(TEST_JOBS)
 
 test-fast: install     ## skip the tests marked slow
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(TEST_JOBS) -m "not slow"
 
 FUZZ_EXAMPLES ?= 3000
 fuzz: install          ## the replay server's fuzz test on FUZZ_EXAMPLES new random requests (make test: 300 fixed ones)

@@ -11,11 +11,13 @@ import sys
 import threading
 import time
 
+import grpc
 import numpy as np
 import pytest
 from replay_helpers import ServerProcess, free_port, running, step_obs, wait_until
 
 from flappy_dist.config import replay_config
+from flappy_dist.proto import replay_pb2
 from flappy_dist.replay import audit
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.sampler import Sampler
@@ -75,10 +77,10 @@ def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path
         link.wait()
         assert wait_until(lambda: direct.server_info().limits.episodes_awaiting_writer == 1)
         link = proxy(port, server.address)
-        sampler = Sampler(direct, "experience", batch_size=1, timeout=30)
-        while not done.is_set():  # sampling lets the limiter admit the rest
-            sampler.next()
-        sampler.close()
+        one = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1, timeout_s=1)
+        while not done.wait(0.01):  # sampling lets the limiter admit the rest; past the last
+            with contextlib.suppress(grpc.RpcError):  # item a sample waits in vain (1 s)
+                list(direct.stub.SampleStream(one, timeout=5))
         player.join(5)
         (info,) = direct.server_info().tables
         assert writer.reconnects >= 1 and writer.resent >= 1 and writer.episodes_lost == 0

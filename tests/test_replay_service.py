@@ -265,51 +265,114 @@ def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_
         assert server.stop() == 0
 
 
+# spi 1, min_size 1, error_buffer 10: 11 items go in, then one per item sampled.
+RATIONED = "{samples_per_insert: 1, min_size_to_sample: 1, error_buffer: 10}"
+ONE_ITEM = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1)
+
+
+@contextlib.contextmanager
+def rationed_writers(tmp_path, play, count=1):
+    """``count`` writers (chunks of 16 steps, max_in_flight 2), one stream each, held by
+    RATIONED, each running ``play(writer, steps)`` in a thread of its own until the limiter
+    holds them all; yields (client, the steps each took)."""
+    server = ServerProcess(tmp_path, 1000, RATIONED)
+    stop, taken, players = threading.Event(), [[] for _ in range(count)], []
+    client = ReplayClient(server.address, timeout=30)
+    try:
+        for steps in taken:
+            writer = Writer(client, "experience", chunk_length=16, max_in_flight=2, cancel=stop)
+
+            def run(writer=writer, steps=steps):
+                with contextlib.suppress(WriterCancelled):
+                    play(writer, steps)
+
+            players.append(threading.Thread(target=run))
+            players[-1].start()
+
+        def held() -> bool:
+            before = sum(map(len, taken))
+            time.sleep(0.5)
+            waiting = table_info(client).waiting_inserts
+            return sum(map(len, taken)) == before and waiting == count
+
+        assert wait_until(held, timeout=30)
+        yield client, taken
+    finally:
+        stop.set()  # the players stop (WriterCancelled) before their channel closes
+        for player in players:
+            player.join(10)
+        client.close()
+        assert server.stop() == 0
+
+
+def one_episode(writer, steps):
+    writer.begin_episode(step_obs(0))
+    for k in range(1000):
+        writer.step(0, 0.0, False, step_obs(k + 1))
+        steps.append(k)
+
+
 def test_a_writer_the_limiter_rations_takes_a_step_per_admitted_item(tmp_path):
     """While a chunk waits, the server reports each admission, and each admitted item is room
     for one more step: a rationed actor moves a step at a time, never a chunk's burst."""
-    # spi 1, min_size 1, error_buffer 10: 11 items go in, then one per item sampled.
-    limiter = "{samples_per_insert: 1, min_size_to_sample: 1, error_buffer: 10}"
-    server = ServerProcess(tmp_path, 1000, limiter)
-    stop, steps = threading.Event(), []
-    try:
-        with ReplayClient(server.address, timeout=30) as client:
-            # room: 2 chunks of 16 steps and one of 17 for the env, kept or waiting
-            writer = Writer(client, "experience", chunk_length=16, max_in_flight=2, cancel=stop)
 
-            def play():
-                writer.begin_episode(step_obs(0))
-                with contextlib.suppress(WriterCancelled):
-                    for k in range(500):
-                        writer.step(0, 0.0, False, step_obs(k + 1))
-                        steps.append(k)
+    with rationed_writers(tmp_path, one_episode) as (client, (steps,)):
+        assert table_info(client).inserts == 11
+        # room: 2 chunks of 16 steps and one of 17 for the env, kept or waiting; so 49 kept or
+        # waiting (the first observation among them) and 11 admitted, and the first chunk's
+        # 16 steps make 15 items (its last step's window ends in chunk 2)
+        held_at = len(steps)
+        assert held_at == 49 + 11 - 1 + 1
+        for admitted in range(1, 41):  # a chunk is 16 items: two and a half of them
+            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+            assert wait_until(lambda a=admitted: len(steps) == held_at + a, timeout=5), (
+                admitted,
+                len(steps) - held_at,
+            )
+        assert table_info(client).inserts == 11 + 40
 
-            player = threading.Thread(target=play)
-            player.start()
 
-            def held() -> bool:
-                before = len(steps)
-                time.sleep(0.5)
-                return len(steps) == before and table_info(client).waiting_inserts == 1
+def test_a_rationed_writer_keeps_its_room_while_its_envs_begin_episodes_anew(tmp_path):
+    """Four envs whose episodes end every few steps, played as an actor plays them (an env
+    that ended begins anew at the next step of all): an env between two episodes keeps its
+    room, so the steps still follow the admitted items closely."""
 
-            assert wait_until(held, timeout=30)
-            assert table_info(client).inserts == 11
-            # 49 kept or waiting (the first observation among them) and 11 admitted, and the
-            # first chunk's 16 steps make 15 items (its last step's window ends in chunk 2)
-            held_at = len(steps)
-            assert held_at == 49 + 11 - 1 + 1
-            one = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1)
-            for admitted in range(1, 41):  # a chunk is 16 items: two and a half of them
-                assert len(list(client.stub.SampleStream(one, timeout=10))) == 1
-                assert wait_until(lambda a=admitted: len(steps) == held_at + a, timeout=5), (
-                    admitted,
-                    len(steps) - held_at,
-                )
-            assert table_info(client).inserts == 11 + 40
-    finally:
-        stop.set()
-        player.join(10)
-        assert server.stop() == 0
+    def play(writer, steps):
+        starting = [True] * 4
+        for k in range(1000):
+            for env in range(4):
+                if starting[env]:
+                    writer.begin_episode(step_obs(0), env=env)
+                    starting[env] = False
+                    continue
+                ends = (k + env) % 7 == 6
+                writer.step(0, 0.0, ends, step_obs(k + 1), env=env)
+                steps.append(k)
+                if ends:
+                    writer.end_episode(env)
+                    starting[env] = True
+
+    with rationed_writers(tmp_path, play) as (client, (steps,)):
+        idle = longest = 0  # admitted items in a row that gave no step
+        for _ in range(60):
+            before = len(steps)
+            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+            moved = wait_until(lambda b=before: len(steps) > b, timeout=0.5)
+            idle = 0 if moved else idle + 1
+            longest = max(longest, idle)
+        assert longest <= 2, longest  # an episode's end: its last items, and its new first
+
+
+def test_rationed_writers_take_turns_at_what_the_limiter_admits(tmp_path):
+    """Inserts waiting for the limiter are admitted in the order they came to wait: three
+    streams held at once share the admitted items evenly, none starved by a busier one."""
+    with rationed_writers(tmp_path, one_episode, count=3) as (client, taken):
+        before = [len(steps) for steps in taken]
+        for _ in range(60):
+            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+        assert wait_until(lambda: sum(map(len, taken)) - sum(before) == 60, timeout=5)
+        moved = [len(steps) - b for steps, b in zip(taken, before, strict=True)]
+        assert all(17 <= m <= 23 for m in moved), moved
 
 
 def test_a_server_that_is_not_there_is_named_after_the_timeout():

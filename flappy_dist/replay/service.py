@@ -14,6 +14,7 @@ limit, and ServerInfo answers whatever the streams are doing.
 """
 
 import asyncio
+import collections
 import concurrent.futures
 import contextlib
 import math
@@ -106,20 +107,26 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
 
 class _Wakeup:
     """Wakes the coroutines waiting on one table's rate limiter. The table calls ``notify``
-    from whichever thread changed it; the waiters live on the event loop."""
+    from whichever thread changed it; the waiters live on the event loop. Samples wait on
+    ``event``; inserts queue in ``inserts`` in the order they came, each on an event of its
+    own, and a change wakes only the oldest: it is admitted first."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop):
         self._loop = loop
         self.event = asyncio.Event()
         self.waiters = 0
+        self.inserts: collections.deque[asyncio.Event] = collections.deque()
 
     def notify(self) -> None:
         if self.waiters:
-            self._loop.call_soon_threadsafe(self._set)
+            self._loop.call_soon_threadsafe(self.wake)
 
-    def _set(self) -> None:
+    def wake(self) -> None:
+        """Wake the waiting samples and the oldest waiting insert; on the event loop."""
         self.event.set()
         self.event = asyncio.Event()
+        if self.inserts:
+            self.inserts[0].set()
 
 
 _HANDLERS = {
@@ -269,10 +276,6 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self._writing: dict[tuple[str, int], set] = {}
         self._loop = loop
         self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
-        # One chunk's work at a time, chunks in arrival order, each turn in a loop iteration of
-        # its own: a call of another kind (ServerInfo, health, params) waits behind one chunk,
-        # not behind a chunk of every busy stream (asyncio.Lock wakes its waiters in order).
-        self._turn = asyncio.Lock()
         self._wakeups = {}
         for name, table in tables.items():
             self._wakeups[name] = wakeup = _Wakeup(loop)
@@ -306,28 +309,48 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
     async def _wait(self, table: Table, ready, timeout: float, inserting: bool) -> None:
         """Await ``ready()``, a non-blocking attempt, until it succeeds: DeadlineExceeded after
         ``timeout`` s, Cancelled once the table closes. A client that goes away cancels the
-        handler's task, and with it this wait."""
+        handler's task, and with it this wait. Inserts take their turns in the order they came
+        to wait (only the oldest tries), so that a stream whose chunks keep coming cannot take
+        what the limiter admits from the others: a rationed fleet moves evenly."""
         limiter = table.limiter
         limiter.check_open(inserting)
-        if ready():
-            return
         wakeup = self._wakeups[table.config.name]
+        if not (inserting and wakeup.inserts) and ready():
+            return
+        turn = asyncio.Event() if inserting else None
+        if inserting:
+            wakeup.inserts.append(turn)
         deadline = self._loop.time() + timeout
         wakeup.waiters += 1
         try:
             with limiter.waiting(inserting):
                 while True:
-                    event = wakeup.event  # before trying: a change after the try sets it
-                    if ready():
+                    if inserting:
+                        event = turn
+                        event.clear()  # before trying: a change after the try sets it
+                        tries = wakeup.inserts[0] is turn
+                    else:
+                        event, tries = wakeup.event, True
+                    if tries and ready():
                         return
                     limiter.check_open(inserting)
                     remaining = deadline - self._loop.time()
                     if remaining <= 0:
                         raise limiter.timed_out(inserting, timeout)
-                    with contextlib.suppress(asyncio.TimeoutError):
-                        await asyncio.wait_for(event.wait(), remaining)
+                    # Not asyncio.wait_for: on Python < 3.12 it can swallow a cancellation that
+                    # comes as the event is set, and a gone client's wait would linger on.
+                    timer = self._loop.call_later(remaining, event.set)
+                    try:
+                        await event.wait()
+                    finally:
+                        timer.cancel()
         finally:
             wakeup.waiters -= 1
+            if inserting:
+                first = wakeup.inserts[0] is turn
+                wakeup.inserts.remove(turn)
+                if first and wakeup.inserts:  # the next one's turn, whatever ended this one
+                    wakeup.inserts[0].set()
 
     async def InsertStream(self, requests, context):
         actor = dict(context.invocation_metadata()).get(ACTOR_METADATA, "")
@@ -380,18 +403,15 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         open_episodes.add(key)
         self._writing[key] = open_episodes
         try:
-            async with self._turn:  # the chunk's decoding and the items the limiter admits now
-                pending = table.begin_insert(
-                    request.episode_id,
-                    request.first_step,
-                    request.steps,
-                    {column.name: column.data for column in request.columns},
-                    list(request.items),
-                    end_of_episode=request.end_of_episode,
-                    priorities=list(request.priorities) or None,
-                )
-                if not table.limiter.closed:  # closed: _wait below says so
-                    table.advance(pending)
+            pending = table.begin_insert(
+                request.episode_id,
+                request.first_step,
+                request.steps,
+                {column.name: column.data for column in request.columns},
+                list(request.items),
+                end_of_episode=request.end_of_episode,
+                priorities=list(request.priorities) or None,
+            )
         except EpisodeLost:
             open_episodes.discard(key)
             self._writing.pop(key, None)

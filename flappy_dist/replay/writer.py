@@ -103,6 +103,7 @@ class Writer:
         self._unconfirmed: collections.deque = collections.deque()  # requests sent, in order
         self._lost: list = []  # requests answered episode_lost, in order
         self._kept = 0  # steps held in self._episodes, not sent yet
+        self._envs = 0  # the most envs whose episodes were open at once
         self._unadmitted = 0  # items of the unconfirmed requests the table has not admitted
         self._head_admitted = 0  # of them, those of the oldest request (progress reports)
         self._open_stream()
@@ -214,8 +215,8 @@ class Writer:
 
     def _send(self, episode: _Episode, count: int, end: bool) -> None:
         """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
-        self._wait_until(  # a bound for chunks of few items; the room in step() comes first
-            lambda: len(self._unconfirmed) < 2 * (self._max_in_flight + len(self._episodes)),
+        self._wait_until(  # a bound for chunks without items; the room in step() comes first
+            lambda: len(self._unconfirmed) < self._room(),
             lambda: (
                 f"replay server {self.client.address} confirmed nothing for "
                 f"{self.timeout:g} s: the table's rate limiter is holding inserts back"
@@ -253,10 +254,10 @@ class Writer:
 
     def _room(self) -> int:
         """How many steps may wait for admission: max_in_flight chunks, and a chunk (and the
-        step that awaits its action) per env, so that what the envs keep never fills it."""
-        return self._max_in_flight * self.chunk_length + len(self._episodes) * (
-            self.chunk_length + 1
-        )
+        step that awaits its action) per env, so that what the envs keep never fills it. The
+        envs: the most that were open at once (an env between two episodes still counts)."""
+        self._envs = max(self._envs, len(self._episodes))
+        return (self._max_in_flight * self.chunk_length) + self._envs * (self.chunk_length + 1)
 
     def _put(self, request) -> None:
         with self._lock:
