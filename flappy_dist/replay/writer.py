@@ -172,6 +172,7 @@ class Writer:
             self.end_episode(env)
         self._episodes[env] = _Episode(next(self._episode_ids), [{STACKED: np.asarray(obs)}])
         self._kept += 1
+        self._envs = max(self._envs, len(self._episodes))
 
     def step(self, action, reward, terminal, next_obs, env: int = 0, priority=None) -> None:
         """One transition of env's episode; ``priority``: its item's (None: the table's
@@ -256,7 +257,6 @@ class Writer:
         """How many steps may wait for admission: max_in_flight chunks, and a chunk (and the
         step that awaits its action) per env, so that what the envs keep never fills it. The
         envs: the most that were open at once (an env between two episodes still counts)."""
-        self._envs = max(self._envs, len(self._episodes))
         return (self._max_in_flight * self.chunk_length) + self._envs * (self.chunk_length + 1)
 
     def _put(self, request) -> None:
