@@ -86,10 +86,10 @@ class Roles:
         self._expiry = {digest: expires for _, digest, expires in tokens}
         self.role_of_digest = {digest: role for role, digest, _ in tokens}
 
-    def holds(self, digest: str, role: str, now: float | None = None) -> bool:
+    def holds(self, digest: str, role: str) -> bool:
         """Is the token of ``digest`` one of ``role``'s, and not expired?"""
         expires = self._expiry.get(digest)
-        return self.role_of_digest.get(digest) == role and not _past(expires, now)
+        return self.role_of_digest.get(digest) == role and not _past(expires)
 
     def counts(self) -> str:
         """Tokens per role, as words for a log line (never a token or a hash); expired
@@ -172,8 +172,8 @@ class Roles:
         return Verdict(role, None, "", token_hash(token))
 
 
-def _past(expires: float | None, now: float | None = None) -> bool:
-    return expires is not None and (time.time() if now is None else now) >= expires
+def _past(expires: float | None) -> bool:
+    return expires is not None and time.time() >= expires
 
 
 def _entry(value) -> tuple[str, object] | None:
