@@ -168,8 +168,10 @@ class ReplayClient:
         else:
             self.channel = grpc.secure_channel(address, credentials, options=options)
         try:
-            grpc.channel_ready_future(self.channel).result(timeout=timeout)
+            ready = grpc.channel_ready_future(self.channel)
+            ready.result(timeout=timeout)
         except grpc.FutureTimeoutError:
+            ready.cancel()  # else its thread polls on, and raises once the channel closes
             self.channel.close()
             raise ReplayError(
                 f"no replay server answered at {address} within {timeout:g} s: "

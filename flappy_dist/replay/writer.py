@@ -149,9 +149,11 @@ class Writer:
         while True:
             try:
                 wait = min(delay, self._wait_slice(deadline))
-                grpc.channel_ready_future(self.client.channel).result(timeout=wait)
+                ready = grpc.channel_ready_future(self.client.channel)
+                ready.result(timeout=wait)
                 break
             except grpc.FutureTimeoutError:
+                ready.cancel()  # else its thread polls on, and raises once the channel closes
                 if time.monotonic() >= deadline:
                     raise ReplayError(
                         f"lost replay server {self.client.address} and could not reconnect "
