@@ -30,7 +30,7 @@ from replay_helpers import (
 
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
-from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.client import ReplayClient, connected
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.sampler import ProcessSampler, Sampler
 from flappy_dist.replay.writer import Writer, WriterCancelled
@@ -381,6 +381,15 @@ def test_a_server_that_is_not_there_is_named_after_the_timeout():
     with pytest.raises(ReplayError, match=f"no replay server answered at {address} within 0.5 s"):
         ReplayClient(address, timeout=0.5)
     assert 0.5 <= time.monotonic() - start < 3
+
+
+def test_a_wait_for_a_server_that_is_not_there_leaves_no_thread_behind():
+    """A thread left polling the channel raised 'Channel closed!' as a traceback in an actor that
+    gave up on a lost server and closed its channel."""
+    with grpc.insecure_channel(f"127.0.0.1:{free_port()}") as channel:
+        threads = threading.active_count()
+        assert not connected(channel, 0.3)
+        assert threading.active_count() == threads
 
 
 def test_health_check_serves(server):

@@ -10,6 +10,7 @@ import threading
 import time
 
 import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.protocol import (
@@ -32,6 +33,19 @@ CHANNEL_OPTIONS = [
     ("grpc.max_reconnect_backoff_ms", 2_000),
     ("grpc.http2.max_frame_size", 1 << 22),
 ]
+
+
+def connected(channel: grpc.Channel, timeout: float) -> bool:
+    """Whether ``channel`` reaches a server within ``timeout`` s: a health check that waits for
+    the connection. (grpc.channel_ready_future would leave a polling thread behind that raises
+    'Channel closed!' as a traceback once the channel closes.) Any answer, even an error from
+    the server, means it is there."""
+    request = health_pb2.HealthCheckRequest(service=SERVICE)
+    try:
+        health_pb2_grpc.HealthStub(channel).Check(request, timeout=timeout, wait_for_ready=True)
+    except grpc.RpcError as error:
+        return error.code() != grpc.StatusCode.DEADLINE_EXCEEDED
+    return True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,11 +181,7 @@ class ReplayClient:
             self.channel = grpc.insecure_channel(address, options=options)
         else:
             self.channel = grpc.secure_channel(address, credentials, options=options)
-        try:
-            ready = grpc.channel_ready_future(self.channel)
-            ready.result(timeout=timeout)
-        except grpc.FutureTimeoutError:
-            ready.cancel()  # else its thread polls on, and raises once the channel closes
+        if not connected(self.channel, timeout):
             self.channel.close()
             raise ReplayError(
                 f"no replay server answered at {address} within {timeout:g} s: "
@@ -199,8 +209,6 @@ class ReplayClient:
 
     def health(self) -> str:
         """The grpc.health.v1 status of the replay service (SERVING, NOT_SERVING, ...)."""
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-
         request = health_pb2.HealthCheckRequest(service=SERVICE)
         answer = self._call(health_pb2_grpc.HealthStub(self.channel).Check, request)
         return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)

@@ -17,6 +17,7 @@ import numpy as np
 
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
+from flappy_dist.replay.client import connected
 from flappy_dist.replay.protocol import ACTOR_METADATA, ReplayError, replay_error
 from flappy_dist.replay.spec import STACKED, TRANSITION
 
@@ -146,20 +147,13 @@ class Writer:
         self._call.cancel()
         deadline = time.monotonic() + self.timeout
         delay = 0.05
-        while True:
-            try:
-                wait = min(delay, self._wait_slice(deadline))
-                ready = grpc.channel_ready_future(self.client.channel)
-                ready.result(timeout=wait)
-                break
-            except grpc.FutureTimeoutError:
-                ready.cancel()  # else its thread polls on, and raises once the channel closes
-                if time.monotonic() >= deadline:
-                    raise ReplayError(
-                        f"lost replay server {self.client.address} and could not reconnect "
-                        f"within {self.timeout:g} s"
-                    ) from None
-                delay = min(2 * delay, 2.0)
+        while not connected(self.client.channel, min(delay, self._wait_slice(deadline))):
+            if time.monotonic() >= deadline:
+                raise ReplayError(
+                    f"lost replay server {self.client.address} and could not reconnect "
+                    f"within {self.timeout:g} s"
+                )
+            delay = min(2 * delay, 2.0)
         self._open_stream()
         self.reconnects += 1
         with self._lock:  # the new stream starts every unconfirmed request afresh
