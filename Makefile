@@ -65,11 +65,13 @@ run: install           ## server (on PORT), ACTORS actors and a learner here, fo
 	$(FD) run $(if $(RESUME),--resume $(RESUME),--config $(CONFIG)) --actors $(ACTORS) \
 	  --minutes $(MINUTES) --port $(PORT) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
-# ablate: every variant of VARIANTS x SEEDS trained MINUTES each, one after another, then compared
+# ablate: every variant of VARIANTS x SEEDS trained MINUTES each (or STEPS learner updates),
+# one after another, then compared
 VARIANTS   ?= configs/ablations/cpu.yaml
 SEEDS      ?= 1
-ablate: install        ## VARIANTS (configs/ablations/cpu.yaml) x SEEDS, MINUTES each: a table of pipes per crash
-	$(FD) ablate --config $(CONFIG) --variants $(VARIANTS) --seeds $(SEEDS) --minutes $(MINUTES) \
+ablate: install        ## VARIANTS (configs/ablations/cpu.yaml) x SEEDS, MINUTES (or STEPS updates) each: a table of pipes per crash
+	$(FD) ablate --config $(CONFIG) --variants $(VARIANTS) --seeds $(SEEDS) \
+	  $(if $(STEPS),--train-steps $(STEPS),--minutes $(MINUTES)) \
 	  $(if $(RUN_DIR),--out $(RUN_DIR))
 
 server: install        ## the replay server on HOST:PORT

@@ -1,6 +1,6 @@
 """``flappy-dist ablate``: named variants of a config (each a list of ``--set``s) x seeds, each
-trained by ``flappy-dist run`` for the same minutes, one run after another on this machine,
-then each run's last checkpoint evaluated on the same fixed step budget.
+trained by ``flappy-dist run`` for the same budget (minutes, or learner updates), one run after
+another on this machine, then each run's last checkpoint evaluated on the same fixed step budget.
 
 Every run lands in OUT/<variant>-s<seed>/ (a whole run directory: curve.csv, logs, ...). The
 result, printed as a table and written to OUT/ablation.json, has per run: pipes per crash and
@@ -12,6 +12,7 @@ seeds (EVAL_SEED on) are not those of the in-run evaluations nor of docs/results
 """
 
 import csv
+import dataclasses
 import json
 import math
 import pathlib
@@ -24,8 +25,37 @@ from flappy_dist.learner import load_checkpoint, newest_checkpoint
 EVAL_SEED = 2_000_000
 EVAL_ENVS = 16
 SCORE_LIMIT = 1000
-RUN_MARGIN_S = 900  # past a variant's minutes: its safety deadline, its last evaluation
+RUN_MARGIN_S = 900  # past a variant's budget: its safety deadline, its last evaluation
+SLOWEST_UPDATES_PER_S = 5  # a budget of updates must be done at this pace, or the run is killed
 EVAL_TIMEOUT_S = 1800
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Each run's training budget: minutes, or learner updates (train_steps)."""
+
+    minutes: float | None = None
+    train_steps: int | None = None
+
+    def __post_init__(self):
+        if (self.minutes is None) == (self.train_steps is None):
+            raise ValueError("a budget is minutes or train_steps, one of them")
+
+    def run_arguments(self) -> list[str]:
+        if self.minutes is not None:
+            return ["--minutes", f"{self.minutes:g}"]
+        return ["--train-steps", str(self.train_steps)]
+
+    def deadline_s(self) -> float:
+        """How long a run may take before it is killed."""
+        if self.minutes is not None:
+            return 60 * self.minutes + RUN_MARGIN_S
+        return self.train_steps / SLOWEST_UPDATES_PER_S + RUN_MARGIN_S
+
+    def __str__(self) -> str:
+        if self.minutes is not None:
+            return f"{self.minutes:g} minutes"
+        return f"{self.train_steps:,} updates"
 
 
 def read_variants(path: pathlib.Path) -> dict[str, list[str]]:
@@ -56,22 +86,22 @@ def run_dir_name(variant: str, seed: int) -> str:
     return f"{variant}-s{seed}"
 
 
-def train(config: str, sets: list[str], seed: int, minutes: float, run_dir, eval_every, log):
+def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval_every, log):
     """One ``flappy-dist run`` of the variant; its exit code."""
     command = ["run", "--config", config, "--port", "0"]
     for assignment in [*sets, f"learner.seed={seed}"]:
         command += ["--set", assignment]
-    command += ["--seed", str(seed), "--minutes", f"{minutes:g}", "--run-dir", str(run_dir)]
+    command += ["--seed", str(seed), *budget.run_arguments(), "--run-dir", str(run_dir)]
     command += ["--eval-every-minutes", f"{eval_every:g}", "--eval-steps", "20000"]
     log(f"ablate: {' '.join(command)}")
     with open(run_dir.parent / f"{run_dir.name}.out", "w") as out:
         process = children.start(command, stdout=out, stderr=subprocess.STDOUT)
         try:  # a run ends itself (its budget, a safety deadline, its last evaluation)
-            return process.wait(60 * minutes + RUN_MARGIN_S)
+            return process.wait(budget.deadline_s())
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
-            log(f"ablate: {run_dir.name} ran {RUN_MARGIN_S} s past its budget: killed")
+            log(f"ablate: {run_dir.name} ran {budget.deadline_s():.0f} s: killed")
             return 1
 
 
@@ -109,6 +139,7 @@ def measure(run_dir: pathlib.Path, result: dict) -> dict:
         "mean_score": result["mean_score"],
         "median_score": result["median_score"],
         "train_steps": state["step"],
+        "train_minutes": state.get("trained_s", 0.0) / 60,
         "updates_per_s": state["step"] / max(state.get("trained_s", 0.0), 1e-9),
         "env_steps": int(last["env_steps"]) if last else None,
         "env_steps_per_s": int(last["env_steps"]) / float(last["wall_s"]) if last else None,
@@ -120,7 +151,7 @@ def ablate(
     config: str,
     variants: dict[str, list[str]],
     seeds: list[int],
-    minutes: float,
+    budget: Budget,
     out: pathlib.Path,
     eval_steps: int,
     eval_every: float,
@@ -133,8 +164,8 @@ def ablate(
     for name, sets in variants.items():
         for seed in seeds:
             run_dir = out / run_dir_name(name, seed)
-            log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {minutes:g} minutes")
-            code = train(config, sets, seed, minutes, run_dir, eval_every, log)
+            log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {budget}")
+            code = train(config, sets, seed, budget, run_dir, eval_every, log)
             row = {"variant": name, "sets": sets, "seed": seed, "run_dir": str(run_dir)}
             checkpoint = newest_checkpoint(run_dir / "checkpoints")
             if code != 0 or checkpoint is None:
@@ -144,15 +175,16 @@ def ablate(
                 row.update(measure(run_dir, evaluate(checkpoint, eval_steps)))
                 log(f"ablate: {name}, seed {seed}: {format_row(row)}")
             rows.append(row)
-            write(out, config, minutes, eval_steps, rows)
+            write(out, config, budget, eval_steps, rows)
     log(f"ablate: {total} runs in {(time.monotonic() - started) / 60:.0f} minutes")
     return rows
 
 
-def write(out: pathlib.Path, config: str, minutes: float, eval_steps: int, rows) -> None:
+def write(out: pathlib.Path, config: str, budget: Budget, eval_steps: int, rows) -> None:
     result = {
         "config": config,
-        "minutes": minutes,
+        "minutes": budget.minutes,
+        "train_steps": budget.train_steps,
         "eval": {"steps": eval_steps, "envs": EVAL_ENVS, "seed": EVAL_SEED, "limit": SCORE_LIMIT},
         "runs": rows,
     }
@@ -180,19 +212,20 @@ def format_row(row: dict) -> str:
 def table(rows: list[dict]) -> str:
     """The runs as a Markdown table."""
     lines = [
-        "| variant | seed | pipes per crash (95 %) | mean | median | updates/s | env steps/s "
-        "| first pipe (min) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| variant | seed | pipes per crash (95 %) | mean | median | updates in minutes "
+        "| updates/s | env steps/s | first pipe (min) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['variant']} | {r['seed']} | {r['error']} | | | | | |")
+            lines.append(f"| {r['variant']} | {r['seed']} | {r['error']} | | | | | | |")
             continue
         low, high = r["pipes_per_crash_95"]
         lines.append(
             f"| {r['variant']} | {r['seed']} | {_number(r['pipes_per_crash'], ',.1f')} "
             f"({_number(low, ',.0f')}-{_number(high, ',.0f')}) | {_number(r['mean_score'], '.1f')} "
-            f"| {_number(r['median_score'], 'g')} | {r['updates_per_s']:.1f} "
+            f"| {_number(r['median_score'], 'g')} "
+            f"| {r['train_steps']:,} in {r['train_minutes']:.1f} | {r['updates_per_s']:.1f} "
             f"| {_number(r['env_steps_per_s'], ',.0f')} "
             f"| {_number(r['minutes_to_first_pipe'], '.0f')} |"
         )

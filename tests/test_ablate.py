@@ -17,7 +17,7 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variants", str(variants), "--seeds", "3"]
-        + ["--minutes", "0.1", "--eval-steps", "2000"]
+        + ["--train-steps", "60", "--eval-steps", "2000"]
         + ["--eval-every-minutes", "0.05", "--out", str(out)],
         capture_output=True,
         text=True,
@@ -30,11 +30,14 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     for run in runs:
         assert "error" not in run, run
         assert run["crashes"] > 0  # 125 steps of each of 16 envs: a bird this new crashes
+        assert run["train_steps"] == 60  # the budget in updates reached the run
         assert run["updates_per_s"] > 0 and run["env_steps_per_s"] > 0
         config = (out / f"{run['variant']}-s{run['seed']}" / "config.yaml").read_text()
         assert f"seed: {run['seed']}" in config
     assert "n_step: 3" in (out / "three-step-s3" / "config.yaml").read_text()
-    assert "| three-step | 3 |" in done.stdout and (out / "ablation.png").is_file()
+    assert result["train_steps"] == 60 and result["minutes"] is None
+    assert "| three-step | 3 |" in done.stdout and "| 60 in " in done.stdout
+    assert (out / "ablation.png").is_file()
     again = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variant", "base", "--seeds", "3", "--out", str(out)],

@@ -12,6 +12,9 @@ from flappy_dist.cli.options import (
     positive_int,
     time_stamped_run_dir,
 )
+from flappy_dist.cli.training import add_budget_arguments
+
+DEFAULT_ABLATE_MINUTES = 10.0
 
 
 def run_ablate(args) -> int:
@@ -45,11 +48,13 @@ def run_ablate(args) -> int:
     taken = [n for n in variants for s in args.seeds if (out / ablate.run_dir_name(n, s)).exists()]
     if taken:
         raise CommandError(f"{out} already holds runs {taken}: give a fresh --out", 2)
+    if args.train_steps is None and args.minutes is None:
+        args.minutes = DEFAULT_ABLATE_MINUTES
     rows = ablate.ablate(
         args.config,
         variants,
         args.seeds,
-        args.minutes,
+        ablate.Budget(args.minutes, args.train_steps),
         out,
         args.eval_steps,
         args.eval_every_minutes,
@@ -66,10 +71,11 @@ def run_ablate(args) -> int:
 def add_ablate_parser(roles, name: str):
     ablation = roles.add_parser(
         name,
-        help="train named variants of a config x seeds for the same minutes, one after "
+        help="train named variants of a config x seeds for the same budget, one after "
         "another, and compare their last checkpoints on one step budget",
         description="Each variant is a list of --set overrides of --config. Every variant x "
-        "seed is a `flappy-dist run` of --minutes into OUT/VARIANT-sSEED, then its last "
+        "seed is a `flappy-dist run` of --minutes (or --train-steps) into OUT/VARIANT-sSEED, "
+        "then its last "
         "checkpoint plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
         "Prints a table (pipes per crash with its 95% interval, mean, median, updates/s, env "
         "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
@@ -96,12 +102,7 @@ def add_ablate_parser(roles, name: str):
         default=[1],
         help="seeds of every variant: learner.seed and the actors' games (default 1)",
     )
-    ablation.add_argument(
-        "--minutes",
-        type=positive_float,
-        default=10.0,
-        help="training minutes of each run (default 10)",
-    )
+    add_budget_arguments(ablation, default=f"{DEFAULT_ABLATE_MINUTES:g} minutes")
     ablation.add_argument(
         "--eval-steps",
         type=positive_int,

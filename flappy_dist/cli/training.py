@@ -58,21 +58,21 @@ def add_actor_parser(roles, name: str):
     return actor
 
 
-def add_budget_arguments(parser) -> None:
+def add_budget_arguments(parser, default: str = "the config's budget") -> None:
     """--train-steps N or --minutes M: the learner's budget, which its schedules span."""
     budget = parser.add_mutually_exclusive_group()
     budget.add_argument(
         "--train-steps",
         type=positive_int,
         help="train for this many learner updates, the learning rate's cosine spanning them "
-        "(sets learner.train_steps=N, learner.train_minutes=null; default: the config's budget)",
+        f"(sets learner.train_steps=N, learner.train_minutes=null; default: {default})",
     )
     budget.add_argument(
         "--minutes",
         type=positive_float,
         help="train for this many minutes, whatever the machine's speed: the learning rate's "
         "cosine spans them (sets learner.train_minutes=M, learner.train_steps=null; default: "
-        "the config's budget)",
+        f"{default})",
     )
 
 
