@@ -44,6 +44,7 @@ ALLOWED = {
     "Reset": {"learner"},
     "ServerInfo": {"learner", "viewer"},
     "MutatePriorities": {"learner"},
+    "MutatePrioritiesStream": {"learner"},
 }
 # What the allowed calls of call() answer: OK, but for these two (a server without
 # --checkpoint-dir, a table it does not have)
@@ -151,6 +152,19 @@ def call(channel, method: str, token: str | None):
             replay_pb2.MutatePrioritiesRequest(table="experience", keys=[1 << 60], priorities=[1]),
             metadata=metadata,
             timeout=10,
+        ),
+        "MutatePrioritiesStream": lambda: list(
+            stub.MutatePrioritiesStream(
+                iter(
+                    [
+                        replay_pb2.MutatePrioritiesRequest(
+                            table="experience", keys=[1 << 60], priorities=[1]
+                        )
+                    ]
+                ),
+                metadata=metadata,
+                timeout=10,
+            )
         ),
     }
     try:

@@ -11,6 +11,7 @@ from replay_helpers import ServerProcess, step_obs
 from test_table import SIGNATURE, columns, steps_of
 
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import Sampler
@@ -223,6 +224,31 @@ def test_the_trees_agree_with_a_brute_force_reading():
     assert set(np.unique(picked)) <= set(np.flatnonzero(weights))
 
 
+def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
+    """On a table of items 0-8 (keys 0-8): MutatePrioritiesStream's answers come one per
+    request, in order, with the counts MutatePriorities gives; a refused request ends the
+    stream with its message."""
+    with ReplayClient(address) as client:
+        with PriorityStream(client, "experience", window=2) as stream:
+            for key in range(9):  # more requests than the window: sends wait for answers
+                stream.send({key: float(key)})
+            stream.send({99: 1.0}, deletes=[8, 98])
+            stream.flush()
+            assert (stream.updated, stream.deleted, stream.unknown) == (9, 1, 2)
+            assert stream.unanswered_keys == 0
+        sampler = Sampler(client, "experience", batch_size=2000)
+        batch = {name: t.numpy() for name, t in sampler.next().items()}
+        sampler.close()
+        assert set(batch["key"]) <= set(range(1, 8))  # item 0: priority 0, item 8: deleted
+        np.testing.assert_array_equal(batch["priority"], batch["key"])
+        np.testing.assert_allclose(batch["probability"], batch["key"] / 28.0)
+        stream = PriorityStream(client, "experience")
+        stream.send({1: float("inf")})
+        with pytest.raises(ReplayError, match="finite numbers >= 0"):
+            stream.flush()
+        stream.close()
+
+
 def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):
     server = ServerProcess(
         tmp_path, 1000, selection="\n      sampler: prioritized\n      priority_exponent: 1"
@@ -259,6 +285,7 @@ def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):
             with pytest.raises(ReplayError, match="no table 'nope'"):
                 client.mutate_priorities("nope", {1: 1.0})
             sampler.close()
+        assert_the_stream_sets_what_unary_calls_do(server.address)
         with pytest.raises(ValueError, match="every step of an episode a priority, or none"):
             with ReplayClient(server.address) as client:
                 writer = Writer(client, "experience")

@@ -19,10 +19,13 @@ def proc_cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def priority_updates_for(seconds: float, keys, keys_per_call: int, mutate) -> dict:
-    """Time ``mutate(updates)`` for ``seconds``: 64 prepared calls of ``keys_per_call`` of
-    ``keys`` (ints) each, random priorities in [0.1, 1.1), cycled; the same calls (seed 0)
-    for ours and for the Reverb peer. Returns {"updates", "seconds"}."""
+def priority_updates_for(
+    seconds: float, keys, keys_per_call: int, mutate, finish=lambda: None
+) -> dict:
+    """Time ``mutate(updates)`` for ``seconds``, then ``finish()`` (a stream's wait for its last
+    answers): 64 prepared calls of ``keys_per_call`` of ``keys`` (ints) each, random
+    priorities in [0.1, 1.1), cycled; the same calls (seed 0) for ours and for the Reverb peer.
+    Returns {"updates", "seconds"}."""
     rng = random.Random(0)
     calls = [
         {key: 0.1 + rng.random() for key in rng.sample(keys, keys_per_call)} for _ in range(64)
@@ -31,4 +34,5 @@ def priority_updates_for(seconds: float, keys, keys_per_call: int, mutate) -> di
     while time.perf_counter() - start < seconds:
         mutate(calls[done % len(calls)])
         done += 1
+    finish()
     return {"updates": done * keys_per_call, "seconds": time.perf_counter() - start}

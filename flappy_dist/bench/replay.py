@@ -152,23 +152,29 @@ def sample_for(address: str, seconds: float, batch_size: int, results, security=
 
 
 def update_for(address: str, seconds: float, keys_per_call: int, results, security=None):
-    """Priority updater process: MutatePriorities calls of ``keys_per_call`` keys of sampled
-    items, random priorities, for ``seconds``; reports priority updates per second."""
+    """Priority updater process: requests of ``keys_per_call`` keys of sampled items, random
+    priorities, for ``seconds`` each way: on a MutatePrioritiesStream (the learner's way), then
+    as unary MutatePriorities calls; reports priority updates per second of each."""
     children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
+    from flappy_dist.replay.priority_stream import PriorityStream
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
         sampler = Sampler(client, "experience", 2048, prefetch=1)
         keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(8)]))
         sampler.close()
-        timed = priority_updates_for(
+        with PriorityStream(client, "experience") as stream:
+            streamed = priority_updates_for(
+                seconds, keys.tolist(), keys_per_call, stream.send, stream.flush
+            )
+        unary = priority_updates_for(
             seconds,
             keys.tolist(),
             keys_per_call,
             lambda updates: client.mutate_priorities("experience", updates),
         )
-    results.put(timed)
+    results.put({"streamed": streamed, "unary": unary})
 
 
 def measure(
@@ -202,10 +208,17 @@ def measure(
                     args=(address, sample_seconds, UPDATE_KEYS, results, security),
                 )
                 updater.start()
-                updated = results.get(timeout=600)
+                updated = {
+                    way: timed["updates"] / timed["seconds"]
+                    for way, timed in results.get(timeout=600).items()
+                }
                 updater.join()
-                rate = updated["updates"] / updated["seconds"]
-                print(f"  {rate:,.0f} priority updates/s", file=log, flush=True)
+                print(
+                    f"  {updated['streamed']:,.0f} priority updates/s on a stream, "
+                    f"{updated['unary']:,.0f} in unary calls",
+                    file=log,
+                    flush=True,
+                )
             cpu_sampling = proc_cpu_seconds(server.pid)
             print("  sampling ...", file=log, flush=True)
             reader = ctx.Process(
@@ -263,7 +276,10 @@ def measure(
         "chunk_length": chunk_length,
         "sampler": sampler,
         **(
-            {"priority_updates_per_s": round(updated["updates"] / updated["seconds"])}
+            {
+                "priority_updates_per_s": round(updated["streamed"]),
+                "priority_updates_unary_per_s": round(updated["unary"]),
+            }
             if updated
             else {}
         ),
@@ -367,4 +383,7 @@ def run(
 def format_table(result: dict) -> str:
     if "flappy_dist" in result:
         return "\n\n".join(f"{name}:\n{format_table(part)}" for name, part in result.items())
-    return "\n".join(f"{key:28s} {value:>14,}" for key, value in result.items())
+    return "\n".join(
+        f"{key:28s} {value:>14}" if isinstance(value, str) else f"{key:28s} {value:>14,}"
+        for key, value in result.items()
+    )

@@ -79,6 +79,11 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
                 _registered_method=True)
+        self.MutatePrioritiesStream = channel.stream_stream(
+                '/flappy_dist.v1.Replay/MutatePrioritiesStream',
+                request_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
+                response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
+                _registered_method=True)
 
 
 class ReplayServicer:
@@ -147,6 +152,14 @@ class ReplayServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def MutatePrioritiesStream(self, request_iterator, context):
+        """The same as a stream: one answer per request, in order, so that a learner sends its
+        updates without waiting for each answer. A refused request ends the stream.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ReplayServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -192,6 +205,11 @@ def add_ReplayServicer_to_server(servicer, server):
             ),
             'MutatePriorities': grpc.unary_unary_rpc_method_handler(
                     servicer.MutatePriorities,
+                    request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.FromString,
+                    response_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.SerializeToString,
+            ),
+            'MutatePrioritiesStream': grpc.stream_stream_rpc_method_handler(
+                    servicer.MutatePrioritiesStream,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.SerializeToString,
             ),
@@ -437,6 +455,33 @@ class Replay:
             request,
             target,
             '/flappy_dist.v1.Replay/MutatePriorities',
+            flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
+            flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def MutatePrioritiesStream(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/flappy_dist.v1.Replay/MutatePrioritiesStream',
             flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesRequest.SerializeToString,
             flappy__dist_dot_proto_dot_replay__pb2.MutatePrioritiesResponse.FromString,
             options,

@@ -33,7 +33,18 @@ from flappy_dist.replay.protocol import HEALTH_SERVICE, SERVICE, TOKEN_METADATA
 
 VIEWER = {"ServerInfo"}
 ACTOR = {"InsertStream", "GetParams", "ReportEpisodes"}
-LEARNER = ACTOR | VIEWER | {"SampleStream", "SetParams", "Checkpoint", "Reset", "MutatePriorities"}
+LEARNER = (
+    ACTOR
+    | VIEWER
+    | {
+        "SampleStream",
+        "SetParams",
+        "Checkpoint",
+        "Reset",
+        "MutatePriorities",
+        "MutatePrioritiesStream",
+    }
+)
 ROLES = {"actor": ACTOR, "learner": LEARNER, "viewer": VIEWER}
 PREFIX = "sha256:"
 

@@ -22,6 +22,7 @@ import torch.multiprocessing
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.codebook import ESCAPE, CodedBatch
 from flappy_dist.replay.decode import codebook_tensor, decode_windows, to_device
+from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError, from_tensor, replay_error
 from flappy_dist.replay.spec import NEXT_STACKED, STACKED
 
@@ -140,16 +141,17 @@ class Sampler:
 
 
 class PriorityUpdates:
-    """Priorities sent back to the server (MutatePriorities) by a thread of their own, so that
-    the learner never waits for it: what comes while a call is under way goes in the next one
-    (a key's newest priority wins). A call that fails is counted (``failed``, in keys) and its
-    priorities dropped: the items keep their old ones."""
+    """Priorities sent back to the server (MutatePrioritiesStream) by a thread of their own, so
+    that the learner never waits for it: what comes while the stream's window is full goes in
+    the next request (a key's newest priority wins). Keys whose stream broke before their
+    answer are counted (``failed``) and dropped: the items keep their old priorities; the next
+    update opens a new stream."""
 
     def __init__(self, client, table: str):
         self.client, self.table = client, table
-        self.sent = self.failed = 0
+        self.sent = self.failed = 0  # keys
         self._pending: dict[int, float] = {}
-        self._closed = False
+        self._closed, self._stop_timeout = False, CHILD_STOP_S
         self._lock = threading.Condition()
         self._thread = threading.Thread(target=self._send, daemon=True, name="priorities")
         self._thread.start()
@@ -161,25 +163,40 @@ class PriorityUpdates:
             self._lock.notify()
 
     def _send(self) -> None:
+        stream = None
         while True:
             with self._lock:
                 while not self._pending and not self._closed:
                     self._lock.wait()
-                if not self._pending:
-                    return
                 updates, self._pending = self._pending, {}
+            if not updates:  # closed, and everything handed over
+                break
             try:
-                self.client.mutate_priorities(self.table, updates)
+                stream = stream or PriorityStream(self.client, self.table)
+                stream.send(updates)
                 self.sent += len(updates)
             except ReplayError:
                 self.failed += len(updates)
+                self._drop(stream, 0)
+                stream = None
+        if stream is not None:  # the last answers
+            self._drop(stream, self._stop_timeout)
+
+    def _drop(self, stream: PriorityStream | None, timeout: float) -> None:
+        """Close ``stream`` (waiting up to ``timeout`` s for its answers); what it left
+        unanswered counts as failed."""
+        if stream is not None:
+            stream.close(timeout)
+            lost = stream.unanswered_keys
+            self.sent -= lost
+            self.failed += lost
 
     def close(self, timeout: float = CHILD_STOP_S) -> None:
-        """Send what is pending (for up to ``timeout`` s), then stop."""
+        """Send what is pending and wait for the answers (for up to ``timeout`` s), then stop."""
         with self._lock:
-            self._closed = True
+            self._closed, self._stop_timeout = True, timeout
             self._lock.notify()
-        self._thread.join(timeout)
+        self._thread.join(timeout + 1.0)
 
 
 def as_batch(frames: torch.Tensor, fields: dict, horizon: int) -> dict[str, torch.Tensor]:

@@ -27,7 +27,12 @@ class Priorities:
     priority set so far: the default of an item inserted without one (prioritized DQN's).
 
     ``set`` and ``clear`` take effect at once in ``values``; the trees catch up in one batch
-    when next read (``flush``): a chunk's items, and the items they push out, cost one pass."""
+    when next read (``flush``), or once FLUSH_AT slots wait: a chunk's items, and the items
+    they push out, cost one pass. (The slots that wait are kept as numpy arrays: a dict of
+    them cost half of a MutatePriorities request's time and ~50 bytes per item of a table
+    filled without sampling.)"""
+
+    FLUSH_AT = 1 << 16
 
     def __init__(self, capacity: int, kinds: set[str], exponent: float):
         self.values = np.zeros(capacity)
@@ -43,7 +48,9 @@ class Priorities:
         # when each slot's priority was set: a heap's ties go to the earliest
         self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
         self._tick = 0
-        self._dirty: dict[int, bool] = {}  # slot -> live, for the trees' next flush
+        self._live = np.zeros(capacity if self.sum is not None or self.heaps else 0, dtype=bool)
+        self._dirty: list[np.ndarray] = []  # slots set or cleared since the trees' last flush
+        self._dirty_count = 0
 
     def set(self, slots, priorities) -> None:
         """Give ``slots`` their priorities: an insert or an update."""
@@ -55,23 +62,30 @@ class Priorities:
             self._tick += len(slots)
         if len(priorities):
             self.max_seen = max(self.max_seen, float(priorities.max()))
-        if self.sum is not None or self.heaps:
-            self._dirty.update(dict.fromkeys(slots.tolist(), True))
+        self._changed(slots, True)
 
     def clear(self, slots) -> None:
         """Empty ``slots``: their items were deleted."""
         slots = np.asarray(slots, dtype=np.int64).reshape(-1)
         self.values[slots] = 0
-        if self.sum is not None or self.heaps:
-            self._dirty.update(dict.fromkeys(slots.tolist(), False))
+        self._changed(slots, False)
+
+    def _changed(self, slots: np.ndarray, live: bool) -> None:
+        if self.sum is None and not self.heaps:
+            return
+        self._live[slots] = live
+        self._dirty.append(slots.copy())
+        self._dirty_count += len(slots)
+        if self._dirty_count >= self.FLUSH_AT:
+            self.flush()
 
     def flush(self) -> None:
         """Bring the trees up to date with ``values``."""
         if not self._dirty:
             return
-        slots = np.fromiter(self._dirty, dtype=np.int64, count=len(self._dirty))
-        live = np.fromiter(self._dirty.values(), dtype=bool, count=len(self._dirty))
-        self._dirty.clear()
+        slots = np.unique(np.concatenate(self._dirty))
+        self._dirty, self._dirty_count = [], 0
+        live = self._live[slots]
         priorities = self.values[slots]
         if self.sum is not None:
             weights = np.where(priorities == 0, 0.0, np.power(priorities, self.exponent))

@@ -613,6 +613,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             )
 
     async def MutatePriorities(self, request, context):
+        return await self._mutate_priorities(request, context)
+
+    async def MutatePrioritiesStream(self, request_iterator, context):
+        async for request in request_iterator:
+            yield await self._mutate_priorities(request, context)
+
+    async def _mutate_priorities(self, request, context):
         table = await self._table(request.table, context)
         count = len(request.keys) + len(request.delete_keys)
         if count > MAX_MUTATIONS:
