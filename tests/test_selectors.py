@@ -296,6 +296,35 @@ def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):
         assert server.stop() == 0
 
 
+def test_priorities_that_a_lost_server_did_not_answer_count_as_failed(tmp_path):
+    """PriorityUpdates (the learner's): what a stream carried to a server that went away counts
+    in ``failed``, not ``sent``; the next update opens a new stream, to a server back there."""
+    from replay_helpers import wait_until, write_episode
+
+    from flappy_dist.replay.sampler import PriorityUpdates
+
+    server = ServerProcess(tmp_path, 1000, selection="\n      sampler: prioritized")
+    with ReplayClient(server.address, timeout=2) as client:
+        updates = PriorityUpdates(client, "experience")
+        updates.put([1, 2, 3], [1.0, 1.0, 1.0])  # no such items yet: answered as unknown
+        assert wait_until(lambda: updates.sent == 3)
+        assert server.stop() == 0
+        updates.put([4, 5], [1.0, 1.0])
+        assert wait_until(lambda: updates.failed == 2, timeout=10)
+        server = ServerProcess(
+            tmp_path, 1000, port=server.port, selection="\n      sampler: prioritized"
+        )
+        writer = Writer(client, "experience", chunk_length=4)
+        write_episode(writer, 10)
+        writer.close()
+        updates.put([6], [7.0])
+        info = lambda: client.server_info().tables[0]  # noqa: E731
+        assert wait_until(lambda: info().priority_updates == 1, timeout=10)
+        updates.close()
+        assert (updates.sent, updates.failed, info().priority_max) == (4, 2, 7.0)
+    assert server.stop() == 0
+
+
 def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
     """ProcessSampler.update_priorities returns at once; its child sends them: soon every
     item but one has priority 0, and batches hold only that one."""
