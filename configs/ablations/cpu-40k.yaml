@@ -9,3 +9,6 @@ spi-4:
 spi-2:
   - "replay.tables.0.rate_limiter={samples_per_insert: 2, min_size_to_sample: 1000, error_buffer: 200}"
 lr-2e-3: [learner.learning_rate=0.002]
+spi-2-lr-2e-3:  # both levers that won alone
+  - "replay.tables.0.rate_limiter={samples_per_insert: 2, min_size_to_sample: 1000, error_buffer: 200}"
+  - learner.learning_rate=0.002

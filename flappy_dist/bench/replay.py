@@ -152,9 +152,10 @@ def sample_for(address: str, seconds: float, batch_size: int, results, security=
 
 
 def update_for(address: str, seconds: float, keys_per_call: int, results, security=None):
-    """Priority updater process: requests of ``keys_per_call`` keys of sampled items, random
-    priorities, for ``seconds`` each way: on a MutatePrioritiesStream (the learner's way), then
-    as unary MutatePriorities calls; reports priority updates per second of each."""
+    """Priority updater process: updates of ``keys_per_call`` keys of sampled items, random
+    priorities, for ``seconds`` each way: sent on a MutatePrioritiesStream (the learner's way),
+    then as unary MutatePriorities calls; reports the priority updates per second that the
+    server applied each way."""
     children.end_with_parent(mp.parent_process().pid)
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.priority_stream import PriorityStream
@@ -168,6 +169,8 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
             streamed = priority_updates_for(
                 seconds, keys.tolist(), keys_per_call, stream.send, stream.flush
             )
+            # what the server applied: sends merged while the window was full count a key once
+            streamed["updates"] = stream.updated + stream.unknown
         unary = priority_updates_for(
             seconds,
             keys.tolist(),

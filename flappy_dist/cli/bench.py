@@ -112,9 +112,9 @@ def add_replay_parser(targets, name: str):
         choices=["uniform", "prioritized"],
         default="uniform",
         help="the table's sampler (default uniform); prioritized also measures priority "
-        "updates/s (requests of 256 keys, on a MutatePrioritiesStream and as unary "
-        "MutatePriorities calls; the peer's are unary, its client has no stream), and the "
-        "peer uses Reverb's Prioritized selector",
+        "updates/s (applied by the server, of updates of 256 keys sent on a "
+        "MutatePrioritiesStream and as unary MutatePriorities calls; the peer's are unary, its "
+        "client has no stream), and the peer uses Reverb's Prioritized selector",
     )
     return replay
 

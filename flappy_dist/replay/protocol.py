@@ -16,6 +16,7 @@ TOKEN_METADATA = "authorization"  # 'Bearer <token>' (replay/auth.py)
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
 PARAMS_PIECE_BYTES = 1 << 20  # a parameter blob travels in pieces of this size
+MAX_MUTATIONS = 1 << 16  # keys one MutatePriorities request may carry (updates and deletes)
 
 
 class ReplayError(RuntimeError):

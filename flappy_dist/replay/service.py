@@ -31,6 +31,7 @@ from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import (
     ACTOR_METADATA,
     MAX_MESSAGE_BYTES,
+    MAX_MUTATIONS,
     PARAMS_PIECE_BYTES,
     SERVICE,
     fill_tensor,
@@ -47,7 +48,6 @@ EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
-MAX_MUTATIONS = 1 << 16  # keys one MutatePriorities request may carry (updates and deletes)
 
 
 def wait_limit(timeout_s: float) -> float:
