@@ -15,6 +15,7 @@ from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.selectors import Priorities
 from flappy_dist.replay.spec import TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
 from flappy_dist.replay.trees import ExtremeTree, SumTree
@@ -250,6 +251,30 @@ def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
         with pytest.raises(ReplayError, match="finite numbers >= 0"):
             stream.flush()
         stream.close()
+
+
+def test_the_trees_catch_up_with_every_set_and_clear_across_their_flushes(monkeypatch):
+    """Slots wait for the trees in an array of FLUSH_AT (5 here): sets and clears that fill
+    it, pass it, or come in batches larger than it all reach the trees, the newest winning."""
+    monkeypatch.setattr(Priorities, "FLUSH_AT", 5)
+    rng = np.random.default_rng(7)
+    priorities = Priorities(40, {"prioritized", "max_heap"}, exponent=0.5)
+    expected = np.zeros(40)
+    for _ in range(400):
+        slots = rng.choice(40, rng.integers(1, 13), replace=False)
+        if rng.random() < 0.3:
+            priorities.clear(slots)
+            expected[slots] = 0
+        else:
+            values = rng.random(len(slots)) * 4
+            priorities.set(slots, values)
+            expected[slots] = values
+        if rng.random() < 0.5:  # as a draw does: between them, several sets and clears wait
+            priorities.flush()
+            assert priorities.sum.total == pytest.approx(np.sum(expected**0.5), rel=1e-12)
+            np.testing.assert_allclose(priorities.sum.weights(np.arange(40)), expected**0.5)
+            if expected.max() > 0:
+                assert expected[priorities.top("max_heap")] == expected.max()
 
 
 def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):

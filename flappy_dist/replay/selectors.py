@@ -28,9 +28,9 @@ class Priorities:
 
     ``set`` and ``clear`` take effect at once in ``values``; the trees catch up in one batch
     when next read (``flush``), or once FLUSH_AT slots wait: a chunk's items, and the items
-    they push out, cost one pass. (The slots that wait are kept as numpy arrays: a dict of
-    them cost half of a MutatePriorities request's time and ~50 bytes per item of a table
-    filled without sampling.)"""
+    they push out, cost one pass. (The slots that wait go in one preallocated array: a dict
+    of them cost half of a MutatePriorities request's time, and a dict or a list of arrays,
+    one per inserted item, ~50-180 bytes per item of a table filled without sampling.)"""
 
     FLUSH_AT = 1 << 16
 
@@ -48,8 +48,10 @@ class Priorities:
         # when each slot's priority was set: a heap's ties go to the earliest
         self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
         self._tick = 0
-        self._live = np.zeros(capacity if self.sum is not None or self.heaps else 0, dtype=bool)
-        self._dirty: list[np.ndarray] = []  # slots set or cleared since the trees' last flush
+        trees = self.sum is not None or bool(self.heaps)
+        self._live = np.zeros(capacity if trees else 0, dtype=bool)
+        # slots set or cleared since the trees' last flush: _dirty[:_dirty_count]
+        self._dirty = np.zeros(self.FLUSH_AT if trees else 0, dtype=np.int64)
         self._dirty_count = 0
 
     def set(self, slots, priorities) -> None:
@@ -74,17 +76,22 @@ class Priorities:
         if self.sum is None and not self.heaps:
             return
         self._live[slots] = live
-        self._dirty.append(slots.copy())
-        self._dirty_count += len(slots)
-        if self._dirty_count >= self.FLUSH_AT:
+        if self._dirty_count + len(slots) > len(self._dirty):
             self.flush()
+        if len(slots) > len(self._dirty):  # more than the array holds: to the trees at once
+            self._update_trees(np.unique(slots))
+        else:
+            self._dirty[self._dirty_count : self._dirty_count + len(slots)] = slots
+            self._dirty_count += len(slots)
 
     def flush(self) -> None:
         """Bring the trees up to date with ``values``."""
-        if not self._dirty:
-            return
-        slots = np.unique(np.concatenate(self._dirty))
-        self._dirty, self._dirty_count = [], 0
+        if self._dirty_count:
+            slots = np.unique(self._dirty[: self._dirty_count])
+            self._dirty_count = 0
+            self._update_trees(slots)
+
+    def _update_trees(self, slots: np.ndarray) -> None:
         live = self._live[slots]
         priorities = self.values[slots]
         if self.sum is not None:
