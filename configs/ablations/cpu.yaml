@@ -1,6 +1,6 @@
 # Variants for `flappy-dist ablate --variants configs/ablations/cpu.yaml` (`make ablate`), each a
 # list of --set overrides of configs/cpu.yaml: "recipe" is cpu.yaml as it is (T = 4, the
-# exploration ladder, 4-step returns, learning rate 1e-3, 8 samples per insert); every other
+# exploration ladder, 4-step returns, learning rate 1e-3, 2 samples per insert); every other
 # variant takes one of its parts back or adds one lever. docs/results.md has what they gave
 # (the 2026-12-17 table ran the variants of commit e00ac44, relative to the cpu.yaml before).
 recipe: []

@@ -1,7 +1,8 @@
 # A small motion transformer and a recipe that learns on 2 CPU cores (docs/results.md, chosen by
-# `flappy-dist ablate` on 2026-12-17): 62k parameters over T = 4 frames, batch 128, an
-# exploration ladder, 4-step returns, learning rate 1e-3 and 8 samples per insert; a budget of
-# 60 minutes. At 7 minutes: 19.2 pipes per crash; with T = 8 and 5-step returns 2.7.
+# `flappy-dist ablate` on 2026-12-17 and -18): 62k parameters over T = 4 frames, batch 128, an
+# exploration ladder, 4-step returns, learning rate 1e-3 and 2 samples per insert; a budget of
+# 60 minutes. At 40,000 updates: 63.5 and 66.8 pipes per crash (seeds 1, 2); at 8 samples
+# per insert 34.8 and 24.1.
 model:
   frames: 4               # T = 4 (8: 33 updates/s and 2.7 pipes per crash at 7 minutes; 4: 51, 19.2)
   embed_dim: 64
@@ -27,7 +28,8 @@ learner:
                          # and actors (docs/benchmarks.md)
   train_minutes: 60      # the budget: the cosine spans it whatever the machine's speed
   train_steps: null      # (`run --train-steps N` gives a budget of updates instead)
-  learning_rate: 0.001   # 3e-4: 1.5 pipes per crash at 7 minutes, 1e-3: 2.7
+  learning_rate: 0.001   # 3e-4: 1.5 pipes per crash at 7 minutes, 1e-3: 2.7; at 40,000 updates
+                         # 2e-3 won at 8:1 (53.0 against 34.8), lost at 2:1 (52.0 against 66.8)
   warmup_steps: 1000
   weight_decay: 0.0001
   global_clipnorm: 1.0
@@ -48,9 +50,11 @@ replay:
   tables:
     - name: experience
       max_size: 200000
-      # 8 samples per insert (32, the paper's: 0 pipes per crash at 7 minutes): 16 env steps
-      # per update of 128, which one actor of 16 envs plays on a fraction of a core
-      rate_limiter: {samples_per_insert: 8, min_size_to_sample: 1000, error_buffer: 800}
+      # 2 samples per insert: 64 env steps per update of 128, which one actor of 16 envs plays
+      # on half a core (~5,000 env steps/s) at the same updates/s as 8 did. At 40,000 updates
+      # 2 gave 63.5 and 66.8 pipes per crash, 4 gave 48.1, 8 gave 34.8 and 24.1 (seeds 1, 2);
+      # 32, the paper's, 0 at 7 minutes where 8 gave 2.7 (docs/results.md)
+      rate_limiter: {samples_per_insert: 2, min_size_to_sample: 1000, error_buffer: 200}
       signature:
         stack: 4
         fields:
