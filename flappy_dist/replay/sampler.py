@@ -141,11 +141,11 @@ class Sampler:
 
 
 class PriorityUpdates:
-    """Priorities sent back to the server (MutatePrioritiesStream) by a thread of their own, so
-    that the learner never waits for it: what comes while the stream's window is full goes in
-    the next request (a key's newest priority wins). Keys whose stream broke before their
-    answer are counted (``failed``) and dropped: the items keep their old priorities; the next
-    update opens a new stream."""
+    """Priorities sent back to the server (a PriorityStream) by a thread of their own, so that
+    the learner never waits for it, not even for a stream to open again: what comes while the
+    thread is busy goes in its next send (a key's newest priority wins). Keys whose stream
+    broke before their answer are counted (``failed``) and dropped: the items keep their old
+    priorities; the next update opens a new stream."""
 
     def __init__(self, client, table: str):
         self.client, self.table = client, table
