@@ -227,19 +227,16 @@ def test_the_trees_agree_with_a_brute_force_reading():
 
 def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
     """On a table of items 0-8 (keys 0-8): MutatePrioritiesStream's answers come one per
-    request, in order, with the counts MutatePriorities gives; what waits for the window goes
-    merged, the newest priority of a key winning; a refused request ends the stream with its
-    message."""
+    request, in order, with the counts MutatePriorities gives; a refused request ends the
+    stream with its message."""
     with ReplayClient(address) as client:
-        with PriorityStream(client, "experience", window=1) as stream:
-            for _ in range(100):  # far more sends than the window: they merge
-                for key in range(9):
-                    stream.send({key: 100.0 + key})  # overwritten by the next send
-                    stream.send({key: float(key)})
+        with PriorityStream(client, "experience", window=2) as stream:
+            for key in range(9):  # more requests than the window: sends wait for answers
+                stream.send({key: float(key)})
             stream.send({99: 1.0}, deletes=[8, 98])
             stream.flush()
-            assert stream.requests < 1801 and stream.unanswered_keys == 0
-            assert (stream.deleted, stream.unknown) == (1, 2)
+            assert (stream.updated, stream.deleted, stream.unknown) == (9, 1, 2)
+            assert stream.unanswered_keys == 0
         sampler = Sampler(client, "experience", batch_size=2000)
         batch = {name: t.numpy() for name, t in sampler.next().items()}
         sampler.close()

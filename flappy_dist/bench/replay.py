@@ -169,8 +169,6 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
             streamed = priority_updates_for(
                 seconds, keys.tolist(), keys_per_call, stream.send, stream.flush
             )
-            # what the server applied: sends merged while the window was full count a key once
-            streamed["updates"] = stream.updated + stream.unknown
         unary = priority_updates_for(
             seconds,
             keys.tolist(),

@@ -9,28 +9,23 @@ import time
 import grpc
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay.protocol import MAX_MUTATIONS, ReplayError, replay_error
+from flappy_dist.replay.protocol import ReplayError, replay_error
 
 
 class PriorityStream:
-    """Priority updates and deletes of one table on one stream. ``send`` returns at once: at
-    most ``window`` requests go unanswered, and what is sent meanwhile waits merged into one
-    request (a key's newest priority wins; its deletes after its updates, which leaves the
-    table as the requests one by one would), sent with the next answer. Only a merged request
-    of MAX_MUTATIONS keys makes a send wait (for up to the client's timeout). The answers'
-    counts add up in ``updated``, ``deleted`` and ``unknown`` (keys the table no longer held).
-    A broken or refused stream is raised (ReplayError) by the next ``send`` or ``flush``;
+    """Priority updates and deletes of one table on one stream. ``send`` returns once the
+    request is on its way: at most ``window`` requests go unanswered, a send past them waits
+    (for up to the client's timeout). The answers come in order; their counts add up in
+    ``updated``, ``deleted`` and ``unknown`` (keys the table no longer held). A broken or
+    refused stream is raised (ReplayError) by the next ``send`` or ``flush``;
     ``unanswered_keys`` then says how many keys may not have been applied."""
 
-    def __init__(self, client, table: str, window: int = 8):
+    def __init__(self, client, table: str, window: int = 32):
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self.client, self.table, self.window = client, table, window
         self.updated = self.deleted = self.unknown = 0
-        self.requests = 0  # sent: fewer than the sends where some were merged
         self._unanswered: collections.deque[int] = collections.deque()  # keys per request
-        self._merged: dict[int, float] = {}
-        self._merged_deletes: list[int] = []
         self._error: ReplayError | None = None
         self._closing = False
         self._lock = threading.Condition()
@@ -42,41 +37,32 @@ class PriorityStream:
     @property
     def unanswered_keys(self) -> int:
         with self._lock:
-            return sum(self._unanswered) + len(self._merged) + len(self._merged_deletes)
+            return sum(self._unanswered)
 
     def send(self, updates: dict[int, float], deletes=()) -> None:
         """Set the priorities of items by key and delete items (after the updates)."""
-        keys = len(updates) + len(deletes)
+        request = replay_pb2.MutatePrioritiesRequest(
+            table=self.table,
+            keys=list(updates),
+            priorities=list(updates.values()),
+            delete_keys=list(deletes),
+        )
+        self._wait_until(lambda: len(self._unanswered) < self.window)
         with self._lock:
-            self._wait_until(
-                lambda: (
-                    len(self._unanswered) < self.window
-                    or len(self._merged) + len(self._merged_deletes) + keys <= MAX_MUTATIONS
-                )
-            )
-            self._merged.update(updates)
-            self._merged_deletes.extend(deletes)
-            if len(self._unanswered) < self.window:
-                self._send_merged()
+            self._unanswered.append(len(request.keys) + len(request.delete_keys))
+        self._requests.put(request)
 
     def flush(self, timeout: float | None = None) -> None:
-        """Wait until every update sent has been answered."""
-        with self._lock:
-            self._wait_until(
-                lambda: not (self._unanswered or self._merged or self._merged_deletes), timeout
-            )
+        """Wait until every request sent has been answered."""
+        self._wait_until(lambda: not self._unanswered, timeout)
 
     def close(self, timeout: float | None = None) -> None:
         """Wait (up to ``timeout`` s, default the client's) for the answers, then end the
         stream; what is still unanswered then is cancelled."""
-        try:
-            self.flush(timeout)
-        except ReplayError:  # unanswered_keys says what it left
-            pass
         with self._lock:
             self._closing = True
         self._requests.put(None)
-        self._thread.join(1.0)
+        self._thread.join(self.client.timeout if timeout is None else timeout)
         if self._thread.is_alive():
             self._call.cancel()
             self._thread.join(1.0)
@@ -87,34 +73,20 @@ class PriorityStream:
     def __exit__(self, *exc):
         self.close()
 
-    def _send_merged(self) -> None:
-        """(Holding the lock.) The merged updates and deletes as one request."""
-        request = replay_pb2.MutatePrioritiesRequest(
-            table=self.table,
-            keys=list(self._merged),
-            priorities=list(self._merged.values()),
-            delete_keys=self._merged_deletes,
-        )
-        self._unanswered.append(len(self._merged) + len(self._merged_deletes))
-        self._merged, self._merged_deletes = {}, []
-        self.requests += 1
-        self._requests.put(request)
-
     def _wait_until(self, ready, timeout: float | None = None) -> None:
-        """(Holding the lock.) Wait for ``ready()``; ReplayError on the stream's error or the
-        timeout."""
         timeout = self.client.timeout if timeout is None else timeout
         deadline = time.monotonic() + timeout
-        while not ready() and self._error is None:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise ReplayError(
-                    f"replay server {self.client.address} answered no priority update "
-                    f"for {timeout:g} s ({len(self._unanswered)} requests unanswered)"
-                )
-            self._lock.wait(remaining)
-        if self._error is not None:
-            raise self._error
+        with self._lock:
+            while not ready() and self._error is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise ReplayError(
+                        f"replay server {self.client.address} answered no priority update "
+                        f"for {timeout:g} s ({len(self._unanswered)} requests unanswered)"
+                    )
+                self._lock.wait(remaining)
+            if self._error is not None:
+                raise self._error
 
     def _answers(self) -> None:
         try:
@@ -124,8 +96,6 @@ class PriorityStream:
                     self.updated += answer.updated
                     self.deleted += answer.deleted
                     self.unknown += answer.unknown
-                    if self._merged or self._merged_deletes:
-                        self._send_merged()
                     self._lock.notify_all()
         except grpc.RpcError as error:
             with self._lock:
