@@ -16,7 +16,6 @@ too).
 """
 
 import os
-import signal
 import socket
 import threading
 import time
@@ -25,7 +24,7 @@ import grpc
 import numpy as np
 import torch
 
-from flappy_dist import published
+from flappy_dist import children, published
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann, fleet_rungs, ladder, temperature
@@ -265,8 +264,7 @@ def run_actor(
     torch.set_num_threads(1)
     log = lambda line: print(line, flush=True)  # noqa: E731
     actor = Actor(address, config, envs, seed, timeout, log, security, fleet)
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: actor.stop.set())
+    children.set_on_signals(actor.stop)
     print(f"actor {actor.name}: {actor.envs} envs, seed {actor.seed}, server {address}", flush=True)
     actor.run()
     print(f"actor {actor.name}: stopped after {actor.env_steps:,} env steps", flush=True)

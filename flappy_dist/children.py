@@ -10,13 +10,32 @@ with gRPC's threads."""
 
 import ctypes
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 
 PARENT_VARIABLE = "FLAPPY_DIST_PARENT_PID"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def set_on_signals(event: threading.Event, signums=(signal.SIGTERM, signal.SIGINT)) -> None:
+    """Set ``event`` when one of ``signums`` comes. Not in the handler itself: Event.set takes
+    the event's lock, which the main thread holds for a moment in each ``event.wait``, and a
+    handler run in that moment waited for it for ever (a server that a run's kill -9 sent
+    SIGTERM stayed up, seen once). The handler only puts into a SimpleQueue (safe in a
+    handler), and a thread of its own sets the event."""
+    signalled: queue.SimpleQueue = queue.SimpleQueue()
+
+    def relay() -> None:
+        signalled.get()
+        event.set()
+
+    threading.Thread(target=relay, daemon=True, name="signals").start()
+    for signum in signums:
+        signal.signal(signum, lambda *_: signalled.put(None))
 
 
 def free_port() -> int:

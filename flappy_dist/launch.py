@@ -29,7 +29,7 @@ import threading
 import time
 
 from flappy_dist import children, published
-from flappy_dist.children import free_port
+from flappy_dist.children import free_port, set_on_signals
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
 from flappy_dist.replay.client import ReplayClient
@@ -130,8 +130,7 @@ def launch(
     every_s = load(config).limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
     address = f"127.0.0.1:{port or free_port()}"
     stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+    set_on_signals(stop)
     server_args = ["server", "--config", config, "--port", address.split(":")[1]]
     server_args += ["--checkpoint-dir", str(run_dir / "replay")]
     server_args += ["--checkpoint-every-seconds", f"{every_s:g}"]

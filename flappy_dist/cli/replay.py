@@ -5,6 +5,7 @@ import os
 import signal
 import threading
 
+from flappy_dist.children import set_on_signals
 from flappy_dist.cli.options import (
     TOKEN_ENV,
     CommandError,
@@ -57,8 +58,7 @@ def serve(args) -> int:
                 2,
             ) from None
     stop = threading.Event()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
+    set_on_signals(stop)
     signal.signal(signal.SIGHUP, lambda *_: server.reload_auth())  # tokens rotated: read them
     server.start()
     names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in replay.tables)
@@ -232,7 +232,9 @@ def stats(args) -> int:
     from flappy_dist.replay.client import ReplayClient
 
     with ReplayClient(args.server, args.timeout, client_security(args)) as client:
-        return table_stats.show(client, args.json, args.watch)
+        stop = threading.Event()
+        set_on_signals(stop)
+        return table_stats.show(client, args.json, args.watch, stop)
 
 
 def add_stats_parser(roles, name: str):

@@ -1,9 +1,9 @@
 """The commands that train: actor, learner, and run (a server, actors and a learner here)."""
 
 import pathlib
-import signal
 import threading
 
+from flappy_dist.children import set_on_signals
 from flappy_dist.cli.options import (
     CommandError,
     add_config_arguments,
@@ -98,8 +98,7 @@ def run_learner_command(args) -> int:
         raise CommandError(str(error), 2) from None
     torch.set_num_threads(config.learner.threads)
     stop = threading.Event()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
+    set_on_signals(stop)
     try:
         train(
             args.server,

@@ -2,7 +2,6 @@
 
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -148,15 +147,13 @@ def format_info(info: dict, rates: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def show(client, as_json: bool, watch: float | None) -> int:
+def show(client, as_json: bool, watch: float | None, stop: threading.Event) -> int:
+    """ServerInfo once, or every ``watch`` s until ``stop`` is set (the caller sets it on
+    Ctrl-C or SIGTERM: between two refreshes, never inside a gRPC call)."""
     info = info_dict(client.server_info())
     if as_json or not watch:
         print(json.dumps(_json_safe(info)) if as_json else format_info(info))
         return 0
-    # Ctrl-C or SIGTERM ends the loop between two refreshes, never inside a gRPC call.
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
     print(format_info(info), flush=True)
     while True:
         before, start = info, time.monotonic()
