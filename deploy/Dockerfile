@@ -22,6 +22,6 @@ RUN pip install '.[paper,plot]'
 COPY configs ./configs
 RUN useradd --uid 1000 --create-home flappy && mkdir -p /data && chown flappy /data
 USER flappy
-EXPOSE 8000 9090 6006
+EXPOSE 8000 8001 9090 6006
 ENTRYPOINT ["flappy-dist"]
 CMD ["--help"]

@@ -23,6 +23,7 @@ services:
       - --config=configs/cpu.yaml
       - --host=0.0.0.0
       - --port=8000
+      - --control-port=8001
       - --auth-file=/run/secrets/auth.yaml
       - --tls-cert=/run/secrets/server.pem
       - --tls-key=/run/secrets/server.key
@@ -34,6 +35,7 @@ services:
       - checkpoints:/data/checkpoints
     ports:
       - "8000:8000"
+      - "8001:8001"  # the control port: ServerInfo, checkpoints, parameters
       - "9090:9090"
     healthcheck:
       test:

@@ -5,6 +5,7 @@ import pathlib
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -181,3 +182,16 @@ def running(pid: int) -> bool:
         return "\tZ" not in pathlib.Path(f"/proc/{pid}/status").read_text().split("State:")[1][:4]
     except OSError:
         return False
+
+
+def hold(loop, seconds: float) -> None:
+    """Keep an in-process server's event ``loop`` busy for ``seconds`` (as a flood of inserts
+    does); returns once it holds."""
+    holding = threading.Event()
+
+    def busy() -> None:
+        holding.set()
+        time.sleep(seconds)
+
+    loop.call_soon_threadsafe(busy)
+    assert holding.wait(5)

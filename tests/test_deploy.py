@@ -120,6 +120,7 @@ def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
     ports = {p["name"]: p["containerPort"] for p in server["ports"]}
     assert ports == {
         "grpc": int(flag(args, "--port")),
+        "control": int(flag(args, "--control-port")),
         "metrics": int(flag(args, "--metrics-port")),
     }
     for probe in (server["readinessProbe"], server["livenessProbe"]):
@@ -127,7 +128,7 @@ def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
         assert check[0] == "health" and flag(check, "--server") == f"localhost:{ports['grpc']}"
         assert secret_files(check, MOUNT) <= secrets
     served = {p["name"]: (p["port"], p["targetPort"]) for p in service["spec"]["ports"]}
-    assert served == {"grpc": (ports["grpc"], "grpc"), "metrics": (ports["metrics"], "metrics")}
+    assert served == {name: (port, name) for name, port in ports.items()}  # the clients reach each
     address = f"{service['metadata']['name']}:{served['grpc'][0]}"
     for name, container in pods.items():
         args = flappy_args(container["command"])
@@ -155,7 +156,9 @@ def test_compose_commands_ports_and_health_check_agree(secrets):
     services = compose["services"]
     server = flappy_args(["flappy-dist", *services["server"]["command"]])
     port, metrics = flag(server, "--port"), flag(server, "--metrics-port")
-    assert services["server"]["ports"] == [f"{port}:{port}", f"{metrics}:{metrics}"]
+    control = flag(server, "--control-port")
+    published = [f"{p}:{p}" for p in (port, control, metrics)]
+    assert services["server"]["ports"] == published
     check = services["server"]["healthcheck"]["test"]
     assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"localhost:{port}"
     assert set(compose["secrets"]) <= secrets

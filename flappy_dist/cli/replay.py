@@ -21,7 +21,7 @@ from flappy_dist.cli.options import (
 
 def serve(args) -> int:
     from flappy_dist.config import replay_config
-    from flappy_dist.replay.server import ReplayServer, TlsFiles
+    from flappy_dist.replay.server import PortTaken, ReplayServer, TlsFiles
 
     problem = server_flags_problem(args)
     if problem:
@@ -40,10 +40,14 @@ def serve(args) -> int:
             tls=TlsFiles(args.tls_cert, args.tls_key, args.tls_client_ca)
             if args.tls_cert
             else None,
+            control_port=args.control_port,
             log=lambda line: print(line, flush=True),
         )
+    except PortTaken as error:
+        flag = "--port" if error.port == args.port else "--control-port"
+        raise CommandError(f"{error}{holder_of(args.host, error.port, flag)}", 2) from None
     except OSError as error:
-        raise CommandError(f"{error}{holder_of(args.host, args.port)}", 2) from None
+        raise CommandError(str(error), 2) from None
     metrics = None
     if args.metrics_port is not None:
         from flappy_dist.replay.metrics import serve_metrics
@@ -63,7 +67,11 @@ def serve(args) -> int:
     server.start()
     names = ", ".join(f"{t.name} (max_size {t.max_size})" for t in replay.tables)
     served = f"; metrics on http://{args.host}:{metrics.server_port}/metrics" if metrics else ""
-    print(f"replay server listening on {server.address}; tables: {names}{served}", flush=True)
+    print(
+        f"replay server listening on {server.address} (control port {server.control_port}); "
+        f"tables: {names}{served}",
+        flush=True,
+    )
     while not stop.wait(1.0):  # a wait with a timeout: a signal that another thread took
         pass  # still runs its handler here within a second
     print("shutting down: cancelling waiting calls", flush=True)
@@ -73,7 +81,7 @@ def serve(args) -> int:
     return 0
 
 
-def holder_of(host: str, port: int) -> str:
+def holder_of(host: str, port: int, flag: str) -> str:
     """What holds a port we could not listen on, where it can be known: a flappy-dist replay
     server (it answers health there), as words to add to the error; else ""."""
     from flappy_dist.replay.client import ReplayClient
@@ -88,7 +96,7 @@ def holder_of(host: str, port: int) -> str:
             return ""  # nothing of ours there
     return (
         f"; a flappy-dist replay server answers there (`flappy-dist stats --server {address}`"
-        " shows it): stop it, or give another --port"
+        f" shows it): stop it, or give another {flag}"
     )
 
 
@@ -131,6 +139,15 @@ def add_server_parser(roles, name: str):
         type=port_number,
         default=8000,
         help="port to listen on (default 8000; 0: any free port, printed at start)",
+    )
+    server.add_argument(
+        "--control-port",
+        type=port_number,
+        default=0,
+        help="port of the control plane: ServerInfo, checkpoints, parameters and health on an "
+        "event loop of their own, never behind insert traffic; clients find it by themselves "
+        "through --port (default 0: any free port, printed at start; publish a fixed one where "
+        "a container or firewall stands between, or clients keep those calls on --port)",
     )
     server.add_argument(
         "--max-message-mb",

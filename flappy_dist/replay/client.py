@@ -33,6 +33,7 @@ CHANNEL_OPTIONS = [
     ("grpc.max_reconnect_backoff_ms", 2_000),
     ("grpc.http2.max_frame_size", 1 << 22),
 ]
+CONTROL_CONNECT_S = 2.0  # the most a client waits for a server's control port to answer
 
 
 def connected(channel: grpc.Channel, timeout: float) -> bool:
@@ -165,35 +166,88 @@ class Retry:
 
 
 class ReplayClient:
-    """A channel to one replay server."""
+    """A channel to one replay server. Its control calls (ServerInfo, Checkpoint, params) go
+    to the server's control port once the first of them has learnt it from ServerInfo, so
+    that they never wait behind insert traffic; where that port does not answer within
+    CONTROL_CONNECT_S (not published by a container, a firewall), they stay on the replay
+    port (``control_address`` says which)."""
 
     def __init__(self, address: str, timeout: float = 10.0, security: Security | None = None):
         self.address = address
         self.timeout = timeout
         self.security = security = security or Security()
-        options = [
-            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            *CHANNEL_OPTIONS,
-        ]
-        credentials = security.credentials()
-        if credentials is None:
-            self.channel = grpc.insecure_channel(address, options=options)
-        else:
-            self.channel = grpc.secure_channel(address, credentials, options=options)
+        self.channel = self._channel(address)
         if not connected(self.channel, timeout):
             self.channel.close()
             raise ReplayError(
                 f"no replay server answered at {address} within {timeout:g} s: "
                 + diagnose(address, security, timeout)
             ) from None
-        calls = self.channel
-        if security.token:
-            calls = grpc.intercept_channel(self.channel, _Token(security.token))
-        self.stub = replay_pb2_grpc.ReplayStub(calls)
+        self.stub = self._stub(self.channel)
+        self.control_address: str | None = None  # the control port's host:port, once in use
+        self._control_channel = None
+        self._control_stub = None  # None: not looked for yet
+        self._control_lock = threading.Lock()
+
+    def _channel(self, address: str) -> grpc.Channel:
+        options = [
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            *CHANNEL_OPTIONS,
+        ]
+        credentials = self.security.credentials()
+        if credentials is None:
+            return grpc.insecure_channel(address, options=options)
+        return grpc.secure_channel(address, credentials, options=options)
+
+    def _stub(self, channel: grpc.Channel) -> replay_pb2_grpc.ReplayStub:
+        if self.security.token:
+            channel = grpc.intercept_channel(channel, _Token(self.security.token))
+        return replay_pb2_grpc.ReplayStub(channel)
+
+    def _control(self) -> replay_pb2_grpc.ReplayStub:
+        """The stub for control calls: the control port's, once found, else the replay port's."""
+        with self._control_lock:
+            if self._control_stub is None:
+                info = self._call(self.stub.ServerInfo, replay_pb2.ServerInfoRequest())
+                self._control_stub = self.stub
+                host = self.address.rpartition(":")[0]
+                if info.control_port and host:
+                    address = f"{host}:{info.control_port}"
+                    channel = self._channel(address)
+                    if connected(channel, min(self.timeout, CONTROL_CONNECT_S)):
+                        self._control_channel, self.control_address = channel, address
+                        self._control_stub = self._stub(channel)
+                    else:
+                        channel.close()
+            return self._control_stub
+
+    def _control_call(self, name: str, request, stream: bool = False):
+        """Make control call ``name`` with ``request`` (or the pieces ``request()`` yields, for
+        a client stream). A control port that stopped answering (a restarted server may have
+        another) is looked for again at once, and the call made once more."""
+        for last in (False, True):
+            stub = self._control()
+            try:
+                sent = request() if callable(request) else request
+                answer = getattr(stub, name)(sent, timeout=self.timeout)
+                return list(answer) if stream else answer
+            except grpc.RpcError as error:
+                lost = error.code() == grpc.StatusCode.UNAVAILABLE
+                if lost:
+                    self._forget_control()
+                if last or not lost or stub is self.stub:
+                    raise replay_error(self.address, error) from None
+
+    def _forget_control(self) -> None:
+        with self._control_lock:
+            if self._control_channel is not None:
+                self._control_channel.close()
+            self._control_channel = self._control_stub = self.control_address = None
 
     def close(self) -> None:
         self.channel.close()
+        self._forget_control()
 
     def __enter__(self):
         return self
@@ -214,11 +268,11 @@ class ReplayClient:
         return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
 
     def server_info(self) -> replay_pb2.ServerInfoResponse:
-        return self._call(self.stub.ServerInfo, replay_pb2.ServerInfoRequest())
+        return self._control_call("ServerInfo", replay_pb2.ServerInfoRequest())
 
     def checkpoint(self) -> str:
         """Have the server write a checkpoint; returns its path on the server's machine."""
-        return self._call(self.stub.Checkpoint, replay_pb2.CheckpointRequest()).path
+        return self._control_call("Checkpoint", replay_pb2.CheckpointRequest()).path
 
     def reset(self, table: str) -> None:
         self._call(self.stub.Reset, replay_pb2.ResetRequest(table=table))
@@ -235,18 +289,12 @@ class ReplayClient:
                     data=blob[start : start + PARAMS_PIECE_BYTES],
                 )
 
-        self._call(self.stub.SetParams, pieces())
+        self._control_call("SetParams", pieces)
 
     def get_params(self, newer_than: int = 0) -> tuple[int, bytes, dict[str, str]] | None:
         """The blob if the server holds one newer than ``newer_than``, else None (cheap)."""
-        try:
-            pieces = list(
-                self.stub.GetParams(
-                    replay_pb2.GetParamsRequest(newer_than=newer_than), timeout=self.timeout
-                )
-            )
-        except grpc.RpcError as error:
-            raise replay_error(self.address, error) from None
+        request = replay_pb2.GetParamsRequest(newer_than=newer_than)
+        pieces = self._control_call("GetParams", request, stream=True)
         if not pieces:
             return None
         return (

@@ -11,6 +11,9 @@ import numpy as np
 from flappy_dist.proto import replay_pb2
 
 SERVICE = "flappy_dist.v1.Replay"
+# The calls the server also serves on its control port (replay/server.py), and that clients
+# send there once they know it: none waits behind insert traffic
+CONTROL_METHODS = ("ServerInfo", "Checkpoint", "GetParams", "SetParams")
 HEALTH_SERVICE = "grpc.health.v1.Health"
 TOKEN_METADATA = "authorization"  # 'Bearer <token>' (replay/auth.py)
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet

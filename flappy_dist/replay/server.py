@@ -9,6 +9,14 @@ rows) runs in a thread of its own, one batch ahead of each sample stream. Reques
 against what they may cost before any work, and with ``--auth-file`` every call but health needs
 a token whose role allows it (``AuthInfo`` counts the refusals); the server reads the file again
 when it changes and on SIGHUP.
+
+The control plane (ServerInfo, Checkpoint, GetParams, SetParams and health: CONTROL_METHODS)
+is also served on a port of its own (``control_port``, announced in ServerInfo), by a second
+gRPC server on a second event loop in a second thread: a loop serves its calls in the order
+their events came, so on the replay port a ServerInfo waits behind a chunk of every busy insert
+stream (a second at 1,024 of them), while the control loop has nothing else to do. Clients move
+their control calls there by themselves (``ReplayClient``). Tables, parameters and the fleet's
+records take locks of their own, so either loop may read them.
 """
 
 import asyncio
@@ -26,7 +34,7 @@ from flappy_dist.proto import replay_pb2
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.auth import AuthError, Roles
 from flappy_dist.replay.params import ParamStore
-from flappy_dist.replay.protocol import MAX_MESSAGE_BYTES, SERVICE
+from flappy_dist.replay.protocol import CONTROL_METHODS, MAX_MESSAGE_BYTES, SERVICE
 from flappy_dist.replay.service import AuthInterceptor, ReplayService, method_handlers
 from flappy_dist.replay.spec import ServerLimits, TableConfig
 from flappy_dist.replay.table import Table
@@ -79,9 +87,66 @@ def _file_state(path) -> tuple | None:
     return (status.st_ino, status.st_size, status.st_mtime_ns)
 
 
+class PortTaken(OSError):
+    """A port the server could not listen on (``port``)."""
+
+    def __init__(self, message: str, port: int):
+        super().__init__(message)
+        self.port = port
+
+
+class _Endpoint:
+    """One gRPC server with a health service, on an event loop of its own in a thread of its
+    own: the replay port and the control port each have one."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name=name, daemon=True)
+        self.thread.start()
+        self.grpc_server = self.health = None
+
+    def run(self, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S):
+        """Run ``coroutine`` on this loop and wait for it at most ``timeout`` s."""
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout)
+
+    def listen(self, address: str, options, handlers, interceptors, credentials) -> int:
+        """Make the gRPC server and bind ``address`` (host:port); returns the port bound."""
+        return self.run(self._listen(address, options, handlers, interceptors, credentials))
+
+    async def _listen(self, address, options, handlers, interceptors, credentials) -> int:
+        self.grpc_server = grpc.aio.server(options=options, interceptors=interceptors)
+        self.grpc_server.add_generic_rpc_handlers((handlers,))
+        self.health = health_aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
+        try:
+            if credentials is None:
+                return self.grpc_server.add_insecure_port(address)
+            return self.grpc_server.add_secure_port(address, credentials)
+        except RuntimeError:
+            return 0
+
+    async def start(self) -> None:
+        await self.grpc_server.start()
+        for name in ("", SERVICE):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+    def close(self, log) -> None:
+        """Stop the loop and its thread (the gRPC server stopped first)."""
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(LOOP_CALL_TIMEOUT_S)
+        if self.thread.is_alive():
+            log(
+                f"the {self.name} event loop did not stop in {LOOP_CALL_TIMEOUT_S:g} s: left behind"
+            )
+            return
+        self.loop.close()
+
+
 class ReplayServer:
-    """The gRPC server with its tables, health service and graceful stop. Its event loop runs
-    in a thread of its own; the methods here are called from any other thread."""
+    """The gRPC server with its tables, health service and graceful stop, and its control
+    port. Each runs on an event loop of its own in a thread of its own; the methods here are
+    called from any other thread."""
 
     def __init__(
         self,
@@ -95,8 +160,11 @@ class ReplayServer:
         checkpoint_every_s: float | None = None,
         auth_file=None,
         tls: TlsFiles | None = None,
+        control_port: int | None = 0,
         log=print,
     ):
+        """``control_port``: the control plane's port (0: any free one; None: none, the
+        control calls are then served on ``port`` only)."""
         self.tables = {config.name: Table(config) for config in tables}
         self.params = ParamStore(max_params_bytes)
         self.checkpoint_dir = checkpoint_dir
@@ -111,9 +179,6 @@ class ReplayServer:
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
             self._load_checkpoint()
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="replay", daemon=True)
-        self._thread.start()
         options = [
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
@@ -121,62 +186,69 @@ class ReplayServer:
             ("grpc.http2.max_frame_size", 1 << 22),
             *KEEPALIVE_OPTIONS,
         ]
-        checkpointer = self.checkpoint if checkpoint_dir is not None else None
         auth = replay_pb2.AuthInfo(
             tokens=roles is not None, tls=tls is not None, mutual_tls=bool(tls and tls.client_ca)
         )
-        limits = limits or ServerLimits()
+        self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
+        interceptors = [self.interceptor] if roles is not None else []
+        self.control_port = 0
+        self._replay = _Endpoint("replay")
+        self._endpoints = [self._replay]
         try:
-            self.port = self._run(
-                self._build(
-                    host, port, options, limits, checkpointer, max_message_bytes, auth, roles, tls
-                )
+            credentials = tls.credentials() if tls is not None else None
+            self.service = ReplayService(
+                self.tables,
+                self.params,
+                limits or ServerLimits(),
+                self._replay.loop,
+                self.checkpoint if checkpoint_dir is not None else None,
+                max_message_bytes,
+                auth,
             )
+            handlers = method_handlers(self.service)
+            self.port = self._bind(
+                self._replay, host, port, options, handlers, interceptors, credentials, ""
+            )
+            if control_port is not None:
+                self._control = _Endpoint("replay-control")
+                self._endpoints.append(self._control)
+                control = method_handlers(self.service, CONTROL_METHODS)
+                self.control_port = self.service.control_port = self._bind(
+                    self._control,
+                    host,
+                    control_port,
+                    options,
+                    control,
+                    interceptors,
+                    credentials,
+                    " (the control port)",
+                )
         except Exception:
-            self._close_loop()
+            for endpoint in self._endpoints:
+                endpoint.close(self.log)
             raise
         self.address = f"{host}:{self.port}"
 
-    def _run(self, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S):
-        """Run ``coroutine`` on the server's loop and wait for it at most ``timeout`` s."""
-        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result(timeout)
-
-    async def _build(
-        self, host, port, options, limits, checkpointer, max_message_bytes, auth, roles, tls
-    ) -> int:
-        self.service = ReplayService(
-            self.tables, self.params, limits, self._loop, checkpointer, max_message_bytes, auth
-        )
-        self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
-        interceptors = [self.interceptor] if roles is not None else []
-        self.grpc_server = grpc.aio.server(options=options, interceptors=interceptors)
-        self.grpc_server.add_generic_rpc_handlers((method_handlers(self.service),))
-        self.health = health_aio.HealthServicer()
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
-        try:
-            if tls is None:
-                bound = self.grpc_server.add_insecure_port(f"{host}:{port}")
-            else:
-                bound = self.grpc_server.add_secure_port(f"{host}:{port}", tls.credentials())
-        except RuntimeError:
-            bound = 0
+    @staticmethod
+    def _bind(endpoint, host, port, options, handlers, interceptors, credentials, which) -> int:
+        bound = endpoint.listen(f"{host}:{port}", options, handlers, interceptors, credentials)
         if bound == 0:
-            raise OSError(
-                f"cannot listen on {host}:{port}: the port is taken, "
-                "or the address is not one of this machine's"
+            raise PortTaken(
+                f"cannot listen on {host}:{port}{which}: the port is taken, "
+                "or the address is not one of this machine's",
+                port,
             )
         return bound
 
-    async def _start(self) -> None:
-        await self.grpc_server.start()
+    async def _start_timers(self) -> None:
         self._expiry = asyncio.ensure_future(self.service.expire_awaiting_writers())
         if self.auth_file is not None:
             self._auth_watch = asyncio.ensure_future(self._watch_auth_file())
-        for name in ("", SERVICE):
-            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
     def start(self) -> None:
-        self._run(self._start())
+        for endpoint in self._endpoints:
+            endpoint.run(endpoint.start())
+        self._replay.run(self._start_timers())
         if self.checkpoint_dir is not None and self.checkpoint_every_s:
             threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
 
@@ -184,24 +256,30 @@ class ReplayServer:
         """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
         let the calls still running finish for ``grace`` s."""
         self._stopping.set()
-        self._stop_step("the health service", self.health.enter_graceful_shutdown())
+        for endpoint in self._endpoints:
+            self._stop_step(endpoint, "health service", endpoint.health.enter_graceful_shutdown())
         for table in self.tables.values():
             table.close()
         if self.checkpoint_dir is not None:
             self.log(f"checkpoint written to {self.checkpoint()}")
-        self._stop_step(
-            "the gRPC server", self.grpc_server.stop(grace), grace + LOOP_CALL_TIMEOUT_S
-        )
-        self._stop_step("the server's timers", self._stop_timers())
-        self._close_loop()
+        for endpoint in self._endpoints:
+            self._stop_step(
+                endpoint,
+                "gRPC server",
+                endpoint.grpc_server.stop(grace),
+                grace + LOOP_CALL_TIMEOUT_S,
+            )
+        self._stop_step(self._replay, "server's timers", self._stop_timers())
+        for endpoint in self._endpoints:
+            endpoint.close(self.log)
 
-    def _stop_step(self, what: str, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S) -> None:
+    def _stop_step(self, endpoint, what: str, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S):
         """One step of stop(): one that hangs is logged and left behind, so that the process
         still ends (its checkpoint is written by then)."""
         try:
-            self._run(coroutine, timeout)
+            endpoint.run(coroutine, timeout)
         except TimeoutError:
-            self.log(f"stopping {what} took over {timeout:g} s: left behind")
+            self.log(f"stopping the {endpoint.name} {what} took over {timeout:g} s: left behind")
 
     async def _stop_timers(self) -> None:
         for task in (self._expiry, self._auth_watch):
@@ -213,7 +291,7 @@ class ReplayServer:
     def reload_auth(self) -> None:
         """Read --auth-file again now (SIGHUP); from any thread."""
         if self.auth_file is not None and not self._stopping.is_set():
-            self._loop.call_soon_threadsafe(self._reload_auth)
+            self._replay.loop.call_soon_threadsafe(self._reload_auth)
 
     async def _watch_auth_file(self) -> None:
         """Read the auth file again whenever it changes, and end the open calls of tokens
@@ -241,14 +319,6 @@ class ReplayServer:
             f"auth file {self.auth_file} read again: tokens {roles.counts()} (before: "
             f"{before.counts()}); {removed} removed or moved, {ended} of their open calls ended"
         )
-
-    def _close_loop(self) -> None:
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(LOOP_CALL_TIMEOUT_S)
-        if self._thread.is_alive():
-            self.log(f"the event loop did not stop within {LOOP_CALL_TIMEOUT_S:g} s: left behind")
-            return
-        self._loop.close()
 
     def checkpoint(self):
         """Write a checkpoint; keep the newest KEEP_CHECKPOINTS. Returns its path."""

@@ -138,11 +138,14 @@ _HANDLERS = {
 LOGGED_REFUSALS = 100  # refusals logged one by one; after that, one in every 1,000
 
 
-def method_handlers(service) -> grpc.GenericRpcHandler:
-    """The service's handlers as replay_pb2_grpc makes them, except that SampleStream's
-    responses go out as the bytes its handler serialized (``sample_response``)."""
+def method_handlers(service, names=None) -> grpc.GenericRpcHandler:
+    """The service's handlers (those of ``names`` only, if given) as replay_pb2_grpc makes them,
+    except that SampleStream's responses go out as the bytes its handler serialized
+    (``sample_response``)."""
     handlers = {}
     for method in replay_pb2.DESCRIPTOR.services_by_name["Replay"].methods:
+        if names is not None and method.name not in names:
+            continue
         request = getattr(replay_pb2, method.input_type.name)
         response = getattr(replay_pb2, method.output_type.name)
         serializer = None if method.name == "SampleStream" else response.SerializeToString
@@ -170,14 +173,15 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
 
     def replace(self, roles: Roles) -> int:
         """Put ``roles`` in force; end the open calls whose token they lack, give another
-        role, or that has expired. Returns how many calls it ended. Runs on the server's loop."""
+        role, or that has expired. Returns how many calls it ended. Runs on the replay port's
+        loop; calls open on the control port's are ended on theirs."""
         self.roles = roles
         ended = [
             task for task, (digest, role) in self._open.items() if not roles.holds(digest, role)
         ]
-        for task in ended:
+        for task in ended:  # on the replay port's loop or the control port's
             self._revoked.add(task)
-            task.cancel()
+            task.get_loop().call_soon_threadsafe(task.cancel)
         return len(ended)
 
     def _guarded(self, handler, verdict: Verdict):
@@ -237,7 +241,8 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
 
 
 class ReplayService(replay_pb2_grpc.ReplayServicer):
-    """The handlers; every method runs on the server's event loop."""
+    """The handlers; every method runs on the replay port's event loop, and CONTROL_METHODS
+    also on the control port's (they touch only what takes a lock of its own)."""
 
     def __init__(
         self,
@@ -255,6 +260,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self.max_message_bytes = max_message_bytes
         self.auth = auth or replay_pb2.AuthInfo()  # the interceptor counts refusals in it
         self.checkpointer = checkpointer  # None: no --checkpoint-dir
+        self.control_port = 0  # the server's control port, once bound (0: none)
         self.started = time.monotonic()
         self.writers = 0
         self.samplers = 0
@@ -545,6 +551,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 episodes_abandoned=self.episodes_abandoned,
             ),
             auth=self.auth,
+            control_port=self.control_port,
         )
 
     async def Reset(self, request, context):
@@ -557,7 +564,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 grpc.StatusCode.FAILED_PRECONDITION,
                 "this server keeps no checkpoints: start it with --checkpoint-dir",
             )
-        path = await self._loop.run_in_executor(None, self.checkpointer)
+        path = await asyncio.get_running_loop().run_in_executor(None, self.checkpointer)
         return replay_pb2.CheckpointResponse(path=str(path))
 
     async def SetParams(self, pieces, context):

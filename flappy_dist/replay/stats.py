@@ -64,7 +64,8 @@ def format_fleet(actors: list[dict]) -> list[str]:
 def format_info(info: dict, rates: dict | None = None) -> str:
     limits = info["limits"]
     lines = [
-        f"uptime {info['uptime_seconds']:.0f} s   writers {info['writers']}   "
+        f"uptime {info['uptime_seconds']:.0f} s   control port "
+        f"{info.get('control_port') or 'none'}   writers {info['writers']}   "
         f"samplers {info['samplers']}   streams {info['writers'] + info['samplers']} of "
         f"{limits['max_streams']:,} (refused {limits['refused_streams']:,})   inserts pending "
         f"{limits['pending_insert_bytes']:,} of {limits['max_pending_insert_bytes']:,} bytes "

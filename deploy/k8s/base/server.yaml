@@ -12,6 +12,9 @@ spec:
     - name: grpc
       port: 8000
       targetPort: grpc
+    - name: control  # ServerInfo, checkpoints, parameters: never behind insert traffic
+      port: 8001
+      targetPort: control
     - name: metrics
       port: 9090
       targetPort: metrics
@@ -47,6 +50,7 @@ spec:
             - --config=/etc/flappy-dist/cpu.yaml
             - --host=0.0.0.0
             - --port=8000
+            - --control-port=8001
             - --auth-file=/etc/flappy-dist-secrets/auth.yaml
             - --tls-cert=/etc/flappy-dist-secrets/server.pem
             - --tls-key=/etc/flappy-dist-secrets/server.key
@@ -56,6 +60,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 8000
+            - name: control
+              containerPort: 8001
             - name: metrics
               containerPort: 9090
           # grpc.health.v1 over TLS (Kubernetes' own gRPC probes speak plaintext only)
