@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, step_obs
+from replay_helpers import ServerProcess, hold, step_obs
 from test_table import SIGNATURE, columns, steps_of
 
 from flappy_dist.replay.client import ReplayClient
@@ -16,6 +16,7 @@ from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import Sampler
 from flappy_dist.replay.selectors import Priorities
+from flappy_dist.replay.server import ReplayServer
 from flappy_dist.replay.spec import TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
 from flappy_dist.replay.trees import ExtremeTree, SumTree
@@ -248,6 +249,27 @@ def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
         with pytest.raises(ReplayError, match="finite numbers >= 0"):
             stream.flush()
         stream.close()
+
+
+def test_sends_that_queue_go_as_one_request_and_the_later_priority_wins():
+    """While the server does not read (its loop held), the stream's sends queue and go out
+    merged; every key is applied, in the order sent."""
+    config = make_table("prioritized").config
+    server = ReplayServer([config], port=0, control_port=None, log=lambda line: None)
+    server.start()
+    try:
+        insert(server.tables["experience"], 1, [1.0] * 1000)
+        with ReplayClient(server.address) as client, PriorityStream(client, "experience") as stream:
+            hold(server._replay.loop, 2.0)
+            for priority in range(1, 33):
+                stream.send(dict.fromkeys(range(1000), float(priority)))
+            stream.flush()
+            assert (stream.updated, stream.unknown, stream.unanswered_keys) == (32_000, 0, 0)
+            assert stream.requests < 32, stream.requests
+        stats = server.tables["experience"].stats()
+        assert stats["priority_min"] == stats["priority_max"] == 32.0
+    finally:
+        server.stop(grace=0)
 
 
 def test_the_trees_catch_up_with_every_set_and_clear_across_their_flushes(monkeypatch):

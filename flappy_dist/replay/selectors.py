@@ -30,9 +30,12 @@ class Priorities:
     when next read (``flush``), or once FLUSH_AT slots wait: a chunk's items, and the items
     they push out, cost one pass. (The slots that wait go in one preallocated array: a dict
     of them cost half of a MutatePriorities request's time, and a dict or a list of arrays,
-    one per inserted item, ~50-180 bytes per item of a table filled without sampling.)"""
+    one per inserted item, ~50-180 bytes per item of a table filled without sampling.) A pass
+    takes at most FLUSH_AT slots: its temporaries then stay small enough for the allocator to
+    reuse (at 65,536 the server kept ~4 MB of them: 39 bytes per item of a 115k-item table).
+    """
 
-    FLUSH_AT = 1 << 16
+    FLUSH_AT = 1 << 12
 
     def __init__(self, capacity: int, kinds: set[str], exponent: float):
         self.values = np.zeros(capacity)
@@ -79,7 +82,9 @@ class Priorities:
         if self._dirty_count + len(slots) > len(self._dirty):
             self.flush()
         if len(slots) > len(self._dirty):  # more than the array holds: to the trees at once
-            self._update_trees(np.unique(slots))
+            slots = np.unique(slots)
+            for start in range(0, len(slots), self.FLUSH_AT):
+                self._update_trees(slots[start : start + self.FLUSH_AT])
         else:
             self._dirty[self._dirty_count : self._dirty_count + len(slots)] = slots
             self._dirty_count += len(slots)
