@@ -4,6 +4,7 @@ stores) and the sampler (what a batch holds) derive from them. Nothing here impo
 flappy_dist.
 """
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -84,6 +85,10 @@ class Signature:
 
     def described(self) -> dict[str, str]:
         """Each field as 'dtype[shape]', e.g. {'obs': 'float32[180]', 'action': 'int64[]'}."""
+        return dict(self._described)
+
+    @functools.cached_property
+    def _described(self) -> dict[str, str]:  # ServerInfo asks for it at every call
         return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
 
 
