@@ -226,6 +226,26 @@ def test_the_trees_agree_with_a_brute_force_reading():
     assert set(np.unique(picked)) <= set(np.flatnonzero(weights))
 
 
+def test_a_sum_tree_of_several_levels_draws_each_slot_in_proportion_to_its_weight():
+    """1,000 slots (three levels of 16, the last groups partial), a third of them weightless,
+    weights set twice over: 200,000 draws against w / sum w."""
+    rng = np.random.default_rng(11)
+    tree = SumTree(1000)
+    weights = rng.random(1000) * 5 * (rng.random(1000) > 0.33)
+    tree.set(np.arange(1000), rng.random(1000))
+    tree.set(rng.permutation(1000), 0.0)
+    order = rng.permutation(1000)
+    tree.set(order, weights[order])
+    assert tree.total == pytest.approx(weights.sum(), rel=1e-12)
+    np.testing.assert_array_equal(tree.weights(np.arange(1000)), weights)
+    counts = np.bincount(tree.draw(rng.random(200_000)), minlength=1000)
+    live = weights > 0
+    assert counts[~live].sum() == 0
+    expected = 200_000 * weights[live] / weights.sum()
+    statistic = np.sum((counts[live] - expected) ** 2 / expected)
+    assert statistic < chi_square_bound(int(live.sum()) - 1), statistic
+
+
 def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
     """On a table of items 0-8 (keys 0-8): MutatePrioritiesStream's answers come one per
     request, in order, with the counts MutatePriorities gives; a refused request ends the

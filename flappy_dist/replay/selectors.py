@@ -52,7 +52,9 @@ class Priorities:
         self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
         self._tick = 0
         trees = self.sum is not None or bool(self.heaps)
-        self._live = np.zeros(capacity if trees else 0, dtype=bool)
+        # which slots hold an item, for the heaps (an empty slot's priority is 0, as a live
+        # one's may be; the sum tree weighs both 0)
+        self._live = np.zeros(capacity if self.heaps else 0, dtype=bool)
         # slots set or cleared since the trees' last flush: _dirty[:_dirty_count]
         self._dirty = np.zeros(self.FLUSH_AT if trees else 0, dtype=np.int64)
         self._dirty_count = 0
@@ -78,7 +80,8 @@ class Priorities:
     def _changed(self, slots: np.ndarray, live: bool) -> None:
         if self.sum is None and not self.heaps:
             return
-        self._live[slots] = live
+        if self.heaps:
+            self._live[slots] = live
         if self._dirty_count + len(slots) > len(self._dirty):
             self.flush()
         if len(slots) > len(self._dirty):  # more than the array holds: to the trees at once
@@ -97,11 +100,10 @@ class Priorities:
             self._update_trees(slots)
 
     def _update_trees(self, slots: np.ndarray) -> None:
-        live = self._live[slots]
         priorities = self.values[slots]
         if self.sum is not None:
-            weights = np.where(priorities == 0, 0.0, np.power(priorities, self.exponent))
-            self.sum.set(slots, np.where(live, weights, 0.0))
+            self.sum.set(slots, np.where(priorities == 0, 0.0, np.power(priorities, self.exponent)))
+        live = self._live[slots] if self.heaps else None
         for kind, tree in self.heaps.items():
             keys = np.where(live, -priorities if kind == "max_heap" else priorities, np.inf)
             tree.set(slots, keys, self.ticks[slots])

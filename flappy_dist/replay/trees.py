@@ -1,7 +1,11 @@
-"""The trees behind the prioritized and heap selectors: complete binary trees in one array
-(node 1 the root, node n's children 2n and 2n + 1, slot s the leaf leaves + s). Setting a slot
-recomputes each of its ancestors from its two children, so no rounding error builds up; a
-batch of B slots is set, or drawn, in O(B log n) steps of compiled code that let go of the GIL.
+"""The trees behind the prioritized and heap selectors. Setting a slot recomputes each of its
+ancestors from its children, so no rounding error builds up; a batch of B slots is set, or
+drawn, in O(B log n) steps of compiled code that let go of the GIL.
+
+The heaps' ExtremeTree is binary, in one array (node 1 the root, node n's children 2n and
+2n + 1, slot s the leaf leaves + s). The SumTree has FANOUT children per node, its levels one
+after another in one array (the slots' weights first, the total last): 1 + 1/15 weights'
+worth of memory per slot, where a binary tree over a power of two of leaves takes 2 to 4.
 """
 
 import numba
@@ -12,32 +16,43 @@ def _leaves(capacity: int) -> int:
     return 1 << max(0, (capacity - 1).bit_length())
 
 
+FANOUT = 16  # a SumTree node's children: 16 weights are two cache lines
+
+
 @numba.njit(nogil=True, cache=True)
-def _set_sums(tree, leaves, slots, weights) -> None:  # pragma: no cover (compiled)
+def _set_sums(tree, starts, slots, weights) -> None:  # pragma: no cover (compiled)
     for i in range(len(slots)):
-        node = leaves + slots[i]
+        node = slots[i]
         tree[node] = weights[i]
-        node >>= 1
-        while node >= 1:
-            tree[node] = tree[2 * node] + tree[2 * node + 1]
-            node >>= 1
+        for level in range(1, len(starts) - 1):
+            below, end = starts[level - 1], starts[level]
+            first = below + (node // FANOUT) * FANOUT  # the first sibling, in the array
+            total = 0.0
+            for child in range(first, min(first + FANOUT, end)):
+                total += tree[child]
+            node //= FANOUT
+            tree[starts[level] + node] = total
 
 
 @numba.njit(nogil=True, cache=True)
-def _draw(tree, leaves, uniforms, out) -> None:  # pragma: no cover (compiled)
+def _draw(tree, starts, uniforms, out) -> None:  # pragma: no cover (compiled)
+    top = len(starts) - 2  # the root's level: one node, the total
     for i in range(len(uniforms)):
-        target = uniforms[i] * tree[1]
-        node = 1
-        while node < leaves:
-            left = 2 * node
-            # right when the target lies past the left sum and the right holds any weight
-            # (rounding then cannot end on a slot of weight 0)
-            if target >= tree[left] and tree[left + 1] > 0:
-                target -= tree[left]
-                node = left + 1
-            else:
-                node = left
-        out[i] = node - leaves
+        target = uniforms[i] * tree[starts[top]]
+        node = 0
+        for level in range(top - 1, -1, -1):
+            first = starts[level] + node * FANOUT
+            last = min(first + FANOUT, starts[level + 1])
+            picked = -1
+            for child in range(first, last):
+                weight = tree[child]
+                if weight > 0:
+                    picked = child  # rounding that runs past the end keeps the last weighed
+                    if target < weight:
+                        break
+                    target -= weight
+            node = picked - starts[level]
+        out[i] = node
 
 
 @numba.njit(nogil=True, cache=True)
@@ -59,28 +74,32 @@ class SumTree:
     """Non-negative weights of slots 0 .. capacity - 1; draws slots in proportion to them."""
 
     def __init__(self, capacity: int):
-        self.leaves = _leaves(capacity)
-        self.tree = np.zeros(2 * self.leaves)  # tree[1]: the total; tree[leaves + s]: slot s
+        sizes = [max(1, capacity)]
+        while sizes[-1] > 1:
+            sizes.append(-(-sizes[-1] // FANOUT))
+        # where each level begins in the array (the slots' weights at 0), and its end
+        self.starts = np.cumsum([0, *sizes]).astype(np.int64)
+        self.tree = np.zeros(int(self.starts[-1]))
         self.set([], [])  # compiled (or loaded from numba's cache) now, not at the first call
         self.draw(np.zeros(0))
 
     @property
     def total(self) -> float:
-        return float(self.tree[1])
+        return float(self.tree[self.starts[-2]])
 
     def weights(self, slots: np.ndarray) -> np.ndarray:
-        return self.tree[self.leaves + slots]
+        return self.tree[slots]
 
     def set(self, slots, weights) -> None:
         slots = np.ascontiguousarray(slots, dtype=np.int64)
         weights = np.broadcast_to(np.asarray(weights, dtype=np.float64), slots.shape)
-        _set_sums(self.tree, self.leaves, slots, np.ascontiguousarray(weights))
+        _set_sums(self.tree, self.starts, slots, np.ascontiguousarray(weights))
 
     def draw(self, uniforms: np.ndarray) -> np.ndarray:
         """The slots that ``uniforms`` (each in [0, 1)) pick, a slot of weight w with
         probability w / total; the total must be > 0."""
         out = np.empty(len(uniforms), dtype=np.int64)
-        _draw(self.tree, self.leaves, np.ascontiguousarray(uniforms, dtype=np.float64), out)
+        _draw(self.tree, self.starts, np.ascontiguousarray(uniforms, dtype=np.float64), out)
         return out
 
 
