@@ -144,6 +144,7 @@ def add_server_parser(roles, name: str):
         "--control-port",
         type=port_number,
         default=0,
+        metavar="PORT",
         help="port of the control plane: ServerInfo, checkpoints, parameters and health on an "
         "event loop of their own, never behind insert traffic; clients find it by themselves "
         "through --port (default 0: any free port, printed at start; publish a fixed one where "
