@@ -4,6 +4,8 @@ reachable. Real servers over real gRPC (in this process, so that a test can hold
 
 import pathlib
 import socket
+import subprocess
+import sys
 import time
 
 import pytest
@@ -98,3 +100,31 @@ def test_a_taken_control_port_is_a_message_not_a_traceback(tmp_path):
         )  # fmt: skip
     assert ran.returncode == 2 and "Traceback" not in ran.stderr, ran
     assert f"cannot listen on 127.0.0.1:{control} (the control port)" in ran.stderr
+
+
+def test_a_control_port_that_is_another_servers_is_not_used(tmp_path):
+    """Through a proxy (a tunnel) to the replay port, the announced control port may be
+    another server's on the proxy's host: the server ids differ, so the calls stay on the
+    replay port and reach the right server."""
+    near = ReplayServer(tables(), host="127.0.0.1", port=0, log=lambda line: None)
+    near.start()
+    other = ReplayServer(
+        tables(), host="127.0.0.2", port=near.control_port, control_port=None, log=lambda line: None
+    )
+    other.start()
+    listen = f"127.0.0.2:{free_port()}"
+    link = subprocess.Popen(
+        [sys.executable, "tests/delay_proxy.py", listen, near.address, "--delay", "0"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert "listening" in link.stdout.readline()
+        with ReplayClient(listen, timeout=5.0) as client:
+            client.set_params(b"near", 1)
+            assert client.control_address is None
+            assert near.params.newer_than(0)[1] == b"near" and other.params.newer_than(0) is None
+    finally:
+        link.kill()
+        other.stop(grace=0)
+        near.stop(grace=0)

@@ -216,7 +216,7 @@ class ParamsInfo(_message.Message):
     def __init__(self, version: _Optional[int] = ..., size_bytes: _Optional[int] = ..., age_seconds: _Optional[float] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ServerInfoResponse(_message.Message):
-    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits", "auth", "control_port")
+    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits", "auth", "control_port", "server_id")
     TABLES_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     WRITERS_FIELD_NUMBER: _ClassVar[int]
@@ -227,6 +227,7 @@ class ServerInfoResponse(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     AUTH_FIELD_NUMBER: _ClassVar[int]
     CONTROL_PORT_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
     params: ParamsInfo
     writers: int
@@ -237,7 +238,8 @@ class ServerInfoResponse(_message.Message):
     limits: ServerLimits
     auth: AuthInfo
     control_port: int
-    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ..., control_port: _Optional[int] = ...) -> None: ...
+    server_id: str
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ..., control_port: _Optional[int] = ..., server_id: _Optional[str] = ...) -> None: ...
 
 class AuthInfo(_message.Message):
     __slots__ = ("tokens", "tls", "mutual_tls", "unauthenticated", "permission_denied")

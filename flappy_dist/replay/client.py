@@ -169,8 +169,9 @@ class ReplayClient:
     """A channel to one replay server. Its control calls (ServerInfo, Checkpoint, params) go
     to the server's control port once the first of them has learnt it from ServerInfo, so
     that they never wait behind insert traffic; where that port does not answer within
-    CONTROL_CONNECT_S (not published by a container, a firewall), they stay on the replay
-    port (``control_address`` says which)."""
+    CONTROL_CONNECT_S (not published by a container, a firewall) or is another server's (a
+    tunnel or proxy to the replay port: ServerInfo's ``server_id`` tells), they stay on the
+    replay port (``control_address`` says which)."""
 
     def __init__(self, address: str, timeout: float = 10.0, security: Security | None = None):
         self.address = address
@@ -214,10 +215,22 @@ class ReplayClient:
                 host = self.address.rpartition(":")[0]
                 if info.control_port and host:
                     address = f"{host}:{info.control_port}"
-                    channel = self._channel(address)
+                    channel, stub = self._channel(address), None
                     if connected(channel, min(self.timeout, CONTROL_CONNECT_S)):
+                        stub = self._stub(channel)
+                        try:  # the same server's, not another's behind a tunnel or proxy
+                            same = (
+                                stub.ServerInfo(
+                                    replay_pb2.ServerInfoRequest(), timeout=self.timeout
+                                ).server_id
+                                == info.server_id
+                            )
+                        except grpc.RpcError:
+                            same = False
+                        stub = stub if same else None
+                    if stub is not None:
                         self._control_channel, self.control_address = channel, address
-                        self._control_stub = self._stub(channel)
+                        self._control_stub = stub
                     else:
                         channel.close()
             return self._control_stub

@@ -18,6 +18,7 @@ import collections
 import concurrent.futures
 import contextlib
 import math
+import secrets
 import time
 
 import grpc
@@ -261,6 +262,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self.auth = auth or replay_pb2.AuthInfo()  # the interceptor counts refusals in it
         self.checkpointer = checkpointer  # None: no --checkpoint-dir
         self.control_port = 0  # the server's control port, once bound (0: none)
+        self.server_id = secrets.token_hex(8)
         self.started = time.monotonic()
         self.writers = 0
         self.samplers = 0
@@ -552,6 +554,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             ),
             auth=self.auth,
             control_port=self.control_port,
+            server_id=self.server_id,
         )
 
     async def Reset(self, request, context):
