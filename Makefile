@@ -15,7 +15,7 @@ MINUTES    ?= 10
 RUN_DIR    ?=
 RESUME     ?=
 # CHECKPOINT: the shipped model (docs/results.md), or e.g. paper:LIDAR_AVG_16steps_15px
-CHECKPOINT ?= flappy_dist/assets/cpu-100min.pt
+CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 FAULTS     ?= 40

@@ -93,7 +93,7 @@ def test_attention_weights_equal_a_reference_computation(layers):
     torch.testing.assert_close(attention[0].sum(-1), torch.ones(3, 2, 4))
 
 
-@pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-100min", "tiny"])
+@pytest.mark.parametrize("spec", ["paper:LIDAR_AVG_16steps_15px", "cpu-60min", "tiny"])
 def test_a_rows_q_values_are_the_same_bits_in_any_batch(spec, one_torch_thread):
     if spec == "tiny":
         model = tiny_model()

@@ -423,7 +423,7 @@ def test_make_play_uses_the_shipped_model_which_flies(tmp_path):
     dry_run = subprocess.run(["make", "-n", "-s", "play"], capture_output=True, text=True)
     words = dry_run.stdout.split()
     checkpoint = words[words.index("--checkpoint") + 1]
-    assert checkpoint == "flappy_dist/assets/cpu-100min.pt"
+    assert checkpoint == "flappy_dist/assets/cpu-60min.pt"
     assert SHIPPED_MODEL.resolve() == pathlib.Path(checkpoint).resolve()  # play's, eval's default
     out = tmp_path / "play.gif"
     shown = flappy_dist("play", "--checkpoint", checkpoint, "--out", str(out), "--max-steps", "40")

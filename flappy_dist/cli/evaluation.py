@@ -17,7 +17,7 @@ from flappy_dist.cli.options import (
 
 # The policy of the 60-minute configs/cpu.yaml run in docs/results.md: what play and eval use
 # when no --checkpoint is given.
-SHIPPED_MODEL = pathlib.Path(__file__).parents[1] / "assets" / "cpu-100min.pt"
+SHIPPED_MODEL = pathlib.Path(__file__).parents[1] / "assets" / "cpu-60min.pt"
 
 MAX_SCORES_SHOWN = 200  # eval prints every score of at most this many episodes (--out: all)
 
