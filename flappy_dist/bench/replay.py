@@ -190,6 +190,7 @@ def measure(
         from flappy_dist.replay.client import ReplayClient
 
         with ReplayClient(address, 30, security) as client:
+            client.server_info()  # opens the control port's connection: not an item's memory
             rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
             print("filling the table ...", file=log, flush=True)
             writer = ctx.Process(
