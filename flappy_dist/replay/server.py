@@ -191,7 +191,6 @@ class ReplayServer:
         )
         self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
         interceptors = [self.interceptor] if roles is not None else []
-        self.control_port = 0
         self._replay = _Endpoint("replay")
         self._endpoints = [self._replay]
         try:
@@ -213,7 +212,7 @@ class ReplayServer:
                 self._control = _Endpoint("replay-control")
                 self._endpoints.append(self._control)
                 control = method_handlers(self.service, CONTROL_METHODS)
-                self.control_port = self.service.control_port = self._bind(
+                self.service.control_port = self._bind(
                     self._control,
                     host,
                     control_port,
@@ -228,6 +227,11 @@ class ReplayServer:
                 endpoint.close(self.log)
             raise
         self.address = f"{host}:{self.port}"
+
+    @property
+    def control_port(self) -> int:
+        """The control port bound (0: none); ServerInfo announces it."""
+        return self.service.control_port
 
     @staticmethod
     def _bind(endpoint, host, port, options, handlers, interceptors, credentials, which) -> int:
