@@ -15,7 +15,6 @@ from the Poisson count of crashes (``pipes_per_crash``).
 
 import math
 import multiprocessing
-import os
 import signal
 import sys
 import time
@@ -30,6 +29,7 @@ from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
 from flappy_dist.agent.weights import from_bytes, to_bytes
+from flappy_dist.children import end_with_parent
 from flappy_dist.env.flappy_bird_env import lidar_observation
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
 
@@ -387,12 +387,12 @@ def _check_workers(workers, finished: set, silent_s: float) -> None:
 
 def _worker(blob: bytes, ids: list[int], play: dict, index: int, queue) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the run on Ctrl-C
+    # the parent killed: nobody waits for these episodes (the kernel's signal, not a check
+    # between reports, which a loaded machine let run for over 10 s)
+    end_with_parent(multiprocessing.parent_process().pid)
     torch.set_num_threads(1)
-    parent = multiprocessing.parent_process()
 
     def report(*progress) -> None:
-        if not parent.is_alive():  # the parent was killed: nobody waits for these episodes
-            os._exit(1)
         queue.put(("progress", index, progress))
 
     try:
