@@ -475,6 +475,7 @@ def test_stats_command(server):
     assert table["stored_bytes"] > 0 and table["raw_bytes"] > table["stored_bytes"]
     text = subprocess.run(run, capture_output=True, text=True, timeout=30).stdout
     assert "table experience: 12 / 10,000 items" in text and "samples/insert" in text
+    assert "an item stacks 4 steps and looks 1 ahead" in text
     assert "episodes: none reported yet" in text
     assert "security: no tokens, plaintext; refused: 0 unauthenticated" in text
 

@@ -113,7 +113,8 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         observed = t["samples"] / max(1, t["inserts"])
         lines += [
             f"table {t['name']}: {size:,} / {t['max_size']:,} items, "
-            f"{t['episodes']:,} episodes, {t['chunks']:,} chunks",
+            f"{t['episodes']:,} episodes, {t['chunks']:,} chunks; an item stacks "
+            f"{t['stack']} steps and looks {t['horizon']} ahead",
             f"  inserts {t['inserts']:,}  samples {t['samples']:,}  "
             f"deletes {t['deletes']:,}  samples/insert {observed:.2f}",
             f"  limiter: spi {t['samples_per_insert']:g}, min_size {t['min_size_to_sample']}, "
