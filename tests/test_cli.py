@@ -106,7 +106,7 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
         ("server", "model.frames=99", "model.frames (99) must equal the stack"),
         ("server", "replay.tables.3.max_size=5", "replay.tables.3: expected an index below 1"),
         ("server", "replay.tables.0.max_size=0", "max_size: expected a whole number >= 1"),
-        ("learner", "learner.n_step=9", "horizon must be >= 1 and at most the stack (4), got 9"),
+        ("learner", "learner.n_step=65", "horizon must be >= 1 and at most 64, got 65"),
         ("server", "learner.n_step=0", "learner: n_step must be >= 1, got 0"),
         ("actor", "actor.exploration=eps", "exploration must be one of ['decay', 'ladder']"),
         ("learner", "learner.train_minutes=-2", "train_minutes must be > 0 or null, got -2.0"),

@@ -88,7 +88,7 @@ def value(episode_id: int, step: int) -> float:
     return 0.01 * step + 0.1 * episode_id
 
 
-@pytest.mark.parametrize("horizon", [1, 2, 3, 4])
+@pytest.mark.parametrize("horizon", [1, 2, 3, 4, 5, 8, 12])
 def test_the_n_step_target_of_every_item_is_the_brute_force_sum(horizon):
     rng = np.random.default_rng(horizon)
     # lengths around the horizon and the chunk, terminated and cut short, one of one step
@@ -164,14 +164,15 @@ def test_an_item_needs_its_horizon_stored_unless_the_episode_ends():
     assert table.size == 1
 
 
-def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path):
+@pytest.mark.parametrize("h", [3, 6])
+def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path, h):
     """Over a real server with horizon 3: a terminated episode gives all its items, one cut
     short (a stop) all but its last two; the learner's sampler process yields (B, 3) fields
     and next_obs three steps on."""
-    server = ServerProcess(tmp_path, horizon=3)
+    server = ServerProcess(tmp_path, horizon=h)
     try:
         with ReplayClient(server.address, timeout=10) as client:
-            writer = Writer(client, "experience", chunk_length=4, horizon=3)
+            writer = Writer(client, "experience", chunk_length=4, horizon=h)
             writer.begin_episode(step_obs(0), env=0)
             writer.begin_episode(step_obs(100), env=1)
             for k in range(10):
@@ -181,25 +182,25 @@ def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path):
             writer.end_episode(env=0)
             writer.close()  # ends env 1's episode: cut short
             table = client.server_info().tables[0]
-            assert (table.size, table.horizon) == (10 + 5, 3)
+            assert (table.size, table.horizon) == (10 + 8 - h, h)
             sampler = ProcessSampler(client, "experience", 256, 2, 10.0)
             try:
                 batch = sampler.next()
             finally:
                 sampler.close()
-        assert batch["reward"].shape == (256, 3) and batch["terminal"].shape == (256, 3)
+        assert batch["reward"].shape == (256, h) and batch["terminal"].shape == (256, h)
         assert batch["obs"].shape == batch["next_obs"].shape == (256, STACK, 180)
         newest = batch["obs"][:, -1, 0].long()
         for i in range(256):
             s = int(newest[i])
             cut, t = s >= 100, s % 100
             last = 7 if cut else 10
-            assert t <= (4 if cut else 9)
-            assert int(batch["next_obs"][i, -1, 0]) % 100 == min(t + 3, last)
+            assert t <= (7 - h if cut else 9)
+            assert int(batch["next_obs"][i, -1, 0]) % 100 == min(t + h, last)
             rewards = [float(r) for r in batch["reward"][i]]
-            assert rewards == [float(s + k) if t + k < last else 0.0 for k in range(3)]
+            assert rewards == [float(s + k) if t + k < last else 0.0 for k in range(h)]
             assert [bool(d) for d in batch["terminal"][i]] == [
-                (not cut) and t + k == 9 for k in range(3)
+                (not cut) and t + k == 9 for k in range(h)
             ]
     finally:
         server.stop()

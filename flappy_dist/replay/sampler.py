@@ -199,10 +199,10 @@ class PriorityUpdates:
         self._thread.join(timeout + 1.0)
 
 
-def as_batch(frames: torch.Tensor, fields: dict, horizon: int) -> dict[str, torch.Tensor]:
-    """A batch from its windows (B, stack + horizon, ...): obs ends at step t, next_obs at
-    t + horizon."""
-    return {STACKED: frames[:, :-horizon], NEXT_STACKED: frames[:, horizon:], **fields}
+def as_batch(frames: torch.Tensor, fields: dict, shift: int) -> dict[str, torch.Tensor]:
+    """A batch from its rows (B, stack + shift, ...): obs is the first stack, next_obs the
+    last, ``shift`` rows on (a window as the server sends it: shift = horizon)."""
+    return {STACKED: frames[:, :-shift], NEXT_STACKED: frames[:, shift:], **fields}
 
 
 class ProcessSampler:
@@ -263,8 +263,8 @@ class ProcessSampler:
             if isinstance(item, int):
                 self._in_use = item
                 frames, fields = self._slots[item]
-                return as_batch(frames, fields, self._horizon)
-            self._slots, self._horizon = item  # the shared tensors and the horizon, sent once
+                return as_batch(frames, fields, self._shift)
+            self._slots, self._shift = item  # the shared tensors and next_obs's shift, sent once
 
     def update_priorities(self, keys, priorities) -> None:
         """New priorities of sampled items (by their "key"): the child sends them. A child
@@ -326,8 +326,10 @@ def _serve_batches(
                     batch = sampler.poll(0.5)
                     if batch is None:
                         continue
-                    horizon = sampler.horizon
-                    frames = torch.cat([batch[STACKED], batch[NEXT_STACKED][:, -horizon:]], dim=1)
+                    # obs, then the rows of next_obs past it: obs + horizon rows, or both
+                    # stacks whole where the horizon is past the stack
+                    shift = min(sampler.horizon, batch[STACKED].shape[1])
+                    frames = torch.cat([batch[STACKED], batch[NEXT_STACKED][:, -shift:]], dim=1)
                     fields = {k: v for k, v in batch.items() if k not in (STACKED, NEXT_STACKED)}
                     if shared is None:
                         shared = [
@@ -337,7 +339,7 @@ def _serve_batches(
                             )
                             for _ in range(slots)
                         ]
-                        ready.send((shared, horizon))
+                        ready.send((shared, shift))
                     while free.empty() and wanted():  # SimpleQueue.get cannot time out
                         time.sleep(0.005)  # the learner holds prefetched batches
                     slot = free.get() if wanted() else -1

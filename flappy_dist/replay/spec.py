@@ -25,6 +25,7 @@ TRANSITION = {
     "terminal": np.dtype(bool),
 }
 STACKED = "obs"
+MAX_HORIZON = 64  # the most steps an item may look ahead (n-step returns)
 NEXT_STACKED = f"next_{STACKED}"
 # What a sampled batch carries of each item besides its fields (Reverb's SampleInfo): its key
 # (for MutatePriorities), the probability it had of being drawn, its priority, and the table's
@@ -70,10 +71,8 @@ class Signature:
             raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
         if self.stack < 1:
             raise ValueError(f"stack must be >= 1, got {self.stack}")
-        if not 1 <= self.horizon <= self.stack:
-            raise ValueError(
-                f"horizon must be >= 1 and at most the stack ({self.stack}), got {self.horizon}"
-            )
+        if not 1 <= self.horizon <= MAX_HORIZON:
+            raise ValueError(f"horizon must be >= 1 and at most {MAX_HORIZON}, got {self.horizon}")
 
     @property
     def window(self) -> int:

@@ -1,8 +1,8 @@
 # A small motion transformer and a recipe that learns on 2 CPU cores (docs/results.md, chosen by
-# `flappy-dist ablate` on 2026-12-17 and -18): 62k parameters over T = 4 frames, batch 128, an
-# exploration ladder, 4-step returns, learning rate 1e-3 and 2 samples per insert; a budget of
-# 60 minutes. At 40,000 updates: 63.5 and 66.8 pipes per crash (seeds 1, 2); at 8 samples
-# per insert 34.8 and 24.1.
+# measurement on 2026-12-17 and -18): 62k parameters over T = 4 frames, batch 128, an
+# exploration ladder, 8-step returns, learning rate 1e-3 and 2 samples per insert; a budget of
+# 60 minutes. `run --train-steps 40000` from scratch: 1,293 pipes on 20 unseen episodes with
+# 8-step returns, 59.6 and 48.4 (two seeds) with 4-step returns.
 model:
   frames: 4               # T = 4 (8: 33 updates/s and 2.7 pipes per crash at 7 minutes; 4: 51, 19.2)
   embed_dim: 64
@@ -34,8 +34,9 @@ learner:
   weight_decay: 0.0001
   global_clipnorm: 1.0
   gamma: 0.99
-  n_step: 4              # 4-step returns, at most T (at T = 8, 1-step: 1.1 pipes per crash at
-                         # 7 minutes, 5-step: 2.7)
+  n_step: 8              # 8-step returns, looking past the T = 4 frames the network sees (at
+                         # 40,000 updates 1,293 pipes on 20 unseen episodes, 4-step 59.6; at
+                         # T = 8 and 7 minutes, 1-step 1.1 pipes per crash, 5-step 2.7)
   double: false
   tau: 0.005
   publish_every_updates: 100
