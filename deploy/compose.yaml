@@ -37,12 +37,12 @@ services:
       - "8000:8000"
       - "8001:8001"  # the control port: ServerInfo, checkpoints, parameters
       - "9090:9090"
-    healthcheck:
-      test:
+    healthcheck:  # on the control port: answers under any insert load, and says when the
+      test:       # replay port's event loop has hung (NOT_SERVING after 10 s)
         - CMD
         - flappy-dist
         - health
-        - --server=localhost:8000
+        - --server=localhost:8001
         - --tls-ca=/run/secrets/ca.pem
         - --timeout=3
       interval: 10s

@@ -3,15 +3,19 @@ loop is busy, clients find the port by themselves, and lose nothing when it chan
 reachable. Real servers over real gRPC (in this process, so that a test can hold a loop)."""
 
 import pathlib
+import re
 import socket
 import subprocess
 import sys
 import time
 
+import grpc
 import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 from replay_helpers import flappy_dist, free_port, hold
 
 from flappy_dist.config import replay_config
+from flappy_dist.replay import server as server_module
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.server import ReplayServer
@@ -40,6 +44,41 @@ def test_control_calls_answer_while_the_replay_loop_is_busy(server, tmp_path):
         assert client.get_params(0) == (7, b"weights", {"step": "7"})
         assert pathlib.Path(client.checkpoint()).parent == tmp_path
         assert time.monotonic() - started < 2.0  # the replay loop is still held
+
+
+def test_the_control_ports_health_says_whether_the_replay_loop_runs(tmp_path, monkeypatch):
+    """A probe asks the control port: SERVING under any load, NOT_SERVING once the replay
+    loop has not run for REPLAY_STALL_S (here 1 s; a hung server), SERVING again after."""
+    monkeypatch.setattr(server_module, "BEAT_S", 0.1)
+    monkeypatch.setattr(server_module, "REPLAY_STALL_S", 1.0)
+    said = []
+    server = ReplayServer(tables(), port=0, log=said.append)
+    server.start()
+    status = health_pb2.HealthCheckResponse
+
+    def health() -> int:
+        with grpc.insecure_channel(f"127.0.0.1:{server.control_port}") as channel:
+            check = health_pb2_grpc.HealthStub(channel).Check
+            return check(health_pb2.HealthCheckRequest(service=""), timeout=1.0).status
+
+    def within(seconds: float, wanted: int) -> float:
+        started = time.monotonic()
+        while health() != wanted:
+            assert time.monotonic() - started < seconds, f"still not {wanted}"
+            time.sleep(0.05)
+        return time.monotonic() - started
+
+    try:
+        time.sleep(1.5)  # longer than the stall: a loop that runs stays SERVING
+        assert health() == status.SERVING
+        hold(server._replay.loop, 3.0)
+        assert 0.5 < within(2.5, status.NOT_SERVING)  # 1 s after the hold began, not at once
+        assert within(3.5, status.SERVING) > 0.5  # once the hold ends
+        assert any(re.search(r"has not run for \d+ s", line) for line in said), said
+        assert any("runs again" in line for line in said), said
+    finally:
+        server.stop(grace=0)
+    assert not any("left behind" in line for line in said), said
 
 
 def test_without_a_control_port_the_same_calls_wait_behind_the_loop(tmp_path):

@@ -125,7 +125,7 @@ def test_kubernetes_commands_ports_probes_and_configs_agree(secrets):
     }
     for probe in (server["readinessProbe"], server["livenessProbe"]):
         check = flappy_args(probe["exec"]["command"])
-        assert check[0] == "health" and flag(check, "--server") == f"localhost:{ports['grpc']}"
+        assert check[0] == "health" and flag(check, "--server") == f"localhost:{ports['control']}"
         assert secret_files(check, MOUNT) <= secrets
     served = {p["name"]: (p["port"], p["targetPort"]) for p in service["spec"]["ports"]}
     assert served == {name: (port, name) for name, port in ports.items()}  # the clients reach each
@@ -160,7 +160,7 @@ def test_compose_commands_ports_and_health_check_agree(secrets):
     published = [f"{p}:{p}" for p in (port, control, metrics)]
     assert services["server"]["ports"] == published
     check = services["server"]["healthcheck"]["test"]
-    assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"localhost:{port}"
+    assert check[0] == "CMD" and flag(flappy_args(check[1:]), "--server") == f"localhost:{control}"
     assert set(compose["secrets"]) <= secrets
     for name, secret in compose["secrets"].items():
         assert secret["file"] == f"secrets/{name}"  # deploy/secrets, made by make deploy-secrets

@@ -194,7 +194,8 @@ def test_each_role_may_make_exactly_its_calls(locked):
             assert code == grpc.StatusCode.UNAUTHENTICATED and "unknown token" in details
     with ReplayClient(server.address, security=viewer) as client:
         assert client.health() == "SERVING"
-        auth = client.server_info().auth
+        info = client.server_info()
+        auth = info.auth
     shown = flappy_dist(
         "stats",
         "--server",
@@ -209,13 +210,14 @@ def test_each_role_may_make_exactly_its_calls(locked):
         auth.permission_denied - before.permission_denied,
     )
     assert refused == (2 * len(ALLOWED), denied)
-    with grpc.insecure_channel(server.address) as channel:  # probes need no token
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-        answer = health_pb2_grpc.HealthStub(channel).Check(
-            health_pb2.HealthCheckRequest(), timeout=5
-        )
-        assert answer.status == health_pb2.HealthCheckResponse.SERVING
+    for address in (server.address, f"127.0.0.1:{info.control_port}"):  # probes need no token
+        with grpc.insecure_channel(address) as channel:
+            answer = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(), timeout=5
+            )
+            assert answer.status == health_pb2.HealthCheckResponse.SERVING, address
 
 
 def test_a_removed_token_is_refused_and_its_open_stream_ended_without_a_restart(keys, tmp_path):

@@ -16,7 +16,10 @@ gRPC server on a second event loop in a second thread: a loop serves its calls i
 their events came, so on the replay port a ServerInfo waits behind a chunk of every busy insert
 stream (a second at 1,024 of them), while the control loop has nothing else to do. Clients move
 their control calls there by themselves (``ReplayClient``). Tables, parameters and the fleet's
-records take locks of their own, so either loop may read them.
+records take locks of their own, so either loop may read them. The control port's health
+answers for the replay loop too: NOT_SERVING once that loop has not run for REPLAY_STALL_S (a
+hung server), whereas a flood of inserts delays only the replay port's own health answers; so
+probes ask the control port.
 """
 
 import asyncio
@@ -25,6 +28,7 @@ import dataclasses
 import os
 import pathlib
 import threading
+import time
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -42,6 +46,8 @@ from flappy_dist.replay.table import Table
 KEEP_CHECKPOINTS = 3
 AUTH_POLL_S = 1.0  # how often the server looks whether --auth-file changed
 LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop
+BEAT_S = 1.0  # how often the replay loop marks that it runs, and the control loop looks
+REPLAY_STALL_S = 10.0  # the replay loop silent this long: the control port's health says so
 # Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
 # cut link frees its streams); clients may ping every 5 s.
 KEEPALIVE_OPTIONS = [
@@ -128,8 +134,12 @@ class _Endpoint:
 
     async def start(self) -> None:
         await self.grpc_server.start()
+        await self.set_health(True)
+
+    async def set_health(self, serving: bool) -> None:
+        status = health_pb2.HealthCheckResponse
         for name in ("", SERVICE):
-            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+            await self.health.set(name, status.SERVING if serving else status.NOT_SERVING)
 
     def close(self, log) -> None:
         """Stop the loop and its thread (the gRPC server stopped first)."""
@@ -175,6 +185,9 @@ class ReplayServer:
         self._auth_seen = _file_state(auth_file)
         self._auth_watch: asyncio.Future | None = None
         self._expiry: asyncio.Future | None = None  # both set by start()
+        self._beating: asyncio.Future | None = None  # on the replay loop, with a control port
+        self._watch: asyncio.Future | None = None  # on the control loop: its health
+        self._replay_beat = time.monotonic()  # when the replay loop last ran its beat
         self._stopping = threading.Event()
         self._checkpoint_lock = threading.Lock()
         if checkpoint_dir is not None:
@@ -192,6 +205,7 @@ class ReplayServer:
         self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
         interceptors = [self.interceptor] if roles is not None else []
         self._replay = _Endpoint("replay")
+        self._control: _Endpoint | None = None
         self._endpoints = [self._replay]
         try:
             credentials = tls.credentials() if tls is not None else None
@@ -248,11 +262,18 @@ class ReplayServer:
         self._expiry = asyncio.ensure_future(self.service.expire_awaiting_writers())
         if self.auth_file is not None:
             self._auth_watch = asyncio.ensure_future(self._watch_auth_file())
+        if self._control is not None:
+            self._beating = asyncio.ensure_future(self._beat())
+
+    async def _start_watch(self) -> None:
+        self._watch = asyncio.ensure_future(self._watch_replay_loop())
 
     def start(self) -> None:
         for endpoint in self._endpoints:
             endpoint.run(endpoint.start())
         self._replay.run(self._start_timers())
+        if self._control is not None:
+            self._control.run(self._start_watch())
         if self.checkpoint_dir is not None and self.checkpoint_every_s:
             threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
 
@@ -273,7 +294,10 @@ class ReplayServer:
                 endpoint.grpc_server.stop(grace),
                 grace + LOOP_CALL_TIMEOUT_S,
             )
-        self._stop_step(self._replay, "server's timers", self._stop_timers())
+        timers = (self._expiry, self._auth_watch, self._beating)
+        self._stop_step(self._replay, "server's timers", self._cancel(*timers))
+        if self._control is not None:
+            self._stop_step(self._control, "health watch", self._cancel(self._watch))
         for endpoint in self._endpoints:
             endpoint.close(self.log)
 
@@ -285,8 +309,31 @@ class ReplayServer:
         except TimeoutError:
             self.log(f"stopping the {endpoint.name} {what} took over {timeout:g} s: left behind")
 
-    async def _stop_timers(self) -> None:
-        for task in (self._expiry, self._auth_watch):
+    async def _beat(self) -> None:
+        while True:
+            self._replay_beat = time.monotonic()
+            await asyncio.sleep(BEAT_S)
+
+    async def _watch_replay_loop(self) -> None:
+        """On the control loop: its health follows whether the replay loop still runs."""
+        serving = True
+        while True:
+            await asyncio.sleep(BEAT_S)
+            silent = time.monotonic() - self._replay_beat
+            if (silent < REPLAY_STALL_S) != serving:
+                serving = not serving
+                await self._control.set_health(serving)
+                self.log(
+                    "the replay port's event loop runs again: health SERVING"
+                    if serving
+                    else f"the replay port's event loop has not run for {silent:.0f} s: "
+                    "health NOT_SERVING on the control port"
+                )
+
+    @staticmethod
+    async def _cancel(*tasks) -> None:
+        """Cancel the tasks of this loop (None: none) and wait for them to end."""
+        for task in tasks:
             if task is not None:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):

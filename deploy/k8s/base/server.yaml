@@ -64,13 +64,15 @@ spec:
               containerPort: 8001
             - name: metrics
               containerPort: 9090
-          # grpc.health.v1 over TLS (Kubernetes' own gRPC probes speak plaintext only)
+          # grpc.health.v1 over TLS (Kubernetes' own gRPC probes speak plaintext only), on the
+          # control port: it answers under any insert load, and says NOT_SERVING once the
+          # replay port's event loop has not run for 10 s (a hung server)
           readinessProbe:
             exec:
               command: &health
                 - flappy-dist
                 - health
-                - --server=localhost:8000
+                - --server=localhost:8001
                 - --tls-ca=/etc/flappy-dist-secrets/ca.pem
                 - --timeout=3
             periodSeconds: 10
