@@ -1,6 +1,12 @@
 import os
 
-import numpy as np
+# The tests run in 3 processes at once on 2 cores (make test): torch's default of a thread per
+# core in each spun them against each other (a tiny train step took 50-220 ms on 2 threads and
+# 5 ms on 1 with both cores busy). One thread each, set before torch is imported; the
+# commands the tests start set their own (learner.threads, eval --threads) where it matters.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 import pytest
 from replay_helpers import ServerProcess
 
