@@ -25,8 +25,8 @@ TRANSITION = {
     "terminal": np.dtype(bool),
 }
 STACKED = "obs"
-MAX_HORIZON = 64  # the most steps an item may look ahead (n-step returns)
 NEXT_STACKED = f"next_{STACKED}"
+MAX_HORIZON = 64  # the most steps an item may look ahead (n-step returns), past its stack too
 # What a sampled batch carries of each item besides its fields (Reverb's SampleInfo): its key
 # (for MutatePriorities), the probability it had of being drawn, its priority, and the table's
 # size then (with the probability: importance weights).
