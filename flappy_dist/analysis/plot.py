@@ -37,7 +37,8 @@ def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathli
         raise RuntimeError(f"{path}: no evaluation yet")
     minutes = [float(r["wall_s"]) / 60 for r in rows]
     env_steps = [int(r["env_steps"]) for r in rows]
-    # no crash: drawn at the interval's low end, which the bird is known to be past
+    # no crash: drawn at the interval's low end, which the bird is known to be past, marked
+    uncrashed = [i for i, r in enumerate(rows) if not r["pipes_per_crash"]]
     ratios = [float(r["pipes_per_crash"] or r["pipes_per_crash_low"]) for r in rows]
     lows = [float(r["pipes_per_crash_low"]) for r in rows]
     highs = [float(r["pipes_per_crash_high"] or r["pipes_per_crash_low"]) for r in rows]
@@ -51,6 +52,10 @@ def plot_curve(run_dir: pathlib.Path, out: pathlib.Path | None = None) -> pathli
         (axes[1], env_steps, "env steps"),
     ):
         ax.errorbar(xs, ratios, yerr=errors, marker="o", capsize=3, label="pipes per crash")
+        if uncrashed:
+            at = [(xs[i], ratios[i]) for i in uncrashed]
+            ax.plot(*zip(*at, strict=True), "^", color="C1", ms=10, label="no crash: at least")
+            ax.legend(loc="lower right")
         ax.set_xlabel(label)
         ax.set_yscale("symlog", linthresh=1)
         ax.grid(alpha=0.3)
