@@ -460,7 +460,7 @@ def test_a_learner_whose_config_does_not_match_the_servers_table_names_both(tmp_
         assert server.stop() == 0
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert "stacks 4 steps of 'obs', 1 ahead" in refused.stderr
-    assert "this learner's config has 8 of 'obs' (model.frames 8), 4 ahead" in refused.stderr
+    assert "this learner's config has 8 of 'obs' (model.frames 8), 8 ahead" in refused.stderr
 
 
 def test_makefile_knobs_reach_their_commands_and_make_help_lists_the_targets():
