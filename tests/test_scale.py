@@ -13,7 +13,7 @@ import urllib.request
 import grpc
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, chunk, free_port, step_obs, wait_until
+from replay_helpers import ServerProcess, chunk, flappy_dist, free_port, step_obs, wait_until
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.client import ReplayClient
@@ -227,3 +227,39 @@ def test_stats_shows_each_actor_and_metrics_serve_the_counters(tmp_path):
         actor.terminate()
         assert actor.wait(30) == 0
         assert server.stop() == 0
+
+
+def checkout_of_this_build(tmp_path) -> pathlib.Path:
+    """A folder holding flappy_dist as another checkout would (a link to this one's)."""
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "flappy_dist").symlink_to(ROOT / "flappy_dist")
+    return other
+
+
+def test_bench_scale_measures_streams_started_over_the_spread(tmp_path):
+    """The JSON row of a stream count: streams started at random moments over the spread,
+    inserts counted in the measured second after it, ServerInfo timed meanwhile; the server
+    from another checkout."""
+    result = flappy_dist(
+        "bench", "scale", "--streams", "3", "--seconds", "1", "--start-spread", "0.5",
+        "--info-every", "0.05", "--actors", "0", "--json",
+        "--server-from", str(checkout_of_this_build(tmp_path)),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(result.stdout)["streams"]
+    assert row["streams"] == 3 and row["processes"] == 3 and row["start_spread_s"] == 0.5
+    assert row["inserts_per_s"] > 0 and row["insert_rtt_p50_ms"] > 0
+    assert 0 < row["server_info_p50_ms"] <= row["server_info_p99_ms"] <= row["server_info_max_ms"]
+
+
+def test_a_bench_server_from_another_checkout_runs_that_checkouts_code(tmp_path):
+    from flappy_dist.bench.replay import server_process
+
+    other = checkout_of_this_build(tmp_path)
+    with server_process(tmp_path, max_size=10, checkout=str(other)) as (server, _):
+        assert pathlib.Path(f"/proc/{server.pid}/cwd").resolve() == other  # python -m: first
+        environ = pathlib.Path(f"/proc/{server.pid}/environ").read_bytes().split(b"\0")
+        assert f"PYTHONPATH={other}".encode() in environ
+    bad = flappy_dist("bench", "scale", "--server-from", str(tmp_path / "nowhere"))
+    assert bad.returncode == 2 and "no flappy_dist package there" in bad.stderr

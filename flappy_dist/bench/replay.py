@@ -50,19 +50,30 @@ replay:
 
 @contextlib.contextmanager
 def server_process(
-    folder, max_size: int, stack: int = 16, args: tuple = (), horizon: int = 1, sampler="uniform"
+    folder,
+    max_size: int,
+    stack: int = 16,
+    args: tuple = (),
+    horizon: int = 1,
+    sampler="uniform",
+    checkout: str | None = None,
 ):
     """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
     nothing throttles a measurement) and ``args``; yields (the process, its address), stops
-    it after."""
+    it after. ``checkout``: a folder holding another build of flappy-dist (a git worktree of
+    an older commit) whose server to run instead of this one's, to compare builds in one run."""
     config = pathlib.Path(folder) / "replay.yaml"
     text = CONFIG.format(max_size=max_size, stack=stack, horizon=horizon, sampler=sampler)
     config.write_text(text)
     port = children.free_port()
+    elsewhere = {}
+    if checkout is not None:  # python -m puts the working folder first on the import path
+        elsewhere = {"cwd": checkout, "env": {**os.environ, "PYTHONPATH": checkout}}
     server = children.start(
         ["server", "--config", str(config), "--port", str(port), *args],
         stdout=subprocess.PIPE,
         text=True,
+        **elsewhere,
     )
     try:
         server.stdout.readline()  # "listening on ..."

@@ -2,9 +2,12 @@
 
 1. Streams: 1, 16, 64, 256 and 1,024 insert streams at once, from up to 4 processes (each an
    asyncio loop holding its share of the streams on one channel), every stream writing its own
-   episode in chunks of 64 real LIDAR steps and waiting for each confirmation. Per level:
-   inserts/s, the chunk round trip (p50, p99), the server's resident memory per open stream,
-   and ServerInfo's latency meanwhile (polled every 20 ms from this process).
+   episode in chunks of 64 real LIDAR steps and waiting for each confirmation. The streams
+   start at random moments over ``spread`` seconds, as independent actors do (released at one
+   moment, they stay in step: every stream's chunk reaches the server in one wave per round
+   trip), and are measured for ``seconds`` after that. Per level: inserts/s, the chunk round
+   trip (p50, p99), the server's resident memory per open stream, and ServerInfo's latency
+   meanwhile (called every ``info_every`` seconds, 20 ms by default, from this process).
 2. A fleet: ``--actors`` real actor processes of ``--actor-envs`` envs and a learner, on a
    config's table and limiter (cpu.yaml: 32:1), for ``--fleet-seconds``: each actor's env
    steps/s and its longest stall, the learner's updates/s, ServerInfo's latency throughout.
@@ -15,6 +18,7 @@ import itertools
 import multiprocessing as mp
 import os
 import pathlib
+import random
 import subprocess
 import sys
 import tempfile
@@ -49,7 +53,7 @@ def _columns(frames: np.ndarray) -> list:
     ]
 
 
-async def _write_streams(address, streams, seconds, first_id, chunks, opened, go, results):
+async def _write_streams(address, streams, seconds, spread, first_id, chunks, opened, go, results):
     import grpc
 
     from flappy_dist.proto import replay_pb2, replay_pb2_grpc
@@ -58,7 +62,8 @@ async def _write_streams(address, streams, seconds, first_id, chunks, opened, go
     stub = replay_pb2_grpc.ReplayStub(channel)
     started, measure = asyncio.Event(), asyncio.Event()
     waiting = [streams]  # streams whose first chunk is not confirmed yet
-    items, rtts, deadline = 0, [], [0.0]
+    items, rtts, window = 0, [], [0.0, 0.0]  # the chunks confirmed in it count
+    phases = random.Random(first_id)
 
     async def stream(i: int) -> None:
         nonlocal items
@@ -74,40 +79,44 @@ async def _write_streams(address, streams, seconds, first_id, chunks, opened, go
                 items=list(range(max(0, step - 1), step + CHUNK - 1)),
                 timeout_s=60,
             )
-            start = time.perf_counter()
+            start = time.monotonic()
             await call.write(request)
             answer = await call.read()
+            now = time.monotonic()
             if k == 0:  # open: wait until every stream of every process is
                 waiting[0] -= 1
                 if not waiting[0]:
                     started.set()
                 await measure.wait()
-            elif time.monotonic() < deadline[0]:
-                rtts.append(time.perf_counter() - start)
-                items += answer.items_inserted
-            else:
+                await asyncio.sleep(phases.uniform(0, spread))
+            elif now >= window[1]:
                 break
+            elif now >= window[0]:
+                rtts.append(now - start)
+                items += answer.items_inserted
         await call.done_writing()
 
     tasks = [asyncio.create_task(stream(i)) for i in range(streams)]
     await started.wait()
     opened.set()
     await asyncio.get_running_loop().run_in_executor(None, go.wait)
-    deadline[0] = time.monotonic() + seconds
+    window[0] = time.monotonic() + spread
+    window[1] = window[0] + seconds
     measure.set()
     await asyncio.gather(*tasks)
     results.put({"items": items, "seconds": seconds, "rtts": rtts})
     await channel.close()
 
 
-def stream_load(address, streams, seconds, first_id, data_path, opened, go, results) -> None:
-    """Process: ``streams`` insert streams; each sends a chunk, then all write for ``seconds``
-    once ``go`` is set."""
+def stream_load(address, streams, seconds, spread, first_id, data_path, opened, go, results):
+    """Process: ``streams`` insert streams; each sends a chunk, then, once ``go`` is set, all
+    write for ``spread`` + ``seconds``, each from a random moment of the first ``spread``."""
     children.end_with_parent(mp.parent_process().pid)
     frames = np.load(data_path)["frames"]
     chunks = [_columns(frames[e, :CHUNK]) for e in range(len(frames))]
-    coroutine = _write_streams(address, streams, seconds, first_id, chunks, opened, go, results)
-    asyncio.run(coroutine)
+    asyncio.run(
+        _write_streams(address, streams, seconds, spread, first_id, chunks, opened, go, results)
+    )
 
 
 def _poll_info(client, stop: threading.Event, latencies: list, every: float, seen=None) -> None:
@@ -123,7 +132,7 @@ def _ms(values: list, q: float) -> float:
     return round(1e3 * float(np.quantile(values, q)), 2) if values else float("nan")
 
 
-def streams(levels, seconds: float, log) -> list[dict]:
+def streams(levels, seconds: float, spread: float, info_every: float, checkout, log) -> list:
     from flappy_dist.replay.client import ReplayClient
 
     ctx = mp.get_context("spawn")
@@ -131,7 +140,7 @@ def streams(levels, seconds: float, log) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         data_path = os.path.join(tmp, "episodes.npz")
         np.savez(data_path, **record_episodes(8, CHUNK))
-        with server_process(tmp, max_size=20_000) as (server, address):
+        with server_process(tmp, max_size=20_000, checkout=checkout) as (server, address):
             with ReplayClient(address, timeout=30) as client:
                 first_id = 1
                 # Fill the table first (20,000 items, then FIFO), so that the memory growth of
@@ -147,7 +156,8 @@ def streams(levels, seconds: float, log) -> list[dict]:
                     opened = [ctx.Event() for _ in shares]
                     workers = []
                     for share, event in zip(shares, opened, strict=True):
-                        args = (address, share, seconds, first_id, data_path, event, go, results)
+                        args = (address, share, seconds, spread, first_id, data_path)
+                        args += (event, go, results)
                         workers.append(ctx.Process(target=stream_load, args=args))
                         first_id += share
                     for worker in workers:
@@ -156,20 +166,23 @@ def streams(levels, seconds: float, log) -> list[dict]:
                         event.wait(120)
                     rss_open = proc_rss_bytes(server.pid)
                     go.set()
+                    time.sleep(spread)
                     stop, latencies = threading.Event(), []
                     poller = threading.Thread(
-                        target=_poll_info, args=(client, stop, latencies, 0.02)
+                        target=_poll_info, args=(client, stop, latencies, info_every)
                     )
-                    poller.start()
-                    done = [results.get(timeout=seconds + 120) for _ in workers]
+                    poller.start()  # during the streams' measured seconds
+                    time.sleep(seconds)
                     stop.set()
                     poller.join()
+                    done = [results.get(timeout=120) for _ in workers]
                     for worker in workers:
                         worker.join()
                     rtts = [r for d in done for r in d["rtts"]]
                     row = {
                         "streams": level,
                         "processes": processes,
+                        "start_spread_s": spread,
                         "inserts_per_s": round(sum(d["items"] / d["seconds"] for d in done)),
                         "insert_rtt_p50_ms": _ms(rtts, 0.5),
                         "insert_rtt_p99_ms": _ms(rtts, 0.99),
@@ -280,12 +293,18 @@ def _batch_size(config: str) -> int:
     return load(config).learner.batch_size
 
 
-def run(levels, seconds, config, actors, envs, fleet_seconds, log=sys.stderr) -> dict:
+def run(args, log=sys.stderr) -> dict:
+    """``args``: bench scale's options."""
     print("insert streams ...", file=log, flush=True)
-    result = {"streams": streams(levels, seconds, log)}
+    result = {
+        "streams": streams(
+            args.streams, args.seconds, args.start_spread, args.info_every, args.server_from, log
+        )
+    }
+    actors, envs, config = args.actors, args.actor_envs, args.config
     if actors:
         print(f"fleet: {actors} actors of {envs} envs and a learner ...", file=log, flush=True)
-        result["fleet"] = fleet(config, actors, envs, fleet_seconds, log)
+        result["fleet"] = fleet(config, actors, envs, args.fleet_seconds, log)
     return result
 
 

@@ -1,8 +1,16 @@
 """``flappy-dist bench TARGET``: speed of the env, the replay server, a fleet and the learner."""
 
 import json
+import pathlib
 
-from flappy_dist.cli.options import CommandError, add_json_argument, nonnegative_int, positive_int
+from flappy_dist.cli.options import (
+    CommandError,
+    add_json_argument,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+)
 
 
 def bench_env(args) -> int:
@@ -124,9 +132,13 @@ def bench_scale(args) -> int:
     from flappy_dist.config import load
 
     load(args.config)  # before any process starts
-    result = scale.run(
-        args.streams, args.seconds, args.config, args.actors, args.actor_envs, args.fleet_seconds
-    )
+    if args.server_from is not None and not (args.server_from / "flappy_dist").is_dir():
+        raise CommandError(
+            f"--server-from {args.server_from}: no flappy_dist package there; give a checkout "
+            "of flappy-dist (e.g. git worktree add ../before COMMIT)",
+            2,
+        )
+    result = scale.run(args)
     print(json.dumps(result) if args.json else scale.format_table(result))
     return 0
 
@@ -150,6 +162,28 @@ def add_scale_parser(targets, name: str):
     )
     grow.add_argument(
         "--seconds", type=float, default=5.0, help="seconds per stream count (default 5)"
+    )
+    grow.add_argument(
+        "--start-spread",
+        type=nonnegative_float,
+        default=1.0,
+        help="the streams start at random moments over this many seconds before each "
+        "count's measured seconds, as independent actors do (default 1; 0: all at one moment, "
+        "as before 2026-12-18: they then stay in step, one wave of chunks per round trip)",
+    )
+    grow.add_argument(
+        "--info-every",
+        type=positive_float,
+        default=0.02,
+        help="seconds between the ServerInfo calls whose latency is measured during each "
+        "stream count (default 0.02)",
+    )
+    grow.add_argument(
+        "--server-from",
+        type=pathlib.Path,
+        metavar="CHECKOUT",
+        help="run the stream counts' server from this checkout of flappy-dist (a git worktree "
+        "of another commit), to compare its build with this one's on the same machine",
     )
     grow.add_argument(
         "--config",
