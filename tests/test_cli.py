@@ -80,6 +80,8 @@ def test_bench_env_json_prints_one_object_with_the_figures():
     [
         ["bench", "env", "--envs", "0"],
         ["bench", "env", "--steps", "many"],
+        ["bench", "scale", "--start-spread", "-1"],
+        ["bench", "scale", "--info-every", "0"],
         ["server", "--port", "99999"],
         ["run", "--port", "-1"],
         ["eval", "--checkpoint", "paper:LIDAR_AVG_16steps", "--private-zone", "10"],

@@ -56,7 +56,7 @@ def server_process(
     args: tuple = (),
     horizon: int = 1,
     sampler="uniform",
-    checkout: str | None = None,
+    checkout=None,
 ):
     """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
     nothing throttles a measurement) and ``args``; yields (the process, its address), stops
@@ -68,7 +68,7 @@ def server_process(
     port = children.free_port()
     elsewhere = {}
     if checkout is not None:  # python -m puts the working folder first on the import path
-        elsewhere = {"cwd": checkout, "env": {**os.environ, "PYTHONPATH": checkout}}
+        elsewhere = {"cwd": checkout, "env": {**os.environ, "PYTHONPATH": str(checkout)}}
     server = children.start(
         ["server", "--config", str(config), "--port", str(port), *args],
         stdout=subprocess.PIPE,

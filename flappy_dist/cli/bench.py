@@ -161,7 +161,7 @@ def add_scale_parser(targets, name: str):
         help="stream counts to measure (default 1 16 64 256 1024)",
     )
     grow.add_argument(
-        "--seconds", type=float, default=5.0, help="seconds per stream count (default 5)"
+        "--seconds", type=positive_float, default=5.0, help="seconds per stream count (default 5)"
     )
     grow.add_argument(
         "--start-spread",
@@ -201,7 +201,7 @@ def add_scale_parser(targets, name: str):
     )
     grow.add_argument(
         "--fleet-seconds",
-        type=float,
+        type=positive_float,
         default=60.0,
         help="how long the fleet is measured once every actor plays (default 60)",
     )
