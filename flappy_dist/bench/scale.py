@@ -296,15 +296,14 @@ def _batch_size(config: str) -> int:
 def run(args, log=sys.stderr) -> dict:
     """``args``: bench scale's options."""
     print("insert streams ...", file=log, flush=True)
-    result = {
-        "streams": streams(
-            args.streams, args.seconds, args.start_spread, args.info_every, args.server_from, log
-        )
-    }
-    actors, envs, config = args.actors, args.actor_envs, args.config
-    if actors:
-        print(f"fleet: {actors} actors of {envs} envs and a learner ...", file=log, flush=True)
-        result["fleet"] = fleet(config, actors, envs, args.fleet_seconds, log)
+    rows = streams(
+        args.streams, args.seconds, args.start_spread, args.info_every, args.server_from, log
+    )
+    result = {"streams": rows}
+    if args.actors:
+        fleet_of = f"{args.actors} actors of {args.actor_envs} envs"
+        print(f"fleet: {fleet_of} and a learner ...", file=log, flush=True)
+        result["fleet"] = fleet(args.config, args.actors, args.actor_envs, args.fleet_seconds, log)
     return result
 
 
