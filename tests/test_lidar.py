@@ -1,7 +1,6 @@
 """Our vectorised LIDAR against the reference's pygame LIDAR, on random game states."""
 
 import numpy as np
-import pytest
 
 from flappy_dist.env import lidar
 from flappy_dist.env.constants import GROUND_Y, PLAYER_X
@@ -37,12 +36,10 @@ def reference_scan(y, rot, pipe_x, upper_y, lower_y):
     return np.array(out)
 
 
-@pytest.mark.parametrize("search", ["in_bounds", "in_view"])
-def test_random_states_match_the_reference_bit_for_bit(search, monkeypatch):
+def test_random_states_match_the_reference_bit_for_bit():
     rng = np.random.default_rng(17)
     states = random_states(1500, rng)
     expected = reference_scan(*states)
-    monkeypatch.setattr(lidar, "PAIRS_IN_BOUNDS_MAX_BIRDS", 10**9 if search == "in_bounds" else 0)
     distances, end_x, end_y = lidar.scan(*states)
     np.testing.assert_array_equal(distances, expected)
     assert end_y.max() <= GROUND_Y

@@ -1,4 +1,4 @@
-"""Integer line clipping, exactly as ``pygame.Rect.clipline``, vectorised over many lines.
+"""Integer line clipping, exactly as ``pygame.Rect.clipline``, compiled with numba.
 
 pygame 2.6 truncates every coordinate to a C ``int`` and calls SDL2's ``SDL_IntersectRectAndLine``:
 Cohen-Sutherland clipping with integer arithmetic (C division truncates toward zero). SDL's
@@ -8,41 +8,50 @@ clipped endpoint (where the ray enters the rectangle): SDL moves the first endpo
 inside before it touches the second, and a line can only be rejected while the first endpoint is
 still outside, so the second endpoint is never moved.
 
-Inputs hold integer values in float64 arrays: every product and quotient here stays far below
-2**53, so float arithmetic is exact and ``trunc(a / b)`` equals C's ``a / b``.
+Inputs hold integer values in float64: every product and quotient here stays far below 2**53,
+so float arithmetic is exact and ``trunc(a / b)`` equals C's ``a / b``.
 """
 
+import numba
 import numpy as np
 
 
-def clip_first_point(x1, y1, x2, y2, left, top, right, bottom):
-    """Clip the lines (x1, y1)-(x2, y2) against the rectangles [left, right] x [top, bottom].
-
-    Arguments are float64 arrays of one shape (bounds inclusive, as SDL's). Returns
-    ``(hit, cx, cy)``: whether each line meets its rectangle and, where it does, the first
-    endpoint after clipping.
-    """
+@numba.njit(cache=True, nogil=True)
+def clip_one(x1, y1, x2, y2, left, top, right, bottom):
+    """Clip the line (x1, y1)-(x2, y2) against [left, right] x [top, bottom] (inclusive, as
+    SDL's): ``(hit, cx, cy)``, whether it meets the rectangle and, if so, its first endpoint
+    after clipping."""
     far_top, far_bottom, far_left, far_right = y2 < top, y2 > bottom, x2 < left, x2 > right
-    rejected = np.zeros(x1.shape, dtype=bool)
     cx, cy = x1, y1
-    with np.errstate(divide="ignore", invalid="ignore"):  # lines that stay put divide by zero
-        while True:
-            # A line misses where both ends are beyond the same edge.
-            above, below, before, after = cy < top, cy > bottom, cx < left, cx > right
-            rejected |= (
-                (above & far_top) | (below & far_bottom) | (before & far_left) | (after & far_right)
-            )
-            # SDL clips to the top or bottom edge before the left or right one.
-            to_row = (above | below) & ~rejected
-            if to_row.any():
-                row = np.where(above, top, bottom)
-                cx = np.where(to_row, cx + np.trunc((x2 - cx) * (row - cy) / (y2 - cy)), cx)
-                cy = np.where(to_row, row, cy)
-                before, after = cx < left, cx > right
-                rejected |= (before & far_left) | (after & far_right)
-            to_column = (before | after) & ~rejected
-            if not to_column.any():  # nothing is left outside: rows were clipped above
-                return ~rejected, cx, cy
-            column = np.where(before, left, right)
-            cy = np.where(to_column, cy + np.trunc((y2 - cy) * (column - cx) / (x2 - cx)), cy)
-            cx = np.where(to_column, column, cx)
+    while True:
+        above, below, before, after = cy < top, cy > bottom, cx < left, cx > right
+        # A line misses where both ends are beyond the same edge.
+        if (above and far_top) or (below and far_bottom) or (before and far_left):
+            return False, cx, cy
+        if after and far_right:
+            return False, cx, cy
+        if above or below:  # SDL clips to the top or bottom edge before the left or right one
+            row = top if above else bottom
+            cx = cx + np.trunc((x2 - cx) * (row - cy) / (y2 - cy))
+            cy = row
+            before, after = cx < left, cx > right
+            if (before and far_left) or (after and far_right):
+                return False, cx, cy
+        if not (before or after):
+            return True, cx, cy
+        column = left if before else right
+        cy = cy + np.trunc((y2 - cy) * (column - cx) / (x2 - cx))
+        cx = column
+
+
+@numba.njit(cache=True)
+def clip_first_point(x1, y1, x2, y2, left, top, right, bottom):
+    """``clip_one`` over float64 arrays of one shape: ``(hit, cx, cy)`` arrays."""
+    hit = np.zeros(x1.shape, dtype=np.bool_)
+    cx, cy = np.empty_like(x1), np.empty_like(x1)
+    for i in range(x1.size):
+        hit.flat[i], cx.flat[i], cy.flat[i] = clip_one(
+            x1.flat[i], y1.flat[i], x2.flat[i], y2.flat[i],
+            left.flat[i], top.flat[i], right.flat[i], bottom.flat[i],
+        )  # fmt: skip
+    return hit, cx, cy

@@ -10,9 +10,10 @@ to the clipped integer point (so it can exceed the ray length by a fraction of a
 
 from functools import cache
 
+import numba
 import numpy as np
 
-from flappy_dist.env.clipline import clip_first_point
+from flappy_dist.env.clipline import clip_one
 from flappy_dist.env.constants import (
     GROUND_RECT,
     GROUND_Y,
@@ -27,8 +28,7 @@ from flappy_dist.env.constants import (
 )
 
 _ROTATIONS = np.arange(PLAYER_MIN_ROT, PLAYER_ROT_THR + 1)  # every visible rotation
-WINDOW_SLACK = 5.0  # px: see _ray_windows
-PAIRS_IN_BOUNDS_MAX_BIRDS = 16  # up to this many birds, _pairs_in_bounds is the faster search
+_NOSE_X = float(LIDAR_ORIGIN_X)  # where every ray starts, as pygame's integer
 
 
 @cache
@@ -86,113 +86,39 @@ def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
     bounds[2] = bounds[0] + (width - 1)
     bounds[3] = bounds[1] + (height - 1)
 
-    # Clip the (ray, rectangle) pairs that may meet. pygame truncates the line's ends to
-    # integers; those are exact in float32, which halves the memory traffic of the clipping.
-    y1 = np.trunc(origin_y).astype(np.float32)
-    x2 = np.trunc(end_x).astype(np.float32)
-    y2 = np.trunc(end_y).astype(np.float32)
-    if n <= PAIRS_IN_BOUNDS_MAX_BIRDS:
-        ray, bird, box = _pairs_in_bounds(y1, x2, y2, bounds)
-    else:
-        ray, bird, box = _pairs_in_view(origin_y, rot, bounds)
-    left, top, right, bottom = bounds.reshape(4, -1).astype(np.float32).take(box, axis=1)
-    hit, cx, cy = clip_first_point(
-        np.full(ray.size, LIDAR_ORIGIN_X, dtype=np.float32),
-        y1.take(bird),
-        x2.take(ray),
-        y2.take(ray),
-        left,
-        top,
-        right,
-        bottom,
-    )
-
-    # Each ray stops at its first hit in precedence order: the lowest pair index.
-    winner = np.full(n * LIDAR_RAYS, ray.size)
-    hits = np.flatnonzero(hit)
-    np.minimum.at(winner, ray[hits], hits)
-    stopped = np.flatnonzero(winner < ray.size)
-    end_x.ravel()[stopped] = cx[winner[stopped]]
-    end_y.ravel()[stopped] = cy[winner[stopped]]
+    # Each ray stops at the first rectangle it meets in precedence order; pygame truncates the
+    # line's ends to integers.
+    ends = np.trunc(origin_y), np.trunc(end_x), np.trunc(end_y)
+    stopped = _first_hits(*ends, bounds, end_x, end_y)
     np.minimum(end_y, GROUND_Y, out=end_y)
 
     # The reference squares with C pow, which can differ from x * x in the last bit for
     # fractional x. Stopped rays have integer x distances; rays that hit nothing use the table.
-    dx_squared = free_dx_squared[row]
-    dx_squared.ravel()[stopped] = np.square(LIDAR_ORIGIN_X - end_x.ravel()[stopped])
+    dx_squared = np.where(stopped, np.square(LIDAR_ORIGIN_X - end_x), free_dx_squared[row])
     distances = np.sqrt(dx_squared + _square_as_pow(origin_y[:, None] - end_y))
     return distances, end_x, end_y
 
 
-def _pairs_in_bounds(y1, x2, y2, bounds):
-    """(flat ray, bird, flat rectangle) of the pairs that SDL's trivial reject lets through.
-
-    Tests every ray against every rectangle: the faster search for a few birds. A ray's pairs
-    come in order of precedence. SDL rejects a line when both ends lie beyond the same edge;
-    every ray starts at the nose, so an edge can only reject rays if the nose is beyond it.
-    """
-    rects = bounds.shape[2]
-    left, top, right, bottom = bounds
-    nose_y = y1[:, None]
-    below_left = np.where(LIDAR_ORIGIN_X < left, left, -np.inf)[:, None, :]
-    above_right = np.where(LIDAR_ORIGIN_X > right, right, np.inf)[:, None, :]
-    below_top = np.where(nose_y < top, top, -np.inf)[:, None, :]
-    above_bottom = np.where(nose_y > bottom, bottom, np.inf)[:, None, :]
-    x2, y2 = x2[:, :, None], y2[:, :, None]
-    meets = (x2 >= below_left) & (x2 <= above_right) & (y2 >= below_top) & (y2 <= above_bottom)
-    ray, rect = np.divmod(np.flatnonzero(meets), rects)
-    bird = ray // LIDAR_RAYS
-    return ray, bird, bird * rects + rect
-
-
-def _pairs_in_view(origin_y, rot, bounds):
-    """(flat ray, bird, flat rectangle) of the rays that point at each rectangle.
-
-    Only looks at each rectangle's window of rays, so its cost grows with the rays that may
-    hit, not with rays times rectangles: the faster search for many birds. Pairs come
-    rectangle by rectangle, in order of precedence.
-    """
-    n, rects = bounds.shape[1:]
-    first, count = _ray_windows(origin_y, rot, *bounds)
-    count = count.T.ravel()  # rectangle-major
-    rect, bird = np.divmod(np.arange(count.size), n)
-    start = np.cumsum(count) - count
-    ray = np.arange(count.sum()) + np.repeat(first.T.ravel() + bird * LIDAR_RAYS - start, count)
-    return ray, np.repeat(bird, count), np.repeat(bird * rects + rect, count)
-
-
-def _ray_windows(origin_y, rot, left, top, right, bottom):
-    """For each (bird, rectangle): the first ray index and the number of rays that may hit it.
-
-    A superset, found with float geometry. pygame's integer line is within 1.5 px of the true
-    ray (its ends are truncated) and SDL's clipped point within 2 px of that line (each clip
-    truncates once), so a ray can only hit a rectangle if its direction points into the
-    rectangle grown by WINDOW_SLACK px and the grown rectangle is within reach. Rays are
-    1 degree apart, so those directions form one run of consecutive rays. Where the grown
-    rectangle holds the nose, or crosses the half-line pointing straight back (where angles
-    wrap), every ray is a candidate.
-    """
-    reach = LIDAR_MAX_DISTANCE + WINDOW_SLACK
-    oy = origin_y[:, None]
-    x0 = left - (WINDOW_SLACK + LIDAR_ORIGIN_X)
-    x1 = right + (1 + WINDOW_SLACK - LIDAR_ORIGIN_X)
-    y0 = top - (WINDOW_SLACK + oy)
-    y1 = bottom + (1 + WINDOW_SLACK) - oy
-    all_rays = (y0 <= 0) & (y1 >= 0) & (x0 <= 0)  # holds the nose, or wraps around +-180 degrees
-    in_reach = (x0 <= reach) & (y0 <= reach) & (y1 >= -reach)
-    corner_y = np.empty((2, 1) + y0.shape)
-    corner_x = np.empty((1, 2) + x0.shape)
-    corner_y[0, 0], corner_y[1, 0], corner_x[0, 0], corner_x[0, 1] = y0, y1, x0, x1
-    corners = np.degrees(np.arctan2(corner_y, corner_x)).reshape(4, *x0.shape)
-    # Ray i points at i - 90 - rot degrees: ceil(lowest + 90 + rot), floor(highest + 90 + rot).
-    offset = (90 + rot)[:, None]
-    bounds = np.ceil(
-        np.stack([corners.min(axis=0) + (offset - 1e-6), -1e-6 - offset - corners.max(axis=0)])
-    )
-    lo = np.where(all_rays, 0, np.maximum(bounds[0], 0))
-    hi = np.where(all_rays, LIDAR_RAYS - 1, np.minimum(-bounds[1], LIDAR_RAYS - 1))
-    count = np.where(in_reach, np.maximum(hi - lo + 1, 0), 0)
-    return lo.astype(np.int64), count.astype(np.int64)
+@numba.njit(cache=True, nogil=True)
+def _first_hits(y1, x2, y2, bounds, end_x, end_y):
+    """Clip each bird's rays (from (LIDAR_ORIGIN_X, y1[bird]) to (x2, y2), integers) against
+    its rectangles ``bounds`` (4, N, R) in order of precedence; where one is hit first, that
+    point goes into ``end_x``, ``end_y``. Returns which rays stopped (N, 180)."""
+    n, rays = x2.shape
+    stopped = np.zeros((n, rays), dtype=np.bool_)
+    for bird in range(n):
+        for ray in range(rays):
+            for rect in range(bounds.shape[2]):
+                hit, cx, cy = clip_one(
+                    _NOSE_X, y1[bird], x2[bird, ray], y2[bird, ray],
+                    bounds[0, bird, rect], bounds[1, bird, rect],
+                    bounds[2, bird, rect], bounds[3, bird, rect],
+                )  # fmt: skip
+                if hit:
+                    end_x[bird, ray], end_y[bird, ray] = cx, cy
+                    stopped[bird, ray] = True
+                    break
+    return stopped
 
 
 def _square_as_pow(d: np.ndarray) -> np.ndarray:
