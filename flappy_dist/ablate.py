@@ -1,14 +1,17 @@
 """``flappy-dist ablate``: named variants of a config (each a list of ``--set``s) x seeds, each
 trained by ``flappy-dist run`` for the same budget (minutes, or learner updates), one run after
-another on this machine, then each run's last checkpoint evaluated on the same fixed step budget.
+another on this machine, then each run's best.pt (the final selection's winner, selection.py)
+evaluated on the same fixed step budget.
 
 Every run lands in OUT/<variant>-s<seed>/ (a whole run directory: curve.csv, logs, ...). The
 result, printed as a table and written to OUT/ablation.json, has per run: pipes per crash and
 its 95 % interval, the mean and median of the episodes that ended, updates/s and env steps/s
-over the run, and the minutes to the first pipe (the first in-run evaluation whose greedy bird
-passed one); OUT/ablation.png draws the runs' curves side by side. The last checkpoint, not
-the best, is evaluated: the best was chosen on the in-run evaluations' noise. The evaluation's
-seeds (EVAL_SEED on) are not those of the in-run evaluations nor of docs/results.md's tests.
+over the run, the minutes to the first pipe (the first in-run evaluation whose greedy bird
+passed one), and the final selection's table (``final``: each candidate's update, in-run and
+final pipes per crash, which won; ``last_pipes_per_crash``: the last checkpoint's there);
+OUT/ablation.png draws the runs' curves side by side. The evaluation's seeds (EVAL_SEED on)
+are neither the in-run evaluations', nor the final selection's, nor docs/results.md's tests':
+best.pt won on other games than these.
 """
 
 import csv
@@ -19,7 +22,7 @@ import pathlib
 import subprocess
 import time
 
-from flappy_dist import children
+from flappy_dist import children, selection
 from flappy_dist.learner import load_checkpoint, newest_checkpoint
 
 EVAL_SEED = 2_000_000
@@ -86,13 +89,15 @@ def run_dir_name(variant: str, seed: int) -> str:
     return f"{variant}-s{seed}"
 
 
-def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval_every, log):
-    """One ``flappy-dist run`` of the variant; its exit code."""
+def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval_every, final, log):
+    """One ``flappy-dist run`` of the variant (``final``: its final selection's candidates and
+    steps); its exit code."""
     command = ["run", "--config", config, "--port", "0"]
     for assignment in [*sets, f"learner.seed={seed}"]:
         command += ["--set", assignment]
     command += ["--seed", str(seed), *budget.run_arguments(), "--run-dir", str(run_dir)]
     command += ["--eval-every-minutes", f"{eval_every:g}", "--eval-steps", "20000"]
+    command += ["--final-candidates", str(final[0]), "--final-eval-steps", str(final[1])]
     log(f"ablate: {' '.join(command)}")
     with open(run_dir.parent / f"{run_dir.name}.out", "w") as out:
         process = children.start(command, stdout=out, stderr=subprocess.STDOUT)
@@ -107,19 +112,20 @@ def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval
 
 def evaluate(checkpoint: pathlib.Path, steps: int) -> dict:
     """``flappy-dist eval --steps`` of a checkpoint, as its JSON result."""
-    command = ["eval", "--checkpoint", str(checkpoint), "--steps", str(steps)]
-    command += ["--envs", str(EVAL_ENVS), "--seed", str(EVAL_SEED)]
-    command += ["--score-limit", str(SCORE_LIMIT), "--json"]
-    process = children.start(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        out, err = process.communicate(timeout=EVAL_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.communicate()
-        raise RuntimeError(f"evaluating {checkpoint} took over {EVAL_TIMEOUT_S} s") from None
-    if process.returncode != 0:
-        raise RuntimeError(f"evaluating {checkpoint} failed: {err.strip()[-500:]}")
-    return json.loads(out)
+    command = selection.eval_command(checkpoint, steps, EVAL_ENVS, EVAL_SEED, SCORE_LIMIT)
+    return selection.eval_json(command, EVAL_TIMEOUT_S)
+
+
+def final_selection(run_dir: pathlib.Path) -> dict:
+    """The run's final.csv: its rows and the last checkpoint's pipes per crash there."""
+    path = run_dir / selection.TABLE
+    if not path.is_file():  # no final selection: too few candidates, or none asked for
+        return {"final": [], "last_pipes_per_crash": None}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    last = max(rows, key=lambda r: int(r["train_step"]))
+    value = last["pipes_per_crash"]
+    return {"final": rows, "last_pipes_per_crash": float(value) if value else None}
 
 
 def measure(run_dir: pathlib.Path, result: dict) -> dict:
@@ -155,9 +161,11 @@ def ablate(
     out: pathlib.Path,
     eval_steps: int,
     eval_every: float,
+    final: tuple[int, int] = (selection.DEFAULT_CANDIDATES, selection.DEFAULT_STEPS),
     log=print,
 ) -> list[dict]:
-    """Run every variant with every seed, one after another; the rows of the table."""
+    """Run every variant with every seed, one after another; the rows of the table.
+    ``final``: the runs' final selection, (candidates, steps each)."""
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     total, started = len(variants) * len(seeds), time.monotonic()
@@ -165,14 +173,16 @@ def ablate(
         for seed in seeds:
             run_dir = out / run_dir_name(name, seed)
             log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {budget}")
-            code = train(config, sets, seed, budget, run_dir, eval_every, log)
+            code = train(config, sets, seed, budget, run_dir, eval_every, final, log)
             row = {"variant": name, "sets": sets, "seed": seed, "run_dir": str(run_dir)}
-            checkpoint = newest_checkpoint(run_dir / "checkpoints")
-            if code != 0 or checkpoint is None:
+            best = run_dir / "best.pt"
+            if code != 0 or not best.is_file():
                 row["error"] = f"the run exited {code}: see {run_dir}.out and {run_dir}/logs"
                 log(f"ablate: {name}, seed {seed}: {row['error']}")
             else:
-                row.update(measure(run_dir, evaluate(checkpoint, eval_steps)))
+                row.update(measure(run_dir, evaluate(best, eval_steps)))
+                row["best_step"] = load_checkpoint(best)["step"]
+                row.update(final_selection(run_dir))
                 log(f"ablate: {name}, seed {seed}: {format_row(row)}")
             rows.append(row)
             write(out, config, budget, eval_steps, rows)
@@ -205,7 +215,9 @@ def format_row(row: dict) -> str:
         f"mean {_number(row['mean_score'], '.1f')}, "
         f"median {_number(row['median_score'], 'g')}, {row['updates_per_s']:.1f} updates/s, "
         f"{_number(row['env_steps_per_s'], ',.0f')} env steps/s, first pipe at "
-        f"{_number(row['minutes_to_first_pipe'], '.0f')} min"
+        f"{_number(row['minutes_to_first_pipe'], '.0f')} min; best.pt from update "
+        f"{row['best_step']:,}, the last checkpoint's final selection "
+        f"{_number(row['last_pipes_per_crash'], ',.1f')}"
     )
 
 
@@ -213,12 +225,13 @@ def table(rows: list[dict]) -> str:
     """The runs as a Markdown table."""
     lines = [
         "| variant | seed | pipes per crash (95 %) | mean | median | updates in minutes "
-        "| updates/s | env steps/s | first pipe (min) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| updates/s | env steps/s | first pipe (min) | best.pt from update "
+        "| the last in the final selection |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['variant']} | {r['seed']} | {r['error']} | | | | | | |")
+            lines.append(f"| {r['variant']} | {r['seed']} | {r['error']} | | | | | | | | |")
             continue
         low, high = r["pipes_per_crash_95"]
         lines.append(
@@ -227,7 +240,8 @@ def table(rows: list[dict]) -> str:
             f"| {_number(r['median_score'], 'g')} "
             f"| {r['train_steps']:,} in {r['train_minutes']:.1f} | {r['updates_per_s']:.1f} "
             f"| {_number(r['env_steps_per_s'], ',.0f')} "
-            f"| {_number(r['minutes_to_first_pipe'], '.0f')} |"
+            f"| {_number(r['minutes_to_first_pipe'], '.0f')} | {r['best_step']:,} "
+            f"| {_number(r['last_pipes_per_crash'], ',.1f')} |"
         )
     return "\n".join(lines)
 

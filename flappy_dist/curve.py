@@ -6,9 +6,10 @@ up, which no config is tuned on): a fixed cost, whatever the bird, so that it ne
 run. Its result is one row of ``RUN_DIR/curve.csv``: pipes per crash and its 95 % interval, the
 pipes and crashes it counts, and the mean and max of the episodes that ended. The checkpoint
 under evaluation is copied first (the learner rotates its checkpoints); the one with the most
-pipes per crash so far becomes ``RUN_DIR/best.pt``; a resumed run appends to the curve. When
-the run ends normally, ``finish`` waits for the evaluation under way and evaluates the
-learner's last checkpoint too, with every other process stopped.
+pipes per crash so far becomes ``RUN_DIR/best.pt``, and copies of the ``keep`` best stay in
+``RUN_DIR/candidates/`` for the end-of-run choice (selection.py); a resumed run appends to the
+curve. When the run ends normally, ``finish`` waits for the evaluation under way and evaluates
+the learner's last checkpoint too, with every other process stopped.
 """
 
 import csv
@@ -20,7 +21,7 @@ import subprocess
 import threading
 import time
 
-from flappy_dist import children
+from flappy_dist import children, selection
 from flappy_dist.learner import newest_checkpoint
 
 EVAL_SEED = 1_000_000
@@ -44,21 +45,23 @@ COLUMNS = (
 
 
 def merit(row: dict) -> float:
-    """What best.pt is chosen by: pipes per crash; with no crash, more than any bird that
-    crashed (ranked among themselves by their pipes)."""
-    value = row["pipes_per_crash"]
-    return float(value) if value not in ("", None) else 1e12 + float(row["pipes"])
+    """What best.pt is chosen by in the run (selection.merit of the row)."""
+    return selection.merit(row["pipes_per_crash"], row["pipes"])
 
 
 class Curve:
-    def __init__(self, run_dir: pathlib.Path, every_s: float, steps: int, log):
+    def __init__(self, run_dir: pathlib.Path, every_s: float, steps: int, log, keep: int = 0):
+        """Evaluate every ``every_s`` s on ``steps`` env steps; keep copies of the ``keep``
+        best checkpoints evaluated."""
         self.run_dir, self.every_s, self.steps, self.log = run_dir, every_s, steps, log
+        self.keep = keep
         self.path = run_dir / "curve.csv"
         self.start = time.monotonic()
         self.next_at = self.start + every_s
         self.best = float("-inf")
         self.env_steps = 0  # the table's inserts at the last poll
         self.evaluated: set[str] = set()  # checkpoint names
+        self.merits: dict[str, float] = {}  # of the checkpoints evaluated, by name
         self._running = None  # (process, row so far, checkpoint, its output file)
         if self.path.exists():  # a resumed run: go on with its curve, its clock and its best
             with open(self.path, newline="") as f:
@@ -71,8 +74,9 @@ class Curve:
                 rows = []
             if rows:
                 self.start -= float(rows[-1]["wall_s"])
-                self.best = max(merit(r) for r in rows)
-                self.evaluated = {r["checkpoint"] for r in rows}
+                self.merits = {r["checkpoint"]: merit(r) for r in rows}
+                self.best = max(self.merits.values())
+                self.evaluated = set(self.merits)
         if not self.path.exists():
             with open(self.path, "w", newline="") as f:
                 csv.writer(f).writerow(COLUMNS)
@@ -128,20 +132,7 @@ class Curve:
         # buffer, and a child blocked on a full pipe never ends
         output = open(self.run_dir / "evaluating.json", "w+")  # noqa: SIM115 (read at its end)
         process = children.start(
-            [
-                "eval",
-                "--checkpoint",
-                str(candidate),
-                "--steps",
-                str(self.steps),
-                "--envs",
-                str(EVAL_ENVS),
-                "--score-limit",
-                str(SCORE_LIMIT),
-                "--seed",
-                str(EVAL_SEED + step),
-                "--json",
-            ],
+            selection.eval_command(candidate, self.steps, EVAL_ENVS, EVAL_SEED + step, SCORE_LIMIT),
             stdout=output,
             stderr=subprocess.DEVNULL,
         )
@@ -172,9 +163,14 @@ class Curve:
         )
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([row[c] for c in COLUMNS])
+        self.merits[checkpoint.name] = merit(row)
+        evaluated = self.run_dir / "evaluating.pt"
+        if self.keep:
+            ranked = sorted(self.merits, key=self.merits.get, reverse=True)
+            selection.keep_candidate(self.run_dir, evaluated, checkpoint.name, ranked, self.keep)
         if merit(row) > self.best:
             self.best = merit(row)
-            os.replace(self.run_dir / "evaluating.pt", self.run_dir / "best.pt")
+            os.replace(evaluated, self.run_dir / "best.pt")
         shown = "no crash" if ratio is None else f"{ratio:.1f}"
         self.log(
             f"eval at step {row['train_step']:,}: {shown} pipes per crash (95 %: {low:.0f} to "

@@ -18,7 +18,9 @@ The run ends when the learner has spent its budget (``learner.train_steps`` or
 ``train_minutes``: it tells the actors to stop), on Ctrl-C/SIGTERM, or, should the learner not
 finish by itself, ``minutes`` plus LEARNER_GRACE_S after the start: then the learner is stopped
 first (it writes a checkpoint), the actors next, the server last (it writes one too). Unless
-the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv.
+the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv, and
+the final selection (selection.py) plays the best ``final_candidates`` of the in-run
+evaluations again for ``final_eval_steps`` steps each: the winner is best.pt.
 """
 
 import collections
@@ -28,10 +30,11 @@ import sys
 import threading
 import time
 
-from flappy_dist import children, published
+from flappy_dist import children, published, selection
 from flappy_dist.children import free_port, set_on_signals
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
+from flappy_dist.learner import newest_checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 
@@ -108,17 +111,21 @@ def launch(
     actors: int,
     minutes: float | None,
     run_dir,
-    eval_every_minutes: float = 5.0,
+    eval_every_minutes: float = 2.0,
     eval_steps: int = 60_000,
     port: int = 8000,
     log=print,
     resume: bool = False,
     seed: int = 0,
+    final_candidates: int = selection.DEFAULT_CANDIDATES,
+    final_eval_steps: int = selection.DEFAULT_STEPS,
 ) -> int:
     """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is
     evaluated on a budget of ``eval_steps`` env steps into RUN_DIR/curve.csv (see curve.py).
     The server listens on 127.0.0.1:``port`` (0: a free port), where ``flappy-dist stats``
-    finds it by default. Actor i plays from seed 100000 ``seed`` + 1000 i.
+    finds it by default. Actor i plays from seed 100000 ``seed`` + 1000 i. At the end the
+    final selection plays ``final_candidates`` checkpoints (0: none; best.pt is then the in-run
+    evaluations' best) ``final_eval_steps`` env steps each.
     ``resume``: continue the run of ``run_dir`` (``config`` is then its config.yaml)."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -136,7 +143,7 @@ def launch(
     server_args += ["--checkpoint-every-seconds", f"{every_s:g}"]
     server = Child("server", server_args, log_dir, resume)
     children = [server]
-    curve, outcome = None, None
+    curve, outcome, chosen = None, None, True
     try:
         with ReplayClient(address, timeout=30.0) as client:
             learn = ["learner", "--server", address, "--config", config, "--run-dir", str(run_dir)]
@@ -154,7 +161,7 @@ def launch(
                 f"learner; logs in {log_dir}"
             )
             curve = (
-                Curve(run_dir, 60 * eval_every_minutes, eval_steps, log)
+                Curve(run_dir, 60 * eval_every_minutes, eval_steps, log, final_candidates)
                 if eval_every_minutes
                 else None
             )
@@ -169,6 +176,9 @@ def launch(
             if outcome == "" or outcome == _time_up(minutes):  # not failed, not interrupted
                 log("evaluating the last checkpoint (Ctrl-C skips it)")
                 curve.finish(stop)
+                if final_candidates and not stop.is_set():
+                    final = (final_candidates, final_eval_steps)
+                    chosen = _final_selection(run_dir, *final, log, stop)
             else:
                 curve.close()
     failed = {name: code for name, code in codes.items() if code != 0}
@@ -181,9 +191,23 @@ def launch(
         log(f"restarts: {restarts}")
     log(
         f"run directory: {run_dir} (config.yaml, checkpoints/, replay/, tensorboard/, logs/, "
-        f"curve.csv, best.pt); continue it with `flappy-dist run --resume {run_dir}`"
+        f"curve.csv, final.csv, best.pt); continue it with `flappy-dist run --resume {run_dir}`"
     )
-    return 1 if failed or outcome.startswith(("the replay server", "gave up")) else 0
+    stopped = outcome.startswith(("the replay server", "gave up"))
+    return 1 if failed or stopped or not chosen else 0
+
+
+def _final_selection(run_dir, candidates: int, steps: int, log, stop) -> bool:
+    """The end-of-run choice of best.pt; False if it failed (and says why)."""
+    last = newest_checkpoint(run_dir / "checkpoints")
+    try:
+        if selection.choose(run_dir, last, candidates, steps, log, stop) is None:
+            if not stop.is_set():
+                log("final selection: fewer than two checkpoints to choose from")
+    except (RuntimeError, OSError) as error:
+        log(f"the final selection failed: {error}; best.pt is the in-run evaluations' best")
+        return False
+    return True
 
 
 def _also_into(path, log):

@@ -17,7 +17,7 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variants", str(variants), "--seeds", "3"]
-        + ["--train-steps", "60", "--eval-steps", "2000"]
+        + ["--train-steps", "60", "--eval-steps", "2000", "--final-eval-steps", "3000"]
         + ["--eval-every-minutes", "0.05", "--out", str(out)],
         capture_output=True,
         text=True,
@@ -32,6 +32,10 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
         assert run["crashes"] > 0  # 125 steps of each of 16 envs: a bird this new crashes
         assert run["train_steps"] == 60  # the budget in updates reached the run
         assert run["updates_per_s"] > 0 and run["env_steps_per_s"] > 0
+        # best.pt is the final selection's winner, when it had candidates to choose from
+        chosen = [int(r["train_step"]) for r in run["final"] if r["chosen"] == "1"]
+        assert chosen in ([], [run["best_step"]]), run["final"]
+        assert (run["last_pipes_per_crash"] is None) == (not run["final"])
         config = (out / f"{run['variant']}-s{run['seed']}" / "config.yaml").read_text()
         assert f"seed: {run['seed']}" in config
     assert "n_step: 3" in (out / "three-step-s3" / "config.yaml").read_text()

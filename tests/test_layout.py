@@ -71,7 +71,7 @@ def test_no_import_circle():
 # Top to bottom: a module may import its own layer and those below it, never one above.
 LAYERS = [
     ("__main__", "cli"),
-    ("ablate", "chaos", "launch", "curve", "bench", "analysis"),  # commands beyond one process
+    ("ablate", "chaos", "launch", "curve", "selection", "bench", "analysis"),  # beyond a process
     ("actor", "learner"),  # the processes
     ("agent", "published", "children"),
     ("config",),

@@ -1,5 +1,6 @@
 """The whole system in real processes: a replay server, two actors and a learner, over gRPC."""
 
+import csv
 import json
 import re
 import signal
@@ -268,6 +269,8 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
         "0.05",
         "--eval-steps",
         "400",
+        "--final-eval-steps",
+        "2000",
     )
     assert done.returncode == 0, done.stdout + done.stderr
     run = tmp_path / "run"
@@ -287,6 +290,14 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert len(rows) >= 2 and (run / "best.pt").is_file()
     assert rows[-1].endswith(",learner-000000600.pt")  # the last checkpoint is evaluated too
     assert not (run / "evaluating.pt").exists()
+    # the final selection: the last checkpoint and the in-run evaluations' best play again,
+    # and the winner is best.pt
+    final = list(csv.DictReader(open(run / "final.csv")))
+    assert len(final) >= 2 and final[-1]["checkpoint"] == "learner-000000600.pt"
+    (chosen,) = [r for r in final if r["chosen"] == "1"]
+    assert load_checkpoint(run / "best.pt")["step"] == int(chosen["train_step"])
+    assert all(int(r["steps"]) >= 2000 for r in final)
+    assert f"best.pt: {chosen['checkpoint']}" in (run / "logs" / "run.log").read_text()
 
 
 def test_run_trains_for_its_minutes_then_resumes_to_a_longer_budget(tmp_path):
@@ -367,8 +378,6 @@ def test_ctrl_c_stops_a_run_in_order_with_a_checkpoint(tmp_path):
 def test_an_in_run_evaluation_of_a_weak_bird_ends_and_is_recorded(tmp_path):
     """A weak bird plays hundreds of episodes in its step budget: its eval's JSON (every
     record) is far larger than a pipe's buffer, and must not block the eval child."""
-    import csv
-
     import torch
 
     from flappy_dist.config import load

@@ -12,7 +12,7 @@ from flappy_dist.cli.options import (
     positive_int,
     time_stamped_run_dir,
 )
-from flappy_dist.cli.training import add_budget_arguments
+from flappy_dist.cli.training import add_budget_arguments, add_final_selection_arguments
 
 DEFAULT_ABLATE_MINUTES = 10.0
 
@@ -58,6 +58,7 @@ def run_ablate(args) -> int:
         out,
         args.eval_steps,
         args.eval_every_minutes,
+        (args.final_candidates, args.final_eval_steps),
         log=lambda line: print(line, flush=True),
     )
     print(ablate.table(rows))
@@ -72,11 +73,12 @@ def add_ablate_parser(roles, name: str):
     ablation = roles.add_parser(
         name,
         help="train named variants of a config x seeds for the same budget, one after "
-        "another, and compare their last checkpoints on one step budget",
+        "another, and compare their best.pt (each run's final selection) on one step budget",
         description="Each variant is a list of --set overrides of --config. Every variant x "
         "seed is a `flappy-dist run` of --minutes (or --train-steps) into OUT/VARIANT-sSEED, "
-        "then its last "
-        "checkpoint plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
+        "ending with its final selection of best.pt (--final-candidates, --final-eval-steps); "
+        "then best.pt "
+        "plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
         "Prints a table (pipes per crash with its 95% interval, mean, median, updates/s, env "
         "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
     )
@@ -107,8 +109,9 @@ def add_ablate_parser(roles, name: str):
         "--eval-steps",
         type=positive_int,
         default=200_000,
-        help="env steps of each run's final evaluation (default 200000)",
+        help="env steps of each run's evaluation of its best.pt (default 200000)",
     )
+    add_final_selection_arguments(ablation)
     ablation.add_argument(
         "--eval-every-minutes",
         type=positive_float,

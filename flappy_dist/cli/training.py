@@ -3,6 +3,7 @@
 import pathlib
 import threading
 
+from flappy_dist import selection
 from flappy_dist.children import set_on_signals
 from flappy_dist.cli.options import (
     CommandError,
@@ -145,6 +146,29 @@ def add_learner_parser(roles, name: str):
     return learner
 
 
+def add_final_selection_arguments(parser) -> None:
+    """--final-candidates K and --final-eval-steps N: the end-of-run choice of best.pt."""
+    parser.add_argument(
+        "--final-candidates",
+        type=nonnegative_int,
+        default=selection.DEFAULT_CANDIDATES,
+        metavar="K",
+        help="at the end, the K best checkpoints of the in-run evaluations (the last one "
+        "always among them) play again on --final-eval-steps and the winner becomes "
+        "RUN_DIR/best.pt; the table lands in RUN_DIR/final.csv and the log (default "
+        f"{selection.DEFAULT_CANDIDATES}; 0: best.pt is the in-run evaluations' best)",
+    )
+    parser.add_argument(
+        "--final-eval-steps",
+        type=positive_int,
+        default=selection.DEFAULT_STEPS,
+        metavar="N",
+        help="greedy env steps of each candidate in the final selection, no score limit, on "
+        f"seeds from {selection.FINAL_SEED:,}, over every core (default "
+        f"{selection.DEFAULT_STEPS:,}: ~20 crashes of a bird of 2,000 pipes per crash)",
+    )
+
+
 def run_local(args) -> int:
     from flappy_dist.config import DEFAULT
     from flappy_dist.launch import launch
@@ -189,6 +213,8 @@ def run_local(args) -> int:
         args.port,
         resume=bool(args.resume),
         seed=args.seed,
+        final_candidates=args.final_candidates,
+        final_eval_steps=args.final_eval_steps,
     )
 
 
@@ -222,10 +248,11 @@ def add_run_parser(roles, name: str):
     local.add_argument(
         "--eval-every-minutes",
         type=float,
-        default=5.0,
+        default=2.0,
         metavar="MINUTES",
         help="evaluate the newest checkpoint this often into RUN_DIR/curve.csv and keep the "
-        "best as RUN_DIR/best.pt (default 5; 0: never)",
+        "best as RUN_DIR/best.pt until the final selection (default 2; 0: never, and no final "
+        "selection)",
     )
     local.add_argument(
         "--seed",
@@ -241,4 +268,5 @@ def add_run_parser(roles, name: str):
         help="env steps per evaluation, over 16 greedy envs, score limit 1000: a fixed cost "
         "(20,000 such steps took ~6 s here), reported as pipes per crash (default 60000)",
     )
+    add_final_selection_arguments(local)
     return local

@@ -1,0 +1,117 @@
+"""The end-of-run choice of best.pt: the in-run evaluations' best candidates play again on a
+budget of their own, and the winner there is best.pt, whatever the in-run scores said."""
+
+import csv
+import shutil
+
+import torch
+
+from flappy_dist import selection
+from flappy_dist.config import load
+from flappy_dist.curve import COLUMNS
+from flappy_dist.learner import Learner
+
+SHIPPED = "flappy_dist/assets/cpu-60min.pt"  # flies: no crash in a few thousand steps
+
+
+def curve_row(checkpoint: str, step: int, pipes_per_crash: float) -> dict:
+    row = dict.fromkeys(COLUMNS, "")
+    row.update(checkpoint=checkpoint, train_step=step, pipes_per_crash=pipes_per_crash)
+    row.update(pipes=int(pipes_per_crash * 2), crashes=2)
+    return row
+
+
+def write_curve(run_dir, rows) -> None:
+    with open(run_dir / "curve.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def untrained(path) -> None:
+    """An untrained tiny model's learner checkpoint at ``path``: it crashes within ~50 steps."""
+    saved = Learner(load("tests/tiny.yaml"), torch.device("cpu")).save(path.parent / "fresh")
+    shutil.move(saved, path)
+
+
+def test_a_checkpoint_ranked_lower_by_the_final_measure_is_not_chosen_for_its_in_run_score(
+    tmp_path,
+):
+    """The in-run evaluations ranked an untrained bird first (a noisy 500 pipes per crash) and
+    the shipped model second (50): played again on games of their own, the shipped model
+    flies and the untrained one crashes at once, so best.pt is the shipped model."""
+    candidates = tmp_path / selection.CANDIDATES_DIR
+    candidates.mkdir()
+    untrained(candidates / "learner-000000100.pt")
+    shutil.copyfile(SHIPPED, candidates / "learner-000000200.pt")
+    (tmp_path / "checkpoints").mkdir()
+    last = tmp_path / "checkpoints" / "learner-000000300.pt"
+    untrained(last)
+    write_curve(
+        tmp_path,
+        [
+            curve_row("learner-000000100.pt", 100, 500.0),
+            curve_row("learner-000000200.pt", 200, 50.0),
+            curve_row("learner-000000300.pt", 300, 10.0),
+        ],
+    )
+    lines = []
+    rows = selection.choose(tmp_path, last, 3, 8_000, lines.append)
+    assert [r["checkpoint"] for r in rows] == [
+        "learner-000000100.pt",  # the in-run order, the last one at the end
+        "learner-000000200.pt",
+        "learner-000000300.pt",
+    ]
+    assert [r["chosen"] for r in rows] == [0, 1, 0]
+    assert (tmp_path / "best.pt").read_bytes() == (candidates / "learner-000000200.pt").read_bytes()
+    weak, strong = rows[0], rows[1]
+    assert weak["crashes"] > 50 and weak["in_run_pipes_per_crash"] == "500.0"
+    assert strong["pipes"] > 50 and all(r["steps"] >= 8_000 for r in rows)
+    written = list(csv.DictReader(open(tmp_path / selection.TABLE)))
+    assert [r["chosen"] for r in written] == ["0", "1", "0"]
+    assert "best.pt: learner-000000200.pt" in lines[-1] and "| learner-000000200.pt |" in lines[-1]
+
+
+def test_the_candidates_are_the_best_others_and_always_the_last():
+    rows = [
+        curve_row("learner-000000100.pt", 100, 30.0),
+        curve_row("learner-000000200.pt", 200, 300.0),
+        curve_row("learner-000000300.pt", 300, 3.0),
+        curve_row("learner-000000400.pt", 400, 1.0),
+    ]
+    rows[2].update(pipes_per_crash="", pipes=40)  # no crash: above any bird that crashed
+    last = "learner-000000400.pt"
+    assert selection.candidates(rows, last, 3) == [
+        "learner-000000300.pt",
+        "learner-000000200.pt",
+        last,
+    ]
+    assert selection.candidates(rows, last, 1) == [last]
+    assert selection.candidates(rows[:1], last, 3) == ["learner-000000100.pt", last]
+
+
+def test_the_run_keeps_copies_of_its_best_evaluated_checkpoints_only(tmp_path):
+    evaluated = tmp_path / "evaluating.pt"
+    evaluated.write_bytes(b"a")
+    selection.keep_candidate(tmp_path, evaluated, "learner-1.pt", ["learner-1.pt"], 2)
+    evaluated.write_bytes(b"b")
+    selection.keep_candidate(
+        tmp_path, evaluated, "learner-2.pt", ["learner-2.pt", "learner-1.pt"], 2
+    )
+    evaluated.write_bytes(b"c")  # the weakest of three: not kept
+    ranked = ["learner-2.pt", "learner-1.pt", "learner-3.pt"]
+    selection.keep_candidate(tmp_path, evaluated, "learner-3.pt", ranked, 2)
+    evaluated.write_bytes(b"d")  # the best of four: learner-1 falls out
+    ranked = ["learner-4.pt", "learner-2.pt", "learner-1.pt", "learner-3.pt"]
+    selection.keep_candidate(tmp_path, evaluated, "learner-4.pt", ranked, 2)
+    kept = {p.name: p.read_bytes() for p in (tmp_path / selection.CANDIDATES_DIR).iterdir()}
+    assert kept == {"learner-4.pt": b"d", "learner-2.pt": b"b"}
+
+
+def test_nothing_to_choose_from_one_candidate(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    last = tmp_path / "checkpoints" / "learner-000000300.pt"
+    untrained(last)
+    write_curve(tmp_path, [curve_row(last.name, 300, 10.0)])
+    assert selection.choose(tmp_path, last, 3, 1000, print) is None
+    assert not (tmp_path / "best.pt").exists() and not (tmp_path / selection.TABLE).exists()
