@@ -29,6 +29,7 @@ from flappy_dist.env.constants import (
 
 _ROTATIONS = np.arange(PLAYER_MIN_ROT, PLAYER_ROT_THR + 1)  # every visible rotation
 _NOSE_X = float(LIDAR_ORIGIN_X)  # where every ray starts, as pygame's integer
+_GROUND = tuple(float(v) for v in GROUND_RECT)  # left, top, width, height
 
 
 @cache
@@ -51,14 +52,6 @@ def _ray_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return dx, dy, free_dx_squared
 
 
-@cache
-def _rect_sizes(pipes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Widths and heights of the rectangles, in order of precedence: pipes, then the ground."""
-    width = np.array([PIPE_WIDTH] * 2 * pipes + [GROUND_RECT[2]], dtype=np.float64)
-    height = np.array([PIPE_HEIGHT] * 2 * pipes + [GROUND_RECT[3]], dtype=np.float64)
-    return width, height
-
-
 def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
     """Cast every bird's rays.
 
@@ -66,8 +59,6 @@ def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
     ascending x. Returns ``(distances, end_x, end_y)``, each (N, 180) float64: distances in
     pixels, and where each ray stopped (for drawing).
     """
-    n, pipes = pipe_x.shape
-    rects = 2 * pipes + 1
     rot = np.minimum(player_rot, PLAYER_ROT_THR)  # the LIDAR turns with the bird, up to a point
     dx, dy, free_dx_squared = _ray_tables()
     row = rot - PLAYER_MIN_ROT
@@ -75,21 +66,8 @@ def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
     end_x = dx[row] + LIDAR_ORIGIN_X  # where a ray that hits nothing ends
     end_y = dy[row] + origin_y[:, None]
 
-    # Rectangles (left, top, right, bottom) in order of precedence: (upper, lower) per pipe by
-    # ascending x, then the ground.
-    bounds = np.empty((4, n, rects))
-    bounds[0, :, :-1] = np.repeat(np.trunc(pipe_x), 2, axis=1)
-    bounds[1, :, 0:-1:2] = upper_y
-    bounds[1, :, 1:-1:2] = lower_y
-    bounds[:2, :, -1] = np.array(GROUND_RECT[:2])[:, None]
-    width, height = _rect_sizes(pipes)
-    bounds[2] = bounds[0] + (width - 1)
-    bounds[3] = bounds[1] + (height - 1)
-
-    # Each ray stops at the first rectangle it meets in precedence order; pygame truncates the
-    # line's ends to integers.
-    ends = np.trunc(origin_y), np.trunc(end_x), np.trunc(end_y)
-    stopped = _first_hits(*ends, bounds, end_x, end_y)
+    # Each ray stops at the first rectangle it meets in precedence order.
+    stopped = _first_hits(origin_y, pipe_x, upper_y, lower_y, end_x, end_y)
     np.minimum(end_y, GROUND_Y, out=end_y)
 
     # The reference squares with C pow, which can differ from x * x in the last bit for
@@ -100,20 +78,35 @@ def scan(player_y, player_rot, pipe_x, upper_y, lower_y):
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_hits(y1, x2, y2, bounds, end_x, end_y):
-    """Clip each bird's rays (from (LIDAR_ORIGIN_X, y1[bird]) to (x2, y2), integers) against
-    its rectangles ``bounds`` (4, N, R) in order of precedence; where one is hit first, that
-    point goes into ``end_x``, ``end_y``. Returns which rays stopped (N, 180)."""
-    n, rays = x2.shape
+def _first_hits(origin_y, pipe_x, upper_y, lower_y, end_x, end_y):
+    """Clip each bird's rays, from its nose to (end_x, end_y), against its rectangles in order
+    of precedence: (upper, lower) per pipe by ascending x, then the ground. pygame truncates
+    every coordinate to an integer, and its rectangles' bounds are inclusive. Where a ray meets
+    a rectangle, the first one's clipped point replaces its end; returns which rays stopped
+    (N, 180)."""
+    n, rays = end_x.shape
+    pipes = pipe_x.shape[1]
     stopped = np.zeros((n, rays), dtype=np.bool_)
+    # one bird's rectangles, in order of precedence
+    left, top = np.empty(2 * pipes + 1), np.empty(2 * pipes + 1)
+    right, bottom = np.empty(2 * pipes + 1), np.empty(2 * pipes + 1)
+    left[-1], top[-1] = _GROUND[0], _GROUND[1]
+    right[-1], bottom[-1] = _GROUND[0] + _GROUND[2] - 1, _GROUND[1] + _GROUND[3] - 1
     for bird in range(n):
+        for pipe in range(pipes):
+            for rect in (2 * pipe, 2 * pipe + 1):
+                left[rect] = np.trunc(pipe_x[bird, pipe])
+                right[rect] = left[rect] + (PIPE_WIDTH - 1)
+            top[2 * pipe], top[2 * pipe + 1] = upper_y[bird, pipe], lower_y[bird, pipe]
+            bottom[2 * pipe] = upper_y[bird, pipe] + (PIPE_HEIGHT - 1)
+            bottom[2 * pipe + 1] = lower_y[bird, pipe] + (PIPE_HEIGHT - 1)
+        y1 = np.trunc(origin_y[bird])
         for ray in range(rays):
-            for rect in range(bounds.shape[2]):
+            x2, y2 = np.trunc(end_x[bird, ray]), np.trunc(end_y[bird, ray])
+            for rect in range(2 * pipes + 1):
                 hit, cx, cy = clip_one(
-                    _NOSE_X, y1[bird], x2[bird, ray], y2[bird, ray],
-                    bounds[0, bird, rect], bounds[1, bird, rect],
-                    bounds[2, bird, rect], bounds[3, bird, rect],
-                )  # fmt: skip
+                    _NOSE_X, y1, x2, y2, left[rect], top[rect], right[rect], bottom[rect]
+                )
                 if hit:
                     end_x[bird, ray], end_y[bird, ray] = cx, cy
                     stopped[bird, ray] = True

@@ -82,7 +82,7 @@ class FlappyBirdVectorEnv(VectorEnv):
         if self._needs_reset is None:
             raise RuntimeError("step() called before reset(): call reset() first")
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not np.isin(actions, (0, 1)).all():
+        if actions.shape != (self.num_envs,) or not ((actions == 0) | (actions == 1)).all():
             raise ValueError(
                 f"invalid actions {actions!r}: expected {self.num_envs} values, "
                 "each 0 (idle) or 1 (flap)"
