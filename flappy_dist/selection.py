@@ -8,7 +8,9 @@ K - 1 best others and the last) play ``steps`` greedy env steps each, on the sam
 from FINAL_SEED, apart from the in-run evaluations' and from ablate's), spread over the cores,
 with no score limit; the one with the most pipes per crash becomes ``RUN_DIR/best.pt``. The
 table (checkpoint, update, in-run and final pipes per crash with its 95 % interval) goes to
-``RUN_DIR/final.csv`` and to the run's log.
+``RUN_DIR/final.csv`` and to the run's log; each candidate's episodes (score, steps, what
+ended it, where a crash touched) to ``RUN_DIR/final/CHECKPOINT.json``, for ``flappy-dist
+analyze --eval``.
 
 ``eval_json`` runs one ``flappy-dist eval --json`` child; the in-run evaluations and ablate use
 its command too.
@@ -57,13 +59,15 @@ def merit(pipes_per_crash, pipes) -> float:
     return float(pipes_per_crash)
 
 
-def eval_command(checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1):
-    """``flappy-dist eval --json`` of ``checkpoint`` on a budget of ``steps`` env steps."""
+def eval_command(checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1, out=None):
+    """``flappy-dist eval --json`` of ``checkpoint`` on a budget of ``steps`` env steps
+    (``out``: also every episode's record into that file)."""
     limit = "none" if score_limit is None else str(score_limit)
     return [
         "eval",
         *("--checkpoint", str(checkpoint), "--steps", str(steps), "--envs", str(envs)),
         *("--seed", str(seed), "--score-limit", limit, "--processes", str(processes), "--json"),
+        *(() if out is None else ("--out", str(out))),
     ]
 
 
@@ -140,8 +144,10 @@ def choose(
         f"each on seeds from {FINAL_SEED:,}, {processes} processes"
     )
     rows = []
+    (run_dir / "final").mkdir(exist_ok=True)
     for name in names:
-        command = eval_command(files[name], steps, FINAL_ENVS, FINAL_SEED, None, processes)
+        out = (run_dir / "final" / name).with_suffix(".json")
+        command = eval_command(files[name], steps, FINAL_ENVS, FINAL_SEED, None, processes, out)
         started = time.monotonic()
         result = eval_json(command, TIMEOUT_S, stop)
         if result is None:

@@ -2,6 +2,7 @@
 budget of their own, and the winner there is best.pt, whatever the in-run scores said."""
 
 import csv
+import json
 import shutil
 
 import torch
@@ -70,6 +71,8 @@ def test_a_checkpoint_ranked_lower_by_the_final_measure_is_not_chosen_for_its_in
     written = list(csv.DictReader(open(tmp_path / selection.TABLE)))
     assert [r["chosen"] for r in written] == ["0", "1", "0"]
     assert "best.pt: learner-000000200.pt" in lines[-1] and "| learner-000000200.pt |" in lines[-1]
+    records = json.loads((tmp_path / "final" / "learner-000000100.json").read_text())
+    assert len(records["per_episode"]) > 50  # every episode of the weak bird, for analyze --eval
 
 
 def test_the_candidates_are_the_best_others_and_always_the_last():
