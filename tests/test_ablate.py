@@ -17,7 +17,8 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variants", str(variants), "--seeds", "3"]
-        + ["--train-steps", "60", "--eval-steps", "2000", "--final-eval-steps", "3000"]
+        + ["--train-steps", "60", "--eval-steps", "2000"]
+        + ["--final-candidates", "2", "--final-eval-steps", "3000"]
         + ["--eval-every-minutes", "0.05", "--out", str(out)],
         capture_output=True,
         text=True,
@@ -35,7 +36,9 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
         # best.pt is the final selection's winner, when it had candidates to choose from
         chosen = [int(r["train_step"]) for r in run["final"] if r["chosen"] == "1"]
         assert chosen in ([], [run["best_step"]]), run["final"]
-        assert (run["last_pipes_per_crash"] is None) == (not run["final"])
+        if run["final"]:  # the last checkpoint is the final table's last row
+            value = run["final"][-1]["pipes_per_crash"]
+            assert run["last_pipes_per_crash"] == (float(value) if value else None)
         config = (out / f"{run['variant']}-s{run['seed']}" / "config.yaml").read_text()
         assert f"seed: {run['seed']}" in config
     assert "n_step: 3" in (out / "three-step-s3" / "config.yaml").read_text()

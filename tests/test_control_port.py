@@ -105,7 +105,9 @@ def test_a_restarted_server_with_another_control_port_is_found_again(tmp_path):
         client.set_params(b"one", 1)
         old_control = client.control_address
         first.stop(grace=0)
-        second = ReplayServer(tables(), port=port, log=lambda line: None)
+        # another control port for certain: "any free one" may be the one just let go
+        control = next(p for p in iter(free_port, None) if p != first.control_port)
+        second = ReplayServer(tables(), port=port, control_port=control, log=lambda line: None)
         second.start()
         try:
             assert second.control_port != first.control_port

@@ -39,38 +39,34 @@ def test_a_checkpoint_ranked_lower_by_the_final_measure_is_not_chosen_for_its_in
     tmp_path,
 ):
     """The in-run evaluations ranked an untrained bird first (a noisy 500 pipes per crash) and
-    the shipped model second (50): played again on games of their own, the shipped model
-    flies and the untrained one crashes at once, so best.pt is the shipped model."""
+    the last checkpoint, the shipped model, below it (10): played again on games of their own,
+    the shipped model flies and the untrained one crashes at once, so best.pt is the last."""
     candidates = tmp_path / selection.CANDIDATES_DIR
     candidates.mkdir()
     untrained(candidates / "learner-000000100.pt")
-    shutil.copyfile(SHIPPED, candidates / "learner-000000200.pt")
+    untrained(candidates / "learner-000000200.pt")
     (tmp_path / "checkpoints").mkdir()
     last = tmp_path / "checkpoints" / "learner-000000300.pt"
-    untrained(last)
+    shutil.copyfile(SHIPPED, last)
     write_curve(
         tmp_path,
         [
             curve_row("learner-000000100.pt", 100, 500.0),
-            curve_row("learner-000000200.pt", 200, 50.0),
+            curve_row("learner-000000200.pt", 200, 50.0),  # third of three: not played again
             curve_row("learner-000000300.pt", 300, 10.0),
         ],
     )
     lines = []
-    rows = selection.choose(tmp_path, last, 3, 8_000, lines.append)
-    assert [r["checkpoint"] for r in rows] == [
-        "learner-000000100.pt",  # the in-run order, the last one at the end
-        "learner-000000200.pt",
-        "learner-000000300.pt",
-    ]
-    assert [r["chosen"] for r in rows] == [0, 1, 0]
-    assert (tmp_path / "best.pt").read_bytes() == (candidates / "learner-000000200.pt").read_bytes()
-    weak, strong = rows[0], rows[1]
+    rows = selection.choose(tmp_path, last, 2, 8_000, lines.append)
+    assert [r["checkpoint"] for r in rows] == ["learner-000000100.pt", "learner-000000300.pt"]
+    assert [r["chosen"] for r in rows] == [0, 1]
+    assert (tmp_path / "best.pt").read_bytes() == last.read_bytes()
+    weak, strong = rows
     assert weak["crashes"] > 50 and weak["in_run_pipes_per_crash"] == "500.0"
     assert strong["pipes"] > 50 and all(r["steps"] >= 8_000 for r in rows)
     written = list(csv.DictReader(open(tmp_path / selection.TABLE)))
-    assert [r["chosen"] for r in written] == ["0", "1", "0"]
-    assert "best.pt: learner-000000200.pt" in lines[-1] and "| learner-000000200.pt |" in lines[-1]
+    assert [r["chosen"] for r in written] == ["0", "1"]
+    assert "best.pt: learner-000000300.pt" in lines[-1] and "| learner-000000300.pt |" in lines[-1]
     records = json.loads((tmp_path / "final" / "learner-000000100.json").read_text())
     assert len(records["per_episode"]) > 50  # every episode of the weak bird, for analyze --eval
 
