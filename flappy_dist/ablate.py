@@ -123,8 +123,7 @@ def final_selection(run_dir: pathlib.Path) -> dict:
         return {"final": [], "last_pipes_per_crash": None}
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    last = max(rows, key=lambda r: int(r["train_step"]))
-    value = last["pipes_per_crash"]
+    value = rows[-1]["pipes_per_crash"]  # the last checkpoint is the table's last row
     return {"final": rows, "last_pipes_per_crash": float(value) if value else None}
 
 
