@@ -97,7 +97,6 @@ class Actor:
             cancel=self.stop,
             timeout=cfg.reconnect_timeout_s,
             name=self.name,
-            horizon=next(t for t in self.config.tables if t.name == cfg.table).signature.horizon,
         )
         env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
         obs, _ = env.reset(seed=self.seed)

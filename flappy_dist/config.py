@@ -15,8 +15,8 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
           max_times_sampled: 0      # delete an item once sampled this often; 0: never
           rate_limiter: {samples_per_insert: 32, min_size_to_sample: 1000, error_buffer: 3200}
           signature:
-            stacked: obs            # the field each item stacks `stack` steps of
-            stack: 16
+            stacked: obs            # the field each item stacks `stack` steps of (null: none)
+            stack: 16               # (docs/replay.md: signatures of your own)
             fields:
               obs: {dtype: float32, shape: [180]}
               action: {dtype: int64}
@@ -155,11 +155,14 @@ def _signature(value, where: str) -> Signature:
         if not isinstance(shape, list):
             raise ConfigError(f"{at}.shape: expected a list of sizes, got {shape!r}")
         parsed.append(Field(str(name), dtype, tuple(_int(d, f"{at}.shape", 1) for d in shape)))
+    stacked = value.get("stacked", STACKED)  # null: no stacked field
+    if stacked is not None and not isinstance(stacked, str):
+        raise ConfigError(f"{where}.stacked: expected a field's name or null, got {stacked!r}")
     try:
         return Signature(
             tuple(parsed),
-            stacked=value.get("stacked", STACKED),
-            stack=_int(value.get("stack", 16), f"{where}.stack", 1),
+            stacked=stacked,
+            stack=_int(value.get("stack", 16 if stacked else 1), f"{where}.stack", 1),
             horizon=_int(value.get("horizon", 1), f"{where}.horizon", 1),
         )
     except ValueError as error:

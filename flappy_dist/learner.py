@@ -89,7 +89,8 @@ def importance_weights(probability, table_size, exponent: float) -> torch.Tensor
 def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
     """The learner's batches: on the CPU from a sampler process (a sampler thread would slow the
     train step), on a GPU from a thread that decodes on the device."""
-    from flappy_dist.replay.sampler import ProcessSampler, Sampler
+    from flappy_dist.replay.process_sampler import ProcessSampler
+    from flappy_dist.replay.sampler import Sampler
 
     if device.type == "cpu":
         return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)

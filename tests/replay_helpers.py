@@ -137,7 +137,7 @@ def write_episode(writer, length: int, start: int = 0) -> None:
 def all_items(client, batch_size=2000):
     """The distinct items of a big uniform batch: every one of 50 items, but with odds of 1e-16."""
     sampler = Sampler(client, "experience", batch_size)
-    batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
+    batch = sampler.next()
     sampler.close()
     return {(float(r), tuple(o[:, 0])) for r, o in zip(batch["reward"], batch["obs"], strict=True)}
 

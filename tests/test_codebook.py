@@ -2,12 +2,16 @@
 
 import numpy as np
 import pytest
-import torch
 
-from flappy_dist.env import FlappyBirdVectorEnv
-from flappy_dist.env.scripted import ScriptedPolicy
 from flappy_dist.replay.codebook import ESCAPE, Codebook, CodedBatch
-from flappy_dist.replay.decode import codebook_tensor, decode, decode_windows, decode_with_torch
+from flappy_dist.replay.decode import decode, decode_windows, padded
+
+try:
+    import torch
+
+    from flappy_dist.replay.tensors import decode_with_torch
+except ModuleNotFoundError:  # a core install (no torch): the compiled decode alone
+    torch = None
 
 
 def decoded(book: Codebook, coded, rows: int) -> np.ndarray:
@@ -16,11 +20,12 @@ def decoded(book: Codebook, coded, rows: int) -> np.ndarray:
     mask = np.frombuffer(coded.mask, np.uint8).reshape(rows, -1)
     codes = np.frombuffer(coded.codes, "<u2")
     escapes = np.frombuffer(coded.escapes, book.dtype)
-    table = codebook_tensor(book.values(), torch.device("cpu"))
-    compiled = decode(mask, codes, escapes, table, book.width).numpy()
-    tensors = (torch.from_numpy(a.copy()) for a in (mask, codes, escapes))
-    with_torch = decode_with_torch(*tensors, table, book.width).numpy()
-    np.testing.assert_array_equal(with_torch.view(np.uint8), compiled.view(np.uint8))
+    table = padded(book.values())
+    compiled = decode(mask, codes, escapes, table, book.width)
+    if torch is not None:
+        tensors = (torch.from_numpy(a.copy()) for a in (mask, codes, escapes, table))
+        with_torch = decode_with_torch(*tensors, book.width).numpy()
+        np.testing.assert_array_equal(with_torch.view(np.uint8), compiled.view(np.uint8))
     return compiled
 
 
@@ -72,6 +77,10 @@ def test_other_dtypes(dtype):
 
 
 def test_lidar_frames_take_about_a_third_of_their_values():
+    pytest.importorskip("gymnasium", reason="the env comes with flappy-dist[train]")
+    from flappy_dist.env import FlappyBirdVectorEnv
+    from flappy_dist.env.scripted import ScriptedPolicy
+
     env = FlappyBirdVectorEnv(16, private_zone=15)
     obs, _ = env.reset(seed=0)
     policy, frames = ScriptedPolicy(), [obs]
@@ -90,6 +99,5 @@ def test_lidar_frames_take_about_a_third_of_their_values():
         4,
         {},
     )
-    table = codebook_tensor(book.values(), torch.device("cpu"))
-    got = decode_windows(batch, table, np.float32, (180,)).numpy()
+    got = decode_windows(batch, padded(book.values()), np.float32, (180,))
     np.testing.assert_array_equal(got, frames.reshape(-1, 4, 180))

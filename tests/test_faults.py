@@ -41,7 +41,7 @@ def proxy(listen_port: int, upstream: str) -> subprocess.Popen:
 def assert_windows_are_whole(batch) -> None:
     """Observations hold their step number: a window is consecutive steps of one episode,
     padded at its start by repeats of the episode's first step."""
-    for window in batch["obs"][:, :, 0].numpy():
+    for window in np.asarray(batch["obs"][:, :, 0]):
         steps = np.diff(window)
         assert set(steps.tolist()) <= {0.0, 1.0}, window
         padded = int(np.argmax(steps == 1.0)) if (steps == 1.0).any() else len(steps)

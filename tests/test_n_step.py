@@ -11,7 +11,7 @@ from flappy_dist.replay import readback
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
-from flappy_dist.replay.sampler import ProcessSampler
+from flappy_dist.replay.process_sampler import ProcessSampler
 from flappy_dist.replay.spec import Signature, TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
 from flappy_dist.replay.writer import Writer
@@ -172,7 +172,7 @@ def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path, h):
     server = ServerProcess(tmp_path, horizon=h)
     try:
         with ReplayClient(server.address, timeout=10) as client:
-            writer = Writer(client, "experience", chunk_length=4, horizon=h)
+            writer = Writer(client, "experience", chunk_length=4)
             writer.begin_episode(step_obs(0), env=0)
             writer.begin_episode(step_obs(100), env=1)
             for k in range(10):

@@ -32,7 +32,8 @@ from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient, connected
 from flappy_dist.replay.protocol import ReplayError
-from flappy_dist.replay.sampler import ProcessSampler, Sampler
+from flappy_dist.replay.process_sampler import ProcessSampler
+from flappy_dist.replay.sampler import Sampler
 from flappy_dist.replay.writer import Writer, WriterCancelled
 
 
@@ -88,7 +89,7 @@ def test_items_come_back_as_the_windows_that_were_written(server, kind):
             sampler = Sampler(client, "experience", batch_size=64)
         else:
             sampler = ProcessSampler(client, "experience", 64, prefetch=2, timeout=30)
-        batch = {name: tensor.numpy().copy() for name, tensor in sampler.next().items()}
+        batch = {name: np.asarray(values).copy() for name, values in sampler.next().items()}
         sampler.close()
     assert batch["obs"].shape == (64, 4, 180) and batch["next_obs"].shape == (64, 4, 180)
     for i in range(64):
@@ -103,12 +104,8 @@ def test_items_come_back_as_the_windows_that_were_written(server, kind):
 
 def test_unknown_table_is_not_found_and_names_the_tables(server):
     with ReplayClient(server.address) as client:
-        writer = Writer(client, "nope", chunk_length=2)
-        writer.begin_episode(step_obs(0))
         with pytest.raises(ReplayError) as caught:
-            for k in range(10):
-                writer.step(0, 0.0, False, step_obs(k + 1))
-            writer.flush()
+            Writer(client, "nope", chunk_length=2)  # it asks for the table's signature
         assert caught.value.code == grpc.StatusCode.NOT_FOUND
         assert "no table 'nope'" in str(caught.value) and "experience" in str(caught.value)
 
@@ -621,7 +618,7 @@ def test_stats_watch_refreshes_with_rates_until_interrupted(server):
 SAMPLING_LEARNER = """
 import sys, time
 from flappy_dist.replay.client import ReplayClient
-from flappy_dist.replay.sampler import ProcessSampler
+from flappy_dist.replay.process_sampler import ProcessSampler
 with ReplayClient(sys.argv[1]) as client:
     sampler = ProcessSampler(client, "experience", 8, prefetch=2, timeout=30)
     sampler.next()  # then holds it: the child fills every other slot and waits for one back

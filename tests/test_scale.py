@@ -161,7 +161,7 @@ def test_one_writer_carries_the_episodes_of_many_envs_over_one_stream(tmp_path):
             writer.close()
             assert writer.items_confirmed == sum(lengths.values())
             sampler = Sampler(client, "experience", batch_size=200)
-            batch = {name: tensor.numpy() for name, tensor in sampler.next().items()}
+            batch = sampler.next()
             sampler.close()
             (table,) = client.server_info().tables
             assert table.episodes_started == 3 and table.size == 23

@@ -259,7 +259,7 @@ def assert_the_stream_sets_what_unary_calls_do(address: str) -> None:
             assert (stream.updated, stream.deleted, stream.unknown) == (9, 1, 2)
             assert stream.unanswered_keys == 0
         sampler = Sampler(client, "experience", batch_size=2000)
-        batch = {name: t.numpy() for name, t in sampler.next().items()}
+        batch = sampler.next()
         sampler.close()
         assert set(batch["key"]) <= set(range(1, 8))  # item 0: priority 0, item 8: deleted
         np.testing.assert_array_equal(batch["priority"], batch["key"])
@@ -328,7 +328,7 @@ def test_batches_over_grpc_carry_keys_that_mutate_priorities(tmp_path):
                 writer.step(0, float(k), k == 9, step_obs(k + 1), priority=1.0 + k)
             writer.close()
             sampler = Sampler(client, "experience", batch_size=500)
-            batch = {name: t.numpy() for name, t in sampler.next().items()}
+            batch = sampler.next()
             np.testing.assert_array_equal(batch["priority"], batch["reward"] + 1.0)
             np.testing.assert_allclose(batch["probability"], (batch["reward"] + 1.0) / 55.0)
             np.testing.assert_array_equal(batch["table_size"], 10)
@@ -397,7 +397,7 @@ def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
     item but one has priority 0, and batches hold only that one."""
     from replay_helpers import wait_until, write_episode
 
-    from flappy_dist.replay.sampler import ProcessSampler
+    from flappy_dist.replay.process_sampler import ProcessSampler
 
     server = ServerProcess(tmp_path, 1000, selection="\n      sampler: prioritized")
     try:

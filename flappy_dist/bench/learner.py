@@ -48,9 +48,9 @@ def timed(step, seconds: float) -> float:
     return count / (time.perf_counter() - start)
 
 
-def fill(address: str, data: dict, horizon: int = 1) -> None:
+def fill(address: str, data: dict) -> None:
     with ReplayClient(address, timeout=60) as client:
-        writer = Writer(client, "experience", chunk_length=64, horizon=horizon)
+        writer = Writer(client, "experience", chunk_length=64)
         frames, actions = data["frames"], data["actions"]
         for e in range(len(frames)):
             writer.begin_episode(frames[e, 0])
@@ -85,7 +85,7 @@ def bench_config(path: str, seconds: float, data: dict, device: str | None, log)
         horizon = config.learner.n_step
         table = {"max_size": 200_000, "stack": config.model.frames, "horizon": horizon}
         with server_process(tmp, **table) as (_, address):
-            fill(address, data, horizon)
+            fill(address, data)
             torch.manual_seed(0)
             torch.set_num_threads(config.learner.threads)
             learner = Learner(config, device)

@@ -73,7 +73,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
-    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "mask", "codes", "escapes", "codebook_start", "codebook")
+    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "stacked", "mask", "codes", "escapes", "codebook_start", "codebook")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -86,6 +86,7 @@ class SampleResponse(_message.Message):
     WINDOW_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     ROW_SHAPE_FIELD_NUMBER: _ClassVar[int]
+    STACKED_FIELD_NUMBER: _ClassVar[int]
     MASK_FIELD_NUMBER: _ClassVar[int]
     CODES_FIELD_NUMBER: _ClassVar[int]
     ESCAPES_FIELD_NUMBER: _ClassVar[int]
@@ -96,12 +97,13 @@ class SampleResponse(_message.Message):
     window: int
     horizon: int
     row_shape: _containers.RepeatedScalarFieldContainer[int]
+    stacked: str
     mask: bytes
     codes: bytes
     escapes: bytes
     codebook_start: int
     codebook: Tensor
-    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., stacked: _Optional[str] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ServerInfoRequest(_message.Message):
     __slots__ = ()

@@ -21,6 +21,7 @@ from flappy_dist.replay.protocol import (
     ReplayError,
     replay_error,
 )
+from flappy_dist.replay.spec import Signature
 from flappy_dist.replay.tls import diagnose
 
 # A cut link is noticed within keepalive time + timeout (the server allows pings every 5 s),
@@ -282,6 +283,21 @@ class ReplayClient:
 
     def server_info(self) -> replay_pb2.ServerInfoResponse:
         return self._control_call("ServerInfo", replay_pb2.ServerInfoRequest())
+
+    def signature(self, table: str) -> Signature:
+        """``table``'s signature as this server reports it; ReplayError (NOT_FOUND) naming the
+        tables it has if it has no such table."""
+        tables = self.server_info().tables
+        for info in tables:
+            if info.name == table:
+                return Signature.from_described(
+                    dict(info.fields), info.stacked, info.stack, info.horizon
+                )
+        raise ReplayError(
+            f"replay server {self.address} has no table {table!r}; its tables: "
+            f"{', '.join(t.name for t in tables) or 'none'}",
+            grpc.StatusCode.NOT_FOUND,
+        )
 
     def checkpoint(self) -> str:
         """Have the server write a checkpoint; returns its path on the server's machine."""

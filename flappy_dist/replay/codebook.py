@@ -39,6 +39,10 @@ class CodedRows:
         return len(self.mask) + len(self.codes) + len(self.escapes) + self.code_ends.nbytes + ends
 
 
+_EMPTY = memoryview(b"")
+NO_ROWS = CodedRows(_EMPTY, _EMPTY, memoryview(np.zeros(0, np.int32)), _EMPTY, None)  # no field
+
+
 @dataclass
 class CodedBatch:
     """A batch as sent: each item's ``window`` rows (its stack + horizon steps t - stack + 1 ..

@@ -1,21 +1,23 @@
 """A table's items read back and decoded in this process: what tests and the checkpoint audit
-look at. The server never decodes (it sends coded rows); this module brings torch in."""
+look at. The server never decodes (it sends coded rows)."""
 
 import hashlib
 
 import numpy as np
-import torch
 
 from flappy_dist.replay.codebook import CodedBatch
-from flappy_dist.replay.decode import codebook_tensor, decode_windows
+from flappy_dist.replay.decode import decode_windows, padded
 from flappy_dist.replay.table import Table
 
 
 def windows(table: Table, batch: CodedBatch) -> np.ndarray:
-    """A batch's rows decoded: (batch, stack + horizon, *shape)."""
-    field = table.signature.field(table.signature.stacked)
-    codebook = codebook_tensor(table.codebook.values(), torch.device("cpu"))
-    return decode_windows(batch, codebook, field.dtype, field.shape).numpy()
+    """A batch's rows decoded: (batch, stack + horizon, *shape); (batch, 0) without a
+    stacked field."""
+    sig = table.signature
+    if sig.stacked is None:
+        return np.zeros((batch.items, 0))
+    field = sig.field(sig.stacked)
+    return decode_windows(batch, padded(table.codebook.values()), field.dtype, field.shape)
 
 
 def stack(table: Table, batch: CodedBatch) -> dict[str, np.ndarray]:
@@ -23,6 +25,8 @@ def stack(table: Table, batch: CodedBatch) -> dict[str, np.ndarray]:
     ending at t + horizon), each (batch, stack, *shape), the other fields (batch, *shape), or
     (batch, horizon, *shape) when horizon > 1."""
     sig = table.signature
+    if sig.stacked is None:
+        return dict(batch.fields)
     frames = windows(table, batch)
     return {
         sig.stacked: frames[:, : sig.stack],

@@ -86,16 +86,18 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
     """A SampleResponse, serialized. The megabyte of coded rows is appended as serialized
     fields rather than set on the message, which would copy it twice more (set, serialize)."""
     batch = table.assemble(draw)
-    size = table.codebook.size  # after the draw: every code in the batch is below it
+    size = table.codebook.size if table.codebook else 0  # after the draw: codes are below it
     sig = table.signature
     head = replay_pb2.SampleResponse(
         items=batch.items,
         window=batch.window,
         horizon=batch.horizon,
-        row_shape=sig.field(sig.stacked).shape,
+        row_shape=sig.field(sig.stacked).shape if sig.stacked else (),
+        stacked=sig.stacked or "",
         codebook_start=sent.size,
     )
-    fill_tensor(head.codebook, table.codebook.values(sent.size, size))
+    if table.codebook is not None:
+        fill_tensor(head.codebook, table.codebook.values(sent.size, size))
     sent.size = size
     for name, values in batch.fields.items():
         fill_tensor(head.fields[name], values)

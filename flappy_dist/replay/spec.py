@@ -52,32 +52,61 @@ def transition_problem(signature: "Signature") -> str | None:
 
 @dataclass(frozen=True)
 class Signature:
-    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of;
-    ``horizon``: the steps an item looks ahead (its window ends at t + horizon)."""
+    """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of (None:
+    no stacked field, every field is read at the item's own steps); ``horizon``: the steps an
+    item looks ahead.
+
+    With a stacked field, step k holds the observation at k and what followed it (the action,
+    reward, ...); item t reads the stacked field at steps t - stack + 1 .. t + horizon (the
+    window ending at t, and the one ending at t + horizon) and the other fields at t .. t +
+    horizon - 1, so an episode's last step (its last observation) is no item's own. Without one,
+    item t reads every field at steps t .. t + horizon - 1, and every step is an item's own."""
 
     fields: tuple[Field, ...]
-    stacked: str = STACKED
+    stacked: str | None = STACKED
     stack: int = 16
     horizon: int = 1
 
     def __post_init__(self):
         names = [f.name for f in self.fields]
+        if not names:
+            raise ValueError("a signature needs at least one field")
         if len(set(names)) != len(names):
             raise ValueError(f"signature fields must have distinct names, got {names}")
         reserved = sorted(set(names) & set(SAMPLE_INFO))
         if reserved:
             raise ValueError(f"signature fields may not be named {reserved}: batches carry them")
-        if self.stacked not in names:
-            raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
+        if self.stacked is not None:
+            if self.stacked not in names:
+                raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
+            clash = f"next_{self.stacked}"
+            if clash in names:
+                raise ValueError(f"a field may not be named {clash!r}: batches carry it")
         if self.stack < 1:
             raise ValueError(f"stack must be >= 1, got {self.stack}")
+        if self.stacked is None and self.stack != 1:
+            raise ValueError(f"stack {self.stack} needs a stacked field (stacked: null)")
         if not 1 <= self.horizon <= MAX_HORIZON:
             raise ValueError(f"horizon must be >= 1 and at most {MAX_HORIZON}, got {self.horizon}")
 
     @property
     def window(self) -> int:
-        """Rows each item reads: its stack, then horizon more."""
-        return self.stack + self.horizon
+        """Rows of the stacked field each item reads: its stack, then horizon more (0: none)."""
+        return self.stack + self.horizon if self.stacked else 0
+
+    def steps_of(self, t: int) -> tuple[int, int]:
+        """The first and last step that item t reads (before the episode's start clipped)."""
+        if self.stacked is None:
+            return t, t + self.horizon - 1
+        return max(0, t - self.stack + 1), t + self.horizon
+
+    def ahead(self, end_of_episode: bool) -> int:
+        """How many steps past t must be stored for item t: its whole window, or, at the end of
+        an episode (its later steps then repeat the last one), the step after t where the
+        window needs the next observation."""
+        if self.stacked is None:
+            return 0 if end_of_episode else self.horizon - 1
+        return 1 if end_of_episode else self.horizon
 
     def field(self, name: str) -> Field:
         return next(f for f in self.fields if f.name == name)
@@ -89,6 +118,17 @@ class Signature:
     @functools.cached_property
     def _described(self) -> dict[str, str]:  # ServerInfo asks for it at every call
         return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
+
+    @staticmethod
+    def from_described(fields: dict[str, str], stacked: str, stack: int, horizon: int):
+        """The signature that ``described()`` (a server's TableInfo) tells of; ``stacked``
+        "" for none."""
+        parsed = []
+        for name, text in fields.items():
+            dtype, _, shape = text.partition("[")
+            sizes = shape.rstrip("]").replace(",", " ").split()
+            parsed.append(Field(name, np.dtype(dtype), tuple(int(d) for d in sizes)))
+        return Signature(tuple(parsed), stacked or None, max(1, stack), max(1, horizon))
 
 
 @dataclass(frozen=True)

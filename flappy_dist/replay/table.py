@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
-from flappy_dist.replay.codebook import Codebook, CodedBatch, CodedRows
+from flappy_dist.replay.codebook import NO_ROWS, Codebook, CodedBatch, CodedRows
 from flappy_dist.replay.rate_limiter import RateLimiter
 from flappy_dist.replay.ring import Ring
 from flappy_dist.replay.selectors import DETERMINISTIC, Priorities, check_priorities
@@ -107,8 +107,10 @@ class Table:
         self.deleted_by_key = 0
         self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
         self._episodes: dict[int, _Episode] = {}
-        stacked = self.signature.field(self.signature.stacked)
-        self.codebook = Codebook(stacked.dtype, int(np.prod(stacked.shape, dtype=np.int64)))
+        self.codebook = None  # a table without a stacked field codes no rows
+        if self.signature.stacked is not None:
+            stacked = self.signature.field(self.signature.stacked)
+            self.codebook = Codebook(stacked.dtype, int(np.prod(stacked.shape, dtype=np.int64)))
         self.episodes_started = 0
         self.duplicate_chunks = 0  # resent chunks whose steps were stored already
         self.duplicate_items = 0  # resent items that existed already
@@ -213,9 +215,8 @@ class Table:
                 episode = self._open_episode(episode_id)
             if checked is not None and not resent:  # coded last: a refused chunk adds no codes
                 stacked, values = checked
-                self._store(
-                    episode, _Chunk(first_step, steps, self.codebook.encode(stacked), values)
-                )
+                rows = NO_ROWS if self.codebook is None else self.codebook.encode(stacked)
+                self._store(episode, _Chunk(first_step, steps, rows, values))
             return PendingInsert(episode, items, end_of_episode, priorities)
 
     def advance(self, pending: "PendingInsert") -> bool:
@@ -265,13 +266,13 @@ class Table:
             )
         # Decoding checks every column (ChunkError names the field), the stacked one included.
         values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
-        return values.pop(self.signature.stacked), values
+        return values.pop(self.signature.stacked, None), values
 
     def _check_items(self, episode_id, episode, items, stored, end_of_episode) -> None:
-        """Items in step order, each with its window stored: t + horizon, or, at the end of
-        the episode, t + 1 (the last items' windows then repeat the last step)."""
+        """Items in step order, each with its window stored (``Signature.ahead``; at the end
+        of the episode the last items' windows repeat the last step)."""
         next_item = episode.next_item if episode else 0
-        ahead = 1 if end_of_episode else self.signature.horizon
+        ahead = self.signature.ahead(end_of_episode)
         for t in items:
             if t < next_item:
                 raise InvalidInsert(
@@ -306,11 +307,6 @@ class Table:
         held = [f for f in sig.fields if f.name == sig.stacked or chunk.values is not None]
         return sum(f.nbytes(chunk.steps) for f in held)
 
-    def _window(self, t: int) -> tuple[int, int]:
-        """First and last step that item t reads (the last may lie past an ended episode's
-        end: its chunks are then the episode's last)."""
-        return max(0, t - self.signature.stack + 1), t + self.signature.horizon
-
     def _add_item(self, episode: _Episode, t: int, priority: float | None = None) -> int:
         """Append item t (``priority`` None: the largest seen); a full table first deletes
         the item its remover picks. Returns deletes."""
@@ -321,7 +317,7 @@ class Table:
         priority = self.priorities.max_seen if priority is None else priority
         position = self._ring.append(episode, t, priority)
         horizon = self.signature.horizon
-        for i in episode.chunk_range(*self._window(t)):
+        for i in episode.chunk_range(*self.signature.steps_of(t)):
             chunk = episode.chunks[i]
             chunk.refs += 1
             if chunk.values is None or chunk.end <= t:
@@ -356,14 +352,14 @@ class Table:
 
     def _delete(self, position: int) -> None:
         episode, t = self._ring.remove(position)
-        for i in episode.chunk_range(*self._window(t)):
+        for i in episode.chunk_range(*self.signature.steps_of(t)):
             episode.chunks[i].refs -= 1
         self._release(episode)
 
     def _release(self, episode: _Episode) -> None:
         """Free the leading chunks that no item references and no future item can."""
         # A future item t' >= next_item reads steps from max(0, t' - stack + 1) on.
-        still_needed = max(0, episode.next_item - self.signature.stack + 1)
+        still_needed = self.signature.steps_of(episode.next_item)[0]
         while episode.chunks:
             chunk = episode.chunks[0]
             if chunk.refs or (not episode.ended and chunk.end > still_needed):
@@ -438,12 +434,10 @@ class Table:
             self._delete(position)
         return len(spent)
 
-    def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
-        """What the items at ``positions`` read: the (rows, first row, end row) pieces of chunks
-        that hold their windows' stack + horizon rows, in item order (a window that reaches
-        before step 0 repeats step 0's row, one past an ended episode's last step repeats that
-        step's row), and their fields; drawn with ``probabilities``, also what a batch carries
-        of each (spec.SAMPLE_INFO)."""
+    def _row_pieces(self, positions: np.ndarray) -> list:
+        """The (rows, first row, end row) pieces of chunks that hold the stack + horizon rows
+        of the items at ``positions``, in item order (a window that reaches before step 0
+        repeats step 0's row, one past an ended episode's last step repeats that step's row)."""
         stack, horizon = self.signature.stack, self.signature.horizon
         pieces = []
         append = pieces.append
@@ -469,6 +463,13 @@ class Table:
             if past_end > 0:
                 last = episode.chunks[-1]
                 pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
+        return pieces
+
+    def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
+        """What the items at ``positions`` read: the pieces of chunks that hold their windows'
+        rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
+        batch carries of each (spec.SAMPLE_INFO)."""
+        pieces = self._row_pieces(positions) if self.codebook is not None else []
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if probabilities is not None:
             fields["key"] = self._ring.key[positions]
@@ -480,7 +481,8 @@ class Table:
     def assemble(self, draw: "Draw") -> CodedBatch:
         """The bytes that drawn items read: each item's stack + horizon rows, coded, in item order
         (no lock: chunks are immutable)."""
-        mask_bytes, escape_bytes = self.codebook.mask_bytes, self.codebook.dtype.itemsize
+        book = self.codebook
+        mask_bytes, escape_bytes = (book.mask_bytes, book.dtype.itemsize) if book else (0, 0)
         masks, codes, escapes = [], [], []
         for rows, a, b in draw.pieces:
             masks.append(rows.mask[a * mask_bytes : b * mask_bytes])
@@ -552,8 +554,9 @@ class Table:
         """The most one sampled item adds to a response: its stack + horizon rows coded at
         worst (every value escaped), their indices, and its other fields."""
         sig, book = self.signature, self.codebook
-        row = book.mask_bytes + book.width * (2 + book.dtype.itemsize)
-        rows = sig.window * (row + 4)
+        rows = 0
+        if book is not None:
+            rows = sig.window * (book.mask_bytes + book.width * (2 + book.dtype.itemsize) + 4)
         return rows + sum(f.nbytes(sig.horizon) for f in sig.fields if f.name != sig.stacked)
 
     def stats(self) -> dict:
@@ -583,13 +586,13 @@ class Table:
                 "duplicate_chunks": self.duplicate_chunks,
                 "duplicate_items": self.duplicate_items,
                 "episodes_lost": self.episodes_lost,
-                "codebook_values": self.codebook.size,
-                "escaped_values": self.codebook.escaped,
+                "codebook_values": self.codebook.size if self.codebook else 0,
+                "escaped_values": self.codebook.escaped if self.codebook else 0,
                 "insertable_now": rl.insertable(),
                 "sampleable_now": rl.sampleable(),
                 "stack": self.signature.stack,
                 "horizon": self.signature.horizon,
-                "stacked": self.signature.stacked,
+                "stacked": self.signature.stacked or "",
                 "fields": self.signature.described(),
                 "sampler": self.config.sampler,
                 "remover": self.config.remover,
@@ -628,8 +631,8 @@ class Table:
                 "samples": rl.samples,
                 "deletes": rl.deletes,
                 "episodes_started": self.episodes_started,
-                "codebook": self.codebook.values(),
-                "escaped_values": self.codebook.escaped,
+                "codebook": self.codebook.values() if self.codebook else np.zeros(0, np.uint8),
+                "escaped_values": self.codebook.escaped if self.codebook else 0,
                 "episodes": [
                     {
                         "id": e.id,
@@ -660,7 +663,8 @@ class Table:
         """Replace the contents with a snapshot's: items in their FIFO order, counters as saved."""
         with self._cond:
             self.reset()
-            self.codebook.restore(snap["codebook"], snap["escaped_values"])
+            if self.codebook is not None:
+                self.codebook.restore(snap["codebook"], snap["escaped_values"])
             for saved in snap["episodes"]:
                 episode = self._open_episode(saved["id"])
                 for first_step, steps, rows, values in saved["chunks"]:

@@ -1,8 +1,9 @@
-"""The actor's side of the replay service: episodes of any number of envs written as chunks of
+"""The writing side of the replay service: episodes of any number of envs written as chunks of
 steps over one insert stream, with the server's confirmations as flow control.
 
-The steps hold the fields of ``spec.TRANSITION``; the table that takes them (its signature, from
-the config) holds the same, which config.py checks.
+A step holds the fields of the table's signature, as the server reports it; each is checked
+(name, dtype, shape) before anything is sent. The actor writes the Flappy Bird transition
+(``spec.TRANSITION``) with ``begin_episode``/``step``; any other signature goes with ``append``.
 """
 
 import collections
@@ -16,10 +17,10 @@ import grpc
 import numpy as np
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay.chunk_codec import Field, encode_column
-from flappy_dist.replay.client import connected
+from flappy_dist.replay.chunk_codec import encode_column
+from flappy_dist.replay.client import Retry, connected
 from flappy_dist.replay.protocol import ACTOR_METADATA, ReplayError, replay_error
-from flappy_dist.replay.spec import STACKED, TRANSITION
+from flappy_dist.replay.spec import Signature
 
 
 class WriterCancelled(RuntimeError):
@@ -34,30 +35,41 @@ class _Episode:
     """One env's episode as the writer sends it."""
 
     id: int
-    steps: list  # steps not sent yet; the last one may await its action
+    steps: list  # whole steps not sent yet, as dicts of checked arrays
+    awaiting: np.ndarray | None = None  # a stacked value that awaits its step (``step``)
     next_step: int = 0  # first step not sent yet
     next_item: int = 0  # first transition not created yet
-    terminated: bool = False  # a step ended it with terminal=True
+    terminated: bool = False  # a step's ``terminal`` field was true
     prioritized: bool | None = None  # its steps come with priorities (known from the first)
     priorities: list = dataclasses.field(default_factory=list)  # of transitions next_item..
 
 
 class Writer:
     """Writes the episodes of any number of envs over one insert stream, a chunk of
-    ``chunk_length`` steps of one env at a time.
+    ``chunk_length`` steps of one env at a time, into table ``table`` (its signature as the
+    server reports it: ``signature``).
 
-    For each env: ``begin_episode(obs, env=i)``, then ``step(action, reward, terminal,
-    next_obs, env=i)`` for each transition, then ``end_episode(env=i)``. Each step makes one
-    item once the ``horizon`` steps after it are sent (the table's: n-step returns look that far
-    ahead); at the end of an episode that terminated, its last items too (their windows repeat
-    the last step and their terminal flag ends the return), while an episode cut short (a score
-    limit, a stop) keeps its last horizon - 1 steps out, as they cannot be bootstrapped right.
+    For each env: ``append(step, env=i)`` for each step, a value for every field (a dict, or
+    keyword arguments), then ``end_episode(env=i)``. With a stacked field (say ``obs``), a step
+    is the observation and what followed it, and ``end_episode(env=i, obs=last)`` gives the
+    last observation (the window of the last step's item ends there; without it, the last
+    step appended is the end, its own item not made). The Flappy Bird transition goes as
+    ``begin_episode(obs, env=i)``, then ``step(action, reward, terminal, next_obs, env=i)``,
+    then ``end_episode(env=i)``.
+
+    Each step makes one item once its window is sent (``Signature.ahead``: n-step returns look
+    ``horizon`` steps ahead); at the end of an episode that terminated (a step's ``terminal``
+    field was true, or ``end_episode(terminated=True)``), its last items too (their windows
+    repeat the last step and their fields past it are zeros), while an episode cut short (a
+    score limit, a stop) keeps out the items whose windows it did not fill. A step that does
+    not fit the signature raises ValueError naming the field, and nothing of it is kept.
+
     The steps not yet admitted to the table (kept here or sent and waiting for the rate
     limiter) are at most ``max_in_flight`` chunks' worth beyond a chunk per env: the server
     reports each admission while a chunk waits, so the limiter's backpressure reaches the
-    caller as a wait in ``step`` of about one admitted item, never a chunk's burst (up to
-    the writer's timeout without an admission). ``name`` (an actor's) travels with the
-    stream, so the server's fleet counts it.
+    caller as a wait in ``append`` or ``step`` of about one admitted item, never a chunk's
+    burst (up to the writer's timeout without an admission). ``name`` (an actor's) travels
+    with the stream, so the server's fleet counts it.
 
     Nothing is lost, nothing doubled: every chunk is kept until the server confirms it. If the
     server goes away (or restarts), the writer reconnects with backoff, for up to the writer's
@@ -79,19 +91,20 @@ class Writer:
         cancel: threading.Event | None = None,
         timeout: float | None = None,
         name: str = "",
-        horizon: int = 1,
     ):
         if chunk_length < 1:
             raise ValueError(f"chunk_length must be >= 1, got {chunk_length}")
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.client, self.table, self.chunk_length = client, table, chunk_length
-        self.horizon = horizon
         self._max_in_flight = max_in_flight
         self._cancel = cancel  # once set, a send waiting for room raises WriterCancelled
         self._metadata = ((ACTOR_METADATA, name),) if name else None
         # How long a chunk may wait for room (the rate limiter) or a reconnect; the client's.
         self.timeout = client.timeout if timeout is None else timeout
+        retry = Retry(client.address, self.timeout, log=lambda _: None, stop=cancel)
+        self.signature: Signature = retry.call(client.signature, table, what="ServerInfo")
+        self.horizon = self.signature.horizon
+        self._fields = {f.name: f for f in self.signature.fields}
+        self._dtypes = {name: set() for name in self._fields}  # those each field accepts
         self._ids = itertools.count(1)
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
@@ -103,7 +116,7 @@ class Writer:
         self._lock = threading.Condition()  # guards what the confirmation thread changes:
         self._unconfirmed: collections.deque = collections.deque()  # requests sent, in order
         self._lost: list = []  # requests answered episode_lost, in order
-        self._kept = 0  # steps held in self._episodes, not sent yet
+        self._kept = 0  # steps held in self._episodes, not sent yet (awaiting ones too)
         self._envs = 0  # the most envs whose episodes were open at once
         self._unadmitted = 0  # items of the unconfirmed requests the table has not admitted
         self._head_admitted = 0  # of them, those of the oldest request (progress reports)
@@ -163,19 +176,78 @@ class Writer:
             self._requests.put(request)
             self.resent += 1
 
-    def begin_episode(self, obs, env: int = 0) -> None:
+    def begin_episode(self, obs=None, env: int = 0) -> None:
+        """Begin env's episode (ending the one still open); ``obs``: its first observation,
+        the stacked field's value that ``step`` completes."""
         if env in self._episodes:
             self.end_episode(env)
-        self._episodes[env] = _Episode(next(self._episode_ids), [{STACKED: np.asarray(obs)}])
-        self._kept += 1
+        episode = _Episode(next(self._episode_ids), [])
+        if obs is not None:
+            episode.awaiting = self._stacked_value(obs)
+            self._kept += 1
+        self._episodes[env] = episode
         self._envs = max(self._envs, len(self._episodes))
 
-    def step(self, action, reward, terminal, next_obs, env: int = 0, priority=None) -> None:
-        """One transition of env's episode; ``priority``: its item's (None: the table's
+    def append(self, step: dict | None = None, /, *, env: int = 0, priority=None, **fields):
+        """One step of env's episode (begun if none is open): a value for every field of the
+        signature, as a dict or keyword arguments. ``priority``: its item's (None: the table's
         largest so far), given for every step of an episode or for none."""
         episode = self._episodes.get(env)
         if episode is None:
-            raise RuntimeError(f"step() before begin_episode() of env {env}: start one first")
+            self.begin_episode(env=env)
+            episode = self._episodes[env]
+        if episode.awaiting is not None:
+            raise RuntimeError(
+                f"env {env}: begin_episode(obs) began it for step(); go on with step(), or "
+                "begin it with begin_episode() for append()"
+            )
+        self._add(episode, self._checked({**(step or {}), **fields}), priority, env)
+
+    def step(self, action, reward, terminal, next_obs, env: int = 0, priority=None) -> None:
+        """One transition of env's episode: the observation that ``begin_episode`` or the last
+        ``step`` gave, the action taken, the reward it brought, whether it ended the episode,
+        and the observation after it. ``priority`` as in ``append``."""
+        episode = self._episodes.get(env)
+        if episode is None or episode.awaiting is None:
+            raise RuntimeError(
+                f"step() before begin_episode(obs) of env {env}: start one first with its "
+                "first observation"
+            )
+        values = {self.signature.stacked: episode.awaiting}
+        values.update(action=action, reward=reward, terminal=terminal)
+        checked = self._checked(values)
+        next_value = self._stacked_value(next_obs)
+        self._add(episode, checked, priority, env)
+        episode.awaiting = next_value  # kept in place of the one that is a step now
+
+    def end_episode(self, env: int = 0, *, terminated: bool | None = None, **last) -> None:
+        """Send what is left of env's episode, ending it. ``last``: the stacked field's last
+        value (``obs=...``), if ``append`` wrote the episode; ``terminated``: whether it ended
+        the task (None: whether a step's ``terminal`` field was true)."""
+        episode = self._episodes.get(env)
+        if episode is None:
+            return
+        stacked = self.signature.stacked
+        if last and (set(last) != {stacked} or episode.awaiting is not None):
+            raise ValueError(
+                f"end_episode() of env {env}: pass only the last value of the stacked field "
+                f"({stacked!r}), and only where append() wrote the episode; got {sorted(last)}"
+            )
+        final = episode.awaiting if not last else self._stacked_value(last[stacked])
+        if final is not None:  # the last observation: a step with zeros for the rest
+            step = {f.name: np.zeros(f.shape, f.dtype) for f in self.signature.fields}
+            step[stacked] = final
+            episode.steps.append(step)
+            self._kept += episode.awaiting is None
+            episode.awaiting = None
+        if terminated is not None:
+            episode.terminated = terminated
+        if episode.steps or episode.next_step:  # an episode with no step is no news
+            self._send(episode, len(episode.steps), end=True)
+        del self._episodes[env]
+
+    def _add(self, episode: _Episode, step: dict, priority, env: int) -> None:
+        """Keep one checked step of ``episode``, once there is room; send a whole chunk."""
         if self._kept + self._unadmitted >= self._room():
             self._wait_until(
                 lambda: self._kept + self._unadmitted < self._room(),
@@ -191,24 +263,54 @@ class Writer:
             raise ValueError(f"env {env}: give every step of an episode a priority, or none")
         if given:
             episode.priorities.append(float(priority))
-        last = episode.steps[-1]
-        last["action"], last["reward"], last["terminal"] = action, reward, terminal
-        episode.terminated = episode.terminated or bool(terminal)
-        episode.steps.append({STACKED: np.asarray(next_obs)})
+        if not episode.terminated and "terminal" in step:
+            episode.terminated = bool(step["terminal"].any())
+        episode.steps.append(step)
         self._kept += 1
-        if len(episode.steps) > self.chunk_length:
+        if len(episode.steps) >= self.chunk_length:
             self._send(episode, self.chunk_length, end=False)
 
-    def end_episode(self, env: int = 0) -> None:
-        """Send what is left of env's episode, its last observation included."""
-        episode = self._episodes.get(env)
-        if episode is None:
-            return
-        last = episode.steps[-1]
-        for name, dtype in TRANSITION.items():  # the last step's action, reward, terminal: 0
-            last.setdefault(name, dtype.type(0))
-        self._send(episode, len(episode.steps), end=True)
-        del self._episodes[env]
+    def _checked(self, step: dict) -> dict:
+        """``step``'s values as arrays of the signature's fields; ValueError naming the field
+        that is missing, unknown, or of the wrong dtype or shape."""
+        if step.keys() != self._fields.keys():
+            missing = sorted(self._fields.keys() - step.keys())
+            unknown = sorted(step.keys() - self._fields.keys())
+            raise ValueError(
+                f"table {self.table!r}: a step has {self._described()}"
+                + (f"; missing {missing}" if missing else "")
+                + (f"; not in the signature: {unknown}" if unknown else "")
+            )
+        return {name: self._array(name, value) for name, value in step.items()}
+
+    def _stacked_value(self, value) -> np.ndarray:
+        if self.signature.stacked is None:
+            raise ValueError(
+                f"table {self.table!r} has no stacked field: write its steps with append()"
+            )
+        return self._array(self.signature.stacked, value)
+
+    def _array(self, name: str, value) -> np.ndarray:
+        field, array = self._fields[name], np.asarray(value)
+        if array.dtype not in self._dtypes[name]:
+            if not np.can_cast(array.dtype, field.dtype, "same_kind"):
+                raise ValueError(
+                    f"table {self.table!r}: field {name!r} is {self._described(name)}; got a "
+                    f"{array.dtype} value, which does not convert to {field.dtype} safely"
+                )
+            self._dtypes[name].add(array.dtype)
+        if array.shape != field.shape:
+            raise ValueError(
+                f"table {self.table!r}: field {name!r} is {self._described(name)}; got a value "
+                f"of shape {list(array.shape)}"
+            )
+        return array
+
+    def _described(self, name: str | None = None) -> str:
+        described = self.signature.described()
+        if name is not None:
+            return described[name]
+        return "fields " + ", ".join(f"{n}: {d}" for n, d in described.items())
 
     def _send(self, episode: _Episode, count: int, end: bool) -> None:
         """Send the first ``count`` unsent steps of ``episode`` as one chunk."""
@@ -223,13 +325,13 @@ class Writer:
             self._begin_lost_episodes_anew()
         steps = episode.steps[:count]
         stored = episode.next_step + len(steps)  # steps sent once this one is
-        # items whose window is sent: horizon steps on, or the episode's end if it terminated
-        items_end = stored - (1 if end and episode.terminated else self.horizon)
+        # items whose window is sent, up to the episode's end if it terminated
+        items_end = max(0, stored - self.signature.ahead(end and episode.terminated))
         columns = []
-        for name, dtype in TRANSITION.items():
-            values = np.asarray([s[name] for s in steps], dtype=dtype)
-            field = Field(name, dtype, values.shape[1:])
-            columns.append(replay_pb2.Column(name=name, data=encode_column(field, values)))
+        for field in self.signature.fields:
+            values = np.asarray([s[field.name] for s in steps], dtype=field.dtype)
+            values = values.reshape(len(steps), *field.shape)  # 0 steps: an empty column
+            columns.append(replay_pb2.Column(name=field.name, data=encode_column(field, values)))
         request = replay_pb2.InsertRequest(
             table=self.table,
             episode_id=episode.id,
