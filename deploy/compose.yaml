@@ -18,6 +18,11 @@ x-flappy: &flappy
 services:
   server:
     <<: *flappy
+    image: flappy-dist-server  # the Dockerfile's server stage: the core install, no torch
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      target: server
     command:
       - server
       - --config=configs/cpu.yaml

@@ -70,10 +70,13 @@ class ServerProcess:
         port=None,
         horizon=1,
         selection="",
+        config_text=None,
     ):
+        """``config_text``: the server's config (YAML), in place of SMALL_CONFIG's."""
         config = tmp_path / "replay.yaml"
         config.write_text(
-            SMALL_CONFIG.format(
+            config_text
+            or SMALL_CONFIG.format(
                 max_size=max_size, rate_limiter=rate_limiter, horizon=horizon, selection=selection
             )
         )

@@ -217,4 +217,4 @@ def test_the_eval_job_plays_every_shard_of_one_evaluation_once():
         assert args[0] == "eval" and "--json" in args  # the pod's log is its shard's result
     assert int(flag(args, "--episodes")) % spec["completions"] == 0
     assert flag(args, "--score-limit") == "none" and flag(args, "--checkpoint").startswith("paper:")
-    assert "'.[paper,plot]'" in (ROOT / "deploy/Dockerfile").read_text()  # paper:NAME in the image
+    assert "'.[train,paper,plot]'" in (ROOT / "deploy/Dockerfile").read_text()  # paper:NAME there

@@ -2,9 +2,9 @@
 
 Three processes, as in production: ``flappy-dist server`` on a free local port, one writer
 process and one sampler process. Items are DQN transitions of 16-frame stacks of real LIDAR
-frames, recorded from FlappyBirdVectorEnv(64) driven by the scripted policy (so the frames
+frames, recorded from 64 games (FlappyBirdGame) driven by the scripted policy (so the frames
 code as real ones do, not as random data). Server memory and CPU are read from /proc. Sampled
-items are counted as the learner gets them: decoded, tensors of floats. With ``--peer reverb``
+items are counted as the learner gets them: decoded arrays of floats. With ``--peer reverb``
 the same recorded frames go through Reverb 0.14.0 (``bench/reverb_peer.py``, in Reverb's own
 venv) right after, and the ratios are of figures measured in this one run.
 """
@@ -23,7 +23,8 @@ import numpy as np
 
 from flappy_dist import children
 from flappy_dist.bench.proc import priority_updates_for, proc_cpu_seconds, proc_rss_bytes
-from flappy_dist.env import FlappyBirdVectorEnv
+from flappy_dist.env.game import FlappyBirdGame
+from flappy_dist.env.lidar import lidar_observation
 from flappy_dist.env.scripted import ScriptedPolicy
 
 REVERB_PYTHON = ".venv-reverb/bin/python"  # made by `make bench-peers`
@@ -84,15 +85,19 @@ def server_process(
 
 
 def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """``num_envs`` scripted games of ``steps`` transitions each (the policy rarely crashes)."""
-    env = FlappyBirdVectorEnv(num_envs, private_zone=15)
-    obs, _ = env.reset(seed=seed)
+    """``num_envs`` scripted games of ``steps`` transitions each (the policy rarely crashes; a
+    game that does goes on at once with a new one, as the vector env's next reset would)."""
+    game = FlappyBirdGame(num_envs, private_zone=15, score_limit=None)
+    rngs = [np.random.default_rng(seed + i) for i in range(num_envs)]
+    game.reset(np.arange(num_envs), rngs)
     policy = ScriptedPolicy()
-    frames, actions, rewards, terminals = [obs], [], [], []
+    frames, actions, rewards, terminals = [lidar_observation(game.distances)], [], [], []
     for _ in range(steps):
-        action = policy(env.game)
-        obs, reward, terminated, _, _ = env.step(action)
-        frames.append(obs)
+        action = policy(game)
+        reward, terminated, _, _ = game.step(action, rngs)
+        if terminated.any():
+            game.reset(np.flatnonzero(terminated), rngs)
+        frames.append(lidar_observation(game.distances))
         actions.append(action)
         rewards.append(reward)
         terminals.append(terminated)

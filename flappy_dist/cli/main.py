@@ -51,6 +51,16 @@ EXIT_CODES = {
 # The commands whose RuntimeError is a failure to report, exit 1 (no matplotlib or Pillow, an
 # eval process that died, a chaos run that did not train); elsewhere it is a bug: a traceback.
 REPORTS_RUNTIME_ERROR = {"eval", "play", "plot", "analyze", "chaos"}
+# What a command may need beyond the core install (the replay server and its clients), and
+# the extra of pyproject.toml that brings it.
+EXTRAS = {
+    "torch": "train",
+    "gymnasium": "train",
+    "tensorboard": "train",
+    "h5py": "keras",
+    "flappy_bird_gymnasium": "paper",
+    "matplotlib": "plot",
+}
 
 
 def version() -> str:
@@ -97,6 +107,17 @@ def run_command(args) -> int:
     command = f"bench {args.target}" if args.command == "bench" else args.command
     try:
         return args.run(args)
+    except ModuleNotFoundError as error:
+        missing = (error.name or "").partition(".")[0]
+        if missing not in EXTRAS:
+            raise
+        extra = EXTRAS[missing]
+        print(
+            f"flappy-dist {command}: needs {missing}, which this install lacks: "
+            f"pip install 'flappy-dist[{extra}]' (or, in a checkout, pip install '.[{extra}]')",
+            file=sys.stderr,
+        )
+        return 2
     except Exception as error:
         code = exit_code(error, command)
         if code is None:

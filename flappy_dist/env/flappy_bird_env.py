@@ -7,19 +7,10 @@ import numpy as np
 
 from flappy_dist.env.constants import LIDAR_MAX_DISTANCE, LIDAR_RAYS, check_private_zone
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
+from flappy_dist.env.lidar import lidar_observation
 from flappy_dist.env.render import render_frame
 
 RENDER_MODES = ("rgb_array",)
-
-
-def lidar_observation(distances: np.ndarray) -> np.ndarray:
-    """Distances in pixels -> float32 in [0, 1].
-
-    The reference divides by the ray length and can return up to 1.0021, because pygame clips
-    rays at integer pixels; those readings are clipped to 1 so observations stay in their Box.
-    Distances are never negative.
-    """
-    return np.minimum(distances / LIDAR_MAX_DISTANCE, 1.0).astype(np.float32)
 
 
 def _is_action(action) -> bool:

@@ -32,6 +32,16 @@ _NOSE_X = float(LIDAR_ORIGIN_X)  # where every ray starts, as pygame's integer
 _GROUND = tuple(float(v) for v in GROUND_RECT)  # left, top, width, height
 
 
+def lidar_observation(distances: np.ndarray) -> np.ndarray:
+    """Distances in pixels -> float32 in [0, 1].
+
+    The reference divides by the ray length and can return up to 1.0021, because pygame clips
+    rays at integer pixels; those readings are clipped to 1 so observations stay in their Box.
+    Distances are never negative.
+    """
+    return np.minimum(distances / LIDAR_MAX_DISTANCE, 1.0).astype(np.float32)
+
+
 @cache
 def _ray_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per visible rotation (rows) and ray (columns): the ray's end offsets (dx, dy), and the

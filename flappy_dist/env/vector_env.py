@@ -18,10 +18,10 @@ from flappy_dist.env.flappy_bird_env import (
     RENDER_MODES,
     check_render_mode,
     check_score_limit,
-    lidar_observation,
     observation_space,
 )
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
+from flappy_dist.env.lidar import lidar_observation
 from flappy_dist.env.render import render_frame
 
 

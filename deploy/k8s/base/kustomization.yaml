@@ -20,3 +20,6 @@ images:
   - name: flappy-dist
     newName: flappy-dist
     newTag: cpu
+  - name: flappy-dist-server
+    newName: flappy-dist-server
+    newTag: latest

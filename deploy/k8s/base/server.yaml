@@ -43,7 +43,7 @@ spec:
         fsGroup: 1000
       containers:
         - name: server
-          image: flappy-dist
+          image: flappy-dist-server  # deploy/Dockerfile's server stage: no torch
           command:
             - flappy-dist
             - server
