@@ -10,8 +10,8 @@ from flappy_dist.learner import n_step_target
 from flappy_dist.replay import readback
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
-from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.process_sampler import ProcessSampler
+from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.spec import Signature, TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
 from flappy_dist.replay.writer import Writer

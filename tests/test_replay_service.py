@@ -31,8 +31,8 @@ from replay_helpers import (
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient, connected
-from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.process_sampler import ProcessSampler
+from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.sampler import Sampler
 from flappy_dist.replay.writer import Writer, WriterCancelled
 

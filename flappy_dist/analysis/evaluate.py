@@ -30,8 +30,8 @@ from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import greedy
 from flappy_dist.agent.weights import from_bytes, to_bytes
 from flappy_dist.children import end_with_parent
-from flappy_dist.env.lidar import lidar_observation
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
+from flappy_dist.env.lidar import lidar_observation
 
 CAUSES = ("upper_pipe", "lower_pipe", "ground", "limit", "budget")
 CRASHES = CAUSES[:3]

@@ -5,7 +5,7 @@ import operator
 import gymnasium
 import numpy as np
 
-from flappy_dist.env.constants import LIDAR_MAX_DISTANCE, LIDAR_RAYS, check_private_zone
+from flappy_dist.env.constants import LIDAR_RAYS, check_private_zone
 from flappy_dist.env.game import CRASH_CAUSES, FlappyBirdGame
 from flappy_dist.env.lidar import lidar_observation
 from flappy_dist.env.render import render_frame
