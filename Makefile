@@ -21,7 +21,7 @@ SCORE_LIMIT ?= 100
 FAULTS     ?= 40
 SEED       ?= 0
 
-.PHONY: help install test test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
+.PHONY: help install test test-core test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
         run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos soak \
         k8s-configs k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
@@ -40,8 +40,31 @@ $(VENV)/.installed: pyproject.toml
 
 # Tests run in TEST_JOBS processes at once (pytest-xdist; 0: one process, in file order).
 TEST_JOBS ?= 3
-test: install          ## every test, slow ones included (what CI runs), TEST_JOBS at once
-	$(PY) -m pytest -q -n $(TEST_JOBS)
+test: install          ## every test, slow ones included (what CI runs): the replay tests on the core install of CORE_PYTHONS, the rest here
+	$(PY) -m pytest -q -n $(TEST_JOBS) -m "not core"
+	$(MAKE) --no-print-directory test-core
+
+# The replay tests (tests/conftest.py: CORE_FILES) on the core install, without torch, in a venv
+# of each Python of CORE_PYTHONS made with pyenv. A Python that is missing fails the target, and
+# says so; FLAPPY_DIST_SKIP_MISSING=1 skips it instead.
+CORE_PYTHONS ?= 3.13
+test-core:             ## the replay tests on the core install (no torch) of Python CORE_PYTHONS (pyenv)
+	@set -e; for version in $(CORE_PYTHONS); do \
+	  prefix=$$(pyenv prefix $$version 2>/dev/null) || prefix=; \
+	  if [ -z "$$prefix" ]; then \
+	    echo "test-core: no Python $$version (pyenv install $$version)"; \
+	    if [ "$$FLAPPY_DIST_SKIP_MISSING" = 1 ]; then continue; else exit 1; fi; \
+	  fi; \
+	  venv=.venv-core$$version; \
+	  if [ ! -f $$venv/.installed ] || [ pyproject.toml -nt $$venv/.installed ]; then \
+	    rm -rf $$venv; $$prefix/bin/python3 -m venv $$venv; \
+	    $$venv/bin/pip install --quiet --upgrade pip; \
+	    $$venv/bin/pip install --quiet . gymnasium pytest pytest-xdist hypothesis; \
+	    touch $$venv/.installed; \
+	  fi; \
+	  echo "test-core: Python $$version, core install, no torch"; \
+	  FLAPPY_DIST_CORE=1 $$venv/bin/python -m pytest -q -n $(TEST_JOBS) -m core -p no:cacheprovider; \
+	done
 
 test-fast: install     ## skip the tests marked slow
 	$(PY) -m pytest -q -n $(TEST_JOBS) -m "not slow"

@@ -13,6 +13,35 @@ from replay_helpers import ServerProcess
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
+# The replay tests, which run on the core install (no torch) too: `make test-core` runs them in
+# a venv of each other Python (FLAPPY_DIST_CORE=1: only these files are collected, those marked
+# full left out), and `make test` runs every other test here (-m "not core"), so each runs once.
+CORE_FILES = {
+    "test_codebook.py",
+    "test_control_port.py",
+    "test_core_install.py",
+    "test_rate_limiter.py",
+    "test_replay_checkpoint.py",
+    "test_replay_example.py",
+    "test_replay_service.py",
+    "test_security.py",
+    "test_selectors.py",
+    "test_signatures.py",
+    "test_table.py",
+}
+
+
+def pytest_ignore_collect(collection_path, config):
+    core_run = os.environ.get("FLAPPY_DIST_CORE") == "1"
+    test_file = collection_path.name.startswith("test_") and collection_path.suffix == ".py"
+    return True if core_run and test_file and collection_path.name not in CORE_FILES else None
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in CORE_FILES and not item.get_closest_marker("full"):
+            item.add_marker("core")
+
 
 @pytest.fixture(autouse=True)
 def no_server_outlives_its_test():

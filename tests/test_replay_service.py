@@ -31,7 +31,6 @@ from replay_helpers import (
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient, connected
-from flappy_dist.replay.process_sampler import ProcessSampler
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.sampler import Sampler
 from flappy_dist.replay.writer import Writer, WriterCancelled
@@ -75,7 +74,7 @@ def table_info(client):
     return info
 
 
-@pytest.mark.parametrize("kind", ["thread", "process"])
+@pytest.mark.parametrize("kind", ["thread", pytest.param("process", marks=pytest.mark.full)])
 def test_items_come_back_as_the_windows_that_were_written(server, kind):
     """The sampler thread, and the CPU learner's sampler process (batches in shared memory)."""
     with ReplayClient(server.address) as client:
@@ -88,6 +87,8 @@ def test_items_come_back_as_the_windows_that_were_written(server, kind):
         if kind == "thread":
             sampler = Sampler(client, "experience", batch_size=64)
         else:
+            from flappy_dist.replay.process_sampler import ProcessSampler
+
             sampler = ProcessSampler(client, "experience", 64, prefetch=2, timeout=30)
         batch = {name: np.asarray(values).copy() for name, values in sampler.next().items()}
         sampler.close()
@@ -542,6 +543,7 @@ def test_a_taken_port_is_a_message_not_a_traceback(server, tmp_path):
     assert f"cannot listen on 127.0.0.1:{server.port}" in result.stderr
 
 
+@pytest.mark.full
 def test_committed_stubs_match_the_proto(tmp_path):
     subprocess.run([sys.executable, "protos/generate.py", "--out", str(tmp_path)], check=True)
     for name in ("replay_pb2.py", "replay_pb2.pyi", "replay_pb2_grpc.py"):
@@ -633,6 +635,7 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@pytest.mark.full
 def test_the_sampler_process_of_a_learner_killed_with_9_ends(server):
     with ReplayClient(server.address) as client:
         client.reset("experience")

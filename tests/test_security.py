@@ -352,6 +352,7 @@ def test_refusals_are_logged_with_the_peer_and_never_the_token(keys, tmp_path):
     assert tokens["actor"] not in log
 
 
+@pytest.mark.full
 def test_actors_and_a_learner_train_with_tokens_over_tls(keys, tmp_path):
     folder, tokens = keys
     port = free_port()
@@ -700,6 +701,7 @@ def test_the_fuzzed_server_still_serves(locked):
         assert writer.items_confirmed == 1
 
 
+@pytest.mark.full
 def test_an_actor_with_an_unknown_token_stops_with_the_reason(locked):
     server, tokens = locked
     actor = flappy_dist(

@@ -392,6 +392,7 @@ def test_priorities_that_a_lost_server_did_not_answer_count_as_failed(tmp_path):
     assert server.stop() == 0
 
 
+@pytest.mark.full
 def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
     """ProcessSampler.update_priorities returns at once; its child sends them: soon every
     item but one has priority 0, and batches hold only that one."""

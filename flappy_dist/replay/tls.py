@@ -123,14 +123,37 @@ def make_certs(folder, hosts: list[str], days: int = 365) -> dict[str, pathlib.P
             .not_valid_before(now - datetime.timedelta(minutes=5))
             .not_valid_after(now + datetime.timedelta(days=days))
         )
+        # Key identifiers and usage: Python 3.13's ssl checks strictly (VERIFY_X509_STRICT)
+        # and refuses certificates without them.
+        public = key.public_key()
+        extensions = [
+            *extensions,
+            (x509.SubjectKeyIdentifier.from_public_key(public), False),
+            (x509.AuthorityKeyIdentifier.from_issuer_public_key(issuer_key.public_key()), False),
+        ]
         for extension, critical in extensions:
             builder = builder.add_extension(extension, critical=critical)
         return builder.sign(issuer_key, hashes.SHA256())
 
+    def usage(ca: bool) -> tuple:
+        flags = dict.fromkeys(
+            ("content_commitment", "key_encipherment", "data_encipherment", "key_agreement"),
+            False,
+        )
+        flags.update(encipher_only=False, decipher_only=False)
+        return (
+            x509.KeyUsage(digital_signature=not ca, key_cert_sign=ca, crl_sign=ca, **flags),
+            True,
+        )
+
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = name("flappy-dist CA")
     ca = certificate(
-        ca_name, ca_key, ca_name, ca_key, [(x509.BasicConstraints(ca=True, path_length=0), True)]
+        ca_name,
+        ca_key,
+        ca_name,
+        ca_key,
+        [(x509.BasicConstraints(ca=True, path_length=0), True), usage(ca=True)],
     )
     names = []
     for host in hosts:
@@ -138,7 +161,7 @@ def make_certs(folder, hosts: list[str], days: int = 365) -> dict[str, pathlib.P
             names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
             names.append(x509.DNSName(host))
-    leaf = [(x509.BasicConstraints(ca=False, path_length=None), True)]
+    leaf = [(x509.BasicConstraints(ca=False, path_length=None), True), usage(ca=False)]
     server_key = ec.generate_private_key(ec.SECP256R1())
     server = certificate(
         name(hosts[0]),
