@@ -8,6 +8,7 @@ learner's ``ProcessSampler`` (``replay/process_sampler.py``) runs one in a proce
 import contextlib
 import queue
 import threading
+import time
 
 import grpc
 import numpy as np
@@ -162,9 +163,14 @@ class Sampler:
         self.priorities.put(keys, priorities)
 
     def close(self) -> None:
+        """Stop fetching; send the priorities not sent yet (waiting for their answers)."""
         self._closing = True
         self._call.cancel()
-        self._thread.join(timeout=5)
+        deadline = time.monotonic() + 5.0
+        while self._thread.is_alive() and time.monotonic() < deadline:
+            with contextlib.suppress(queue.Empty):  # a thread held by a full queue goes on
+                self._queue.get_nowait()
+            self._thread.join(timeout=0.05)
         if self.priorities is not None:
             self.priorities.close()
 
