@@ -50,7 +50,7 @@ class Ring:
         self.step[position] = t
         self.key[position] = self.next_key
         self.next_key += 1
-        self.priorities.set(position, priority)
+        self.priorities.set_one(position, priority)
         if self.count_samples:
             self.times_sampled[position] = 0
         self.alive[position] = True
