@@ -43,6 +43,7 @@ ALLOWED = {
     "Checkpoint": {"learner"},
     "Reset": {"learner"},
     "ServerInfo": {"learner", "viewer"},
+    "TableSignature": {"actor", "learner", "viewer"},
     "MutatePriorities": {"learner"},
     "MutatePrioritiesStream": {"learner"},
 }
@@ -147,6 +148,9 @@ def call(channel, method: str, token: str | None):
         ),
         "ServerInfo": lambda: stub.ServerInfo(
             replay_pb2.ServerInfoRequest(), metadata=metadata, timeout=10
+        ),
+        "TableSignature": lambda: stub.TableSignature(
+            replay_pb2.TableSignatureRequest(table="experience"), metadata=metadata, timeout=10
         ),
         "MutatePriorities": lambda: stub.MutatePriorities(
             replay_pb2.MutatePrioritiesRequest(table="experience", keys=[1 << 60], priorities=[1]),
@@ -713,4 +717,4 @@ def test_an_actor_with_an_unknown_token_stops_with_the_reason(locked):
         env={**os.environ, "FLAPPY_DIST_TOKEN": tokens["actor"] + "-not-mine"},
     )
     assert actor.returncode == 1 and "Traceback" not in actor.stderr
-    assert "UNAUTHENTICATED: InsertStream: unknown token" in actor.stderr
+    assert "UNAUTHENTICATED: TableSignature: unknown token" in actor.stderr  # its first call

@@ -109,6 +109,31 @@ class ServerInfoRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
+class TableSignatureRequest(_message.Message):
+    __slots__ = ("table",)
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    def __init__(self, table: _Optional[str] = ...) -> None: ...
+
+class TableSignatureResponse(_message.Message):
+    __slots__ = ("fields", "stacked", "stack", "horizon")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    STACKED_FIELD_NUMBER: _ClassVar[int]
+    STACK_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.ScalarMap[str, str]
+    stacked: str
+    stack: int
+    horizon: int
+    def __init__(self, fields: _Optional[_Mapping[str, str]] = ..., stacked: _Optional[str] = ..., stack: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
+
 class TableInfo(_message.Message):
     __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys")
     class FieldsEntry(_message.Message):

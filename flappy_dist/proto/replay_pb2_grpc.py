@@ -49,6 +49,11 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ServerInfoRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ServerInfoResponse.FromString,
                 _registered_method=True)
+        self.TableSignature = channel.unary_unary(
+                '/flappy_dist.v1.Replay/TableSignature',
+                request_serializer=flappy__dist_dot_proto_dot_replay__pb2.TableSignatureRequest.SerializeToString,
+                response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.TableSignatureResponse.FromString,
+                _registered_method=True)
         self.Reset = channel.unary_unary(
                 '/flappy_dist.v1.Replay/Reset',
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.ResetRequest.SerializeToString,
@@ -107,6 +112,13 @@ class ReplayServicer:
 
     def ServerInfo(self, request, context):
         """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def TableSignature(self, request, context):
+        """One table's signature: what a writer checks its steps against (any role may ask).
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -177,6 +189,11 @@ def add_ReplayServicer_to_server(servicer, server):
                     servicer.ServerInfo,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.ServerInfoRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.ServerInfoResponse.SerializeToString,
+            ),
+            'TableSignature': grpc.unary_unary_rpc_method_handler(
+                    servicer.TableSignature,
+                    request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.TableSignatureRequest.FromString,
+                    response_serializer=flappy__dist_dot_proto_dot_replay__pb2.TableSignatureResponse.SerializeToString,
             ),
             'Reset': grpc.unary_unary_rpc_method_handler(
                     servicer.Reset,
@@ -295,6 +312,33 @@ class Replay:
             '/flappy_dist.v1.Replay/ServerInfo',
             flappy__dist_dot_proto_dot_replay__pb2.ServerInfoRequest.SerializeToString,
             flappy__dist_dot_proto_dot_replay__pb2.ServerInfoResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def TableSignature(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flappy_dist.v1.Replay/TableSignature',
+            flappy__dist_dot_proto_dot_replay__pb2.TableSignatureRequest.SerializeToString,
+            flappy__dist_dot_proto_dot_replay__pb2.TableSignatureResponse.FromString,
             options,
             channel_credentials,
             insecure,

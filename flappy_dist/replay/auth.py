@@ -31,8 +31,8 @@ import yaml
 
 from flappy_dist.replay.protocol import HEALTH_SERVICE, SERVICE, TOKEN_METADATA
 
-VIEWER = {"ServerInfo"}
-ACTOR = {"InsertStream", "GetParams", "ReportEpisodes"}
+VIEWER = {"ServerInfo", "TableSignature"}
+ACTOR = {"InsertStream", "GetParams", "ReportEpisodes", "TableSignature"}
 LEARNER = (
     ACTOR
     | VIEWER

@@ -287,17 +287,9 @@ class ReplayClient:
     def signature(self, table: str) -> Signature:
         """``table``'s signature as this server reports it; ReplayError (NOT_FOUND) naming the
         tables it has if it has no such table."""
-        tables = self.server_info().tables
-        for info in tables:
-            if info.name == table:
-                return Signature.from_described(
-                    dict(info.fields), info.stacked, info.stack, info.horizon
-                )
-        raise ReplayError(
-            f"replay server {self.address} has no table {table!r}; its tables: "
-            f"{', '.join(t.name for t in tables) or 'none'}",
-            grpc.StatusCode.NOT_FOUND,
-        )
+        request = replay_pb2.TableSignatureRequest(table=table)
+        got = self._call(self.stub.TableSignature, request)
+        return Signature.from_described(dict(got.fields), got.stacked, got.stack, got.horizon)
 
     def checkpoint(self) -> str:
         """Have the server write a checkpoint; returns its path on the server's machine."""

@@ -524,6 +524,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
     async def ServerInfo(self, request, context):
         return self.info()
 
+    async def TableSignature(self, request, context):
+        sig = (await self._table(request.table, context)).signature
+        return replay_pb2.TableSignatureResponse(
+            fields=sig.described(), stacked=sig.stacked or "", stack=sig.stack, horizon=sig.horizon
+        )
+
     def info(self) -> replay_pb2.ServerInfoResponse:
         """Everything ServerInfo answers (the metrics read it too, from their thread)."""
         version, size, age, metadata = self.params.info()
