@@ -170,4 +170,7 @@ def test_the_stacked_field_ends_an_episode_only_where_there_is_one(server):
         writer = Writer(client, "steps")
         with pytest.raises(ValueError, match="no stacked field"):
             writer.begin_episode(np.zeros(4, np.float32))
+        writer.append(obs=np.zeros(4, np.float32), action=[1, 2], value=0.5, terminal=False)
+        with pytest.raises(ValueError, match="no stacked field"):
+            writer.end_episode(obs=np.zeros(4, np.float32))
         writer.close()

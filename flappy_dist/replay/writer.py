@@ -228,6 +228,10 @@ class Writer:
         if episode is None:
             return
         stacked = self.signature.stacked
+        if last and stacked is None:
+            raise ValueError(
+                f"table {self.table!r} has no stacked field: end_episode() takes no last value"
+            )
         if last and (set(last) != {stacked} or episode.awaiting is not None):
             raise ValueError(
                 f"end_episode() of env {env}: pass only the last value of the stacked field "
