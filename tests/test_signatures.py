@@ -174,3 +174,30 @@ def test_the_stacked_field_ends_an_episode_only_where_there_is_one(server):
         with pytest.raises(ValueError, match="no stacked field"):
             writer.end_episode(obs=np.zeros(4, np.float32))
         writer.close()
+
+
+def test_a_table_without_a_stacked_field_survives_a_checkpoint(tmp_path):
+    """Its chunks hold no coded rows: the items read back the same after a checkpoint file
+    is written, read and restored."""
+    from flappy_dist.config import replay_config
+    from flappy_dist.replay import checkpoint, readback
+    from flappy_dist.replay.chunk_codec import encode_column
+    from flappy_dist.replay.table import Table
+
+    (tmp_path / "steps.yaml").write_text(
+        "replay:\n  tables:" + TABLE.format(name="steps", signature=SIGNATURES["steps"])
+    )
+    (config,) = replay_config(tmp_path / "steps.yaml").tables
+    table = Table(config, seed=0)
+    episode = random_episode(np.random.default_rng(3), config.signature, 10, True)
+    columns = {f.name: encode_column(f, episode[f.name]) for f in config.signature.fields}
+    table.insert(1, 0, 10, columns, list(range(10)), end_of_episode=True)
+    path = checkpoint.write(tmp_path, [table.snapshot()], (0, b"", {}))
+    (snap,), _ = checkpoint.read(path)
+    restored = Table(config, seed=0)
+    restored.restore(snap)
+    assert restored.stats()["size"] == 10 and restored.stats()["codebook_values"] == 0
+    before, after = (readback.sample(t, 10, timeout=1) for t in (table, restored))  # fifo, once
+    for name in ("obs", "action", "value", "terminal"):
+        np.testing.assert_array_equal(after[name], before[name], err_msg=name)
+    np.testing.assert_array_equal(after["value"][:, 0], episode["value"])  # item t: steps t..
