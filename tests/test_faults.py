@@ -219,11 +219,12 @@ def test_an_insert_flood_with_nothing_sampling_leaves_the_servers_memory_bounded
 
 @pytest.mark.slow
 def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
-    """The chaos suite's short version: one fault of each kind, seeded."""
+    """The chaos suite's short version: one fault of each kind, seeded. Its run is long
+    enough for all four (at 4,000 updates a fresh clone's run once ended after two of them)."""
     report = tmp_path / "chaos.json"
     done = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "chaos", "--config", "tests/tiny.yaml"]
-        + ["--set", "learner.train_steps=4000", "--faults", "4", "--seed", "1"]
+        + ["--set", "learner.train_steps=8000", "--faults", "4", "--seed", "1"]
         + ["--min-gap-seconds", "2", "--max-gap-seconds", "4", "--stall-seconds", "5"]
         + ["--run-dir", str(tmp_path / "run"), "--json", str(report)],
         capture_output=True,
