@@ -102,7 +102,6 @@ class Writer:
         self.timeout = client.timeout if timeout is None else timeout
         retry = Retry(client.address, self.timeout, log=lambda _: None, stop=cancel)
         self.signature: Signature = retry.call(client.signature, table, what="TableSignature")
-        self.horizon = self.signature.horizon
         self._fields = {f.name: f for f in self.signature.fields}
         self._dtypes = {name: set() for name in self._fields}  # those each field accepts
         self._ids = itertools.count(1)
