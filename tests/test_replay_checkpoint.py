@@ -8,8 +8,16 @@ import time
 
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, all_items, wait_until, write_episode
+from replay_helpers import (
+    ServerProcess,
+    all_items,
+    flappy_dist,
+    require,
+    wait_until,
+    write_episode,
+)
 
+from flappy_dist.lab import LabError, SmallDisk
 from flappy_dist.replay import checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
@@ -105,6 +113,12 @@ def test_a_corrupt_or_truncated_newest_checkpoint_is_skipped(tmp_path):
         assert f"restored checkpoint {good}" in log
         with ReplayClient(server.address) as client:
             assert state(client)[0] == 30
+            shown = client.server_info().checkpoints  # and `stats` says so
+            assert shown.restored == str(good)
+            assert [s.split(":")[0] for s in shown.skipped] == [
+                f"skipping checkpoint {truncated}",
+                f"skipping checkpoint {newer}",
+            ]
     finally:
         assert server.stop() == 0
 
@@ -139,14 +153,62 @@ def test_a_server_killed_while_it_writes_a_checkpoint_restarts_from_the_one_befo
         seen.set()
         watcher.join()
     server.process.wait(10)
-    assert [p.name for p in folder.glob("*.tmp")] != [], "the kill came after the write"
+    (partial,) = folder.glob(".*.tmp")  # else the kill came after the write
     server = ServerProcess(*args)
     try:
         assert any(f"restored checkpoint {good}" in line for line in server.log), server.log
+        assert any(f"removing {partial}: a checkpoint cut short" in x for x in server.log)
+        assert not partial.exists()
         with ReplayClient(server.address) as client:
             assert state(client)[0] == 30
     finally:
         assert server.stop() == 0
+
+
+def test_a_full_checkpoint_disk_never_stops_the_server_nor_leaves_a_partial_file(tmp_path):
+    try:
+        disk = SmallDisk(tmp_path / "ckpt", megabytes=4)
+    except LabError as error:
+        require(False, str(error))
+    args = (tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
+    server = ServerProcess(*args, "--checkpoint-every-seconds", "0.5")
+    try:
+        with ReplayClient(server.address) as client:
+            writer = fill(client)
+            good = client.checkpoint()
+            disk.fill()
+            held_when_full = state(client)[1]
+            write_episode(writer, 30, start=2000)
+            writer.flush()
+            with pytest.raises(ReplayError, match="No space left on device.*serves on"):
+                client.checkpoint()
+            assert wait_until(lambda: client.server_info().checkpoints.failed >= 2)  # the timer
+            shown = client.server_info().checkpoints
+            assert "No space left on device" in shown.last_error
+            shown = flappy_dist("stats", "--server", server.address).stdout
+            assert f"checkpoints in {disk.folder}: " in shown
+            assert "FAILING: No space left on device" in shown
+            kept = sorted(disk.folder.glob(f"*{checkpoint.SUFFIX}"))
+            assert str(kept[-1]) >= good
+            assert sorted(disk.folder.iterdir()) == sorted([*kept, disk.folder / disk.FILLER])
+            for path in kept:  # each reads whole, and none is of after the disk filled
+                assert checkpoint.read(path)[0][0]["inserts"] <= held_when_full
+            write_episode(writer, 10, start=3000)  # it serves on: inserts and samples
+            writer.flush()
+            items = all_items(client)
+            assert len(items) == state(client)[0] == 40 + 25 + 12 + 30 + 10
+            disk.free()  # room again: the next checkpoint is whole
+            newer = client.checkpoint()
+            assert client.server_info().checkpoints.last_error == ""
+            snapshots, _ = checkpoint.read(newer)
+            assert snapshots[0]["inserts"] == state(client)[1]
+        assert server.stop() == 0
+        printed = server.process.stdout.read()
+        assert "checkpoint failed: No space left on device" in printed
+        assert "Traceback" not in printed
+    finally:
+        server.stop()
+        disk.close()
 
 
 def test_periodic_checkpoints_keep_the_newest_three(tmp_path):

@@ -476,6 +476,7 @@ def test_stats_command(server):
     assert "an item stacks 4 steps and looks 1 ahead" in text
     assert "episodes: none reported yet" in text
     assert "security: no tokens, plaintext; refused: 0 unauthenticated" in text
+    assert "checkpoints: none (no --checkpoint-dir)" in text
 
 
 def test_stats_of_a_server_that_is_not_there(tmp_path):

@@ -243,7 +243,7 @@ class ParamsInfo(_message.Message):
     def __init__(self, version: _Optional[int] = ..., size_bytes: _Optional[int] = ..., age_seconds: _Optional[float] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ServerInfoResponse(_message.Message):
-    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits", "auth", "control_port", "server_id")
+    __slots__ = ("tables", "params", "writers", "samplers", "uptime_seconds", "episodes", "actors", "limits", "auth", "control_port", "server_id", "checkpoints")
     TABLES_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     WRITERS_FIELD_NUMBER: _ClassVar[int]
@@ -255,6 +255,7 @@ class ServerInfoResponse(_message.Message):
     AUTH_FIELD_NUMBER: _ClassVar[int]
     CONTROL_PORT_FIELD_NUMBER: _ClassVar[int]
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINTS_FIELD_NUMBER: _ClassVar[int]
     tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
     params: ParamsInfo
     writers: int
@@ -266,7 +267,28 @@ class ServerInfoResponse(_message.Message):
     auth: AuthInfo
     control_port: int
     server_id: str
-    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ..., control_port: _Optional[int] = ..., server_id: _Optional[str] = ...) -> None: ...
+    checkpoints: CheckpointInfo
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ..., control_port: _Optional[int] = ..., server_id: _Optional[str] = ..., checkpoints: _Optional[_Union[CheckpointInfo, _Mapping]] = ...) -> None: ...
+
+class CheckpointInfo(_message.Message):
+    __slots__ = ("directory", "written", "failed", "last_error", "last_written_age_seconds", "restored", "skipped", "free_bytes")
+    DIRECTORY_FIELD_NUMBER: _ClassVar[int]
+    WRITTEN_FIELD_NUMBER: _ClassVar[int]
+    FAILED_FIELD_NUMBER: _ClassVar[int]
+    LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
+    LAST_WRITTEN_AGE_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    RESTORED_FIELD_NUMBER: _ClassVar[int]
+    SKIPPED_FIELD_NUMBER: _ClassVar[int]
+    FREE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    directory: str
+    written: int
+    failed: int
+    last_error: str
+    last_written_age_seconds: float
+    restored: str
+    skipped: _containers.RepeatedScalarFieldContainer[str]
+    free_bytes: int
+    def __init__(self, directory: _Optional[str] = ..., written: _Optional[int] = ..., failed: _Optional[int] = ..., last_error: _Optional[str] = ..., last_written_age_seconds: _Optional[float] = ..., restored: _Optional[str] = ..., skipped: _Optional[_Iterable[str]] = ..., free_bytes: _Optional[int] = ...) -> None: ...
 
 class AuthInfo(_message.Message):
     __slots__ = ("tokens", "tls", "mutual_tls", "unauthenticated", "permission_denied")

@@ -55,6 +55,16 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
     name = f"{stamp}-{now % 10**9:09d}{SUFFIX}"
     final = directory / name
     temporary = directory / f".{name}.tmp"
+    try:
+        _write_records(temporary, snapshots, params)
+        os.replace(temporary, final)
+    except BaseException:  # a full disk, an interrupt: no partial file left behind
+        temporary.unlink(missing_ok=True)
+        raise
+    return final
+
+
+def _write_records(temporary: pathlib.Path, snapshots: list[dict], params: tuple) -> None:
     records = 0
     with open(temporary, "wb") as out:
         _record(out, b"HEAD", _json({"format": FORMAT, "tables": [s["name"] for s in snapshots]}))
@@ -87,8 +97,6 @@ def write(directory, snapshots: list[dict], params: tuple) -> pathlib.Path:
         _record(out, b"DONE", _json({"records": records + 2}))
         out.flush()
         os.fsync(out.fileno())
-    os.replace(temporary, final)
-    return final
 
 
 def _arrays_record(out, kind: bytes, head: dict, arrays: dict[str, np.ndarray]) -> None:

@@ -110,6 +110,12 @@ class ServerCollector:
             ("gauge", "params_version", "version of the newest parameters", info.params.version),
             ("gauge", "params_bytes", "size of the newest parameters", info.params.size_bytes),
             ("gauge", "uptime_seconds", "since the server started", info.uptime_seconds),
+            ("counter", "checkpoints_written", "checkpoints written since the start",
+             info.checkpoints.written),
+            ("counter", "checkpoints_failed", "checkpoints that failed (a full disk)",
+             info.checkpoints.failed),
+            ("gauge", "checkpoint_free_bytes", "free space on the checkpoint folder's disk",
+             info.checkpoints.free_bytes),
         ]  # fmt: skip
         for kind, name, doc, value in scalars:
             metric = family(kind, name, doc)

@@ -35,15 +35,14 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay import checkpoint
 from flappy_dist.replay.auth import AuthError, Roles
+from flappy_dist.replay.checkpointer import Checkpointer
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import CONTROL_METHODS, MAX_MESSAGE_BYTES, SERVICE
 from flappy_dist.replay.service import AuthInterceptor, ReplayService, method_handlers
 from flappy_dist.replay.spec import ServerLimits, TableConfig
 from flappy_dist.replay.table import Table
 
-KEEP_CHECKPOINTS = 3
 AUTH_POLL_S = 1.0  # how often the server looks whether --auth-file changed
 LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop
 BEAT_S = 1.0  # how often the replay loop marks that it runs, and the control loop looks
@@ -189,9 +188,10 @@ class ReplayServer:
         self._watch: asyncio.Future | None = None  # on the control loop: its health
         self._replay_beat = time.monotonic()  # when the replay loop last ran its beat
         self._stopping = threading.Event()
-        self._checkpoint_lock = threading.Lock()
+        self.checkpoints = None
         if checkpoint_dir is not None:
-            self._load_checkpoint()
+            self.checkpoints = Checkpointer(checkpoint_dir, self._snapshot, log)
+            self._restore(self.checkpoints.load())
         options = [
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
@@ -214,7 +214,7 @@ class ReplayServer:
                 self.params,
                 limits or ServerLimits(),
                 self._replay.loop,
-                self.checkpoint if checkpoint_dir is not None else None,
+                self.checkpoints,
                 max_message_bytes,
                 auth,
             )
@@ -274,8 +274,9 @@ class ReplayServer:
         self._replay.run(self._start_timers())
         if self._control is not None:
             self._control.run(self._start_watch())
-        if self.checkpoint_dir is not None and self.checkpoint_every_s:
-            threading.Thread(target=self._checkpoint_periodically, daemon=True).start()
+        if self.checkpoints is not None and self.checkpoint_every_s:
+            every = (self.checkpoint_every_s, self._stopping)
+            threading.Thread(target=self.checkpoints.every, args=every, daemon=True).start()
 
     def stop(self, grace: float = 5.0) -> None:
         """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
@@ -285,8 +286,11 @@ class ReplayServer:
             self._stop_step(endpoint, "health service", endpoint.health.enter_graceful_shutdown())
         for table in self.tables.values():
             table.close()
-        if self.checkpoint_dir is not None:
-            self.log(f"checkpoint written to {self.checkpoint()}")
+        if self.checkpoints is not None:
+            try:
+                self.log(f"checkpoint written to {self.checkpoints.write()}")
+            except OSError:
+                self.log(f"the last checkpoint failed: {self.checkpoints.last_error}")
         for endpoint in self._endpoints:
             self._stop_step(
                 endpoint,
@@ -371,30 +375,17 @@ class ReplayServer:
             f"{before.counts()}); {removed} removed or moved, {ended} of their open calls ended"
         )
 
-    def checkpoint(self):
-        """Write a checkpoint; keep the newest KEEP_CHECKPOINTS. Returns its path."""
-        with self._checkpoint_lock:  # the RPC, the timer and SIGTERM may overlap
-            snapshots = [table.snapshot() for table in self.tables.values()]
-            newer = self.params.newer_than(-1)
-            params = (newer[0], newer[1], newer[2]) if newer else (0, b"", {})
-            path = checkpoint.write(self.checkpoint_dir, snapshots, params)
-            for old in sorted(path.parent.glob(f"*{checkpoint.SUFFIX}"))[:-KEEP_CHECKPOINTS]:
-                old.unlink()
-            return path
+    def _snapshot(self):
+        snapshots = [table.snapshot() for table in self.tables.values()]
+        newer = self.params.newer_than(-1)
+        return snapshots, (newer[0], newer[1], newer[2]) if newer else (0, b"", {})
 
-    def _checkpoint_periodically(self) -> None:
-        while not self._stopping.wait(self.checkpoint_every_s):
-            try:
-                self.log(f"checkpoint written to {self.checkpoint()}")
-            except OSError as error:
-                self.log(f"checkpoint failed, will retry: {error}")
-
-    def _load_checkpoint(self) -> None:
-        found = checkpoint.newest_valid(self.checkpoint_dir, self.log)
+    def _restore(self, found) -> None:
+        """Tables and params from a checkpoint's (snapshots, params); None: nothing."""
         if found is None:
-            self.log(f"no checkpoint in {self.checkpoint_dir}: starting empty")
             return
-        path, snapshots, params = found
+        snapshots, params = found
+        path = self.checkpoints.restored
         for snap in snapshots:
             table = self.tables.get(snap["name"])
             if table is None:

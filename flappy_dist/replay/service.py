@@ -253,7 +253,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         params: ParamStore,
         limits: ServerLimits,
         loop: asyncio.AbstractEventLoop,
-        checkpointer=None,
+        checkpoints=None,
         max_message_bytes: int = MAX_MESSAGE_BYTES,
         auth: replay_pb2.AuthInfo | None = None,
     ):
@@ -262,7 +262,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         self.limits = limits
         self.max_message_bytes = max_message_bytes
         self.auth = auth or replay_pb2.AuthInfo()  # the interceptor counts refusals in it
-        self.checkpointer = checkpointer  # None: no --checkpoint-dir
+        self.checkpoints = checkpoints  # a Checkpointer; None: no --checkpoint-dir
         self.control_port = 0  # the server's control port, once bound (0: none)
         self.server_id = secrets.token_hex(8)
         self.started = time.monotonic()
@@ -563,6 +563,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             auth=self.auth,
             control_port=self.control_port,
             server_id=self.server_id,
+            checkpoints=self.checkpoints.info() if self.checkpoints else None,
         )
 
     async def Reset(self, request, context):
@@ -570,12 +571,19 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         return replay_pb2.ResetResponse()
 
     async def Checkpoint(self, request, context):
-        if self.checkpointer is None:
+        if self.checkpoints is None:
             await context.abort(
                 grpc.StatusCode.FAILED_PRECONDITION,
                 "this server keeps no checkpoints: start it with --checkpoint-dir",
             )
-        path = await asyncio.get_running_loop().run_in_executor(None, self.checkpointer)
+        try:
+            path = await asyncio.get_running_loop().run_in_executor(None, self.checkpoints.write)
+        except OSError:
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"the checkpoint failed: {self.checkpoints.last_error}; nothing was left "
+                "behind and the server serves on: free space there and ask again",
+            )
         return replay_pb2.CheckpointResponse(path=str(path))
 
     async def SetParams(self, pieces, context):

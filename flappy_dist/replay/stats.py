@@ -16,6 +16,8 @@ def info_dict(message) -> dict:
             value = dict(value)  # the maps hold strings
         elif field.message_type is not None:
             value = [info_dict(v) for v in value] if field.is_repeated else info_dict(value)
+        elif field.is_repeated:
+            value = list(value)
         out[field.name] = value
     return out
 
@@ -61,6 +63,21 @@ def format_fleet(actors: list[dict]) -> list[str]:
     return lines
 
 
+def format_checkpoints(c: dict) -> str:
+    if not c["directory"]:
+        return "checkpoints: none (no --checkpoint-dir)"
+    age = c["last_written_age_seconds"]
+    line = (
+        f"checkpoints in {c['directory']}: {c['written']:,} written, {c['failed']:,} failed, "
+        + ("none since the start" if age < 0 else f"the last {age:.0f} s ago")
+        + f"; {c['free_bytes'] / 2**20:,.0f} MiB free"
+    )
+    if c["last_error"]:
+        line += f"\n  FAILING: {c['last_error']} (the server serves on and tries again)"
+    line += f"\n  restored at start: {c['restored'] or 'none'}"
+    return line + "".join(f"\n  passed over at start: {s}" for s in c["skipped"])
+
+
 def format_info(info: dict, rates: dict | None = None) -> str:
     limits = info["limits"]
     lines = [
@@ -73,6 +90,7 @@ def format_info(info: dict, rates: dict | None = None) -> str:
         f"episodes of gone writers: {limits['episodes_awaiting_writer']:,} awaiting them "
         f"(for {limits['writer_grace_s']:g} s), {limits['episodes_abandoned']:,} ended unclaimed",
     ]
+    lines.append(format_checkpoints(info["checkpoints"]))
     auth = info["auth"]
     lines.append(
         "security: "
