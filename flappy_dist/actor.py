@@ -211,6 +211,8 @@ class Actor:
                 "env_steps": self.env_steps,
                 "param_version": self.version,
                 "episodes": self.episodes_done,
+                "reconnects": self.writer.reconnects if self.writer else 0,
+                "chunks_resent": self.writer.resent if self.writer else 0,
             }
         try:
             params = client.report_episodes(finished, status)

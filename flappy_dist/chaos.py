@@ -3,10 +3,21 @@ at random moments, seeded, and what survived each fault, checked.
 
 Faults (``KINDS``): kill -9 of the server, of the learner, of an actor; ``stall``: the server
 stopped (SIGSTOP) for ``stall_s`` s and let go, which its clients meet as a cut link does (no
-answer, keepalive and deadlines expire). Before each fault the server writes a checkpoint;
-after it, once training goes on, another; the two are compared item by item
-(replay/audit.py): every item of the first is in the second unchanged (but for the oldest ones
-FIFO deleted meanwhile), no item is there twice, and the table's counters add up. A killed
+answer, keepalive and deadlines expire); ``disk-full``: the server's checkpoint folder (a
+small tmpfs of its own) filled for ``stall_s`` s: a checkpoint asked for meanwhile must be
+refused, none left half-written, training must go on, and the next one after must be whole;
+``torn-checkpoint``: the server's newest checkpoint cut to half its length, then kill -9 of
+the server: its restart must pass over the torn one, say so, and load the one before.
+With ``hosts="netns"`` (lab.py) each process runs on a host of its own (a network namespace
+on one bridge) and three more kinds cut the network (NETWORK_KINDS): ``link``: the learner's
+or an actor's link down for ``stall_s`` s; ``slow``: one host's link at ~1 Mbit/s (tc tbf)
+for ``stall_s`` s; ``partition``: the server's link down, so that no other host reaches it.
+
+Before each fault the server writes a checkpoint; after it, once training goes on, another;
+the two are compared item by item (replay/audit.py): every item of the first is in the second
+unchanged (but for the oldest ones FIFO deleted meanwhile), no item is there twice, the
+table's counters add up, and every episode's chunks follow each other with no gap or overlap
+(a writer's unconfirmed chunks resent once, after a cut link, and only once). A killed
 learner must come back at its last checkpoint's step or later. The time to recover is from the
 fault until the learner publishes a step past the one before the fault (for the learner:
 past the step it resumed at).
@@ -28,14 +39,18 @@ import subprocess
 import sys
 import time
 
-from flappy_dist import children, published
+from flappy_dist import children, lab, published
 from flappy_dist.config import load
 from flappy_dist.learner import newest_checkpoint
-from flappy_dist.replay import audit
+from flappy_dist.replay import audit, checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 
-KINDS = ("server", "learner", "actor", "stall")
+NETWORK_KINDS = ("link", "slow", "partition")  # with hosts="netns" only
+KINDS = ("server", "learner", "actor", "stall", "disk-full", "torn-checkpoint", *NETWORK_KINDS)
+LOCAL_KINDS = ("server", "learner", "actor", "stall")  # `make chaos`'s
+SLOW_RATE = "1mbit"
+DISK_MB = 256  # the server's checkpoint folder's own disk, for disk-full
 RECOVER_TIMEOUT_S = 180.0
 START_TIMEOUT_S = 300.0
 POLL_S = 0.2
@@ -55,7 +70,11 @@ class FaultResult:
     items_changed: int = 0
     items_duplicated: int = 0
     counters_off: int = 0
+    broken_episodes: int = 0  # episodes whose chunks leave a gap or overlap
     evicted: int = 0  # FIFO deletes meanwhile: not losses
+    reconnects: int = 0  # the actors' writers', during the fault and its recovery
+    chunks_resent: int = 0
+    broken_rule: str = ""  # what the fault's own rule found wrong (disk-full, torn-checkpoint)
     learner_went_back: bool = False  # a learner that came back before its last checkpoint
     updates_lost: int = 0  # a killed learner's: published before the fault - where it resumed
     note: str = ""
@@ -67,7 +86,9 @@ class FaultResult:
             or self.items_changed
             or self.items_duplicated
             or self.counters_off
+            or self.broken_episodes
             or self.learner_went_back
+            or self.broken_rule
         )
 
 
@@ -113,7 +134,18 @@ def slope_per_hour(points: list[tuple[float, float]]) -> float | None:
 
 
 class Chaos:
-    def __init__(self, config, overrides, actors, run_dir: pathlib.Path, minutes=None):
+    def __init__(
+        self,
+        config,
+        overrides,
+        actors,
+        run_dir: pathlib.Path,
+        minutes=None,
+        hosts: str = "local",
+        disk_mb: int | None = None,
+    ):
+        """``hosts``: "local" (all on 127.0.0.1) or "netns" (a host each); ``disk_mb``: the
+        server's checkpoint folder on a tmpfs of this size (None: on the run's disk)."""
         self.config, self.run_dir = load(config, overrides), run_dir
         self.port = children.free_port()
         self.address = f"127.0.0.1:{self.port}"
@@ -123,13 +155,49 @@ class Chaos:
         command += ["--port", str(self.port), "--eval-every-minutes", "0"]
         command += ["--minutes", f"{minutes:g}"] if minutes else []
         run_dir.mkdir(parents=True, exist_ok=True)
-        self.output = run_dir / "chaos-run.out"  # what `flappy-dist run` printed
-        self.started = time.monotonic()
-        with open(self.output, "w") as out:
-            self.run = children.start(command, stdout=out, stderr=subprocess.STDOUT)
-        self.memory: dict[str, list[tuple[float, float]]] = {}
-        self._memory_at = 0.0
-        self.client = self._connect()
+        self.hosts = self.disk = self.run = self.client = None
+        try:
+            if hosts == "netns":
+                command += ["--hosts-file", str(self._make_hosts(actors))]
+            if disk_mb:
+                self.disk = lab.SmallDisk(run_dir / "replay", disk_mb)
+            self.output = run_dir / "chaos-run.out"  # what `flappy-dist run` printed
+            self.started = time.monotonic()
+            with open(self.output, "w") as out:
+                self.run = children.start(command, stdout=out, stderr=subprocess.STDOUT)
+            self.memory: dict[str, list[tuple[float, float]]] = {}
+            self._memory_at = 0.0
+            self.client = self._connect()
+        except BaseException:
+            self.close()
+            raise
+
+    def _make_hosts(self, actors: int) -> pathlib.Path:
+        """A host (network namespace) for each process, this one joined to their bridge too;
+        the file that tells `flappy-dist run` where each process goes."""
+        why = lab.missing()
+        if why:
+            raise lab.LabError(why)
+        names = ["server", "learner", *(f"actor-{i}" for i in range(actors))]
+        tag = f"fc{os.getpid() % 100000}"
+        self.hosts = lab.Hosts(tag, names, net=os.getpid() % 200 + 20, join=True)
+        self.address = f"{self.hosts.address['server']}:{self.port}"
+        path = self.run_dir / "hosts.json"
+        netns = {n: {"netns": self.hosts.ns(n), "address": self.hosts.address[n]} for n in names}
+        path.write_text(json.dumps(netns, indent=2) + "\n")
+        return path
+
+    def close(self) -> None:
+        """The namespaces and the small disk removed (also after a failure, or a Ctrl-C)."""
+        if self.client is not None:
+            self.client.close()
+        if self.run is not None and self.run.poll() is None:  # a failed start: stop it first
+            self.run.kill()
+            self.run.wait(60)
+        if self.hosts is not None:
+            self.hosts.close()
+        if self.disk is not None:
+            self.disk.close()
 
     def _connect(self) -> ReplayClient:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -187,39 +255,44 @@ class Chaos:
         return None
 
     def items(self) -> audit.TableItems | None:
-        """The table's items, through a checkpoint the server writes now."""
+        """The table's items, through a checkpoint the server writes now (its path in
+        ``self.saved``)."""
         try:
-            path = self.client.checkpoint()
+            self.saved = pathlib.Path(self.client.checkpoint())
         except ReplayError:
             return None
         name = self.config.learner.table
-        return audit.read_items(path, list(self.config.tables))[name]
+        return audit.read_items(self.saved, list(self.config.tables))[name]
+
+    def fleet_resends(self) -> tuple[int, int]:
+        """(reconnects, chunks resent) of the actors' writers, summed; (0, 0) while the server
+        is away."""
+        info = self.info()
+        if info is None:
+            return 0, 0
+        return sum(a.reconnects for a in info.actors), sum(a.chunks_resent for a in info.actors)
 
     def fault(self, kind: str, rng: random.Random, stall_s: float) -> FaultResult:
         before_items = self.items()
         step_before, version_before = self.published()
         step_before = step_before or 0
+        resends_before = self.fleet_resends()
         saved = newest_checkpoint(self.run_dir / "checkpoints")
         saved_step = int(saved.stem.split("-")[1]) if saved else 0
         names = run_processes(self.run.pid)
+        actors = sorted(n for n in names if n.startswith("actor")) or ["-"]
         target = {
-            "server": "server",
-            "stall": "server",
             "learner": "learner",
-            "actor": rng.choice(sorted(n for n in names if n.startswith("actor")) or ["-"]),
-        }[kind]
+            "actor": rng.choice(actors),
+            "link": rng.choice(["learner", *actors]),
+            "slow": rng.choice(["server", "learner", *actors]),
+        }.get(kind, "server")
         result = FaultResult(kind, time.monotonic() - self.started, step_before, False, None)
         if target not in names or before_items is None:
             result.note = f"{target} was not running"
             return result
-        pid = names[target]
         hit = time.monotonic()
-        if kind == "stall":
-            os.kill(pid, signal.SIGSTOP)
-            time.sleep(stall_s)
-            os.kill(pid, signal.SIGCONT)
-        else:
-            os.kill(pid, signal.SIGKILL)
+        self._inject(kind, target, names[target], stall_s, step_before, result)
         lowest = [None]  # the lowest step the new learner published
 
         def resumed() -> bool:
@@ -240,6 +313,8 @@ class Chaos:
         if kind == "learner" and lowest[0] is not None:
             result.learner_went_back = lowest[0] < saved_step
             result.updates_lost = max(0, step_before - lowest[0])
+        if kind == "torn-checkpoint" and result.recovered:
+            self._check_torn(result)
         after_items = self.items() if result.recovered else None
         if after_items is None:
             result.recovered = False
@@ -249,8 +324,79 @@ class Chaos:
         result.items_checked = len(before_items.items)
         result.items_lost, result.items_changed = finding.lost, finding.changed
         result.items_duplicated, result.counters_off = finding.duplicated, finding.counters_off
-        result.evicted = finding.evicted
+        result.broken_episodes, result.evicted = finding.broken_episodes, finding.evicted
+        reconnects, resent = self.fleet_resends()
+        result.reconnects = max(0, reconnects - resends_before[0])
+        result.chunks_resent = max(0, resent - resends_before[1])
         return result
+
+    def _inject(self, kind, target, pid, stall_s, step_before, result) -> None:
+        """The fault itself; what its own rule finds wrong goes in ``result.broken_rule``."""
+        if kind == "stall":
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(stall_s)
+            os.kill(pid, signal.SIGCONT)
+        elif kind in ("link", "partition"):
+            self.hosts.link(target, "down")
+            try:
+                time.sleep(stall_s)
+            finally:
+                self.hosts.link(target, "up")
+        elif kind == "slow":
+            self.hosts.slow(target, SLOW_RATE)
+            try:
+                time.sleep(stall_s)
+            finally:
+                self.hosts.slow(target, None)
+        elif kind == "disk-full":
+            self._fill_disk(stall_s, step_before, result)
+        elif kind == "torn-checkpoint":
+            self.torn = pathlib.Path(self.client.checkpoint())
+            self.torn.write_bytes(self.torn.read_bytes()[: self.torn.stat().st_size // 2])
+            newest = sorted(self.torn.parent.glob(f"*{checkpoint.SUFFIX}"))[-1]
+            os.kill(pid, signal.SIGKILL)
+            if newest != self.torn:  # the server's timer wrote one in between
+                self.torn = None
+        else:  # kill -9 of a process
+            os.kill(pid, signal.SIGKILL)
+
+    def _fill_disk(self, full_s: float, step_before: int, result: FaultResult) -> None:
+        """The checkpoint folder full for ``full_s`` s: a checkpoint asked for must be refused,
+        training must go on, no partial file may stay."""
+        wrong = []
+        self.disk.fill()
+        try:
+            try:
+                self.client.checkpoint()
+                wrong.append("a checkpoint was written on a full disk")
+            except ReplayError as error:
+                if "No space left" not in str(error):
+                    wrong.append(f"the refusal does not say the disk is full: {error}")
+            info = self.info()
+            if info is not None and "No space left" not in info.checkpoints.last_error:
+                wrong.append("ServerInfo's checkpoints do not say the disk is full")
+            went_on = self.wait_for(lambda: (self.train_step() or 0) > step_before, full_s)
+            if went_on is None:
+                wrong.append(f"training stood still for the {full_s:g} s the disk was full")
+            time.sleep(max(0.0, full_s - (went_on or full_s)))
+            partial = [p.name for p in self.disk.folder.glob(".*.tmp")]
+            if partial:
+                wrong.append(f"partial checkpoints left behind: {partial}")
+        finally:
+            self.disk.free()
+        result.broken_rule = "; ".join(wrong)
+
+    def _check_torn(self, result: FaultResult) -> None:
+        """The restarted server passed over the torn checkpoint, said so, and loaded another."""
+        info = self.info()
+        if self.torn is None or info is None:
+            result.note = "the torn checkpoint was not the newest at the kill: not checked"
+            return
+        shown = info.checkpoints
+        if not any(s.startswith(f"skipping checkpoint {self.torn}:") for s in shown.skipped):
+            result.broken_rule = f"the restart did not report the torn {self.torn.name}"
+        elif not shown.restored or shown.restored == str(self.torn):
+            result.broken_rule = f"the restart loaded {shown.restored or 'nothing'}"
 
     def finish(self, timeout: float) -> tuple[int | None, str]:
         """Wait for the run to end by itself (its learner done), for up to ``timeout`` s (0:
@@ -265,7 +411,6 @@ class Chaos:
             code = None
         else:
             code = self.run.returncode
-        self.client.close()
         return code, (self.run_dir / "logs" / "run.log").read_text()
 
 
@@ -278,16 +423,24 @@ def run_chaos(
     run_dir: pathlib.Path,
     gap_s: tuple[float, float] = (5.0, 15.0),
     stall_s: float = 15.0,
-    kinds: tuple[str, ...] = KINDS,
+    kinds: tuple[str, ...] = LOCAL_KINDS,
     finish_timeout_s: float = 1800.0,
     minutes: float | None = None,
     log=print,
+    hosts: str = "local",
 ) -> dict:
     """Run, inject ``faults`` faults (kinds in turn, in a seeded order, at seeded moments),
     let the run finish its train steps (or its ``minutes``); the report as a dict (see
-    ``summary``)."""
+    ``summary``). ``hosts``: "local", or "netns" (a host each: needed by NETWORK_KINDS).
+    Raises lab.LabError if the machine cannot make the hosts or the small disk."""
+    if hosts != "netns" and set(kinds) & set(NETWORK_KINDS):
+        raise lab.LabError(
+            f"fault kinds {sorted(set(kinds) & set(NETWORK_KINDS))} cut links between hosts: "
+            "give --hosts netns"
+        )
     rng = random.Random(seed)
-    chaos = Chaos(config, overrides, actors, run_dir, minutes)
+    disk_mb = DISK_MB if "disk-full" in kinds else None
+    chaos = Chaos(config, overrides, actors, run_dir, minutes, hosts, disk_mb)
     results: list[FaultResult] = []
     interrupted = False
     try:
@@ -316,7 +469,10 @@ def run_chaos(
                 f"chaos: fault {i + 1} {kind}: "
                 + (
                     f"recovered in {result.recover_s:.1f} s, {result.items_checked} items "
-                    f"checked, lost {result.items_lost}, duplicated {result.items_duplicated}"
+                    f"checked, lost {result.items_lost}, duplicated {result.items_duplicated}, "
+                    f"{result.chunks_resent} chunks resent"
+                    + (f"; BROKEN: {result.broken_rule}" if result.broken_rule else "")
+                    + (f"; {result.note}" if result.note else "")
                     if result.recovered
                     else f"NOT recovered ({result.note})"
                 )
@@ -329,7 +485,10 @@ def run_chaos(
     finally:
         if minutes is not None:  # the run stops itself then, and takes a while to stop
             finish_timeout_s = max(finish_timeout_s, 60 * minutes + 300)
-        code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
+        try:
+            code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
+        finally:
+            chaos.close()
     report = summary(results, chaos.memory)
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     report["run"] = {
@@ -364,6 +523,10 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
             "items_checked": sum(r.items_checked for r in rows),
             "items_lost": sum(r.items_lost + r.items_changed for r in rows),
             "items_duplicated": sum(r.items_duplicated for r in rows),
+            "broken_episodes": sum(r.broken_episodes for r in rows),
+            "reconnects": sum(r.reconnects for r in rows),
+            "chunks_resent": sum(r.chunks_resent for r in rows),
+            "rule_broken": sum(bool(r.broken_rule) for r in rows),
             "recover_p50_s": round(statistics.median(times), 1) if times else None,
             "recover_max_s": round(times[-1], 1) if times else None,
             "updates_lost_max": max((r.updates_lost for r in rows), default=0),
@@ -386,19 +549,26 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
 
 def print_report(report: dict, out=sys.stdout) -> None:
     print(
-        f"{'fault':8} {'injected':>8} {'survived':>8} {'checked':>8} {'lost':>5} "
-        f"{'doubled':>7} {'recover p50':>11} {'max':>6} {'updates lost':>12}",
+        f"{'fault':15} {'injected':>8} {'survived':>8} {'checked':>8} {'lost':>5} "
+        f"{'doubled':>7} {'recover p50':>11} {'max':>6} {'updates lost':>12} {'resent':>6}",
         file=out,
     )
     for kind, row in report["faults"].items():
         p50 = "-" if row["recover_p50_s"] is None else f"{row['recover_p50_s']:.1f} s"
         top = "-" if row["recover_max_s"] is None else f"{row['recover_max_s']:.1f} s"
         print(
-            f"{kind:8} {row['injected']:>8} {row['survived']:>8} {row['items_checked']:>8} "
+            f"{kind:15} {row['injected']:>8} {row['survived']:>8} {row['items_checked']:>8} "
             f"{row['items_lost']:>5} {row['items_duplicated']:>7} {p50:>11} {top:>6} "
-            f"{row['updates_lost_max']:>12,}",
+            f"{row['updates_lost_max']:>12,} {row['chunks_resent']:>6,}",
             file=out,
         )
+    for r in report["details"]:
+        if r["broken_rule"] or r["broken_episodes"]:
+            print(
+                f"  {r['kind']} at {r['at_s']:.0f} s: {r['broken_rule'] or ''}"
+                + (f" {r['broken_episodes']} episodes with a gap" if r["broken_episodes"] else ""),
+                file=out,
+            )
     run = report["run"]
     finished = "finished its training" if run["finished"] else "NOT finished"
     print(

@@ -45,9 +45,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(args: list[str], **popen) -> subprocess.Popen:
-    """``python -m flappy_dist ARGS`` as a child that ends when this process does."""
-    return start_program([sys.executable, "-m", "flappy_dist", *args], **popen)
+def start(args: list[str], prefix: list[str] = (), **popen) -> subprocess.Popen:
+    """``python -m flappy_dist ARGS`` as a child that ends when this process does;
+    ``prefix``: a program that execs it (``ip netns exec NAME``: on another host)."""
+    return start_program([*prefix, sys.executable, "-m", "flappy_dist", *args], **popen)
 
 
 def start_program(argv: list[str], **popen) -> subprocess.Popen:

@@ -71,7 +71,7 @@ class Hosts:
                 ip("-n", ns, "link", "set", "lo", "up")
             if join:
                 self._root_link = f"{tag}-c"[:15]
-                self._link(ROOT, JOINED_HOST, self._root_link, [])
+                self._link(ROOT, JOINED_HOST, self._root_link, ["netns", str(os.getpid())])
                 ip("addr", "add", f"{self.address[ROOT]}/24", "dev", self._root_link)
                 ip("link", "set", self._root_link, "up")
         except BaseException:

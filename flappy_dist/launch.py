@@ -12,7 +12,9 @@ the server from its newest checkpoint (the actors and the learner reconnect and 
 learner with ``--resume``, an actor afresh with a new seed. One that dies MAX_RESTARTS times in
 a row (none running STABLE_S between), or exits 2 (a usage or config error), stops the run.
 ``resume=True`` continues a stopped run from its directory: its config, the server's and the
-learner's checkpoints, its curve.
+learner's checkpoints, its curve. ``hosts`` (from ``run --hosts-file``, which ``chaos --hosts
+netns`` writes) puts each child in a network namespace of its own: the server listens on its
+host's address, the others reach it there.
 
 The run ends when the learner has spent its budget (``learner.train_steps`` or
 ``train_minutes``: it tells the actors to stop), on Ctrl-C/SIGTERM, or, should the learner not
@@ -55,8 +57,10 @@ LEARNER_GRACE_S = 120.0
 class Child:
     """A child process, its log file and its restarts."""
 
-    def __init__(self, name: str, args: list[str], log_dir, resumed: bool = False):
+    def __init__(self, name: str, args: list[str], log_dir, resumed: bool = False, hosts=None):
         self.name = name
+        netns = (hosts or {}).get(name, {}).get("netns")
+        self.prefix = ["ip", "netns", "exec", netns] if netns else []
         self.args, self.again = args, args  # the arguments to start it, and again
         self.log_path = log_dir / f"{name}.log"
         self.restarts = 0
@@ -72,6 +76,7 @@ class Child:
             self.log_file.flush()
         self.process = children.start(
             args,
+            self.prefix,
             stdout=self.log_file,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # Ctrl-C reaches only the launcher, which stops in order
@@ -119,6 +124,7 @@ def launch(
     seed: int = 0,
     final_candidates: int = selection.DEFAULT_CANDIDATES,
     final_eval_steps: int = selection.DEFAULT_STEPS,
+    hosts: dict | None = None,
 ) -> int:
     """Run everything; ``eval_every_minutes`` minutes (0: never) the newest checkpoint is
     evaluated on a budget of ``eval_steps`` env steps into RUN_DIR/curve.csv (see curve.py).
@@ -126,7 +132,8 @@ def launch(
     finds it by default. Actor i plays from seed 100000 ``seed`` + 1000 i. At the end the
     final selection plays ``final_candidates`` checkpoints (0: none; best.pt is then the in-run
     evaluations' best) ``final_eval_steps`` env steps each.
-    ``resume``: continue the run of ``run_dir`` (``config`` is then its config.yaml)."""
+    ``resume``: continue the run of ``run_dir`` (``config`` is then its config.yaml).
+    ``hosts``: {child name: {"netns": namespace, "address": its address}} (see above)."""
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     log = _also_into(log_dir / "run.log", log)
@@ -135,26 +142,30 @@ def launch(
     resolved.write_text(resolved_yaml(config, overrides))
     config = str(resolved)
     every_s = load(config).limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
-    address = f"127.0.0.1:{port or free_port()}"
+    server_host = (hosts or {}).get("server", {}).get("address", "127.0.0.1")
+    address = f"{server_host}:{port or free_port()}"
     stop = threading.Event()
     set_on_signals(stop)
     server_args = ["server", "--config", config, "--port", address.split(":")[1]]
     server_args += ["--checkpoint-dir", str(run_dir / "replay")]
     server_args += ["--checkpoint-every-seconds", f"{every_s:g}"]
-    server = Child("server", server_args, log_dir, resume)
+    if server_host != "127.0.0.1":  # on namespaces this run's caller made, nobody else's
+        server_args += ["--host", server_host, "--insecure"]
+    server = Child("server", server_args, log_dir, resume, hosts)
     children = [server]
     curve, outcome, chosen = None, None, True
     try:
         with ReplayClient(address, timeout=30.0) as client:
             learn = ["learner", "--server", address, "--config", config, "--run-dir", str(run_dir)]
-            learner = Child("learner", learn + (["--resume"] if resume else []), log_dir, resume)
+            learn_args = learn + (["--resume"] if resume else [])
+            learner = Child("learner", learn_args, log_dir, resume, hosts)
             learner.again = learn + ["--resume"]
             children.append(learner)
             for i in range(actors):
                 act = ["actor", "--server", address, "--config", config]
                 act += ["--fleet", f"{i}/{actors}", "--seed"]
                 actor_seed = 100_000 * seed + 1000 * i
-                actor = Child(f"actor-{i}", [*act, str(actor_seed)], log_dir, resume)
+                actor = Child(f"actor-{i}", [*act, str(actor_seed)], log_dir, resume, hosts)
                 children.append(actor)
             log(
                 f"run {run_dir}{' resumed' if resume else ''}: server {address}, {actors} actors, "

@@ -316,6 +316,13 @@ def test_the_audit_tells_fifo_evictions_from_losses_changes_and_doubles():
     assert doubled.duplicated == 1 and not doubled.ok
     off = audit.compare(before, items([(1, 0), (1, 1), (1, 2), (2, 0)], 7, 0))
     assert off.counters_off == 3 and not off.ok
+    # chunks (first step, steps) of an episode: following each other, or with a gap or overlap
+    assert audit.contiguous([(8, 4), (12, 4), (16, 2)]) and audit.contiguous([])
+    assert not audit.contiguous([(0, 4), (5, 4)]) and not audit.contiguous([(0, 4), (2, 4)])
+    broken = items([(1, 0), (1, 1), (1, 2), (2, 0)], 4, 0)
+    broken.broken_episodes = 1
+    assert audit.compare(before, broken).broken_episodes == 1
+    assert not audit.compare(before, broken).ok
 
 
 def test_the_supervisor_restarts_a_dying_child_then_gives_up_and_never_retries_a_usage_error(

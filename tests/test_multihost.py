@@ -3,15 +3,14 @@ own, joined by veth pairs to a bridge (in a namespace of its own too), reaching 
 its address over TLS with a token per role, for a short training on tests/tiny.yaml.
 
 The kernel here has no netem, so the links are made bad with what there is: actor 1's link is
-slow (tc tbf, 5 Mbit/s), actor 3 reaches the server through tests/delay_proxy.py in its own
-namespace (50 ms each way, 2% of reads stalled 200 ms as a lost segment would be), and then
+slow (tc tbf, 5 Mbit/s both ways), actor 3 reaches the server through tests/delay_proxy.py in
+its own namespace (50 ms each way, 2% of reads stalled 200 ms as a lost segment would be), and then
 actor 3's link is cut (ip link set down) for 15 s and restored. Only addresses inside the
 namespaces this test made are used; they are deleted at the end, also on failure.
 """
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -19,25 +18,13 @@ import time
 import pytest
 from replay_helpers import require
 
-SUBNET = "10.253.{}.{}"
+from flappy_dist.lab import Hosts
+from flappy_dist.lab import missing as lab_missing
+
 HOSTS = ("server", "learner", "actor1", "actor2", "actor3")
 PORT = 8000  # inside the server's own namespace nothing else listens
 PROXY_PORT = 9000  # in actor 3's namespace
 CONFIG = "tests/tiny.yaml"
-
-
-def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
-
-
-def netns_available() -> bool:
-    if shutil.which("ip") is None or os.geteuid() != 0:
-        return False
-    probe = f"fdprobe{os.getpid()}"
-    if ip("netns", "add", probe, check=False).returncode != 0:
-        return False
-    ip("netns", "del", probe, check=False)
-    return True
 
 
 pytestmark = pytest.mark.slow
@@ -45,72 +32,20 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(autouse=True)
 def namespaces():
-    require(netns_available(), "root and `ip netns` (network namespaces, iproute2)")
-
-
-class Lab:
-    """Namespaces ``<tag>-<host>`` with eth0 at 10.253.<n>.<i>, and ``<tag>-sw`` with br0."""
-
-    def __init__(self, tag: str, hosts, net: int):
-        self.tag, self.net = tag, net
-        self.switch = f"{tag}-sw"
-        self.namespaces = [self.switch]
-        self.address, self.port_of = {}, {}
-        ip("netns", "add", self.switch)
-        ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
-        ip("-n", self.switch, "link", "set", "br0", "up")
-        for i, host in enumerate(hosts, start=1):
-            ns = self.ns(host)
-            ip("netns", "add", ns)
-            self.namespaces.append(ns)
-            port = f"p{i}"  # the switch's side of host i's link
-            ip(
-                "-n",
-                self.switch,
-                "link",
-                "add",
-                port,
-                "type",
-                "veth",
-                "peer",
-                "name",
-                "eth0",
-                "netns",
-                ns,
-            )
-            ip("-n", self.switch, "link", "set", port, "master", "br0", "up")
-            self.address[host] = SUBNET.format(net, i)
-            self.port_of[host] = port
-            ip("-n", ns, "addr", "add", f"{self.address[host]}/24", "dev", "eth0")
-            ip("-n", ns, "link", "set", "eth0", "up")
-            ip("-n", ns, "link", "set", "lo", "up")
-
-    def ns(self, host: str) -> str:
-        return f"{self.tag}-{host}"
-
-    def run(self, host: str, args: list[str], log) -> subprocess.Popen:
-        return subprocess.Popen(
-            ["ip", "netns", "exec", self.ns(host), *args], stdout=log, stderr=subprocess.STDOUT
-        )
-
-    def link(self, host: str, state: str) -> None:
-        ip("-n", self.switch, "link", "set", self.port_of[host], state)
-
-    def close(self) -> None:
-        for ns in self.namespaces:
-            ip("netns", "del", ns, check=False)
+    why = lab_missing()
+    require(not why, why)
 
 
 @pytest.fixture
 def lab():
-    made = Lab(f"fd{os.getpid() % 100000}", HOSTS, net=os.getpid() % 200 + 20)
+    made = Hosts(f"fd{os.getpid() % 100000}", HOSTS, net=os.getpid() % 200 + 20)
     try:
         yield made
     finally:
         made.close()
 
 
-def stats(lab: Lab, host: str, server: str, secure: list[str]) -> dict:
+def stats(lab: Hosts, host: str, server: str, secure: list[str]) -> dict:
     """``flappy-dist stats --json`` run on ``host`` against ``server``."""
     shown = subprocess.run(
         [
@@ -162,28 +97,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
     def secure(role: str) -> list[str]:
         return ["--tls-ca", str(keys / "ca.pem"), "--token-file", str(keys / f"{role}.token")]
 
-    # a slow link: actor 1's, at 5 Mbit/s
-    subprocess.run(
-        [
-            "tc",
-            "-n",
-            lab.ns("actor1"),
-            "qdisc",
-            "add",
-            "dev",
-            "eth0",
-            "root",
-            "tbf",
-            "rate",
-            "5mbit",
-            "burst",
-            "32kbit",
-            "latency",
-            "400ms",
-        ],
-        check=True,
-        timeout=30,
-    )
+    lab.slow("actor1", "5mbit")  # a slow link: actor 1's, both ways
     try:
         start(
             "server",
@@ -315,7 +229,7 @@ def test_actors_on_three_hosts_ride_out_a_slow_link_a_delayed_one_and_a_cut(lab,
 def test_insecure_lets_a_server_listen_on_a_network_address():
     """--insecure: a server on its host's network address, tokens off, reached from another
     host (the refusal without it: test_security.py)."""
-    lab = Lab(f"fi{os.getpid() % 100000}", ("server", "client"), net=os.getpid() % 200 + 20)
+    lab = Hosts(f"fi{os.getpid() % 100000}", ("server", "client"), net=os.getpid() % 200 + 20)
     server = None
     try:
         host = lab.address["server"]

@@ -124,13 +124,14 @@ def add_ablate_parser(roles, name: str):
 
 
 def run_chaos_command(args) -> int:
-    from flappy_dist import chaos
+    from flappy_dist import chaos, lab
 
     load_config(args)
     run_dir = pathlib.Path(args.run_dir or time_stamped_run_dir() + "-chaos")
     if run_dir.exists() and any(run_dir.iterdir()):
         raise CommandError(f"{run_dir} is not empty: give a fresh --run-dir", 2)
-    kinds = tuple(args.kinds.split(","))
+    default = chaos.KINDS if args.hosts == "netns" else chaos.LOCAL_KINDS
+    kinds = tuple(args.kinds.split(",")) if args.kinds else default
     unknown = set(kinds) - set(chaos.KINDS)
     if unknown:
         raise CommandError(
@@ -149,7 +150,10 @@ def run_chaos_command(args) -> int:
             kinds,
             60 * args.finish_minutes,
             args.minutes,
+            hosts=args.hosts,
         )
+    except lab.LabError as error:
+        raise CommandError(f"chaos --hosts {args.hosts}: {error}", 2) from None
     except KeyboardInterrupt:  # on stdout, with where the stopped run's files are
         print(f"flappy-dist chaos: interrupted; the run stopped, its files: {run_dir}")
         return 130
@@ -164,14 +168,19 @@ def run_chaos_command(args) -> int:
 def add_chaos_parser(roles, name: str):
     chaos = roles.add_parser(
         name,
-        help="a training run hit by seeded faults (kill -9 of each process, a stalled server); "
+        help="a training run hit by seeded faults (kill -9 of each process, a stalled server, a "
+        "full disk, a torn checkpoint; with --hosts netns cut, slow and partitioned links); "
         "checks what survived",
         description="Start `flappy-dist run`, then at random moments (seeded: --seed replays a "
-        "failure) kill -9 the server, the learner or an actor, or stall the server; after each "
-        "fault check that every item checkpointed before it is back unchanged, none twice, the "
-        "table's counters add up, the learner did not go back past its checkpoint, and how "
-        "long training took to resume. Then let the run finish its train steps. Samples every "
-        "process's memory each minute (with --faults 0: a soak). Exit 0 if all held.",
+        "failure) kill -9 the server, the learner or an actor, or stall the server, fill the "
+        "server's checkpoint disk, tear its newest checkpoint before a kill -9; with --hosts "
+        "netns (each process on a network namespace of its own) also cut a link, slow one to "
+        "1 Mbit/s or partition the server. After each fault check that every item "
+        "checkpointed before it is back unchanged, none twice, the table's counters add up, "
+        "every episode's chunks follow each other, the learner did not go back past its "
+        "checkpoint, and how long training took to resume. Then let the run finish its train "
+        "steps. Samples every process's memory each minute (with --faults 0: a soak). Exit 0 "
+        "if all held.",
     )
     add_config_arguments(chaos)
     chaos.add_argument("--actors", type=positive_int, default=2, help="actors (default 2)")
@@ -180,9 +189,18 @@ def add_chaos_parser(roles, name: str):
     )
     chaos.add_argument("--seed", type=int, default=0, help="seeds the faults' order and moments")
     chaos.add_argument(
+        "--hosts",
+        choices=("local", "netns"),
+        default="local",
+        help="local: every process on 127.0.0.1; netns: each on a network namespace of its own, "
+        "joined by one bridge (needs root and iproute2; all removed at the end, also on "
+        "failure or Ctrl-C) (default local)",
+    )
+    chaos.add_argument(
         "--kinds",
-        default="server,learner,actor,stall",
-        help="fault kinds, in turn in a seeded order (default server,learner,actor,stall)",
+        help="fault kinds, in turn in a seeded order, of server, learner, actor, stall, "
+        "disk-full (needs root: a small tmpfs), torn-checkpoint, and with --hosts netns link, "
+        "slow, partition (default: server,learner,actor,stall; with --hosts netns all nine)",
     )
     chaos.add_argument(
         "--min-gap-seconds", type=float, default=5.0, help="least time between faults (default 5)"
@@ -191,7 +209,10 @@ def add_chaos_parser(roles, name: str):
         "--max-gap-seconds", type=float, default=15.0, help="most time between faults (default 15)"
     )
     chaos.add_argument(
-        "--stall-seconds", type=float, default=15.0, help="how long a stall lasts (default 15)"
+        "--stall-seconds",
+        type=float,
+        default=15.0,
+        help="how long a stall, a cut or slow link, a partition or a full disk lasts (default 15)",
     )
     chaos.add_argument(
         "--finish-minutes",

@@ -1,5 +1,6 @@
 """The commands that train: actor, learner, and run (a server, actors and a learner here)."""
 
+import json
 import pathlib
 import threading
 
@@ -215,7 +216,25 @@ def run_local(args) -> int:
         seed=args.seed,
         final_candidates=args.final_candidates,
         final_eval_steps=args.final_eval_steps,
+        hosts=read_hosts(args.hosts_file) if args.hosts_file else None,
     )
+
+
+def read_hosts(path: str) -> dict:
+    """--hosts-file: {"server": {"netns": NAME, "address": IP}, "learner": ..., "actor-0": ...}."""
+    try:
+        hosts = json.loads(pathlib.Path(path).read_text())
+    except (OSError, ValueError) as error:
+        raise CommandError(f"--hosts-file {path}: cannot read it as JSON ({error})", 2) from None
+    if not isinstance(hosts, dict) or not all(
+        isinstance(h, dict) and set(h) <= {"netns", "address"} for h in hosts.values()
+    ):
+        raise CommandError(
+            f"--hosts-file {path}: give {{process name: {{netns: NAME, address: IP}}}}, e.g. "
+            '{"server": {"netns": "lab-server", "address": "10.253.1.1"}}',
+            2,
+        )
+    return hosts
 
 
 def add_run_parser(roles, name: str):
@@ -269,4 +288,12 @@ def add_run_parser(roles, name: str):
         "(20,000 such steps took ~6 s here), reported as pipes per crash (default 60000)",
     )
     add_final_selection_arguments(local)
+    local.add_argument(
+        "--hosts-file",
+        metavar="FILE",
+        help="JSON: a network namespace and address for each process by name (server, learner, "
+        "actor-0, ...): each runs in its namespace, the server listens on its address without "
+        "TLS or tokens (--insecure); what `chaos --hosts netns` writes (default: all on "
+        "127.0.0.1)",
+    )
     return local

@@ -327,7 +327,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_streams: _Optional[int] = ..., max_pending_insert_bytes: _Optional[int] = ..., pending_insert_bytes: _Optional[int] = ..., refused_streams: _Optional[int] = ..., refused_inserts: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., writer_grace_s: _Optional[float] = ..., episodes_awaiting_writer: _Optional[int] = ..., episodes_abandoned: _Optional[int] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
-    __slots__ = ("name", "envs", "env_steps", "param_version", "episodes", "host", "env_steps_per_second", "last_seen_seconds", "streams")
+    __slots__ = ("name", "envs", "env_steps", "param_version", "episodes", "host", "env_steps_per_second", "last_seen_seconds", "streams", "reconnects", "chunks_resent")
     NAME_FIELD_NUMBER: _ClassVar[int]
     ENVS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -337,6 +337,8 @@ class ActorStatus(_message.Message):
     ENV_STEPS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
     LAST_SEEN_SECONDS_FIELD_NUMBER: _ClassVar[int]
     STREAMS_FIELD_NUMBER: _ClassVar[int]
+    RECONNECTS_FIELD_NUMBER: _ClassVar[int]
+    CHUNKS_RESENT_FIELD_NUMBER: _ClassVar[int]
     name: str
     envs: int
     env_steps: int
@@ -346,7 +348,9 @@ class ActorStatus(_message.Message):
     env_steps_per_second: float
     last_seen_seconds: float
     streams: int
-    def __init__(self, name: _Optional[str] = ..., envs: _Optional[int] = ..., env_steps: _Optional[int] = ..., param_version: _Optional[int] = ..., episodes: _Optional[int] = ..., host: _Optional[str] = ..., env_steps_per_second: _Optional[float] = ..., last_seen_seconds: _Optional[float] = ..., streams: _Optional[int] = ...) -> None: ...
+    reconnects: int
+    chunks_resent: int
+    def __init__(self, name: _Optional[str] = ..., envs: _Optional[int] = ..., env_steps: _Optional[int] = ..., param_version: _Optional[int] = ..., episodes: _Optional[int] = ..., host: _Optional[str] = ..., env_steps_per_second: _Optional[float] = ..., last_seen_seconds: _Optional[float] = ..., streams: _Optional[int] = ..., reconnects: _Optional[int] = ..., chunks_resent: _Optional[int] = ...) -> None: ...
 
 class Episode(_message.Message):
     __slots__ = ("actor", "score", "steps", "cause", "param_version", "exploration")

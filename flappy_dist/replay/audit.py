@@ -6,7 +6,9 @@ of rows and its fields). Between an earlier checkpoint and a later one of the sa
 - every item of the earlier one is in the later one with the same digest, but for the oldest
   ones that FIFO deleted meanwhile (no more than the table counts as deleted);
 - no item is there twice;
-- each table's counters add up: inserts - deletes = size.
+- each table's counters add up: inserts - deletes = size;
+- each episode's chunks follow each other step by step, no gap, no overlap (a resent chunk
+  stored twice, or one lost, would give a window that joins steps that are no neighbours).
 
 Deletions are taken to be FIFO's: a table with ``max_times_sampled`` deletes sampled items out
 of order, and its missing items would count as lost.
@@ -26,6 +28,7 @@ class TableItems:
     items: list[tuple[int, int, bytes]]  # oldest first
     inserts: int
     deletes: int
+    broken_episodes: int = 0  # episodes whose chunks leave a gap or overlap
 
 
 @dataclasses.dataclass
@@ -39,10 +42,17 @@ class Finding:
     changed: int  # items whose content differs
     duplicated: int  # extra copies of an item in the later checkpoint
     counters_off: int  # |inserts - deletes - size| of the later checkpoint
+    broken_episodes: int  # of the later checkpoint: chunks with a gap or an overlap
 
     @property
     def ok(self) -> bool:
-        return not (self.lost or self.changed or self.duplicated or self.counters_off)
+        return not (
+            self.lost
+            or self.changed
+            or self.duplicated
+            or self.counters_off
+            or self.broken_episodes
+        )
 
 
 def read_items(path, tables: list[TableConfig]) -> dict[str, TableItems]:
@@ -54,9 +64,18 @@ def read_items(path, tables: list[TableConfig]) -> dict[str, TableItems]:
         table = Table(configs[snap["name"]])
         table.restore(snap)
         found[snap["name"]] = TableItems(
-            snap["name"], readback.digests(table), snap["inserts"], snap["deletes"]
+            snap["name"],
+            readback.digests(table),
+            snap["inserts"],
+            snap["deletes"],
+            sum(not contiguous(e["chunks"]) for e in snap["episodes"]),
         )
     return found
+
+
+def contiguous(chunks) -> bool:
+    """Whether an episode's chunks (first step, steps, ...) follow each other step by step."""
+    return all(a[0] + a[1] == b[0] for a, b in zip(chunks[:-1], chunks[1:], strict=True))
 
 
 def compare(before: TableItems, after: TableItems) -> Finding:
@@ -80,4 +99,5 @@ def compare(before: TableItems, after: TableItems) -> Finding:
         changed=changed,
         duplicated=sum(n - 1 for n in later.values()),
         counters_off=abs(after.inserts - after.deletes - len(after.items)),
+        broken_episodes=after.broken_episodes,
     )

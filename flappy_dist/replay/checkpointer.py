@@ -53,7 +53,7 @@ class Checkpointer:
 
     def write(self):
         """Write a checkpoint; keep the newest KEEP_CHECKPOINTS. Returns its path; an OSError
-        (counted, logged by the caller) leaves no file behind."""
+        (counted and logged) leaves no file behind."""
         with self._lock:
             snapshots, params = self.snapshot()
             try:
@@ -61,6 +61,10 @@ class Checkpointer:
             except OSError as error:
                 self.failed += 1
                 self.last_error = f"{error.strerror or error} ({self.directory})"
+                self.log(
+                    f"checkpoint failed: {self.last_error}; nothing left behind, the server "
+                    f"serves on and tries again at the next one (failures: {self.failed})"
+                )
                 raise
             self.written += 1
             self.last_error = ""
@@ -75,10 +79,7 @@ class Checkpointer:
             try:
                 self.log(f"checkpoint written to {self.write()}")
             except OSError:
-                self.log(
-                    f"checkpoint failed: {self.last_error}; the server serves on and tries "
-                    f"again in {seconds:g} s (failures so far: {self.failed})"
-                )
+                pass  # logged and counted; the next period tries again
 
     def info(self) -> replay_pb2.CheckpointInfo:
         try:

@@ -20,6 +20,8 @@ class _Actor:
     episodes: int = 0
     rate: float = 0.0
     streams: int = 0
+    reconnects: int = 0
+    chunks_resent: int = 0
     last_seen: float = 0.0
     mark: tuple[float, int] | None = None  # (time, env_steps) where the rate window began
 
@@ -56,6 +58,7 @@ class Fleet:
             actor.host = peer_host(peer)
             actor.envs, actor.param_version = status.envs, status.param_version
             actor.episodes, actor.env_steps = status.episodes, status.env_steps
+            actor.reconnects, actor.chunks_resent = status.reconnects, status.chunks_resent
             actor.last_seen = now
             if actor.mark is None or status.env_steps < actor.mark[1]:  # new, or restarted
                 actor.mark, actor.rate = (now, status.env_steps), 0.0
@@ -105,6 +108,8 @@ class Fleet:
                     "env_steps_per_second": a.rate,
                     "last_seen_seconds": now - a.last_seen,
                     "streams": a.streams,
+                    "reconnects": a.reconnects,
+                    "chunks_resent": a.chunks_resent,
                 }
                 for a in sorted(self._actors.values(), key=lambda a: a.name)
             ]

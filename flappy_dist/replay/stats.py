@@ -51,14 +51,15 @@ def format_fleet(actors: list[dict]) -> list[str]:
         f"{sum(a['envs'] for a in actors):,} envs, "
         f"{sum(a['env_steps_per_second'] for a in actors):,.0f} env steps/s in all",
         f"  {'name':<28} {'host':<16} {'envs':>5} {'env steps':>12} {'steps/s':>9} "
-        f"{'weights':>8} {'seen':>8} {'streams':>7}",
+        f"{'weights':>8} {'seen':>8} {'streams':>7} {'reconnects':>10} {'resent':>7}",
     ]
     for a in actors:
         seen = a["last_seen_seconds"]
         lines.append(
             f"  {a['name'][:28]:<28} {a['host'][:16]:<16} {a['envs']:>5} {a['env_steps']:>12,} "
             f"{a['env_steps_per_second']:>9,.0f} {'v' + str(a['param_version']):>8} "
-            f"{seen:>6.1f} s {a['streams']:>7}" + ("  SILENT" if seen > SILENT_S else "")
+            f"{seen:>6.1f} s {a['streams']:>7} {a['reconnects']:>10,} {a['chunks_resent']:>7,}"
+            + ("  SILENT" if seen > SILENT_S else "")
         )
     return lines
 
