@@ -19,10 +19,11 @@ CHECKPOINT ?= flappy_dist/assets/cpu-60min.pt
 EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 FAULTS     ?= 40
+NET_FAULTS ?= 100
 SEED       ?= 0
 
 .PHONY: help install test test-core test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
-        run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos soak \
+        run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos chaos-net soak \
         k8s-configs k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -121,6 +122,11 @@ analyze: install       ## the paper's figures of CHECKPOINT (embeddings, attenti
 chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training run: what survived each (docs/reliability.md)
 	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=60000 --faults $(FAULTS) \
 	  --seed $(SEED) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+
+chaos-net: install     ## NET_FAULTS (100) seeded faults of nine kinds (SEED), each process on a network namespace of its own (root): cut, slow and partitioned links, a full disk, a torn checkpoint, kills, stalls (docs/reliability.md)
+	$(FD) chaos --hosts netns --config tests/tiny.yaml --set learner.train_steps=250000 \
+	  --faults $(NET_FAULTS) --seed $(SEED) --min-gap-seconds 3 --max-gap-seconds 9 \
+	  --stall-seconds 20 $(if $(RUN_DIR),--run-dir $(RUN_DIR)) $(if $(JSON),--json $(JSON))
 
 soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG, a 50k table): memory slopes, errors
 	$(FD) chaos --config $(CONFIG) --set replay.tables.0.max_size=50000 --actors 4 --faults 0 \

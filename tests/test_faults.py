@@ -14,8 +14,9 @@ import time
 import grpc
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, free_port, running, step_obs, wait_until
+from replay_helpers import ServerProcess, free_port, require, running, step_obs, wait_until
 
+from flappy_dist import lab
 from flappy_dist.config import replay_config
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay import audit
@@ -242,6 +243,42 @@ def test_a_run_survives_kill_9_of_each_process_and_a_stalled_server(tmp_path):
     # tiny.yaml checkpoints every 50 updates: a killed learner loses fewer (fewer than 100 if
     # it died while writing one)
     assert 0 <= result["faults"]["learner"]["updates_lost_max"] < 100
+
+
+@pytest.mark.slow
+def test_a_run_on_four_hosts_survives_bad_links_a_full_disk_and_a_torn_checkpoint(
+    tmp_path,
+):
+    """`make chaos-net`'s short version: two faults of each of the new kinds, each process on
+    a network namespace of its own (removed at the end: none of this run's is left)."""
+    why = lab.missing()
+    require(not why, why)
+    report = tmp_path / "chaos.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "chaos", "--hosts", "netns"]
+        + ["--config", "tests/tiny.yaml", "--set", "learner.train_steps=12000"]
+        + ["--kinds", "link,slow,partition,disk-full,torn-checkpoint", "--faults", "10"]
+        + ["--seed", "3", "--min-gap-seconds", "1", "--max-gap-seconds", "2"]
+        + ["--stall-seconds", "4", "--run-dir", str(tmp_path / "run"), "--json", str(report)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    result = json.loads(report.read_text())
+    assert sorted(result["faults"]) == ["disk-full", "link", "partition", "slow", "torn-checkpoint"]
+    for kind, row in result["faults"].items():
+        assert row["injected"] == row["survived"] == 2, (kind, row)
+        assert row["items_checked"] > 0 and row["items_lost"] == row["items_duplicated"] == 0
+        assert row["rule_broken"] == row["broken_episodes"] == 0
+    assert result["run"]["finished"] and result["run"]["errors"] == 0
+    server_log = (tmp_path / "run/logs/server.log").read_text()
+    assert server_log.count("skipping checkpoint") >= 2  # the torn ones, said so
+    assert "checkpoint failed: No space left on device" in server_log
+    hosts = json.loads((tmp_path / "run/hosts.json").read_text())
+    namespaces = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not any(h["netns"] in namespaces for h in hosts.values())
+    assert str(tmp_path) not in pathlib.Path("/proc/mounts").read_text()
 
 
 def descendants(pid: int) -> set[int]:

@@ -201,6 +201,27 @@ def test_a_resent_chunk_is_stored_once_and_creates_only_its_missing_items():
     check_batch(readback.sample(table, 200, timeout=1), {1: 8})
 
 
+def test_an_insert_resent_while_the_first_still_waits_creates_its_items_once():
+    """A writer whose link broke reconnects and resends a chunk while the server still holds
+    the first stream's insert of it, waiting for the rate limiter (the old stream lingers
+    until keepalive gives up on it): whichever creates the items first, they exist once."""
+    for first_wins in (False, True):
+        table = make_table()
+        insert_episode(table, 1, 5, chunk=3, end=False)  # steps 0..5, items 0..4
+        chunk = (1, 6, 3, columns(steps_of(1, 6, 3, 20)), [5, 6, 7])
+        lingering = table.begin_insert(*chunk)  # its items await the limiter
+        resent = table.begin_insert(*chunk)
+        before = table.stats()["inserts"]
+        for pending in (lingering, resent) if first_wins else (resent, lingering):
+            assert table.advance(pending)
+            table.finish(pending)
+        stats = table.stats()
+        assert stats["inserts"] - before == 3 and table.size == 8
+        assert (stats["duplicate_chunks"], stats["duplicate_items"]) == (1, 3)
+        keys = [(e, t) for e, t, _ in readback.digests(table)]
+        assert keys == [(1, t) for t in range(8)]
+
+
 def test_a_chunk_past_a_gap_or_of_an_abandoned_episode_is_lost():
     """What a writer meets after the server restarted from an older checkpoint, or stayed
     away past the server's grace: EpisodeLost, the table untouched but for the count."""
