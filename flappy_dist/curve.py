@@ -14,6 +14,7 @@ the learner's last checkpoint too, with every other process stopped.
 
 import csv
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -44,9 +45,9 @@ COLUMNS = (
 )
 
 
-def merit(row: dict) -> float:
+def merit(row: dict) -> tuple[float, int]:
     """What best.pt is chosen by in the run (selection.merit of the row)."""
-    return selection.merit(row["pipes_per_crash"], row["pipes"])
+    return selection.merit(row["pipes_per_crash"], row["train_step"])
 
 
 class Curve:
@@ -58,10 +59,10 @@ class Curve:
         self.path = run_dir / "curve.csv"
         self.start = time.monotonic()
         self.next_at = self.start + every_s
-        self.best = float("-inf")
+        self.best = (-math.inf, -1)
         self.env_steps = 0  # the table's inserts at the last poll
         self.evaluated: set[str] = set()  # checkpoint names
-        self.merits: dict[str, float] = {}  # of the checkpoints evaluated, by name
+        self.merits: dict[str, tuple] = {}  # of the checkpoints evaluated, by name
         self._running = None  # (process, row so far, checkpoint, its output file)
         if self.path.exists():  # a resumed run: go on with its curve, its clock and its best
             with open(self.path, newline="") as f:

@@ -18,6 +18,7 @@ its command too.
 
 import csv
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -51,12 +52,14 @@ COLUMNS = (
 )
 
 
-def merit(pipes_per_crash, pipes) -> float:
-    """What a checkpoint is ranked by: pipes per crash; with no crash, more than any bird that
-    crashed (ranked among themselves by their pipes)."""
-    if pipes_per_crash in ("", None):
-        return 1e12 + float(pipes)
-    return float(pipes_per_crash)
+def merit(pipes_per_crash, train_step) -> tuple[float, int]:
+    """What a checkpoint is ranked by: pipes per crash; with no crash, above any bird that
+    crashed. Ties go to the later checkpoint: "no crash" on a fixed budget is a lower bound
+    alike for all that reach it (a run of 60 minutes had 12 such in-run evaluations; the first
+    of them, at 64,000 updates, then made 778 pipes per crash in the final selection, later ones
+    6,623 and 9,935: docs/results.md)."""
+    ratio = math.inf if pipes_per_crash in ("", None) else float(pipes_per_crash)
+    return ratio, int(train_step)
 
 
 def eval_command(checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1, out=None):
@@ -115,7 +118,7 @@ def candidates(rows: list[dict], last: str, k: int) -> list[str]:
     """The checkpoints to play again: the k - 1 best of the in-run evaluations ``rows``
     (curve.csv's) other than ``last``, best first, then ``last``."""
     others = [r for r in rows if r["checkpoint"] != last]
-    others.sort(key=lambda r: merit(r["pipes_per_crash"], r["pipes"]), reverse=True)
+    others.sort(key=lambda r: merit(r["pipes_per_crash"], r["train_step"]), reverse=True)
     return [r["checkpoint"] for r in others[: max(k - 1, 0)]] + [last]
 
 
@@ -168,7 +171,7 @@ def choose(
         }
         rows.append(row)
         log(f"final selection: {format_row(row)} ({time.monotonic() - started:.0f} s)")
-    winner = max(rows, key=lambda r: merit(r["pipes_per_crash"], r["pipes"]))
+    winner = max(rows, key=lambda r: merit(r["pipes_per_crash"], r["train_step"]))
     winner["chosen"] = 1
     shutil.copyfile(files[winner["checkpoint"]], run_dir / "best.pt.tmp")
     os.replace(run_dir / "best.pt.tmp", run_dir / "best.pt")

@@ -87,6 +87,14 @@ def test_the_candidates_are_the_best_others_and_always_the_last():
     ]
     assert selection.candidates(rows, last, 1) == [last]
     assert selection.candidates(rows[:1], last, 3) == ["learner-000000100.pt", last]
+    # birds with no crash in the in-run budget: the later ones first, whatever their pipes
+    for row in rows[:3]:
+        row.update(pipes_per_crash="", pipes=1500 - row["train_step"])
+    assert selection.candidates(rows, last, 3) == [
+        "learner-000000300.pt",
+        "learner-000000200.pt",
+        last,
+    ]
 
 
 def test_the_run_keeps_copies_of_its_best_evaluated_checkpoints_only(tmp_path):
