@@ -126,8 +126,8 @@ chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training r
 chaos-net: install     ## NET_FAULTS (100) seeded faults of nine kinds (SEED), each process on a network namespace of its own (root): cut, slow and partitioned links, a full disk, a torn checkpoint, kills, stalls (docs/reliability.md)
 	$(FD) chaos --hosts netns --config tests/tiny.yaml \
 	  --set learner.train_minutes=60 --set learner.train_steps=null \
-	  --faults $(NET_FAULTS) --seed $(SEED) --min-gap-seconds 2 --max-gap-seconds 6 \
-	  --stall-seconds 20 $(if $(RUN_DIR),--run-dir $(RUN_DIR)) $(if $(JSON),--json $(JSON))
+	  --faults $(NET_FAULTS) --seed $(SEED) --min-gap-seconds 1 --max-gap-seconds 4 \
+	  --stall-seconds 16 $(if $(RUN_DIR),--run-dir $(RUN_DIR)) $(if $(JSON),--json $(JSON))
 
 soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG, a 50k table): memory slopes, errors
 	$(FD) chaos --config $(CONFIG) --set replay.tables.0.max_size=50000 --actors 4 --faults 0 \

@@ -1,6 +1,7 @@
 """Runs made to compare or to break: ablate (variants x seeds) and chaos (seeded faults)."""
 
 import pathlib
+import signal
 import sys
 
 from flappy_dist.cli.options import (
@@ -137,6 +138,10 @@ def run_chaos_command(args) -> int:
         raise CommandError(
             f"unknown fault kinds {sorted(unknown)}; known: {','.join(chaos.KINDS)}", 2
         )
+    # SIGTERM (and SIGINT, which a shell's background job ignores) end it as Ctrl-C does:
+    # the run stopped, the namespaces and the small disk removed
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.default_int_handler)
     try:
         report = chaos.run_chaos(
             args.config,
