@@ -483,8 +483,12 @@ def run_chaos(
         interrupted = True
         raise
     finally:
-        if minutes is not None:  # the run stops itself then, and takes a while to stop
-            finish_timeout_s = max(finish_timeout_s, 60 * minutes + 300)
+        # A budget of minutes (--minutes, or the config's learner.train_minutes) is of the
+        # learner's training time, which the faults hold back: the run needs up to all of it
+        # after the last fault (a 60-minute learner was stopped at 93 % after 30 minutes)
+        budget = minutes or chaos.config.learner.train_minutes
+        if budget:
+            finish_timeout_s = max(finish_timeout_s, 60 * budget + 300)
         try:
             code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
         finally:
