@@ -223,8 +223,7 @@ class Table:
         """Create as many of the pending items as the rate limiter admits now, without waiting;
         True once all of them are created."""
         with self._cond:
-            # items that a resend of this insert, on the stream of a writer that reconnected
-            # while this one lingered, created meanwhile: not created twice
+            # items that a resend of this insert (a reconnected writer's) made meanwhile: once
             while not pending.done and pending.items[pending.created] < pending.episode.next_item:
                 pending.created += 1
                 self.duplicate_items += 1

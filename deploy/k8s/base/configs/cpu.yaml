@@ -1,7 +1,7 @@
 # A small motion transformer and a recipe that learns on 2 CPU cores (docs/results.md, chosen by
-# measurement on 2026-12-17 and -18): 62k parameters over T = 4 frames, batch 128, an
-# exploration ladder, 8-step returns, learning rate 1e-3 and 2 samples per insert; a budget of
-# 60 minutes. `run --train-steps 40000` from scratch: 1,293 pipes on 20 unseen episodes with
+# measurement on 2026-12-17 to -20): 62k parameters over T = 4 frames, batch 128, an
+# exploration ladder, 8-step returns, learning rate 1e-3, 2 samples per insert and prioritized
+# replay; a budget of 60 minutes. `run --train-steps 40000` from scratch: 1,293 pipes on 20 unseen episodes with
 # 8-step returns, 59.6 and 48.4 (two seeds) with 4-step returns.
 model:
   frames: 4               # T = 4 (8: 33 updates/s and 2.7 pipes per crash at 7 minutes; 4: 51, 19.2)
@@ -38,6 +38,11 @@ learner:
                          # 40,000 updates 1,293 pipes on 20 unseen episodes, 4-step 59.6; at
                          # T = 8 and 7 minutes, 1-step 1.1 pipes per crash, 5-step 2.7)
   double: false
+  # prioritized replay (priorities |TD error| + epsilon, drawn with p^0.6, importance weights
+  # annealed 0.4 -> 1.0 over the budget): at 40,000 updates 834 / 705 / 1,527 pipes per crash
+  # at seeds 0 / 1 / 2 where uniform gave 161 / 1,372 / 784; at 60 minutes (seed 0) 6,909
+  # against the uniform shipped model's 3,635 on the same 20 episodes (docs/results.md)
+  prioritized: {priority_exponent: 0.6, importance_exponent: [0.4, 1.0], epsilon: 0.001}
   tau: 0.005
   publish_every_updates: 100
   checkpoint_every_updates: 4000
