@@ -47,6 +47,11 @@ def missing() -> str:
     return ""
 
 
+def netns_prefix(netns: str) -> list[str]:
+    """The argv prefix that runs a program in network namespace ``netns``."""
+    return ["ip", "netns", "exec", netns]
+
+
 class Hosts:
     """Namespaces ``<tag>-<host>`` with eth0 at 10.253.<net>.<i>, and ``<tag>-sw`` with br0."""
 
@@ -56,7 +61,6 @@ class Hosts:
         self.namespaces: list[str] = []
         self.address: dict[str, str] = {}
         self.port_of: dict[str, str] = {}  # host -> the switch's side of its link
-        self.slowed: set[str] = set()
         self._root_link = None
         try:
             self._add_namespace(self.switch)
@@ -95,7 +99,7 @@ class Hosts:
 
     def prefix(self, host: str) -> list[str]:
         """The argv prefix that runs a program on ``host``."""
-        return ["ip", "netns", "exec", self.ns(host)]
+        return netns_prefix(self.ns(host))
 
     def run(self, host: str, args: list[str], log) -> subprocess.Popen:
         return subprocess.Popen(self.prefix(host) + args, stdout=log, stderr=subprocess.STDOUT)
@@ -114,7 +118,6 @@ class Hosts:
             else:
                 tbf = ["tbf", "rate", rate, "burst", "32kbit", "latency", "400ms"]
                 _run("tc", *where, "qdisc", "replace", "dev", dev, "root", *tbf)
-        (self.slowed.add if rate else self.slowed.discard)(host)
 
     def close(self) -> None:
         if self._root_link is not None:

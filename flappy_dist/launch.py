@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 
-from flappy_dist import children, published, selection
+from flappy_dist import children, lab, published, selection
 from flappy_dist.children import free_port, set_on_signals
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
@@ -60,7 +60,7 @@ class Child:
     def __init__(self, name: str, args: list[str], log_dir, resumed: bool = False, hosts=None):
         self.name = name
         netns = (hosts or {}).get(name, {}).get("netns")
-        self.prefix = ["ip", "netns", "exec", netns] if netns else []
+        self.prefix = lab.netns_prefix(netns) if netns else []
         self.args, self.again = args, args  # the arguments to start it, and again
         self.log_path = log_dir / f"{name}.log"
         self.restarts = 0

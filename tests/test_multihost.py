@@ -48,22 +48,8 @@ def lab():
 def stats(lab: Hosts, host: str, server: str, secure: list[str]) -> dict:
     """``flappy-dist stats --json`` run on ``host`` against ``server``."""
     shown = subprocess.run(
-        [
-            "ip",
-            "netns",
-            "exec",
-            lab.ns(host),
-            sys.executable,
-            "-m",
-            "flappy_dist",
-            "stats",
-            "--server",
-            server,
-            "--json",
-            "--timeout",
-            "5",
-            *secure,
-        ],
+        [*lab.prefix(host), sys.executable, "-m", "flappy_dist", "stats", "--server", server]
+        + ["--json", "--timeout", "5", *secure],
         capture_output=True,
         text=True,
         timeout=60,
@@ -234,7 +220,7 @@ def test_insecure_lets_a_server_listen_on_a_network_address():
     try:
         host = lab.address["server"]
         server = subprocess.Popen(
-            ["ip", "netns", "exec", lab.ns("server"), sys.executable, "-m", "flappy_dist"]
+            [*lab.prefix("server"), sys.executable, "-m", "flappy_dist"]
             + ["server", "--config", CONFIG, "--host", host, "--port", str(PORT), "--insecure"],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -242,7 +228,7 @@ def test_insecure_lets_a_server_listen_on_a_network_address():
         )
         assert f"listening on {host}:{PORT}" in server.stdout.readline()
         probe = subprocess.run(
-            ["ip", "netns", "exec", lab.ns("client"), sys.executable, "-m", "flappy_dist"]
+            [*lab.prefix("client"), sys.executable, "-m", "flappy_dist"]
             + ["health", "--server", f"{host}:{PORT}", "--timeout", "10"],
             capture_output=True,
             text=True,
