@@ -101,7 +101,8 @@ def test_past_max_streams_a_stream_is_refused_and_names_the_limit(tmp_path):
                 await asyncio.sleep(0.05)
             extra = replay_pb2_grpc.ReplayStub(channel).InsertStream()
             with pytest.raises(grpc.aio.AioRpcError) as refused:
-                await extra.write(chunk(99))  # raises when the refusal comes back before it
+                # The server refuses on opening, before any message: a write here would race
+                # the refusal and fail on the client's side (INTERNAL, "Failed execute_batch").
                 await extra.read()
             return refused.value, (await info_of(server.address))[0]
         finally:
