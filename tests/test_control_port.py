@@ -121,7 +121,7 @@ def test_a_restarted_server_with_another_control_port_is_found_again(tmp_path):
 
 
 def test_a_control_port_that_does_not_answer_leaves_the_calls_on_the_replay_port(server):
-    server._control.run(server._control.grpc_server.stop(0))  # as a firewall would
+    server._control.grpc_server.stop(0).wait(5)  # as a firewall would
     with ReplayClient(server.address, timeout=5.0) as client:
         assert client.server_info().control_port == server.control_port
         assert client.control_address is None

@@ -38,25 +38,27 @@ class Ring:
     def capacity(self) -> int:
         return len(self.alive)
 
-    def append(self, episode, t: int, priority: float) -> int:
-        """A slot for item t of ``episode`` (its fields to fill); returns its position."""
-        if self.slots == self.capacity:
+    def append(self, episode, steps: np.ndarray, priorities) -> np.ndarray:
+        """Slots for items ``steps`` (rising) of ``episode`` (their fields to fill), with
+        ``priorities`` (one each, or one for all); returns their positions."""
+        count = len(steps)
+        if self.slots + count > self.capacity:
             self.compact()
-        position = (self.head + self.slots) % self.capacity
+        positions = (self.head + self.slots + np.arange(count)) % self.capacity
         if self._zero_fields:
             for column in self.fields.values():
-                column[position] = 0
-        self.episode[position] = episode
-        self.step[position] = t
-        self.key[position] = self.next_key
-        self.next_key += 1
-        self.priorities.set_one(position, priority)
+                column[positions] = 0
+        self.episode[positions] = episode
+        self.step[positions] = steps
+        self.key[positions] = np.arange(self.next_key, self.next_key + count)
+        self.next_key += count
+        self.priorities.set(positions, np.broadcast_to(priorities, count))
         if self.count_samples:
-            self.times_sampled[position] = 0
-        self.alive[position] = True
-        self.slots += 1
-        self.size += 1
-        return position
+            self.times_sampled[positions] = 0
+        self.alive[positions] = True
+        self.slots += count
+        self.size += count
+        return positions
 
     def remove(self, position: int) -> tuple[object, int]:
         """Empty a live slot; returns the (episode, t) it held."""

@@ -71,18 +71,6 @@ class Priorities:
             self.max_seen = max(self.max_seen, float(priorities.max()))
         self._changed(slots, True)
 
-    def set_one(self, slot: int, priority: float) -> None:
-        """``set`` for one slot, in plain Python: an insert's, once per item (``set``'s array
-        conversions took a third of an insert's time on the server)."""
-        self.values[slot] = priority
-        if priority > self.max_seen:
-            self.max_seen = priority
-        if self.heaps:
-            self.ticks[slot] = self._tick
-            self._tick += 1
-        if self.sum is not None or self.heaps:
-            self._changed(np.array([slot]), True)
-
     def clear(self, slots) -> None:
         """Empty ``slots``: their items were deleted."""
         slots = np.asarray(slots, dtype=np.int64).reshape(-1)

@@ -11,15 +11,15 @@ a token whose role allows it (``AuthInfo`` counts the refusals); the server read
 when it changes and on SIGHUP.
 
 The control plane (ServerInfo, Checkpoint, GetParams, SetParams and health: CONTROL_METHODS)
-is also served on a port of its own (``control_port``, announced in ServerInfo), by a second
-gRPC server on a second event loop in a second thread: a loop serves its calls in the order
-their events came, so on the replay port a ServerInfo waits behind a chunk of every busy insert
-stream (a second at 1,024 of them), while the control loop has nothing else to do. Clients move
-their control calls there by themselves (``ReplayClient``). Tables, parameters and the fleet's
-records take locks of their own, so either loop may read them. The control port's health
-answers for the replay loop too: NOT_SERVING once that loop has not run for REPLAY_STALL_S (a
-hung server), whereas a flood of inserts delays only the replay port's own health answers; so
-probes ask the control port.
+is also served on a port of its own (``control_port``, announced in ServerInfo), by a second,
+synchronous gRPC server (replay/control.py) with threads of its own: a loop serves its calls in
+the order their events came, so on the replay port a ServerInfo waits behind a chunk of every
+busy insert stream (a second at 1,024 of them), while the control port's threads have nothing
+else to do. Clients move their control calls there by themselves (``ReplayClient``). Tables,
+parameters and the fleet's records take locks of their own, so any thread may read them. The
+control port's health answers for the replay loop too: NOT_SERVING once that loop has not run
+for REPLAY_STALL_S (a hung server), whereas a flood of inserts delays only the replay port's
+own health answers; so probes ask the control port.
 """
 
 import asyncio
@@ -37,6 +37,7 @@ from grpc_health.v1.health import aio as health_aio
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.auth import AuthError, Roles
 from flappy_dist.replay.checkpointer import Checkpointer
+from flappy_dist.replay.control import ControlEndpoint
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import CONTROL_METHODS, MAX_MESSAGE_BYTES, SERVICE
 from flappy_dist.replay.service import AuthInterceptor, ReplayService, method_handlers
@@ -45,7 +46,7 @@ from flappy_dist.replay.table import Table
 
 AUTH_POLL_S = 1.0  # how often the server looks whether --auth-file changed
 LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop
-BEAT_S = 1.0  # how often the replay loop marks that it runs, and the control loop looks
+BEAT_S = 1.0  # how often the replay loop marks that it runs, and the control port looks
 REPLAY_STALL_S = 10.0  # the replay loop silent this long: the control port's health says so
 # Keepalive: the server pings quiet connections and drops a peer that stopped answering (a
 # cut link frees its streams); clients may ping every 5 s.
@@ -101,8 +102,8 @@ class PortTaken(OSError):
 
 
 class _Endpoint:
-    """One gRPC server with a health service, on an event loop of its own in a thread of its
-    own: the replay port and the control port each have one."""
+    """The replay port's gRPC server with a health service, on an event loop of its own in a
+    thread of its own."""
 
     def __init__(self, name: str):
         self.name = name
@@ -153,9 +154,9 @@ class _Endpoint:
 
 
 class ReplayServer:
-    """The gRPC server with its tables, health service and graceful stop, and its control
-    port. Each runs on an event loop of its own in a thread of its own; the methods here are
-    called from any other thread."""
+    """The gRPC server with its tables, health service and graceful stop (on an event loop of
+    its own in a thread of its own), and its control port; the methods here are called from
+    any other thread."""
 
     def __init__(
         self,
@@ -185,7 +186,6 @@ class ReplayServer:
         self._auth_watch: asyncio.Future | None = None
         self._expiry: asyncio.Future | None = None  # both set by start()
         self._beating: asyncio.Future | None = None  # on the replay loop, with a control port
-        self._watch: asyncio.Future | None = None  # on the control loop: its health
         self._replay_beat = time.monotonic()  # when the replay loop last ran its beat
         self._stopping = threading.Event()
         self.checkpoints = None
@@ -205,8 +205,7 @@ class ReplayServer:
         self.interceptor = AuthInterceptor(roles, auth, self.log) if roles is not None else None
         interceptors = [self.interceptor] if roles is not None else []
         self._replay = _Endpoint("replay")
-        self._control: _Endpoint | None = None
-        self._endpoints = [self._replay]
+        self._control: ControlEndpoint | None = None
         try:
             credentials = tls.credentials() if tls is not None else None
             self.service = ReplayService(
@@ -223,8 +222,7 @@ class ReplayServer:
                 self._replay, host, port, options, handlers, interceptors, credentials, ""
             )
             if control_port is not None:
-                self._control = _Endpoint("replay-control")
-                self._endpoints.append(self._control)
+                self._control = ControlEndpoint()
                 control = method_handlers(self.service, CONTROL_METHODS)
                 self.service.control_port = self._bind(
                     self._control,
@@ -237,8 +235,7 @@ class ReplayServer:
                     " (the control port)",
                 )
         except Exception:
-            for endpoint in self._endpoints:
-                endpoint.close(self.log)
+            self._replay.close(self.log)
             raise
         self.address = f"{host}:{self.port}"
 
@@ -265,15 +262,13 @@ class ReplayServer:
         if self._control is not None:
             self._beating = asyncio.ensure_future(self._beat())
 
-    async def _start_watch(self) -> None:
-        self._watch = asyncio.ensure_future(self._watch_replay_loop())
-
     def start(self) -> None:
-        for endpoint in self._endpoints:
-            endpoint.run(endpoint.start())
+        self._replay.run(self._replay.start())
         self._replay.run(self._start_timers())
         if self._control is not None:
-            self._control.run(self._start_watch())
+            self._control.start()
+            watch = threading.Thread(target=self._watch_replay_loop, daemon=True, name="watch")
+            watch.start()
         if self.checkpoints is not None and self.checkpoint_every_s:
             every = (self.checkpoint_every_s, self._stopping)
             threading.Thread(target=self.checkpoints.every, args=every, daemon=True).start()
@@ -282,8 +277,11 @@ class ReplayServer:
         """Stop taking calls, cancel the waiting ones, checkpoint (with --checkpoint-dir), and
         let the calls still running finish for ``grace`` s."""
         self._stopping.set()
-        for endpoint in self._endpoints:
-            self._stop_step(endpoint, "health service", endpoint.health.enter_graceful_shutdown())
+        self._stop_step(
+            self._replay, "health service", self._replay.health.enter_graceful_shutdown()
+        )
+        if self._control is not None:
+            self._control.health.enter_graceful_shutdown()
         for table in self.tables.values():
             table.close()
         if self.checkpoints is not None:
@@ -291,19 +289,13 @@ class ReplayServer:
                 self.log(f"checkpoint written to {self.checkpoints.write()}")
             except OSError:
                 pass  # logged: the newest whole one is what a restart loads
-        for endpoint in self._endpoints:
-            self._stop_step(
-                endpoint,
-                "gRPC server",
-                endpoint.grpc_server.stop(grace),
-                grace + LOOP_CALL_TIMEOUT_S,
-            )
+        stopped = self._replay.grpc_server.stop(grace)
+        self._stop_step(self._replay, "gRPC server", stopped, grace + LOOP_CALL_TIMEOUT_S)
+        if self._control is not None and not self._control.stop(grace, LOOP_CALL_TIMEOUT_S):
+            self.log(f"stopping the control port's calls took over {grace:g} s: left behind")
         timers = (self._expiry, self._auth_watch, self._beating)
         self._stop_step(self._replay, "server's timers", self._cancel(*timers))
-        if self._control is not None:
-            self._stop_step(self._control, "health watch", self._cancel(self._watch))
-        for endpoint in self._endpoints:
-            endpoint.close(self.log)
+        self._replay.close(self.log)
 
     def _stop_step(self, endpoint, what: str, coroutine, timeout: float = LOOP_CALL_TIMEOUT_S):
         """One step of stop(): one that hangs is logged and left behind, so that the process
@@ -318,15 +310,15 @@ class ReplayServer:
             self._replay_beat = time.monotonic()
             await asyncio.sleep(BEAT_S)
 
-    async def _watch_replay_loop(self) -> None:
-        """On the control loop: its health follows whether the replay loop still runs."""
+    def _watch_replay_loop(self) -> None:
+        """In a thread of its own: the control port's health follows whether the replay loop
+        still runs."""
         serving = True
-        while True:
-            await asyncio.sleep(BEAT_S)
+        while not self._stopping.wait(BEAT_S):
             silent = time.monotonic() - self._replay_beat
             if (silent < REPLAY_STALL_S) != serving:
                 serving = not serving
-                await self._control.set_health(serving)
+                self._control.set_health(serving)
                 self.log(
                     "the replay port's event loop runs again: health SERVING"
                     if serving

@@ -157,10 +157,16 @@ def method_handlers(service, names=None) -> grpc.GenericRpcHandler:
     return grpc.method_handlers_generic_handler(SERVICE, handlers)
 
 
-def _behavior(handler):
+def behavior_of(handler: grpc.RpcMethodHandler):
     """The function behind an RpcMethodHandler, whichever of the four kinds it is."""
     kinds = (handler.unary_unary, handler.unary_stream, handler.stream_unary, handler.stream_stream)
     return next(f for f in kinds if f is not None)
+
+
+def with_behavior(handler: grpc.RpcMethodHandler, behavior) -> grpc.RpcMethodHandler:
+    """A handler of ``handler``'s kind and (de)serializers whose function is ``behavior``."""
+    make = _HANDLERS[handler.request_streaming, handler.response_streaming]
+    return make(behavior, handler.request_deserializer, handler.response_serializer)
 
 
 class AuthInterceptor(grpc.aio.ServerInterceptor):
@@ -177,20 +183,22 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
     def replace(self, roles: Roles) -> int:
         """Put ``roles`` in force; end the open calls whose token they lack, give another
         role, or that has expired. Returns how many calls it ended. Runs on the replay port's
-        loop; calls open on the control port's are ended on theirs."""
+        loop; a control port's call runs on a loop of its own (replay/control.py)."""
         self.roles = roles
         ended = [
-            task for task, (digest, role) in self._open.items() if not roles.holds(digest, role)
+            task
+            for task, (digest, role) in list(self._open.items())
+            if not roles.holds(digest, role)
         ]
-        for task in ended:  # on the replay port's loop or the control port's
+        for task in ended:
             self._revoked.add(task)
-            task.get_loop().call_soon_threadsafe(task.cancel)
+            with contextlib.suppress(RuntimeError):  # a control call's loop closed: it ended
+                task.get_loop().call_soon_threadsafe(task.cancel)
         return len(ended)
 
     def _guarded(self, handler, verdict: Verdict):
         """``handler`` with its call registered under its token while it runs."""
-        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
-        behavior = _behavior(handler)
+        behavior = behavior_of(handler)
         key = (verdict.digest, verdict.role)
 
         @contextlib.asynccontextmanager
@@ -220,7 +228,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
                 async with registered(context):
                     return await behavior(request, context)
 
-        return make(call, handler.request_deserializer, handler.response_serializer)
+        return with_behavior(handler, call)
 
     async def intercept_service(self, continuation, details):
         handler = await continuation(details)
@@ -239,8 +247,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
                 self.log(f"refused {verdict.code} from {context.peer()}: {verdict.message}")
             await context.abort(code, verdict.message)
 
-        make = _HANDLERS[handler.request_streaming, handler.response_streaming]
-        return make(refuse, handler.request_deserializer, handler.response_serializer)
+        return with_behavior(handler, refuse)
 
 
 class ReplayService(replay_pb2_grpc.ReplayServicer):

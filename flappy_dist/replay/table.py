@@ -231,11 +231,8 @@ class Table:
             allowed = min(self.limiter.insertable(), remaining)
             if allowed:
                 part = slice(pending.created, pending.created + allowed)
-                given = pending.priorities[part] if pending.priorities else [None] * allowed
-                deleted = sum(
-                    self._add_item(pending.episode, t, priority)
-                    for t, priority in zip(pending.items[part], given, strict=True)
-                )
+                given = pending.priorities[part] if pending.priorities else None
+                deleted = self._add_items(pending.episode, pending.items[part], given)
                 pending.created += allowed
                 self.limiter.record(inserts=allowed, deletes=deleted)
             return pending.done
@@ -311,37 +308,60 @@ class Table:
         held = [f for f in sig.fields if f.name == sig.stacked or chunk.values is not None]
         return sum(f.nbytes(chunk.steps) for f in held)
 
-    def _add_item(self, episode: _Episode, t: int, priority: float | None = None) -> int:
-        """Append item t (``priority`` None: the largest seen); a full table first deletes
-        the item its remover picks. Returns deletes."""
-        deleted = 0
-        if self._ring.size == self.config.max_size:
-            self._evict()
-            deleted = 1
-        priority = self.priorities.max_seen if priority is None else priority
-        position = self._ring.append(episode, t, priority)
-        horizon = self.signature.horizon
-        for i in episode.chunk_range(*self.signature.steps_of(t)):
+    def _add_items(self, episode: _Episode, items: list[int], priorities=None) -> int:
+        """Append ``items`` (rising steps) of ``episode`` with ``priorities`` (None: each the
+        largest seen); a full table first deletes, for each item it has no room for, the item
+        its remover picks (fifo: the oldest, all at once). Returns deletes."""
+        steps = np.asarray(items, dtype=np.int64)
+        given = None if priorities is None else np.asarray(priorities, dtype=np.float64)
+        deleted = done = 0
+        while done < len(steps):
+            if self._ring.size == self.config.max_size:
+                room = len(steps) - done if self.config.remover == "fifo" else 1
+                for _ in range(min(room, self._ring.size)):
+                    self._evict()
+                    deleted += 1
+            take = min(len(steps) - done, self.config.max_size - self._ring.size)
+            part = slice(done, done + take)
+            self._place(episode, steps[part], None if given is None else given[part])
+            done += take
+        return deleted
+
+    def _place(self, episode: _Episode, steps: np.ndarray, priorities) -> None:
+        """Items ``steps`` of ``episode`` into the ring: the chunks they read gain a reference
+        each, their fields are copied out of the chunks, and a chunk whose last step's item is
+        among them lets its fields go (no later item reads them)."""
+        default = self.priorities.max_seen
+        positions = self._ring.append(episode, steps, default if priorities is None else priorities)
+        sig = self.signature
+        if sig.stacked is None:
+            first, last = steps, steps + sig.horizon - 1
+        else:
+            first, last = np.maximum(0, steps - sig.stack + 1), steps + sig.horizon
+        for i in episode.chunk_range(int(first[0]), int(last[-1])):
             chunk = episode.chunks[i]
-            chunk.refs += 1
-            if chunk.values is None or chunk.end <= t:
+            # items whose steps first..last meet the chunk's
+            chunk.refs += max(
+                0, np.searchsorted(first, chunk.end) - np.searchsorted(last, chunk.first_step)
+            )
+            if chunk.values is None:
                 continue
-            lo, hi = max(t, chunk.first_step), min(t + horizon, chunk.end)  # steps of its fields
-            if lo < hi:
-                a, b = lo - chunk.first_step, hi - chunk.first_step
+            for j in range(sig.horizon):  # the items whose step t + j the chunk holds
+                a, b = np.searchsorted(steps, (chunk.first_step - j, chunk.end - j))
+                if a == b:
+                    continue
+                rows = steps[a:b] + j - chunk.first_step
                 for name, column in self._ring.fields.items():
-                    if horizon == 1:
-                        column[position] = chunk.values[name][a]
-                    else:
-                        column[position, lo - t : hi - t] = chunk.values[name][a:b]
-            if t + 1 == chunk.end:  # its last step's item: no later item reads its values
+                    into = column if sig.horizon == 1 else column[:, j]
+                    into[positions[a:b]] = chunk.values[name][rows]
+            at = np.searchsorted(steps, chunk.end - 1)
+            if at < len(steps) and steps[at] == chunk.end - 1:  # its last step's item
                 self.stored_bytes -= chunk.nbytes
                 self.raw_bytes -= self._raw_bytes(chunk)
                 chunk.values = None
                 self.stored_bytes += chunk.nbytes
                 self.raw_bytes += self._raw_bytes(chunk)
-        episode.next_item = t + 1
-        return deleted
+        episode.next_item = int(steps[-1]) + 1
 
     def _evict(self) -> None:
         """Delete the item that the table's remover picks."""
@@ -674,8 +694,10 @@ class Table:
                 for first_step, steps, rows, values in saved["chunks"]:
                     self._store(episode, _Chunk(first_step, steps, rows, values))
             episodes, steps, times = snap["items"]
-            for episode_id, t in zip(episodes.tolist(), steps.tolist(), strict=True):
-                self._add_item(self._episodes[episode_id], t)
+            runs = np.flatnonzero(np.diff(episodes)) + 1  # where another episode's items begin
+            for ids, run in zip(np.split(episodes, runs), np.split(steps, runs), strict=True):
+                if len(run):
+                    self._add_items(self._episodes[int(ids[0])], run)
             held = np.arange(self._ring.slots)  # the items, in order from slot 0
             if self.config.max_times_sampled:
                 self._ring.times_sampled[held] = times
