@@ -104,6 +104,9 @@ class Writer:
         self.signature: Signature = retry.call(client.signature, table, what="TableSignature")
         self._fields = {f.name: f for f in self.signature.fields}
         self._dtypes = {name: set() for name in self._fields}  # those each field accepts
+        # Python and numpy scalar types a field of shape () accepted: such a value is kept as
+        # it is (its column is made in one go at sending), which halves what a step costs.
+        self._scalar_types = {name: set() for name in self._fields}
         self._ids = itertools.count(1)
         self._episode_ids = itertools.count(int(np.random.default_rng().integers(1 << 62)))
         self.items_confirmed = 0
@@ -266,8 +269,11 @@ class Writer:
             raise ValueError(f"env {env}: give every step of an episode a priority, or none")
         if given:
             episode.priorities.append(float(priority))
-        if not episode.terminated and "terminal" in step:
-            episode.terminated = bool(step["terminal"].any())
+        terminal = step.get("terminal")
+        if not episode.terminated and terminal is not None:
+            episode.terminated = bool(
+                terminal.any() if isinstance(terminal, np.ndarray) else terminal
+            )
         episode.steps.append(step)
         self._kept += 1
         if len(episode.steps) >= self.chunk_length:
@@ -293,7 +299,10 @@ class Writer:
             )
         return self._array(self.signature.stacked, value)
 
-    def _array(self, name: str, value) -> np.ndarray:
+    def _array(self, name: str, value):
+        """``value`` checked against field ``name``: as an array, or as the scalar it is."""
+        if type(value) in self._scalar_types[name]:
+            return value
         field, array = self._fields[name], np.asarray(value)
         if array.dtype not in self._dtypes[name]:
             if not np.can_cast(array.dtype, field.dtype, "same_kind"):
@@ -307,6 +316,8 @@ class Writer:
                 f"table {self.table!r}: field {name!r} is {self._described(name)}; got a value "
                 f"of shape {list(array.shape)}"
             )
+        if not isinstance(value, np.ndarray) and array.shape == ():
+            self._scalar_types[name].add(type(value))
         return array
 
     def _described(self, name: str | None = None) -> str:
