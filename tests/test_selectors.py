@@ -115,6 +115,26 @@ def test_uniform_batches_carry_probability_and_table_size():
     np.testing.assert_array_equal(fields["key"], fields["action"])  # keys in insert order
 
 
+
+def test_a_uniform_table_keeps_the_priorities_it_is_given():
+    """A uniform table holds no priorities while all are the default 1.0 (8 bytes an item);
+    the first other one, inserted or mutated, is kept, and so are the defaults before it."""
+    table = make_table()
+    insert(table, 1, [None] * 10)  # keys 0..9, priority 1.0
+    assert table.priorities.values is None
+    assert table.mutate_priorities([3], [1.0]) == (1, 0, 0)  # the default: still nothing held
+    assert table.priorities.values is None
+    insert(table, 2, [2.5] * 5)  # keys 10..14
+    assert table.mutate_priorities([4], [0.5]) == (1, 0, 0)
+    fields = drawn(table, 2000)
+    expected = {**{k: 1.0 for k in range(10)}, 4: 0.5, **{k: 2.5 for k in range(10, 15)}}
+    assert dict(zip(fields["key"].tolist(), fields["priority"].tolist(), strict=True)) == {
+        k: expected[k] for k in fields["key"].tolist()
+    }
+    restored = make_table()
+    restored.restore(table.snapshot())
+    assert restored.stats()["priority_min"] == 0.5 and restored.stats()["priority_max"] == 2.5
+
 @pytest.mark.parametrize("kind", ["max_heap", "min_heap"])
 def test_heaps_give_the_extreme_item_ties_to_the_earliest(kind):
     table = make_table(kind)

@@ -26,6 +26,9 @@ class Priorities:
     of p^a for ``prioritized``, an ExtremeTree for each heap. ``max_seen`` is the largest
     priority set so far: the default of an item inserted without one (prioritized DQN's).
 
+    ``values`` is None in a table without trees until a priority other than 1.0 is set:
+    until then every item's is 1.0, and a uniform table holds no 8 bytes per item for them.
+
     ``set`` and ``clear`` take effect at once in ``values``; the trees catch up in one batch
     when next read (``flush``), or once FLUSH_AT slots wait: a chunk's items, and the items
     they push out, cost one pass. (The slots that wait go in one preallocated array: a dict
@@ -38,7 +41,7 @@ class Priorities:
     FLUSH_AT = 1 << 12
 
     def __init__(self, capacity: int, kinds: set[str], exponent: float):
-        self.values = np.zeros(capacity)
+        self.capacity = capacity
         self.exponent = exponent
         self.max_seen = 1.0
         heaps = [kind for kind in ("max_heap", "min_heap") if kind in kinds]
@@ -52,6 +55,7 @@ class Priorities:
         self.ticks = np.zeros(capacity if self.heaps else 0, dtype=np.int64)
         self._tick = 0
         trees = self.sum is not None or bool(self.heaps)
+        self.values = np.zeros(capacity) if trees else None
         # which slots hold an item, for the heaps (an empty slot's priority is 0, as a live
         # one's may be; the sum tree weighs both 0)
         self._live = np.zeros(capacity if self.heaps else 0, dtype=bool)
@@ -63,6 +67,10 @@ class Priorities:
         """Give ``slots`` their priorities: an insert or an update."""
         slots = np.asarray(slots, dtype=np.int64).reshape(-1)
         priorities = np.asarray(priorities, dtype=np.float64).reshape(-1)
+        if self.values is None:
+            if (priorities == 1.0).all():
+                return  # what they hold already
+            self.values = np.ones(self.capacity)
         self.values[slots] = priorities
         if self.heaps:
             self.ticks[slots] = np.arange(self._tick, self._tick + len(slots))
@@ -74,7 +82,8 @@ class Priorities:
     def clear(self, slots) -> None:
         """Empty ``slots``: their items were deleted."""
         slots = np.asarray(slots, dtype=np.int64).reshape(-1)
-        self.values[slots] = 0
+        if self.values is not None:
+            self.values[slots] = 0
         self._changed(slots, False)
 
     def _changed(self, slots: np.ndarray, live: bool) -> None:
@@ -127,12 +136,16 @@ class Priorities:
         """(min, mean, max) priority of ``slots``; zeros for none."""
         if not len(slots):
             return 0.0, 0.0, 0.0
-        values = self.values[slots]
+        values = self.of(slots)
         return float(values.min()), float(values.mean()), float(values.max())
+
+    def of(self, slots: np.ndarray) -> np.ndarray:
+        """The priorities of ``slots`` (a new array)."""
+        return np.ones(len(slots)) if self.values is None else self.values[slots]
 
     def compact(self, live: np.ndarray) -> None:
         """The items of slots ``live`` move to slots 0 .. len(live) - 1, in order."""
-        priorities, ticks = self.values[live].copy(), self.saved_ticks(live)
+        priorities, ticks = self.of(live), self.saved_ticks(live)
         self.clear(live)
         self.restore(np.arange(len(live)), priorities, ticks)
 
@@ -149,6 +162,6 @@ class Priorities:
         return self.ticks[slots].copy() if self.heaps else np.zeros(len(slots), np.int64)
 
     def reset(self) -> None:
-        self.clear(np.arange(len(self.values)))
+        self.clear(np.arange(self.capacity))
         self.flush()
         self.max_seen, self._tick = 1.0, 0

@@ -498,7 +498,7 @@ class Table:
         if probabilities is not None:
             fields["key"] = self._ring.key[positions]
             fields["probability"] = probabilities
-            fields["priority"] = self.priorities.values[positions]
+            fields["priority"] = self.priorities.of(positions)
             fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
         return Draw(len(positions), pieces, fields)
 
@@ -676,7 +676,7 @@ class Table:
                 "item_fields": {n: c[positions].copy() for n, c in self._ring.fields.items()},
                 "item_selection": {
                     "key": self._ring.key[positions].copy(),
-                    "priority": self.priorities.values[positions].copy(),
+                    "priority": self.priorities.of(positions),
                     "tick": self.priorities.saved_ticks(positions),
                 },
                 "next_key": self._ring.next_key,
