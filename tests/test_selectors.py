@@ -135,6 +135,48 @@ def test_a_uniform_table_keeps_the_priorities_it_is_given():
     restored.restore(table.snapshot())
     assert restored.stats()["priority_min"] == 0.5 and restored.stats()["priority_max"] == 2.5
 
+@pytest.mark.parametrize("remover", ["fifo", "lifo"])
+def test_keys_name_their_items_through_wraps_deletes_compactions_and_a_restore(remover):
+    """A fifo table keeps its keys implicit (they follow each other along the ring) until
+    deletes by key and a compaction give them gaps; lifo drops its newest slots. Through
+    each, every key samples its own item and finds it for MutatePriorities, and no key is
+    used twice, also after a checkpoint's restore."""
+    table = make_table(remover=remover, max_size=50)
+    inserted = 0  # keys go to items in insert order: key k is item k % 20 of its episode
+
+    def add(episode):
+        nonlocal inserted
+        insert(table, episode, [None] * 20)
+        inserted += 20
+
+    def check(table, deleted):
+        fields = drawn(table, 4000)
+        np.testing.assert_array_equal(fields["action"], fields["key"] % 20)
+        keys = set(fields["key"].tolist())
+        assert len(keys) == table.size and not keys & deleted
+        live = sorted(keys)
+        assert table.mutate_priorities(live, [1.0] * len(live)) == (len(live), 0, 0)
+        assert table.mutate_priorities(sorted(deleted), [1.0] * len(deleted)) == (
+            0, 0, len(deleted),
+        )  # fmt: skip
+        return live
+
+    for episode in range(1, 4):  # 60 items into 50: the ring wraps
+        add(episode)
+    live = check(table, set())
+    deleted = set(live[10:14])
+    assert table.mutate_priorities([], [], deletes=sorted(deleted)) == (0, 4, 0)
+    check(table, deleted)
+    add(4)  # a full ring with dead slots: compacted
+    live = check(table, deleted)
+    restored = make_table(remover=remover, max_size=50)
+    restored.restore(table.snapshot())
+    assert check(restored, deleted) == live
+    insert(restored, 5, [None] * 20)
+    new_keys = set(drawn(restored, 4000)["key"].tolist()) - set(live)
+    assert new_keys and min(new_keys) >= inserted  # none used twice
+
+
 @pytest.mark.parametrize("kind", ["max_heap", "min_heap"])
 def test_heaps_give_the_extreme_item_ties_to_the_earliest(kind):
     table = make_table(kind)

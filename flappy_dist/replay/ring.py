@@ -5,6 +5,11 @@ its key, so a key is found by binary search), times sampled, its other fields (t
 gathers in one go) and its priority (``Priorities``). An item deleted out of insertion order
 (by a remover other than fifo, for max_times_sampled, by key) leaves a dead slot; the ring is
 compacted when it fills.
+
+While the keys follow each other along the ring (a fifo table's always do) they are not
+stored: the slot i places after the head holds key ``first_key + i``. Once they are about to
+get gaps (a compaction, the newest slots leaving) they are written into ``key``; so a fifo
+table's items cost no 8 bytes each for them.
 """
 
 import numpy as np
@@ -17,7 +22,8 @@ class Ring:
     def __init__(self, capacity: int, signature: Signature, priorities: Priorities, count_samples):
         self.episode = np.empty(capacity, dtype=object)
         self.step = np.zeros(capacity, dtype=np.int32)
-        self.key = np.zeros(capacity, dtype=np.int64)
+        self.key = np.zeros(capacity, dtype=np.int64)  # written once first_key is None
+        self.first_key: int | None = 0  # the head slot's key while keys follow each other
         self.times_sampled = np.zeros(capacity, dtype=np.int32)
         self.count_samples = count_samples  # else times_sampled is never touched: no pages
         horizon = signature.horizon
@@ -50,7 +56,8 @@ class Ring:
                 column[positions] = 0
         self.episode[positions] = episode
         self.step[positions] = steps
-        self.key[positions] = np.arange(self.next_key, self.next_key + count)
+        if self.first_key is None:
+            self.key[positions] = np.arange(self.next_key, self.next_key + count)
         self.next_key += count
         self.priorities.set(positions, np.broadcast_to(priorities, count))
         if self.count_samples:
@@ -73,6 +80,8 @@ class Ring:
         """The oldest slot, emptied already (``remove``), leaves the ring."""
         self.head = (self.head + 1) % self.capacity
         self.slots -= 1
+        if self.first_key is not None:
+            self.first_key += 1
 
     def oldest(self) -> int:
         """The position of the oldest live item (the dead slots before it leave the ring)."""
@@ -83,6 +92,7 @@ class Ring:
     def newest(self) -> int:
         """The position of the newest live item (the dead slots after it leave the ring)."""
         while not self.alive[(self.head + self.slots - 1) % self.capacity]:
+            self._write_keys()  # the keys of later slots will not follow this one's
             self.slots -= 1
         return (self.head + self.slots - 1) % self.capacity
 
@@ -98,9 +108,21 @@ class Ring:
             return (self.head + draws) % self.capacity
         return self.live()[draws]
 
+    def keys_at(self, positions: np.ndarray) -> np.ndarray:
+        """The keys of the slots at ``positions`` (a new array)."""
+        if self.first_key is None:
+            return self.key[positions]
+        return self.first_key + (np.asarray(positions, dtype=np.int64) - self.head) % self.capacity
+
     def positions_of(self, keys: np.ndarray) -> np.ndarray:
         """The position of each key's live item, -1 where none; each of the ring's two runs is
         searched in O(log n)."""
+        if self.first_key is not None:
+            offsets = np.asarray(keys, dtype=np.int64) - self.first_key
+            held = (offsets >= 0) & (offsets < self.slots)
+            found = np.where(held, (self.head + offsets) % self.capacity, -1)
+            found[held] = np.where(self.alive[found[held]], found[held], -1)
+            return found
         found = np.full(len(keys), -1, dtype=np.int64)
         first = min(self.slots, self.capacity - self.head)
         for start, count in ((self.head, first), (0, self.slots - first)):
@@ -116,6 +138,7 @@ class Ring:
 
     def compact(self) -> None:
         """Move the live items to the front of the ring, in order."""
+        self._write_keys()
         live = self.live()
         self.priorities.compact(live)
         arrays = (self.episode, self.step, self.key, self.times_sampled, self.alive)
@@ -130,4 +153,22 @@ class Ring:
         self.episode[:] = None
         self.alive[:] = False
         self.head = self.slots = self.size = 0
+        self.first_key = self.next_key
         self.priorities.reset()
+
+    def restore_keys(self, keys: np.ndarray, next_key: int) -> None:
+        """The keys (rising) of the slots filled from the head on (a restored table's), and
+        the key the next item gets."""
+        count, self.next_key = len(keys), next_key
+        if count == 0 or (keys[0] == next_key - count and keys[-1] == next_key - 1):
+            self.first_key = next_key - count  # they follow each other up to next_key
+        else:
+            self.key[(self.head + np.arange(count)) % self.capacity] = keys
+            self.first_key = None
+
+    def _write_keys(self) -> None:
+        """The keys into ``key``: they are about to get gaps."""
+        if self.first_key is not None:
+            positions = (self.head + np.arange(self.slots)) % self.capacity
+            self.key[positions] = self.first_key + np.arange(self.slots)
+            self.first_key = None

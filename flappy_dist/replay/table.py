@@ -496,7 +496,7 @@ class Table:
         pieces = self._row_pieces(positions) if self.codebook is not None else []
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if probabilities is not None:
-            fields["key"] = self._ring.key[positions]
+            fields["key"] = self._ring.keys_at(positions)
             fields["probability"] = probabilities
             fields["priority"] = self.priorities.of(positions)
             fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
@@ -675,7 +675,7 @@ class Table:
                 ),
                 "item_fields": {n: c[positions].copy() for n, c in self._ring.fields.items()},
                 "item_selection": {
-                    "key": self._ring.key[positions].copy(),
+                    "key": self._ring.keys_at(positions),
                     "priority": self.priorities.of(positions),
                     "tick": self.priorities.saved_ticks(positions),
                 },
@@ -704,10 +704,10 @@ class Table:
             for name, column in self._ring.fields.items():  # chunks may have let theirs go
                 column[held] = snap["item_fields"][name]
             saved = snap.get("item_selection")  # older checkpoints: keys in order, priority 1
+            keys = self._ring.keys_at(held) if saved is None else saved["key"]
+            self._ring.restore_keys(keys, snap.get("next_key", self._ring.next_key))
             if saved is not None:
-                self._ring.key[held] = saved["key"]
                 self.priorities.restore(held, saved["priority"], saved["tick"])
-            self._ring.next_key = snap.get("next_key", self._ring.next_key)
             self.priorities.max_seen = snap.get("max_priority", 1.0)
             for saved in snap["episodes"]:
                 episode = self._episodes[saved["id"]]
