@@ -145,8 +145,8 @@ def add_server_parser(roles, name: str):
         type=port_number,
         default=0,
         metavar="PORT",
-        help="port of the control plane: ServerInfo, checkpoints, parameters and health on an "
-        "event loop of their own, never behind insert traffic; clients find it by themselves "
+        help="port of the control plane: ServerInfo, checkpoints, parameters and health on a "
+        "server of their own, never behind insert traffic; clients find it by themselves "
         "through --port (default 0: any free port, printed at start; publish a fixed one where "
         "a container or firewall stands between, or clients keep those calls on --port)",
     )
