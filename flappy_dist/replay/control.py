@@ -12,6 +12,7 @@ handlers are the same code on both ports; a coroutine's ``await context.abort(..
 synchronous context too (its ``abort`` raises before anything is awaited)."""
 
 import asyncio
+import functools
 from concurrent import futures
 
 import grpc
@@ -62,28 +63,29 @@ def synchronous(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
 
 
 class _Handlers(grpc.GenericRpcHandler):
-    """The aio-style ``handlers`` behind ``interceptor`` (an aio ServerInterceptor, or None),
-    served synchronously."""
+    """The aio-style ``handlers`` behind ``interceptors`` (aio ServerInterceptors, the first
+    outermost, as a server applies them), served synchronously."""
 
-    def __init__(self, handlers: grpc.GenericRpcHandler, interceptor):
-        self.handlers, self.interceptor = handlers, interceptor
+    def __init__(self, handlers: grpc.GenericRpcHandler, interceptors):
+        self.handlers, self.interceptors = handlers, list(interceptors)
 
     def service(self, details):
-        if self.interceptor is None:
+        if not self.interceptors:
             handler = self.handlers.service(details)
         else:
 
-            async def continuation(asked):
+            async def found(asked):
                 return self.handlers.service(asked)
 
-            handler = asyncio.run(self.interceptor.intercept_service(continuation, details))
+            continuation = found
+            for interceptor in reversed(self.interceptors):
+                continuation = functools.partial(interceptor.intercept_service, continuation)
+            handler = asyncio.run(continuation(details))
         return None if handler is None else synchronous(handler)
 
 
 class ControlEndpoint:
     """The control port's gRPC server (synchronous) and its health service."""
-
-    name = "replay-control"
 
     def __init__(self):
         self.grpc_server = None
@@ -94,8 +96,7 @@ class ControlEndpoint:
         none). ``interceptors``: aio ServerInterceptors, applied to every call but health."""
         pool = futures.ThreadPoolExecutor(WORKERS, thread_name_prefix="replay-control")
         self.grpc_server = grpc.server(pool, options=options)
-        interceptor = interceptors[0] if interceptors else None
-        self.grpc_server.add_generic_rpc_handlers((_Handlers(handlers, interceptor),))
+        self.grpc_server.add_generic_rpc_handlers((_Handlers(handlers, interceptors),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
         try:
             if credentials is None:
