@@ -30,16 +30,17 @@ sample and delete notifies it.
 
 import bisect
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
-from flappy_dist.replay.codebook import NO_ROWS, Codebook, CodedBatch, CodedRows
+from flappy_dist.replay.codebook import NO_ROWS, Codebook, CodedBatch
 from flappy_dist.replay.rate_limiter import RateLimiter
 from flappy_dist.replay.ring import Ring
 from flappy_dist.replay.selectors import DETERMINISTIC, Priorities, check_priorities
 from flappy_dist.replay.spec import TableConfig
+from flappy_dist.replay.stored import Chunk, StoredEpisode
 
 
 class InvalidInsert(ValueError):
@@ -49,42 +50,6 @@ class InvalidInsert(ValueError):
 class EpisodeLost(InvalidInsert):
     """The table lacks the steps before this chunk, or ended the episode for a writer that went
     away: nothing was stored; the writer should begin a new episode."""
-
-
-@dataclass(eq=False, slots=True)
-class _Chunk:
-    """Steps first_step.. of one episode: the stacked field's rows coded, the small per-step
-    fields as they are (a few bytes a step) until every item of its steps was created (items
-    keep their own copy): then None."""
-
-    first_step: int
-    steps: int
-    rows: CodedRows
-    values: dict[str, np.ndarray] | None
-    refs: int = 0  # items that read this chunk
-
-    @property
-    def end(self) -> int:  # one past the last step
-        return self.first_step + self.steps
-
-    @property
-    def nbytes(self) -> int:
-        return self.rows.nbytes + sum(v.nbytes for v in (self.values or {}).values())
-
-
-@dataclass(eq=False)
-class _Episode:
-    id: int
-    chunks: list[_Chunk] = field(default_factory=list)
-    firsts: list[int] = field(default_factory=list)  # first step of each chunk, for bisect
-    next_step: int = 0  # steps stored so far
-    next_item: int = 0  # items (transitions) must come in step order, from here on
-    ended: bool = False
-    abandoned: bool = False  # ended by the server: its writer went away and did not come back
-
-    def chunk_range(self, lo: int, hi: int) -> range:
-        """Indices of the chunks that hold steps lo..hi (inclusive)."""
-        return range(bisect.bisect_right(self.firsts, lo) - 1, bisect.bisect_right(self.firsts, hi))
 
 
 class Table:
@@ -106,7 +71,7 @@ class Table:
         self.priority_updates = 0  # priorities set by MutatePriorities
         self.deleted_by_key = 0
         self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
-        self._episodes: dict[int, _Episode] = {}
+        self._episodes: dict[int, StoredEpisode] = {}
         self.codebook = None  # a table without a stacked field codes no rows
         if self.signature.stacked is not None:
             stacked = self.signature.field(self.signature.stacked)
@@ -216,7 +181,7 @@ class Table:
             if checked is not None and not resent:  # coded last: a refused chunk adds no codes
                 stacked, values = checked
                 rows = NO_ROWS if self.codebook is None else self.codebook.encode(stacked)
-                self._store(episode, _Chunk(first_step, steps, rows, values))
+                self._store(episode, Chunk(first_step, steps, rows, values))
             return PendingInsert(episode, items, end_of_episode, priorities)
 
     def advance(self, pending: "PendingInsert") -> bool:
@@ -288,13 +253,13 @@ class Table:
                 )
             next_item = t + 1
 
-    def _open_episode(self, episode_id: int) -> _Episode:
-        episode = _Episode(episode_id)
+    def _open_episode(self, episode_id: int) -> StoredEpisode:
+        episode = StoredEpisode(episode_id)
         self._episodes[episode_id] = episode
         self.episodes_started += 1
         return episode
 
-    def _store(self, episode: _Episode, chunk: _Chunk) -> None:
+    def _store(self, episode: StoredEpisode, chunk: Chunk) -> None:
         episode.chunks.append(chunk)
         episode.firsts.append(chunk.first_step)
         episode.next_step = chunk.end
@@ -302,13 +267,13 @@ class Table:
         self.stored_bytes += chunk.nbytes
         self.raw_bytes += self._raw_bytes(chunk)
 
-    def _raw_bytes(self, chunk: _Chunk) -> int:
+    def _raw_bytes(self, chunk: Chunk) -> int:
         """What a chunk holds once decompressed."""
         sig = self.signature
         held = [f for f in sig.fields if f.name == sig.stacked or chunk.values is not None]
         return sum(f.nbytes(chunk.steps) for f in held)
 
-    def _add_items(self, episode: _Episode, items: list[int], priorities=None) -> int:
+    def _add_items(self, episode: StoredEpisode, items: list[int], priorities=None) -> int:
         """Append ``items`` (rising steps) of ``episode`` with ``priorities`` (None: each the
         largest seen); a full table first deletes, for each item it has no room for, the item
         its remover picks (fifo: the oldest, all at once). Returns deletes."""
@@ -327,7 +292,7 @@ class Table:
             done += take
         return deleted
 
-    def _place(self, episode: _Episode, steps: np.ndarray, priorities) -> None:
+    def _place(self, episode: StoredEpisode, steps: np.ndarray, priorities) -> None:
         """Items ``steps`` of ``episode`` into the ring: the chunks they read gain a reference
         each, their fields are copied out of the chunks, and a chunk whose last step's item is
         among them lets its fields go (no later item reads them)."""
@@ -380,7 +345,7 @@ class Table:
             episode.chunks[i].refs -= 1
         self._release(episode)
 
-    def _release(self, episode: _Episode) -> None:
+    def _release(self, episode: StoredEpisode) -> None:
         """Free the leading chunks that no item references and no future item can."""
         # A future item t' >= next_item reads steps from max(0, t' - stack + 1) on.
         still_needed = self.signature.steps_of(episode.next_item)[0]
@@ -692,7 +657,7 @@ class Table:
             for saved in snap["episodes"]:
                 episode = self._open_episode(saved["id"])
                 for first_step, steps, rows, values in saved["chunks"]:
-                    self._store(episode, _Chunk(first_step, steps, rows, values))
+                    self._store(episode, Chunk(first_step, steps, rows, values))
             episodes, steps, times = snap["items"]
             runs = np.flatnonzero(np.diff(episodes)) + 1  # where another episode's items begin
             for ids, run in zip(np.split(episodes, runs), np.split(steps, runs), strict=True):
@@ -747,7 +712,7 @@ class _Condition(threading.Condition):
 class PendingInsert:
     """An insert whose chunk is stored and whose items wait for the rate limiter."""
 
-    episode: _Episode
+    episode: StoredEpisode
     items: list[int]
     end_of_episode: bool
     priorities: list[float] | None = None  # one per item; None: the table's default
