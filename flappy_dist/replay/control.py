@@ -62,6 +62,17 @@ def synchronous(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
     return with_behavior(handler, call)
 
 
+def bind_port(grpc_server, address: str, credentials) -> int:
+    """Bind ``address`` (host:port) on a gRPC server, sync or aio, with TLS ``credentials`` or
+    none; returns the port bound (0: it could not listen there)."""
+    try:
+        if credentials is None:
+            return grpc_server.add_insecure_port(address)
+        return grpc_server.add_secure_port(address, credentials)
+    except RuntimeError:
+        return 0
+
+
 class _Handlers(grpc.GenericRpcHandler):
     """The aio-style ``handlers`` behind ``interceptors`` (aio ServerInterceptors, the first
     outermost, as a server applies them), served synchronously."""
@@ -98,12 +109,7 @@ class ControlEndpoint:
         self.grpc_server = grpc.server(pool, options=options)
         self.grpc_server.add_generic_rpc_handlers((_Handlers(handlers, interceptors),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
-        try:
-            if credentials is None:
-                return self.grpc_server.add_insecure_port(address)
-            return self.grpc_server.add_secure_port(address, credentials)
-        except RuntimeError:
-            return 0
+        return bind_port(self.grpc_server, address, credentials)
 
     def start(self) -> None:
         self.grpc_server.start()

@@ -37,7 +37,7 @@ from grpc_health.v1.health import aio as health_aio
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.auth import AuthError, Roles
 from flappy_dist.replay.checkpointer import Checkpointer
-from flappy_dist.replay.control import ControlEndpoint
+from flappy_dist.replay.control import ControlEndpoint, bind_port
 from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import CONTROL_METHODS, MAX_MESSAGE_BYTES, SERVICE
 from flappy_dist.replay.service import AuthInterceptor, ReplayService, method_handlers
@@ -125,12 +125,7 @@ class _Endpoint:
         self.grpc_server.add_generic_rpc_handlers((handlers,))
         self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
-        try:
-            if credentials is None:
-                return self.grpc_server.add_insecure_port(address)
-            return self.grpc_server.add_secure_port(address, credentials)
-        except RuntimeError:
-            return 0
+        return bind_port(self.grpc_server, address, credentials)
 
     async def start(self) -> None:
         await self.grpc_server.start()
