@@ -15,7 +15,6 @@ limit, and ServerInfo answers whatever the streams are doing.
 
 import asyncio
 import collections
-import concurrent.futures
 import contextlib
 import math
 import secrets
@@ -44,7 +43,6 @@ from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
 DEFAULT_TIMEOUT_S = 10.0
 MAX_TIMEOUT_S = 3600.0  # the longest a call may ask to wait for the rate limiter
 ACTIVE_S = 60.0  # an actor that reported within this long counts as active
-SAMPLE_THREADS = 1  # builds sampled batches; a second thread only fought the loop for the GIL
 EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
@@ -65,33 +63,33 @@ class _CodebookSent:
     size = 0
 
 
-def _bytes_field(number: int, data: bytes) -> bytes:
-    """A length-delimited protobuf field, serialized: its key, its length, its bytes."""
-    key, length = (number << 3) | 2, len(data)
-    varint = bytearray()
+def _field_header(number: int, length: int) -> bytes:
+    """The key and length of a length-delimited protobuf field, serialized."""
+    header = bytearray([(number << 3) | 2])
     while length >= 0x80:
-        varint.append(length & 0x7F | 0x80)
+        header.append(length & 0x7F | 0x80)
         length >>= 7
-    varint.append(length)
-    return b"".join((bytes([key]), varint, data))
+    header.append(length)
+    return bytes(header)
 
 
-_BIG_FIELDS = {
-    name: replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
+_BIG_FIELDS = tuple(
+    replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
     for name in ("mask", "codes", "escapes")
-}
+)
 
 
 def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
-    """A SampleResponse, serialized. The megabyte of coded rows is appended as serialized
-    fields rather than set on the message, which would copy it twice more (set, serialize)."""
-    batch = table.assemble(draw)
+    """A SampleResponse, serialized. The megabyte of coded rows goes from the stored chunks into
+    the message in one copy, appended as serialized fields (setting them on the message and
+    serializing would copy them three times more: join, set, serialize)."""
+    pieces = table.coded_pieces(draw)
     size = table.codebook.size if table.codebook else 0  # after the draw: codes are below it
     sig = table.signature
     head = replay_pb2.SampleResponse(
-        items=batch.items,
-        window=batch.window,
-        horizon=batch.horizon,
+        items=draw.items,
+        window=sig.window,
+        horizon=sig.horizon,
         row_shape=sig.field(sig.stacked).shape if sig.stacked else (),
         stacked=sig.stacked or "",
         codebook_start=sent.size,
@@ -99,12 +97,13 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
     if table.codebook is not None:
         fill_tensor(head.codebook, table.codebook.values(sent.size, size))
     sent.size = size
-    for name, values in batch.fields.items():
+    for name, values in draw.fields.items():
         fill_tensor(head.fields[name], values)
     parts = [head.SerializeToString()]
-    for name, number in _BIG_FIELDS.items():
-        if data := getattr(batch, name):
-            parts.append(_bytes_field(number, data))
+    for number, views in zip(_BIG_FIELDS, pieces, strict=True):
+        if length := sum(map(len, views)):
+            parts.append(_field_header(number, length))
+            parts.extend(views)
     return b"".join(parts)
 
 
@@ -292,7 +291,6 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         # reconnected goes on with on a new stream while the old one lingers)
         self._writing: dict[tuple[str, int], set] = {}
         self._loop = loop
-        self._pool = concurrent.futures.ThreadPoolExecutor(SAMPLE_THREADS, "replay-sample")
         self._wakeups = {}
         for name, table in tables.items():
             self._wakeups[name] = wakeup = _Wakeup(loop)
@@ -478,7 +476,8 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                     self.episodes_abandoned += 1
 
     async def _batch(self, table: Table, request, sent) -> bytes:
-        """Wait for the rate limiter, draw a batch, and build its response in the pool."""
+        """Wait for the rate limiter, draw a batch, and build its response (on the loop: a
+        thread of its own for it only traded the GIL back and forth, 2026-12-21)."""
         drawn = None
 
         def draw() -> bool:
@@ -487,7 +486,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
             return drawn is not None
 
         await self._wait(table, draw, wait_limit(request.timeout_s), False)
-        return await self._loop.run_in_executor(self._pool, sample_response, table, drawn, sent)
+        return sample_response(table, drawn, sent)
 
     async def SampleStream(self, request, context):
         table = await self._table(request.table, context)

@@ -467,9 +467,10 @@ class Table:
             fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
         return Draw(len(positions), pieces, fields)
 
-    def assemble(self, draw: "Draw") -> CodedBatch:
-        """The bytes that drawn items read: each item's stack + horizon rows, coded, in item order
-        (no lock: chunks are immutable)."""
+    def coded_pieces(self, draw: "Draw") -> tuple[list, list, list]:
+        """The mask, code and escape bytes that drawn items read, each a list of memoryviews
+        into the stored chunks in item order (no lock: chunks are immutable). Joined, each
+        item's stack + horizon rows, coded; nothing is copied here."""
         book = self.codebook
         mask_bytes, escape_bytes = (book.mask_bytes, book.dtype.itemsize) if book else (0, 0)
         masks, codes, escapes = [], [], []
@@ -480,6 +481,11 @@ class Table:
             if rows.escape_ends is not None:
                 ends = rows.escape_ends
                 escapes.append(rows.escapes[escape_bytes * ends[a] : escape_bytes * ends[b]])
+        return masks, codes, escapes
+
+    def assemble(self, draw: "Draw") -> CodedBatch:
+        """The drawn items as one CodedBatch (``coded_pieces`` joined)."""
+        masks, codes, escapes = self.coded_pieces(draw)
         return CodedBatch(
             b"".join(masks),
             b"".join(codes),
