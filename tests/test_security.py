@@ -285,14 +285,13 @@ def test_a_removed_token_is_refused_and_its_open_stream_ended_without_a_restart(
 
 def test_an_expired_token_is_refused_and_its_open_stream_ended(keys, tmp_path):
     folder, tokens = keys
-    expires = int(time.time()) + 6  # whole seconds; the server starts and takes a chunk first
     made = flappy_dist(
         "token",
         "new",
         "--role",
         "actor",
         "--expires",
-        time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime(expires)),
+        "2999-01-01T00:00:00+00:00",
         "--auth-file",
         str(tmp_path / "auth.yaml"),
         "--out",
@@ -318,7 +317,13 @@ def test_an_expired_token_is_refused_and_its_open_stream_ended(keys, tmp_path):
         metadata = [("authorization", f"Bearer {actor}")]
         stream = stub.InsertStream(iter(held.get, None), metadata=metadata, timeout=60)
         assert next(stream).items_inserted == 2
-        assert time.time() < expires, "the server took too long to start for this test"
+        # Now the token gets an expiry a few seconds on (the server reads the changed file
+        # within its auth poll), however long the server took to start.
+        expires = int(time.time()) + 4
+        auth["actor"][0]["expires"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(expires))
+        changed = tmp_path / "auth.yaml.new"
+        changed.write_text(yaml.safe_dump(auth))
+        changed.replace(tmp_path / "auth.yaml")
         with pytest.raises(grpc.RpcError) as ended:
             next(stream)  # ended by the server once the token expired
         assert ended.value.code() == grpc.StatusCode.UNAUTHENTICATED
