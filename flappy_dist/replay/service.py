@@ -477,7 +477,7 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
 
     async def _batch(self, table: Table, request, sent) -> bytes:
         """Wait for the rate limiter, draw a batch, and build its response (on the loop: a
-        thread of its own for it only traded the GIL back and forth, 2026-12-21)."""
+        thread of its own for it only traded the GIL back and forth)."""
         drawn = None
 
         def draw() -> bool:
