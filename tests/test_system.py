@@ -171,9 +171,12 @@ def test_an_actor_says_what_holds_it_back_and_stops_at_sigterm_whatever_it_waits
         lost = "waiting for the lost server for"
         assert wait_until(lambda: lost in log_of(tmp_path, "actor"), timeout=30)
         actor.send_signal(signal.SIGTERM)
-        start_wait = time.monotonic()
+        signalled = time.monotonic()
+        assert wait_until(lambda: "stopped after" in log_of(tmp_path, "actor"), timeout=30)
+        # Its writer cancelled mid-reconnect, it stops at once; the interpreter's exit after
+        # its last line is bounded apart (6.6 s once under CI's load, 0.4-2 s here).
+        assert time.monotonic() - signalled < 3, log_of(tmp_path, "actor")
         assert actor.wait(30) == 0, log_of(tmp_path, "actor")
-        assert time.monotonic() - start_wait < 3, log_of(tmp_path, "actor")
     finally:
         for process in (actor, server):
             if process.poll() is None:

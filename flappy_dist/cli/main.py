@@ -2,6 +2,7 @@
 message and exit code."""
 
 import argparse
+import gc
 import os
 import sys
 
@@ -140,3 +141,8 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # `flappy-dist ... | head`: the reader has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         return 141
+    finally:
+        # The command is done; the interpreter's collections at exit would walk every object
+        # left (torch's ~200,000): 1.3 s on an idle machine, up to 8 s under load, between an
+        # actor's last line after SIGTERM and its exit. Frozen objects are not walked.
+        gc.freeze()
