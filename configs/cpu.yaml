@@ -23,7 +23,9 @@ actor:
   param_pull_steps: 400
   chunk_length: 64
 learner:
-  batch_size: 128        # twice the updates of 256 for the same samples/s: learnt faster
+  batch_size: 128        # twice the updates of 256 for the same samples/s: at 60 minutes
+                         # 5,444 pipes per crash where 256 made 1,480 (at 40,000 updates
+                         # 256 wins: 1,506 median of 3 seeds against 834)
   threads: 1             # served, one trains as fast as two and leaves a core to the server
                          # and actors (docs/benchmarks.md)
   train_minutes: 60      # the budget: the cosine spans it whatever the machine's speed
