@@ -376,6 +376,20 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
     assert "no Reverb venv at /nonexistent/python: `make bench-peers`" in missing.stderr
 
 
+def test_bench_replay_rounds_give_each_round_and_the_median_of_every_figure():
+    result = flappy_dist(
+        "bench", "replay", "--json", "--games", "1", "--steps", "100", "--sample-seconds", "0.2",
+        "--rounds", "3",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    rounds = figures["rounds"]
+    assert len(rounds) == 3 and "round 3 of 3" in result.stderr
+    for key in ("samples_per_s", "inserts_per_s", "server_cpu_us_per_sample"):
+        assert figures["median"][key] == pytest.approx(sorted(r[key] for r in rounds)[1]), key
+    assert "sampler" not in figures["median"]  # a word, not a figure
+
+
 def test_play_writes_a_gif_of_the_episode(tmp_path):
     from PIL import Image
 

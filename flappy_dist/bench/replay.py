@@ -368,10 +368,13 @@ def run(
     peer_python=REVERB_PYTHON,
     log=sys.stderr,
     sampler="uniform",
+    rounds=1,
 ) -> dict:
     """The figures on plaintext, the table sampling by ``sampler`` (uniform, prioritized);
     with ``tls``, also over TLS with a token, and with ``peer`` ("reverb"), Reverb's, each
-    side by side with the ratios."""
+    side by side with the ratios. ``rounds`` > 1: all of it that many times in turn, each
+    round's figures and, under "median", every figure's median over the rounds (a ratio
+    against a peer whose speed swings between minutes, taken round by round)."""
     if peer == "reverb" and not pathlib.Path(peer_python).exists():
         raise PeerError(
             f"no Reverb venv at {peer_python}: `make bench-peers` builds .venv-reverb "
@@ -382,23 +385,48 @@ def run(
         data_path = os.path.join(tmp, "episodes.npz")
         np.savez(data_path, **record_episodes(envs, steps))
         figures = (tmp, data_path, envs * steps, sample_seconds, chunk_length)
-        plain = measure(*figures, (), None, log, sampler)
-        result = {"flappy_dist": plain}
-        if tls:
-            print("the same over TLS, with a token ...", file=log, flush=True)
-            secured = measure(*figures, *secure(tmp), log, sampler)
-            result["tls_with_token"] = secured
-            result["tls_vs_plaintext"] = {k: round(secured[k] / plain[k], 3) for k in RATIOS}
-        if peer == "reverb":
-            theirs = reverb(data_path, envs * steps, sample_seconds, peer_python, log, sampler)
-            result["reverb"] = theirs
-            result["flappy_dist_vs_reverb"] = {
-                k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS if k in plain and k in theirs
-            }
+        results = []
+        for number in range(1, rounds + 1):
+            if rounds > 1:
+                print(f"round {number} of {rounds}", file=log, flush=True)
+            results.append(one_round(figures, tls, peer, peer_python, log, sampler))
+    if rounds == 1:
+        return results[0]
+    return {"rounds": results, "median": medians(results)}
+
+
+def one_round(figures, tls, peer, peer_python, log, sampler) -> dict:
+    tmp, data_path, items, sample_seconds, _ = figures
+    plain = measure(*figures, (), None, log, sampler)
+    result = {"flappy_dist": plain}
+    if tls:
+        print("the same over TLS, with a token ...", file=log, flush=True)
+        secured = measure(*figures, *secure(tmp), log, sampler)
+        result["tls_with_token"] = secured
+        result["tls_vs_plaintext"] = {k: round(secured[k] / plain[k], 3) for k in RATIOS}
+    if peer == "reverb":
+        theirs = reverb(data_path, items, sample_seconds, peer_python, log, sampler)
+        result["reverb"] = theirs
+        result["flappy_dist_vs_reverb"] = {
+            k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS if k in plain and k in theirs
+        }
     return result if len(result) > 1 else plain
 
 
+def medians(results: list[dict]) -> dict:
+    """Each numeric figure's median over rounds of one shape (nested by section)."""
+    first = results[0]
+    if isinstance(first, dict):
+        return {k: medians([r[k] for r in results]) for k in first if not isinstance(first[k], str)}
+    return round(float(np.median(results)), 3)
+
+
 def format_table(result: dict) -> str:
+    if "rounds" in result:
+        parts = [f"round {i}:\n{format_table(r)}" for i, r in enumerate(result["rounds"], 1)]
+        return "\n\n".join(
+            [*parts, f"median of {len(parts)} rounds:\n{format_table(result['median'])}"]
+        )
     if "flappy_dist" in result:
         return "\n\n".join(f"{name}:\n{format_table(part)}" for name, part in result.items())
     return "\n".join(

@@ -61,6 +61,7 @@ def bench_replay(args) -> int:
         args.peer,
         args.peer_python,
         sampler=args.sampler,
+        rounds=args.rounds,
     )
     print(json.dumps(result) if args.json else replay.format_table(result))
     return 0
@@ -114,6 +115,13 @@ def add_replay_parser(targets, name: str):
         default=".venv-reverb/bin/python",
         help="the Python of the peer's venv (default .venv-reverb/bin/python, which "
         "`make bench-peers` builds)",
+    )
+    replay.add_argument(
+        "--rounds",
+        type=positive_int,
+        default=1,
+        help="measure that many times in turn (with --peer: ours, then the peer's, each round) "
+        "and print each round and every figure's median over them (default 1)",
     )
     replay.add_argument(
         "--sampler",
