@@ -51,6 +51,10 @@ KINDS = ("server", "learner", "actor", "stall", "disk-full", "torn-checkpoint", 
 LOCAL_KINDS = ("server", "learner", "actor", "stall")  # `make chaos`'s
 SLOW_RATE = "1mbit"
 DISK_MB = 256  # the server's checkpoint folder's own disk, for disk-full
+# A full disk stays full until training is seen going on, for at least the fault's stall and
+# up to this: a learner a restart held back can take more than a 4 s stall to go on (seen so
+# under a loaded machine's tests), a server that blocks on the full disk never does.
+DISK_FULL_PROGRESS_S = 20.0
 RECOVER_TIMEOUT_S = 180.0
 START_TIMEOUT_S = 300.0
 POLL_S = 0.2
@@ -351,18 +355,27 @@ class Chaos:
         elif kind == "disk-full":
             self._fill_disk(stall_s, step_before, result)
         elif kind == "torn-checkpoint":
-            self.torn = pathlib.Path(self.client.checkpoint())
-            self.torn.write_bytes(self.torn.read_bytes()[: self.torn.stat().st_size // 2])
-            newest = sorted(self.torn.parent.glob(f"*{checkpoint.SUFFIX}"))[-1]
+            self.torn = self._tear_newest_checkpoint()
             os.kill(pid, signal.SIGKILL)
-            if newest != self.torn:  # the server's timer wrote one in between
-                self.torn = None
         else:  # kill -9 of a process
             os.kill(pid, signal.SIGKILL)
 
+    def _tear_newest_checkpoint(self, tries: int = 5) -> pathlib.Path | None:
+        """A checkpoint the server writes now, cut to half its length, if it is still the
+        newest after: one the server's timer writes meanwhile comes first at the restart, so
+        then another (the test of four hosts under load met one of two so, and counted it
+        unchecked); None after ``tries``."""
+        for _ in range(tries):
+            path = pathlib.Path(self.client.checkpoint())
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+            if sorted(path.parent.glob(f"*{checkpoint.SUFFIX}"))[-1] == path:
+                return path
+        return None
+
     def _fill_disk(self, full_s: float, step_before: int, result: FaultResult) -> None:
-        """The checkpoint folder full for ``full_s`` s: a checkpoint asked for must be refused,
-        training must go on, no partial file may stay."""
+        """The checkpoint folder full for ``full_s`` s (longer, up to DISK_FULL_PROGRESS_S, until
+        training goes on): a checkpoint asked for must be refused, training must go on, no
+        partial file may stay."""
         wrong = []
         self.disk.fill()
         try:
@@ -375,9 +388,10 @@ class Chaos:
             info = self.info()
             if info is not None and "No space left" not in info.checkpoints.last_error:
                 wrong.append("ServerInfo's checkpoints do not say the disk is full")
-            went_on = self.wait_for(lambda: (self.train_step() or 0) > step_before, full_s)
+            window = max(full_s, DISK_FULL_PROGRESS_S)
+            went_on = self.wait_for(lambda: (self.train_step() or 0) > step_before, window)
             if went_on is None:
-                wrong.append(f"training stood still for the {full_s:g} s the disk was full")
+                wrong.append(f"training stood still for the {window:g} s the disk was full")
             time.sleep(max(0.0, full_s - (went_on or full_s)))
             partial = [p.name for p in self.disk.folder.glob(".*.tmp")]
             if partial:
