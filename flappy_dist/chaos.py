@@ -361,10 +361,9 @@ class Chaos:
             os.kill(pid, signal.SIGKILL)
 
     def _tear_newest_checkpoint(self, tries: int = 5) -> pathlib.Path | None:
-        """A checkpoint the server writes now, cut to half its length, if it is still the
-        newest after: one the server's timer writes meanwhile comes first at the restart, so
-        then another (the test of four hosts under load met one of two so, and counted it
-        unchecked); None after ``tries``."""
+        """A checkpoint the server writes now, cut to half its length, once it is still the
+        newest after the cut (one the server's timer wrote meanwhile would be the restart's
+        first, and the torn one never read: then another); None after ``tries``."""
         for _ in range(tries):
             path = pathlib.Path(self.client.checkpoint())
             path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
