@@ -22,7 +22,9 @@ finish by itself, ``minutes`` plus LEARNER_GRACE_S after the start: then the lea
 first (it writes a checkpoint), the actors next, the server last (it writes one too). Unless
 the run failed or was interrupted, the last checkpoint is then evaluated for curve.csv, and
 the final selection (selection.py) plays the best ``final_candidates`` of the in-run
-evaluations again for ``final_eval_steps`` steps each: the winner is best.pt.
+evaluations again for ``final_eval_steps`` steps each: the winner is best.pt. A run stopped
+after its training, before its final selection ended (no final.csv), resumes to what is left:
+the last evaluation and the selection, no process started.
 """
 
 import collections
@@ -36,7 +38,7 @@ from flappy_dist import children, lab, published, selection
 from flappy_dist.children import free_port, set_on_signals
 from flappy_dist.config import load, resolved_yaml
 from flappy_dist.curve import Curve
-from flappy_dist.learner import newest_checkpoint
+from flappy_dist.learner import finished_checkpoint, newest_checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 
@@ -141,11 +143,19 @@ def launch(
     resolved = run_dir / "config.yaml"
     resolved.write_text(resolved_yaml(config, overrides))
     config = str(resolved)
+    stop = threading.Event()
+    set_on_signals(stop)
+    final = (final_candidates, final_eval_steps)
+    if resume and eval_every_minutes and final_candidates:
+        if not (run_dir / selection.TABLE).exists():  # not chosen yet
+            last = finished_checkpoint(load(config), run_dir)
+            if last is not None:  # stopped after training, before or in its final selection
+                log(f"run {run_dir}: training finished at {last.name}, the final selection did not")
+                curve = Curve(run_dir, 60 * eval_every_minutes, eval_steps, log, final_candidates)
+                return 0 if _finish(curve, run_dir, final, log, stop) else 1
     every_s = load(config).limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
     server_host = (hosts or {}).get("server", {}).get("address", "127.0.0.1")
     address = f"{server_host}:{port or free_port()}"
-    stop = threading.Event()
-    set_on_signals(stop)
     server_args = ["server", "--config", config, "--port", address.split(":")[1]]
     server_args += ["--checkpoint-dir", str(run_dir / "replay")]
     server_args += ["--checkpoint-every-seconds", f"{every_s:g}"]
@@ -185,11 +195,7 @@ def launch(
         codes = _stop_all(children)
         if curve is not None:
             if outcome == "" or outcome == _time_up(minutes):  # not failed, not interrupted
-                log("evaluating the last checkpoint (Ctrl-C skips it)")
-                curve.finish(stop)
-                if final_candidates and not stop.is_set():
-                    final = (final_candidates, final_eval_steps)
-                    chosen = _final_selection(run_dir, *final, log, stop)
+                chosen = _finish(curve, run_dir, final, log, stop)
             else:
                 curve.close()
     failed = {name: code for name, code in codes.items() if code != 0}
@@ -206,6 +212,16 @@ def launch(
     )
     stopped = outcome.startswith(("the replay server", "gave up"))
     return 1 if failed or stopped or not chosen else 0
+
+
+def _finish(curve, run_dir, final, log, stop) -> bool:
+    """The end of a run that trained to its end: the last checkpoint evaluated, then the final
+    selection of ``final`` (candidates, steps; none for 0 candidates); False if it failed."""
+    log("evaluating the last checkpoint (Ctrl-C skips it)")
+    curve.finish(stop)
+    if final[0] and not stop.is_set():
+        return _final_selection(run_dir, *final, log, stop)
+    return True
 
 
 def _final_selection(run_dir, candidates: int, steps: int, log, stop) -> bool:

@@ -138,15 +138,7 @@ class Learner:
         self.new_priorities: torch.Tensor | None = None  # |TD error| + epsilon of the last batch
 
     def progress(self, warmup: int = 0) -> float:
-        """How far through its budget the run is, 1 when done: the larger of the share of
-        train_steps done (counted from step ``warmup``) and of train_minutes."""
-        cfg = self.config.learner
-        shares = []
-        if cfg.train_steps is not None:
-            shares.append((self.step - warmup) / (cfg.train_steps - warmup))
-        if cfg.train_minutes is not None:
-            shares.append(self.trained_s / (60.0 * cfg.train_minutes))
-        return max(shares)
+        return progress(self.config.learner, self.step, self.trained_s, warmup)
 
     def done(self) -> bool:
         return self.progress() >= 1.0
@@ -257,6 +249,28 @@ def newest_checkpoint(folder: pathlib.Path) -> pathlib.Path | None:
 
 def load_checkpoint(path: pathlib.Path) -> dict:
     return torch.load(path, weights_only=True, map_location="cpu")
+
+
+def progress(cfg, step: int, trained_s: float, warmup: int = 0) -> float:
+    """How far through the budget of ``cfg`` (learner:) a run is, 1 when done: the larger of
+    the share of train_steps done (counted from step ``warmup``) and of train_minutes."""
+    shares = []
+    if cfg.train_steps is not None:
+        shares.append((step - warmup) / (cfg.train_steps - warmup))
+    if cfg.train_minutes is not None:
+        shares.append(trained_s / (60.0 * cfg.train_minutes))
+    return max(shares)
+
+
+def finished_checkpoint(config: Config, run_dir: pathlib.Path) -> pathlib.Path | None:
+    """The newest checkpoint of the run in ``run_dir`` if it has spent the budget of
+    ``config``; None if it has not, or there is none."""
+    path = newest_checkpoint(run_dir / "checkpoints")
+    if path is None:
+        return None
+    state = load_checkpoint(path)
+    spent = progress(config.learner, state["step"], state.get("trained_s", 0.0))
+    return path if spent >= 1.0 else None
 
 
 def budget_text(config) -> str:

@@ -115,7 +115,6 @@ def test_uniform_batches_carry_probability_and_table_size():
     np.testing.assert_array_equal(fields["key"], fields["action"])  # keys in insert order
 
 
-
 def test_a_uniform_table_keeps_the_priorities_it_is_given():
     """A uniform table holds no priorities while all are the default 1.0 (8 bytes an item);
     the first other one, inserted or mutated, is kept, and so are the defaults before it."""
@@ -134,6 +133,7 @@ def test_a_uniform_table_keeps_the_priorities_it_is_given():
     restored = make_table()
     restored.restore(table.snapshot())
     assert restored.stats()["priority_min"] == 0.5 and restored.stats()["priority_max"] == 2.5
+
 
 @pytest.mark.parametrize("remover", ["fifo", "lifo"])
 def test_keys_name_their_items_through_wraps_deletes_compactions_and_a_restore(remover):

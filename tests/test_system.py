@@ -301,6 +301,21 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert load_checkpoint(run / "best.pt")["step"] == int(chosen["train_step"])
     assert all(int(r["steps"]) >= 2000 for r in final)
     assert f"best.pt: {chosen['checkpoint']}" in (run / "logs" / "run.log").read_text()
+    # stopped in its final selection (no final.csv yet): --resume does the selection alone
+    (run / "final.csv").unlink()
+    learner_log = (run / "logs" / "learner.log").read_text()
+    resumed = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "run", "--resume", str(run), "--port", "0"]
+        + ["--final-eval-steps", "2000"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "the final selection did not" in resumed.stdout
+    assert (run / "logs" / "learner.log").read_text() == learner_log  # no learner started
+    again = list(csv.DictReader(open(run / "final.csv")))
+    assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in final]
 
 
 def test_run_trains_for_its_minutes_then_resumes_to_a_longer_budget(tmp_path):

@@ -262,7 +262,8 @@ def add_run_parser(roles, name: str):
         "--resume",
         metavar="RUN_DIR",
         help="continue the stopped run in RUN_DIR: its config.yaml, the server's replay "
-        "checkpoint, the learner's newest checkpoint, its curve.csv (default: a new run)",
+        "checkpoint, the learner's newest checkpoint, its curve.csv; a run stopped in its "
+        "final selection does the selection alone (default: a new run)",
     )
     local.add_argument(
         "--eval-every-minutes",
