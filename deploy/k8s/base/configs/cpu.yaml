@@ -45,7 +45,10 @@ learner:
   # at seeds 0 / 1 / 2 where uniform gave 161 / 1,372 / 784; at 60 minutes (seed 0) 6,909
   # against the uniform shipped model's 3,635 on the same 20 episodes (docs/results.md)
   prioritized: {priority_exponent: 0.6, importance_exponent: [0.4, 1.0], epsilon: 0.001}
-  tau: 0.005
+  # the EMA network (the TD target and the actors' policy) moves this share to the online one
+  # per update: at 40,000 updates 0.01 gave 1,209 / 1,110 / 3,654 pipes per crash at seeds
+  # 0 / 1 / 2 where 0.005 gave 834 / 705 / 1,527 (docs/results.md)
+  tau: 0.01
   publish_every_updates: 100
   checkpoint_every_updates: 4000
   checkpoint_every_s: 60   # and at least once a minute: a killed learner loses little
