@@ -143,17 +143,18 @@ def launch(
     resolved = run_dir / "config.yaml"
     resolved.write_text(resolved_yaml(config, overrides))
     config = str(resolved)
+    loaded = load(config)
     stop = threading.Event()
     set_on_signals(stop)
     final = (final_candidates, final_eval_steps)
     if resume and eval_every_minutes and final_candidates:
         if not (run_dir / selection.TABLE).exists():  # not chosen yet
-            last = finished_checkpoint(load(config), run_dir)
+            last = finished_checkpoint(loaded, run_dir)
             if last is not None:  # stopped after training, before or in its final selection
                 log(f"run {run_dir}: training finished at {last.name}, the final selection did not")
                 curve = Curve(run_dir, 60 * eval_every_minutes, eval_steps, log, final_candidates)
                 return 0 if _finish(curve, run_dir, final, log, stop) else 1
-    every_s = load(config).limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
+    every_s = loaded.limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
     server_host = (hosts or {}).get("server", {}).get("address", "127.0.0.1")
     address = f"{server_host}:{port or free_port()}"
     server_args = ["server", "--config", config, "--port", address.split(":")[1]]
