@@ -4,13 +4,13 @@ budget that can rank strong birds.
 An in-run evaluation (curve.py) plays a fixed, small budget so that it never eats the run: a
 strong bird crashes 0-2 times in it, too few to rank the later checkpoints. So when a run ends,
 the K best checkpoints of its in-run evaluations (the last checkpoint always one of them: the
-K - 1 best others and the last) play ``steps`` greedy env steps each, on the same games (seeds
-from FINAL_SEED, apart from the in-run evaluations' and from ablate's), spread over the cores,
-with no score limit; the one with the most pipes per crash becomes ``RUN_DIR/best.pt``. The
-table (checkpoint, update, in-run and final pipes per crash with its 95 % interval) goes to
-``RUN_DIR/final.csv`` and to the run's log; each candidate's episodes (score, steps, what
-ended it, where a crash touched) to ``RUN_DIR/final/CHECKPOINT.json``, for ``flappy-dist
-analyze --eval``.
+K - 1 best others and the last) play ``steps`` greedy env steps each (fewer for one that crashes
+FINAL_CRASHES times first), on the same games (seeds from FINAL_SEED, apart from the in-run
+evaluations' and from ablate's), spread over the cores, with no score limit; the one with
+the most pipes per crash becomes ``RUN_DIR/best.pt``. The table (checkpoint, update, in-run
+and final pipes per crash with its 95 % interval) goes to ``RUN_DIR/final.csv`` and to the
+run's log; each candidate's episodes (score, steps, what ended it, where a crash touched) to
+``RUN_DIR/final/CHECKPOINT.json``, for ``flappy-dist analyze --eval``.
 
 ``eval_json`` runs one ``flappy-dist eval --json`` child; the in-run evaluations and ablate use
 its command too.
@@ -31,9 +31,14 @@ from flappy_dist import children
 FINAL_SEED = 3_000_000
 FINAL_ENVS = 32  # per process
 MAX_PROCESSES = 16
-# Enough for a bird of ~2,000 pipes per crash (~38 env steps a pipe) to crash ~20 times: its
-# pipes per crash known to about +-45 % (95 %), where the in-run budget leaves it at 0-2 crashes.
-DEFAULT_STEPS = 1_500_000
+# Enough for a bird of ~5,000 pipes per crash (~38 env steps a pipe; the 60-minute runs of
+# cpu.yaml make 5,000-8,000) to crash ~20 times: its pipes per crash known to about +-45 %
+# (95 %), where the in-run budget leaves it at 0-2 crashes; ~100 s a candidate on 2 cores.
+DEFAULT_STEPS = 4_000_000
+# A candidate stops once it has crashed this often: its pipes per crash then known to about
+# +-28 % (95 %), as well as the budget knows a bird of ~2,000; a weak one (a 10-minute run's)
+# so takes seconds, not the budget's ~90 s.
+FINAL_CRASHES = 50
 DEFAULT_CANDIDATES = 3
 CANDIDATES_DIR = "candidates"  # copies of the in-run evaluations' best checkpoints
 TABLE = "final.csv"
@@ -62,15 +67,18 @@ def merit(pipes_per_crash, train_step) -> tuple[float, int]:
     return ratio, int(train_step)
 
 
-def eval_command(checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1, out=None):
+def eval_command(
+    checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1, out=None, crashes=None
+):
     """``flappy-dist eval --json`` of ``checkpoint`` on a budget of ``steps`` env steps
-    (``out``: also every episode's record into that file)."""
+    (``out``: also every episode's record into that file; ``crashes``: or until that many)."""
     limit = "none" if score_limit is None else str(score_limit)
     return [
         "eval",
         *("--checkpoint", str(checkpoint), "--steps", str(steps), "--envs", str(envs)),
         *("--seed", str(seed), "--score-limit", limit, "--processes", str(processes), "--json"),
         *(() if out is None else ("--out", str(out))),
+        *(() if crashes is None else ("--crashes", str(crashes))),
     ]
 
 
@@ -144,13 +152,16 @@ def choose(
     processes = max(1, min(os.cpu_count() or 1, MAX_PROCESSES))
     log(
         f"final selection: {len(names)} checkpoints ({', '.join(names)}), {steps:,} greedy steps "
-        f"each on seeds from {FINAL_SEED:,}, {processes} processes"
+        f"each (or until {FINAL_CRASHES} crashes) on seeds from {FINAL_SEED:,}, "
+        f"{processes} processes"
     )
     rows = []
     (run_dir / "final").mkdir(exist_ok=True)
     for name in names:
         out = (run_dir / "final" / name).with_suffix(".json")
-        command = eval_command(files[name], steps, FINAL_ENVS, FINAL_SEED, None, processes, out)
+        command = eval_command(
+            files[name], steps, FINAL_ENVS, FINAL_SEED, None, processes, out, FINAL_CRASHES
+        )
         started = time.monotonic()
         result = eval_json(command, TIMEOUT_S, stop)
         if result is None:

@@ -590,3 +590,27 @@ def test_eval_on_a_step_budget_counts_every_pipe_and_crash(tmp_path):
     assert crashes > 20
     text = flappy_dist(*args)
     assert f"pipes per crash: {out['pipes_per_crash']:,.1f} (95 %:" in text.stdout
+
+
+def test_eval_on_a_step_budget_stops_early_at_its_crashes(tmp_path):
+    import torch
+
+    from flappy_dist.config import load
+    from flappy_dist.learner import Learner
+
+    checkpoint = str(Learner(load("tests/tiny.yaml"), torch.device("cpu")).save(tmp_path))
+    args = ["eval", "--checkpoint", checkpoint, "--steps", "20000", "--envs", "8", "--json"]
+    result = flappy_dist(*args, "--crashes", "6")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    records = out["per_episode"]
+    # stopped at the step where the 6th crash came: up to 7 more envs crash in that same step
+    assert 6 <= out["crashes_total"] <= 13 and out["crash_budget"] == 6
+    assert out["steps"] == sum(r["steps"] for r in records) < 2000  # an untrained bird
+    assert sum(r["cause"] == "budget" for r in records) == 8  # the envs then playing
+    # the same games as the full budget's, cut short: its first episodes end alike
+    full = json.loads(flappy_dist(*args).stdout)["per_episode"]
+    done = [r for r in records if r["cause"] != "budget"]
+    assert done == [r for r in full if r["episode"] in {d["episode"] for d in done}]
+    wrong = flappy_dist("eval", "--checkpoint", checkpoint, "--crashes", "6")
+    assert wrong.returncode == 2 and "give --steps too" in wrong.stderr, wrong.stderr

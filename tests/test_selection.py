@@ -62,8 +62,10 @@ def test_a_checkpoint_ranked_lower_by_the_final_measure_is_not_chosen_for_its_in
     assert [r["chosen"] for r in rows] == [0, 1]
     assert (tmp_path / "best.pt").read_bytes() == last.read_bytes()
     weak, strong = rows
-    assert weak["crashes"] > 50 and weak["in_run_pipes_per_crash"] == "500.0"
-    assert strong["pipes"] > 50 and all(r["steps"] >= 8_000 for r in rows)
+    assert weak["in_run_pipes_per_crash"] == "500.0"
+    # the weak bird stops once its crashes rank it; the strong one plays the whole budget
+    assert weak["crashes"] >= selection.FINAL_CRASHES and weak["steps"] < 8_000
+    assert strong["pipes"] > 50 and strong["steps"] >= 8_000
     written = list(csv.DictReader(open(tmp_path / selection.TABLE)))
     assert [r["chosen"] for r in written] == ["0", "1"]
     assert "best.pt: learner-000000300.pt" in lines[-1] and "| learner-000000300.pt |" in lines[-1]

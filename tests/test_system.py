@@ -13,6 +13,7 @@ from replay_helpers import free_port, wait_until
 from flappy_dist.curve import COLUMNS
 from flappy_dist.learner import load_checkpoint, newest_checkpoint
 from flappy_dist.replay.client import ReplayClient
+from flappy_dist.selection import FINAL_CRASHES
 
 CONFIG = "tests/tiny.yaml"  # spi 8, min_size 100, error_buffer 400; batches of 32
 
@@ -299,7 +300,8 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert len(final) >= 2 and final[-1]["checkpoint"] == "learner-000000600.pt"
     (chosen,) = [r for r in final if r["chosen"] == "1"]
     assert load_checkpoint(run / "best.pt")["step"] == int(chosen["train_step"])
-    assert all(int(r["steps"]) >= 2000 for r in final)
+    # each played its budget, or stopped at the crashes that rank it
+    assert all(int(r["steps"]) >= 2000 or int(r["crashes"]) >= FINAL_CRASHES for r in final)
     assert f"best.pt: {chosen['checkpoint']}" in (run / "logs" / "run.log").read_text()
     # stopped in its final selection (no final.csv yet): --resume does the selection alone
     (run / "final.csv").unlink()

@@ -92,10 +92,11 @@ def play_episodes(
     envs: int = 64,
     report: Report | None = None,
     steps: int | None = None,
+    crashes: int | None = None,
 ) -> list[dict]:
-    """Play the episodes ``ids`` greedily on our game, ``envs`` at a time, until they are done
-    or the envs have taken ``steps`` steps (then the running ones end, cause ``budget``);
-    records in id order."""
+    """Play the episodes ``ids`` greedily on our game, ``envs`` at a time, until they are done,
+    the envs have taken ``steps`` steps or ``crashes`` episodes have crashed (then the running
+    ones end, cause ``budget``); records in id order."""
     model.eval()
     n = min(envs, len(ids))
     game = FlappyBirdGame(n, private_zone, score_limit)
@@ -103,7 +104,7 @@ def play_episodes(
     rngs, pending = [None] * n, iter(ids)
     episode, lengths = np.full(n, -1), np.zeros(n, dtype=int)
     active = np.zeros(n, dtype=bool)
-    records, total_steps, last_report = [], 0, 0.0
+    records, total_steps, crashed, last_report = [], 0, 0, 0.0
 
     def start(j: int) -> None:
         k = next(pending, None)
@@ -125,8 +126,11 @@ def play_episodes(
         total_steps += len(playing)
         for j in playing[(terminated | truncated)[playing]]:
             records.append(_record(game, j, int(episode[j]), int(lengths[j]), int(crash[j])))
+            crashed += records[-1]["cause"] in CRASHES
             start(j)
-        if steps is not None and total_steps >= steps:
+        if (steps is not None and total_steps >= steps) or (
+            crashes is not None and crashed >= crashes
+        ):
             for j in np.flatnonzero(active):
                 records.append(_record(game, j, int(episode[j]), int(lengths[j]), 0, "budget"))
             active[:] = False
@@ -147,6 +151,7 @@ def play_reference_episodes(
     seed: int = 0,
     report: Report | None = None,
     steps: int | None = None,
+    crashes: int | None = None,
 ) -> list[dict]:
     """The same on the authors' env (flappy-bird-gymnasium 0.4.0, private zone 30), one episode
     at a time. Its info has no crash cause: ours, and the contact, are found from its state."""
@@ -161,7 +166,7 @@ def play_reference_episodes(
     model.eval()
     env = gymnasium.make("FlappyBird-v0", use_lidar=True, score_limit=score_limit).unwrapped
     memory = FrameMemory(1, model.config.frames)
-    records, total_steps, last_report = [], 0, 0.0
+    records, total_steps, crashed, last_report = [], 0, 0, 0.0
     for k in ids:
         obs, info = env.reset(seed=seed + k)
         memory.reset(slice(None), _as_ours(obs)[None])
@@ -180,7 +185,8 @@ def play_reference_episodes(
         game = _reference_game(env)
         crash = int(game.crashes()[0]) if terminated else 0
         records.append(_record(game, 0, k, length, crash, "budget" if cut else "limit"))
-        if cut:
+        crashed += records[-1]["cause"] in CRASHES
+        if cut or (crashes is not None and crashed >= crashes):
             break
     env.close()
     if report is not None:
@@ -304,9 +310,11 @@ def evaluate(
     processes: int = 1,
     report: Report | None = None,
     steps: int | None = None,
+    crashes: int | None = None,
 ) -> dict:
     """Play the episodes ``ids`` (in ``processes`` processes, each taking every processes-th
-    one; with a step budget ``steps``, each process an equal share of it) and summarise them;
+    one; with a step budget ``steps``, each process an equal share of it, and of ``crashes``,
+    the crashes after which it stops early) and summarise them;
     the records are those of one process, merged in id order. ``ids`` may be a range of
     ALL_EPISODES with a step budget."""
     play = dict(
@@ -316,6 +324,7 @@ def evaluate(
         envs=envs,
         reference=reference,
         steps=None if steps is None else math.ceil(steps / processes),
+        crashes=None if crashes is None else math.ceil(crashes / processes),
     )
     if processes == 1:
         return summary(_play(model, ids, play, report))
@@ -324,11 +333,11 @@ def evaluate(
 
 def _play(model, ids, play: dict, report: Report | None) -> list[dict]:
     """``ids`` played as ``evaluate``'s arguments ``play`` say, in this process."""
-    limit, seed, steps = play["score_limit"], play["seed"], play["steps"]
+    limit, seed, steps, crashes = (play[k] for k in ("score_limit", "seed", "steps", "crashes"))
     if play["reference"]:  # the released env has its own zone and plays one at a time
-        return play_reference_episodes(model, ids, limit, seed, report, steps)
+        return play_reference_episodes(model, ids, limit, seed, report, steps, crashes)
     zone, envs = play["private_zone"], play["envs"]
-    return play_episodes(model, ids, limit, seed, zone, envs, report, steps)
+    return play_episodes(model, ids, limit, seed, zone, envs, report, steps, crashes)
 
 
 def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[dict]:

@@ -31,6 +31,8 @@ def run_eval(args) -> int:
     torch.set_num_threads(args.threads)
     if args.out:
         check_output(args.out)
+    if args.crashes and not args.steps:
+        raise CommandError("--crashes N stops a step budget early: give --steps too", 2)
     index, count = args.shard
     ids = shard_ids(ALL_EPISODES if args.steps else args.episodes, index, count)
     if not ids:
@@ -52,6 +54,7 @@ def run_eval(args) -> int:
         args.processes,
         Progress(len(ids), label, args.steps),
         args.steps,
+        args.crashes,
     )
     result = {
         "checkpoint": args.checkpoint,
@@ -61,6 +64,7 @@ def run_eval(args) -> int:
         "private_zone": 30 if args.reference else args.private_zone,
         "total_episodes": None if args.steps else args.episodes,
         "step_budget": args.steps,
+        "crash_budget": args.crashes,
         "shard": f"{index}/{count}",
         **result,
     }
@@ -126,6 +130,14 @@ def add_eval_parser(roles, name: str):
         help="instead of --episodes, a budget of env steps over all envs: episodes 0, 1, ... "
         "until the budget is spent (those then running are cut short: cause budget), reported "
         "as pipes per crash with a 95%% interval; which episodes fit depends on --envs",
+    )
+    evaluation.add_argument(
+        "--crashes",
+        type=positive_int,
+        metavar="N",
+        help="with --steps: end earlier, once N episodes have crashed (each of --processes at "
+        "its share, N / processes rounded up; those then running end as cause budget): a "
+        "weak bird is ranked in a fraction of a strong one's budget",
     )
     evaluation.add_argument(
         "--score-limit",

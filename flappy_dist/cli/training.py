@@ -164,9 +164,10 @@ def add_final_selection_arguments(parser) -> None:
         type=positive_int,
         default=selection.DEFAULT_STEPS,
         metavar="N",
-        help="greedy env steps of each candidate in the final selection, no score limit, on "
+        help="greedy env steps of each candidate in the final selection (fewer for one that "
+        f"crashes {selection.FINAL_CRASHES} times first), no score limit, on "
         f"seeds from {selection.FINAL_SEED:,}, over every core (default "
-        f"{selection.DEFAULT_STEPS:,}: ~20 crashes of a bird of 2,000 pipes per crash)",
+        f"{selection.DEFAULT_STEPS:,}: ~20 crashes of a bird of 5,000 pipes per crash)",
     )
 
 
