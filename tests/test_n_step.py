@@ -183,7 +183,7 @@ def test_the_writer_and_the_learners_sampler_carry_n_step_items(tmp_path, h):
             writer.close()  # ends env 1's episode: cut short
             table = client.server_info().tables[0]
             assert (table.size, table.horizon) == (10 + 8 - h, h)
-            sampler = ProcessSampler(client, "experience", 256, 2, 10.0)
+            sampler = ProcessSampler(client, "experience", 256, 2, 30.0)  # its start: torch
             try:
                 batch = sampler.next()
             finally:
