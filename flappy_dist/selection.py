@@ -32,12 +32,12 @@ FINAL_SEED = 3_000_000
 FINAL_ENVS = 32  # per process
 MAX_PROCESSES = 16
 # Enough for a bird of ~5,000 pipes per crash (~38 env steps a pipe; the 60-minute runs of
-# cpu.yaml make 5,000-8,000) to crash ~20 times: its pipes per crash known to about +-45 %
-# (95 %), where the in-run budget leaves it at 0-2 crashes; ~100 s a candidate on 2 cores.
+# cpu.yaml make 5,000-8,000) to crash ~20 times: its pipes per crash known to 0.65-1.64x
+# (95 %), where the in-run budget leaves it at 0-2 crashes; ~90 s a candidate on 2 cores.
 DEFAULT_STEPS = 4_000_000
-# A candidate stops once it has crashed this often: its pipes per crash then known to about
-# +-28 % (95 %), as well as the budget knows a bird of ~2,000; a weak one (a 10-minute run's)
-# so takes seconds, not the budget's ~90 s.
+# A candidate stops once it has crashed this often: its pipes per crash then known to
+# 0.76-1.35x (95 %), as the budget knows a bird of ~2,000; a weak one (a 10-minute run's) so
+# takes seconds, not the budget's ~90 s.
 FINAL_CRASHES = 50
 DEFAULT_CANDIDATES = 3
 CANDIDATES_DIR = "candidates"  # copies of the in-run evaluations' best checkpoints
