@@ -47,6 +47,7 @@ from flappy_dist.replay.spec import (
     TableConfig,
     transition_problem,
 )
+from flappy_dist.replay.storage.parts import CODECS
 
 
 class ConfigError(ValueError):
@@ -146,7 +147,7 @@ def _signature(value, where: str) -> Signature:
     parsed = []
     for name, spec in fields.items():
         at = f"{where}.fields.{name}"
-        spec = _mapping(spec, at, {"dtype", "shape"}, {"dtype"})
+        spec = _mapping(spec, at, {"dtype", "shape", "codec"}, {"dtype"})
         try:
             dtype = np.dtype(spec["dtype"])
         except TypeError:
@@ -154,7 +155,11 @@ def _signature(value, where: str) -> Signature:
         shape = spec.get("shape", [])
         if not isinstance(shape, list):
             raise ConfigError(f"{at}.shape: expected a list of sizes, got {shape!r}")
-        parsed.append(Field(str(name), dtype, tuple(_int(d, f"{at}.shape", 1) for d in shape)))
+        codec = spec.get("codec", "auto")
+        if codec not in CODECS:
+            raise ConfigError(f"{at}.codec: {codec!r} is not one of {', '.join(CODECS)}")
+        sizes = tuple(_int(d, f"{at}.shape", 1) for d in shape)
+        parsed.append(Field(str(name), dtype, sizes, codec))
     stacked = value.get("stacked", STACKED)  # null: no stacked field
     if stacked is not None and not isinstance(stacked, str):
         raise ConfigError(f"{where}.stacked: expected a field's name or null, got {stacked!r}")

@@ -19,7 +19,7 @@ from flappy_dist.replay.selectors import Priorities
 from flappy_dist.replay.server import ReplayServer
 from flappy_dist.replay.spec import TableConfig
 from flappy_dist.replay.table import InvalidInsert, Table
-from flappy_dist.replay.trees import ExtremeTree, SumTree
+from flappy_dist.replay.trees import COMPILED, ExtremeTree, SumTree
 from flappy_dist.replay.writer import Writer
 
 
@@ -271,9 +271,14 @@ def test_a_restored_table_samples_from_the_same_distribution(tmp_path):
         assert live_keys(restored)[-1] == 40
 
 
-def test_the_trees_agree_with_a_brute_force_reading():
+# the trees' numpy passes, and their compiled loops where numba is installed
+BUILDS = [False, pytest.param(True, marks=pytest.mark.skipif(not COMPILED, reason="no numba"))]
+
+
+@pytest.mark.parametrize("compiled", BUILDS)
+def test_the_trees_agree_with_a_brute_force_reading(compiled):
     rng = np.random.default_rng(5)
-    tree, extreme = SumTree(100), ExtremeTree(100)
+    tree, extreme = SumTree(100, compiled), ExtremeTree(100, compiled)
     weights, keys = np.zeros(100), np.full(100, np.inf)
     for step in range(300):
         slots = rng.choice(100, 7, replace=False)
@@ -288,11 +293,12 @@ def test_the_trees_agree_with_a_brute_force_reading():
     assert set(np.unique(picked)) <= set(np.flatnonzero(weights))
 
 
-def test_a_sum_tree_of_several_levels_draws_each_slot_in_proportion_to_its_weight():
+@pytest.mark.parametrize("compiled", BUILDS)
+def test_a_sum_tree_of_several_levels_draws_each_slot_in_proportion_to_its_weight(compiled):
     """1,000 slots (three levels of 16, the last groups partial), a third of them weightless,
     weights set twice over: 200,000 draws against w / sum w."""
     rng = np.random.default_rng(11)
-    tree = SumTree(1000)
+    tree = SumTree(1000, compiled)
     weights = rng.random(1000) * 5 * (rng.random(1000) > 0.33)
     tree.set(np.arange(1000), rng.random(1000))
     tree.set(rng.permutation(1000), 0.0)
@@ -486,3 +492,22 @@ def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
                 sampler.close()
     finally:
         assert server.stop() == 0
+
+
+@pytest.mark.skipif(not COMPILED, reason="no numba: the numpy passes alone")
+def test_the_numpy_trees_give_what_the_compiled_ones_give():
+    """The same sets and draws on 200,000 slots: the same totals, slots and extremes."""
+    rng = np.random.default_rng(12)
+    sums = [SumTree(200_000, compiled) for compiled in (False, True)]
+    heaps = [ExtremeTree(200_000, compiled) for compiled in (False, True)]
+    for step in range(40):
+        slots = rng.integers(0, 200_000, 5_000)
+        weights = rng.random(5_000) * (rng.random(5_000) > 0.2)
+        for tree in sums:
+            tree.set(slots, weights)
+        for heap in heaps:
+            heap.set(slots[:300], weights[:300], np.full(300, step))
+        uniforms = rng.random(1_000)
+        assert sums[0].total == sums[1].total
+        np.testing.assert_array_equal(sums[0].draw(uniforms), sums[1].draw(uniforms))
+        assert heaps[0].top() == heaps[1].top()

@@ -1,13 +1,15 @@
 """The table: windows of steps, padding, FIFO eviction, chunk lifetimes, checks, the limiter."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from flappy_dist.replay import checkpoint, readback
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
-from flappy_dist.replay.codebook import Codebook
 from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
 from flappy_dist.replay.spec import Signature, TableConfig
+from flappy_dist.replay.storage.codebook import Codebook
 from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
 
 STACK = 4
@@ -23,10 +25,12 @@ SIGNATURE = Signature(
 )
 
 
-def make_table(max_size=1000, limiter=None, seed=0, max_times_sampled=0):
+def make_table(max_size=1000, limiter=None, seed=0, max_times_sampled=0, codec="auto"):
     limiter = limiter or RateLimiterConfig.min_size(1)
+    obs = dataclasses.replace(SIGNATURE.fields[0], codec=codec)
+    signature = dataclasses.replace(SIGNATURE, fields=(obs, *SIGNATURE.fields[1:]))
     config = TableConfig(
-        "experience", max_size, limiter, SIGNATURE, max_times_sampled=max_times_sampled
+        "experience", max_size, limiter, signature, max_times_sampled=max_times_sampled
     )
     return Table(config, seed=seed)
 
@@ -294,21 +298,29 @@ def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
     assert sampled_away
 
 
-def test_coded_rows_and_the_codebook_survive_a_checkpoint(tmp_path):
-    """Windows across chunk edges, rows coded against a codebook that filled (a small one: the
-    later values stay behind the escape code): the same items before and after a checkpoint
-    file is written, read and restored."""
+@pytest.mark.parametrize("codec", ["codebook", "lz4", "raw", "auto"])
+def test_rows_in_every_form_survive_a_checkpoint(tmp_path, codec):
+    """Windows across chunk edges, in every form: rows coded against a codebook that filled (a
+    small one: the later chunks escape, so they are stored raw), lz4 rows, raw rows: the same
+    items before and after a checkpoint file is written, read and restored."""
     lengths = {e: 150 + e for e in range(1, 11)}
-    table = make_table(max_size=5000)
-    table.codebook = Codebook(np.float32, 180, capacity=400)
+    table = make_table(max_size=5000, codec=codec)
+    if codec == "codebook":
+        table.row_store.codebook = Codebook(np.float32, 180, capacity=400)
     for episode, length in lengths.items():
         insert_episode(table, episode, length, chunk=20)
     stats = table.stats()
-    assert stats["codebook_values"] == 400 and stats["escaped_values"] > 0
+    forms = table.row_store.chunks
+    if codec == "codebook":
+        assert stats["codebook_values"] == 400 and stats["escaped_values"] > 0
+        assert forms["codebook"] > 0 and forms["raw"] > 0
+    else:
+        assert forms[{"auto": "lz4"}.get(codec, codec)] == stats["chunks"]
+    assert stats["storage"]["obs"]["stored_bytes"] <= stats["storage"]["obs"]["raw_bytes"]
     check_batch(readback.sample(table, 3000, timeout=1), lengths)
     path = checkpoint.write(tmp_path, [table.snapshot()], (0, b"", {}))
     (snap,), _ = checkpoint.read(path)
-    restored = make_table(max_size=5000)
+    restored = make_table(max_size=5000, codec=codec)
     restored.restore(snap)
     assert stats_without_time(restored) == stats_without_time(table)
     check_batch(readback.sample(restored, 3000, timeout=1), lengths)

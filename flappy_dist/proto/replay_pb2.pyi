@@ -73,7 +73,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
-    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "stacked", "mask", "codes", "escapes", "codebook_start", "codebook")
+    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "stacked", "mask", "codes", "escapes", "codebook_start", "codebook", "forms", "row_data", "row_sizes")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +92,9 @@ class SampleResponse(_message.Message):
     ESCAPES_FIELD_NUMBER: _ClassVar[int]
     CODEBOOK_START_FIELD_NUMBER: _ClassVar[int]
     CODEBOOK_FIELD_NUMBER: _ClassVar[int]
+    FORMS_FIELD_NUMBER: _ClassVar[int]
+    ROW_DATA_FIELD_NUMBER: _ClassVar[int]
+    ROW_SIZES_FIELD_NUMBER: _ClassVar[int]
     fields: _containers.MessageMap[str, Tensor]
     items: int
     window: int
@@ -103,7 +106,10 @@ class SampleResponse(_message.Message):
     escapes: bytes
     codebook_start: int
     codebook: Tensor
-    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., stacked: _Optional[str] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    forms: bytes
+    row_data: bytes
+    row_sizes: bytes
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., stacked: _Optional[str] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ..., forms: _Optional[bytes] = ..., row_data: _Optional[bytes] = ..., row_sizes: _Optional[bytes] = ...) -> None: ...
 
 class ServerInfoRequest(_message.Message):
     __slots__ = ()
@@ -135,7 +141,7 @@ class TableSignatureResponse(_message.Message):
     def __init__(self, fields: _Optional[_Mapping[str, str]] = ..., stacked: _Optional[str] = ..., stack: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys", "storage")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -143,6 +149,13 @@ class TableInfo(_message.Message):
         key: str
         value: str
         def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    class StorageEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: FieldStorage
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[FieldStorage, _Mapping]] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -182,6 +195,7 @@ class TableInfo(_message.Message):
     PRIORITY_UPDATES_FIELD_NUMBER: _ClassVar[int]
     DELETED_BY_KEY_FIELD_NUMBER: _ClassVar[int]
     UNKNOWN_KEYS_FIELD_NUMBER: _ClassVar[int]
+    STORAGE_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -221,7 +235,18 @@ class TableInfo(_message.Message):
     priority_updates: int
     deleted_by_key: int
     unknown_keys: int
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ..., sampler: _Optional[str] = ..., remover: _Optional[str] = ..., priority_exponent: _Optional[float] = ..., priority_min: _Optional[float] = ..., priority_mean: _Optional[float] = ..., priority_max: _Optional[float] = ..., priority_updates: _Optional[int] = ..., deleted_by_key: _Optional[int] = ..., unknown_keys: _Optional[int] = ...) -> None: ...
+    storage: _containers.MessageMap[str, FieldStorage]
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ..., sampler: _Optional[str] = ..., remover: _Optional[str] = ..., priority_exponent: _Optional[float] = ..., priority_min: _Optional[float] = ..., priority_mean: _Optional[float] = ..., priority_max: _Optional[float] = ..., priority_updates: _Optional[int] = ..., deleted_by_key: _Optional[int] = ..., unknown_keys: _Optional[int] = ..., storage: _Optional[_Mapping[str, FieldStorage]] = ...) -> None: ...
+
+class FieldStorage(_message.Message):
+    __slots__ = ("form", "stored_bytes", "raw_bytes")
+    FORM_FIELD_NUMBER: _ClassVar[int]
+    STORED_BYTES_FIELD_NUMBER: _ClassVar[int]
+    RAW_BYTES_FIELD_NUMBER: _ClassVar[int]
+    form: str
+    stored_bytes: int
+    raw_bytes: int
+    def __init__(self, form: _Optional[str] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ...) -> None: ...
 
 class ParamsInfo(_message.Message):
     __slots__ = ("version", "size_bytes", "age_seconds", "metadata")

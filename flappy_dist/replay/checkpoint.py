@@ -17,12 +17,16 @@ import zlib
 
 import numpy as np
 
-from flappy_dist.replay.codebook import CodedRows
+from flappy_dist.replay.storage.forms import rows_from_arrays
+from flappy_dist.replay.storage.parts import NAMES
 
 SUFFIX = ".fdckpt"
 _HEADER = struct.Struct("<4sQ")
 _CRC = struct.Struct("<I")
-FORMAT = 3  # 3: rows coded against the table's codebook (2: lz4 blocks, before 2026-12-17)
+# 4: each chunk's rows in its form (codebook, lz4, raw); 3 (read too): all coded against the
+# table's codebook; 2: lz4 blocks, before 2026-12-17
+FORMAT = 4
+READS = (3, 4)
 
 
 class CorruptCheckpoint(ValueError):
@@ -82,8 +86,9 @@ def _write_records(temporary: pathlib.Path, snapshots: list[dict], params: tuple
                 records += 1
                 for first_step, steps, rows, values in episode["chunks"]:
                     held = {f"value:{n}": v for n, v in (values or {}).items()}
-                    arrays = {**_row_arrays(rows), **held}
+                    arrays = {**{f"rows:{n}": v for n, v in rows.arrays().items()}, **held}
                     head = {"first_step": first_step, "steps": steps, "values": values is not None}
+                    head |= {"form": NAMES[rows.form], "layout": rows.layout}
                     _arrays_record(out, b"CHNK", head, arrays)
                     records += 1
             ids, steps, times = snap["items"]
@@ -121,16 +126,18 @@ def _values(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {n[len("value:") :]: v for n, v in arrays.items() if n.startswith("value:")}
 
 
-def _row_arrays(rows: CodedRows) -> dict[str, np.ndarray]:
-    arrays = {
-        "mask": np.frombuffer(rows.mask, np.uint8),
-        "codes": np.frombuffer(rows.codes, np.uint8),
-        "code_ends": np.asarray(rows.code_ends),
-        "escapes": np.frombuffer(rows.escapes, np.uint8),
-    }
-    if rows.escape_ends is not None:
-        arrays["escape_ends"] = np.asarray(rows.escape_ends)
-    return arrays
+def _rows(head: dict, arrays: dict[str, np.ndarray], version: int, book_dtype):
+    """A CHNK record's rows in their form; format 3's, all coded against the codebook (its
+    arrays unprefixed, the row layout read off them)."""
+    if version == 3:
+        steps = max(1, head["steps"])
+        layout = {"mask_bytes": len(arrays["mask"]) // steps, "value_bytes": book_dtype.itemsize}
+        return rows_from_arrays("codebook", arrays, layout)
+    rows = {n[len("rows:") :]: v for n, v in arrays.items() if n.startswith("rows:")}
+    try:
+        return rows_from_arrays(head["form"], rows, head["layout"])
+    except (ValueError, KeyError, TypeError) as error:
+        raise CorruptCheckpoint(f"a chunk's rows do not read back: {error}") from None
 
 
 def _read_records(data: memoryview):
@@ -161,6 +168,7 @@ def read(path) -> tuple[list[dict], tuple]:
     data = memoryview(pathlib.Path(path).read_bytes())
     snapshots: list[dict] = []
     params = None
+    version = None
     done = False
     count = 0
     for kind, payload in _read_records(data):
@@ -169,8 +177,9 @@ def read(path) -> tuple[list[dict], tuple]:
             raise CorruptCheckpoint("records after the end record")
         if kind == b"HEAD":
             head, _ = _split_json(payload)
-            if head.get("format") != FORMAT:
-                raise CorruptCheckpoint(f"format {head.get('format')} is not {FORMAT}")
+            version = head.get("format")
+            if version not in READS:
+                raise CorruptCheckpoint(f"format {version} is not one of {READS}")
         elif kind == b"TABL":
             meta, codebook = _split_json(payload)
             codebook = np.frombuffer(bytes(codebook), meta["codebook"])
@@ -181,13 +190,7 @@ def read(path) -> tuple[list[dict], tuple]:
             snapshots[-1]["episodes"].append(meta)
         elif kind == b"CHNK":
             head, arrays = _read_arrays(payload)
-            rows = CodedRows(
-                memoryview(arrays["mask"].tobytes()),
-                memoryview(arrays["codes"].tobytes()),
-                memoryview(arrays["code_ends"].copy()),
-                memoryview(arrays["escapes"].tobytes()),
-                memoryview(arrays["escape_ends"].copy()) if "escape_ends" in arrays else None,
-            )
+            rows = _rows(head, arrays, version, snapshots[-1]["codebook"].dtype)
             values = _values(arrays) if head["values"] else None
             snapshots[-1]["episodes"][-1]["chunks"].append(
                 (head["first_step"], head["steps"], rows, values)

@@ -4,7 +4,7 @@ On the wire, one column holds one field (say, the LIDAR frames) of consecutive s
 frame with a content checksum. LIDAR frames compress about 2.2x with plain lz4 (runs of rays
 that hit nothing read exactly 1.0); byte shuffling or XOR deltas between frames made them
 larger, so neither is used. The server, once it has checked a column, keeps the stacked field
-coded against its codebook (``replay/codebook.py``) and the others as they are.
+in the form that suits it (``replay/storage/``) and the others as they are.
 
 Decoding never trusts the sender: the frame must declare its decompressed size, that size must
 be what the field's dtype, shape and step count call for (checked before decompressing, so a
@@ -28,6 +28,9 @@ class Field:
     name: str
     dtype: np.dtype
     shape: tuple[int, ...] = ()
+    # how a table stores it (replay/storage/forms.py): auto, codebook, lz4 or raw; a field
+    # other than the stacked one is kept raw with each item
+    codec: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "dtype", np.dtype(self.dtype))

@@ -5,8 +5,8 @@ import hashlib
 
 import numpy as np
 
-from flappy_dist.replay.codebook import CodedBatch
-from flappy_dist.replay.decode import decode_windows, padded
+from flappy_dist.replay.storage.decode import decode_rows, padded
+from flappy_dist.replay.storage.parts import CodedBatch
 from flappy_dist.replay.table import Table
 
 
@@ -17,7 +17,8 @@ def windows(table: Table, batch: CodedBatch) -> np.ndarray:
     if sig.stacked is None:
         return np.zeros((batch.items, 0))
     field = sig.field(sig.stacked)
-    return decode_windows(batch, padded(table.codebook.values()), field.dtype, field.shape)
+    book = table.codebook.values() if table.codebook else np.zeros(0, field.dtype)
+    return decode_rows(batch, padded(book), field.dtype, field.shape)
 
 
 def stack(table: Table, batch: CodedBatch) -> dict[str, np.ndarray]:

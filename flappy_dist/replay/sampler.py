@@ -14,11 +14,12 @@ import grpc
 import numpy as np
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay.codebook import ESCAPE, CodedBatch
-from flappy_dist.replay.decode import decode_windows, padded
 from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError, from_tensor, replay_error
 from flappy_dist.replay.spec import STACKED
+from flappy_dist.replay.storage.codebook import ESCAPE
+from flappy_dist.replay.storage.decode import BatchError, decode_rows, padded
+from flappy_dist.replay.storage.parts import CODEBOOK, CodedBatch
 
 CHILD_STOP_S = 1.0  # how long a closing sampler waits (for its last answers, its child process)
 
@@ -32,9 +33,10 @@ class Sampler:
     horizon is > 1 (see replay/table.py); and what the server says of each item (spec.
     SAMPLE_INFO: ``key`` for ``update_priorities``, ``probability``, ``priority``,
     ``table_size``). ``device=None``: numpy arrays; a torch device ("cpu", "cuda"): tensors
-    there (torch must be installed). On the CPU the thread decodes with one compiled pass
-    that lets go of the GIL; for CUDA, the coded bytes go to pinned memory, then to the device
-    without blocking, and are decoded there with torch ops on a stream of the sampler's own.
+    there (torch must be installed). On the CPU the thread decodes with numpy
+    (``storage/decode.py``); for CUDA, a batch whose rows are all codebook rows goes to pinned
+    memory coded, then to the device without blocking, and is decoded there with torch ops on
+    a stream of the sampler's own (rows of other forms are decoded here, then sent).
     """
 
     def __init__(
@@ -117,15 +119,20 @@ class Sampler:
                 from flappy_dist.replay.tensors import to_device
 
                 self._on_device = to_device(self._padded, self.device)
+        r = response
         batch = CodedBatch(
-            response.mask, response.codes, response.escapes, response.items, response.window, {}
+            r.forms, r.mask, r.codes, r.escapes, r.row_data, r.row_sizes, r.items, r.window, {}
         )
         shape = tuple(response.row_shape)
-        if self._cuda:
+        if self._cuda and batch.forms == bytes([CODEBOOK]) * len(batch.forms):
             from flappy_dist.replay import tensors
 
             return tensors.decode_windows(batch, self._on_device, added.dtype, shape)
-        rows = decode_windows(batch, self._padded, added.dtype, shape)
+        try:
+            rows = decode_rows(batch, self._padded, added.dtype, shape)
+        except BatchError as error:
+            message = f"replay server {self.client.address} sent a bad batch: {error}"
+            raise ReplayError(message) from None
         if self.device is None:
             return rows
         from flappy_dist.replay.tensors import to_device

@@ -46,7 +46,7 @@ class Priorities:
         self.max_seen = 1.0
         heaps = [kind for kind in ("max_heap", "min_heap") if kind in kinds]
         self.sum, self.heaps = None, {}
-        if "prioritized" in kinds or heaps:  # numba's import: only for tables with a tree
+        if "prioritized" in kinds or heaps:  # only tables with a tree hold one
             from flappy_dist.replay.trees import ExtremeTree, SumTree
 
             self.sum = SumTree(capacity) if "prioritized" in kinds else None

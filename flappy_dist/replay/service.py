@@ -21,6 +21,7 @@ import secrets
 import time
 
 import grpc
+import numpy as np
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.auth import Roles, Verdict
@@ -64,26 +65,35 @@ class _CodebookSent:
 
 
 def _field_header(number: int, length: int) -> bytes:
-    """The key and length of a length-delimited protobuf field, serialized."""
-    header = bytearray([(number << 3) | 2])
-    while length >= 0x80:
-        header.append(length & 0x7F | 0x80)
-        length >>= 7
-    header.append(length)
+    """The key and length of a length-delimited protobuf field, serialized (two varints)."""
+    header = bytearray()
+    for value in ((number << 3) | 2, length):
+        while value >= 0x80:
+            header.append(value & 0x7F | 0x80)
+            value >>= 7
+        header.append(value)
     return bytes(header)
 
 
-_BIG_FIELDS = tuple(
-    replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
-    for name in ("mask", "codes", "escapes")
-)
+# SampleResponse's fields of rows: BatchParts' attributes, by name
+_BIG_FIELDS = {
+    part: replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name[name].number
+    for part, name in (
+        ("forms", "forms"),
+        ("mask", "mask"),
+        ("codes", "codes"),
+        ("escapes", "escapes"),
+        ("data", "row_data"),
+        ("sizes", "row_sizes"),
+    )
+}
 
 
 def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
-    """A SampleResponse, serialized. The megabyte of coded rows goes from the stored chunks into
+    """A SampleResponse, serialized. The megabyte of stored rows goes from the stored chunks into
     the message in one copy, appended as serialized fields (setting them on the message and
     serializing would copy them three times more: join, set, serialize)."""
-    pieces = table.coded_pieces(draw)
+    parts = table.parts(draw)
     size = table.codebook.size if table.codebook else 0  # after the draw: codes are below it
     sig = table.signature
     head = replay_pb2.SampleResponse(
@@ -94,17 +104,20 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
         stacked=sig.stacked or "",
         codebook_start=sent.size,
     )
-    if table.codebook is not None:
-        fill_tensor(head.codebook, table.codebook.values(sent.size, size))
+    if sig.stacked:  # codes not sent yet; none (but the dtype) with a codec of no codebook
+        book = table.codebook
+        new = book.values(sent.size, size) if book else np.zeros(0, sig.field(sig.stacked).dtype)
+        fill_tensor(head.codebook, new)
     sent.size = size
     for name, values in draw.fields.items():
         fill_tensor(head.fields[name], values)
-    parts = [head.SerializeToString()]
-    for number, views in zip(_BIG_FIELDS, pieces, strict=True):
+    out = [head.SerializeToString()]
+    for part, number in _BIG_FIELDS.items():
+        views = getattr(parts, part)
         if length := sum(map(len, views)):
-            parts.append(_field_header(number, length))
-            parts.extend(views)
-    return b"".join(parts)
+            out.append(_field_header(number, length))
+            out.extend(views)
+    return b"".join(out)
 
 
 class _Wakeup:

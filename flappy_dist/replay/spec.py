@@ -13,6 +13,7 @@ import numpy as np
 from flappy_dist.replay.chunk_codec import Field
 from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.selectors import KINDS
+from flappy_dist.replay.storage.parts import CODECS
 
 # One step k of an episode as an actor writes it: the observation at k, then the action taken,
 # the reward it brought and whether it ended the episode. Items stack STACKED over several
@@ -76,6 +77,15 @@ class Signature:
         reserved = sorted(set(names) & set(SAMPLE_INFO))
         if reserved:
             raise ValueError(f"signature fields may not be named {reserved}: batches carry them")
+        for f in self.fields:
+            if f.codec not in CODECS:
+                raise ValueError(f"field {f.name!r}: codec {f.codec!r} is not one of {CODECS}")
+            if f.name != self.stacked and f.codec not in ("auto", "raw"):
+                raise ValueError(
+                    f"field {f.name!r}: codec {f.codec!r} is for the stacked field "
+                    f"({self.stacked!r}); the other fields are kept raw with each item (set "
+                    "auto or raw, or make it the stacked field with stack 1)"
+                )
         if self.stacked is not None:
             if self.stacked not in names:
                 raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")

@@ -13,7 +13,8 @@ def info_dict(message) -> dict:
     for field in message.DESCRIPTOR.fields:
         value = getattr(message, field.name)
         if field.message_type is not None and field.message_type.GetOptions().map_entry:
-            value = dict(value)  # the maps hold strings
+            held = field.message_type.fields_by_name["value"].message_type
+            value = {k: info_dict(v) if held else v for k, v in value.items()}
         elif field.message_type is not None:
             value = [info_dict(v) for v in value] if field.is_repeated else info_dict(value)
         elif field.is_repeated:
@@ -145,7 +146,12 @@ def format_info(info: dict, rates: dict | None = None) -> str:
             f"({t['waiting_samples']} now)",
             f"  stored {stored:,} bytes ({stored / max(1, size):.0f} per item), "
             f"raw {raw:,} ({raw / max(1, stored):.2f}x); codebook {t['codebook_values']:,} "
-            f"of 65,535 values, {t['escaped_values']:,} stored raw past it",
+            f"of 65,535 values, {t['escaped_values']:,} escaped past it",
+            *(
+                f"  field {name}: {s['form']}; {s['stored_bytes']:,} bytes stored of "
+                f"{s['raw_bytes']:,} raw"
+                for name, s in t["storage"].items()
+            ),
             f"  resent by writers that reconnected: {t['duplicate_chunks']:,} chunks "
             f"({t['duplicate_items']:,} items) it had already; {t['episodes_lost']:,} chunks "
             "of episodes it could not continue (sent on as new episodes)",

@@ -6,18 +6,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flappy_dist.replay.codebook import CodedRows
+from flappy_dist.replay.storage.forms import Rows
 
 
 @dataclass(eq=False, slots=True)
 class Chunk:
-    """Steps first_step.. of one episode: the stacked field's rows coded, the small per-step
+    """Steps first_step.. of one episode: the stacked field's rows in their form, the small per-step
     fields as they are (a few bytes a step) until every item of its steps was created (items
     keep their own copy): then None."""
 
     first_step: int
     steps: int
-    rows: CodedRows
+    rows: Rows
     values: dict[str, np.ndarray] | None
     refs: int = 0  # items that read this chunk
 

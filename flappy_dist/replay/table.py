@@ -2,18 +2,19 @@
 the slots of a ring (replay/ring.py), sampled and removed by the table's selectors (uniform,
 fifo, lifo, prioritized, heaps: replay/selectors.py).
 
-Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the
-signature (``Signature``). The stacked field's rows are kept coded against the table's
-``Codebook`` (exact, ~3x smaller than the values, and sampled without decompressing); the small
-fields as they are. Step k holds the observation at k and the action, reward and terminal
-flag that followed it. An item is transition t of an episode seen over the signature's
-``horizon`` h of steps (n-step returns; 1: a plain transition): the ``stack`` observations ending
-at step t, the ``stack`` ending at t + h, and the other fields of steps t .. t + h - 1 (shape
-(h, ...) per item when h > 1). Windows that reach before the episode's first step repeat step 0,
-as the actor's frame memory does, so no transition is skipped; an item of an episode's last h - 1
-steps (created once the episode has ended) repeats its last step after it, and its fields past
-the last transition are zeros: the episode's terminal flag comes first, so a learner bootstraps
-nothing past the end. Each step's observation is stored once, however many items see it.
+Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the signature
+(``Signature``). The stacked field's rows are kept in the form that suits them, chunk by chunk
+(``storage/forms.py``: coded against the table's codebook, lz4 row by row, or raw; exact, and never
+more than raw), and sent in it; the small fields as they are. Step k holds the observation at k and
+the action, reward and terminal flag that followed it. An item is transition t of an episode seen
+over the signature's ``horizon`` h of steps (n-step returns; 1: a plain transition): the ``stack``
+observations ending at step t, the ``stack`` ending at t + h, and the other fields of steps t .. t
++ h - 1 (shape (h, ...) per item when h > 1). Windows that reach before the episode's first step
+repeat step 0, as the actor's frame memory does, so no transition is skipped; an item of an
+episode's last h - 1 steps (created once the episode has ended) repeats its last step after it, and
+its fields past the last transition are zeros: the episode's terminal flag comes first, so a
+learner bootstraps nothing past the end. Each step's observation is stored once, however many items
+see it.
 
 A chunk counts the items that reference it and is freed once none do and no later item of its
 episode can (items of an episode are created in step order).
@@ -35,11 +36,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
-from flappy_dist.replay.codebook import NO_ROWS, Codebook, CodedBatch
 from flappy_dist.replay.rate_limiter import RateLimiter
 from flappy_dist.replay.ring import Ring
 from flappy_dist.replay.selectors import DETERMINISTIC, Priorities, check_priorities
 from flappy_dist.replay.spec import TableConfig
+from flappy_dist.replay.storage.codebook import NO_ROWS
+from flappy_dist.replay.storage.forms import RowStore, field_storage
+from flappy_dist.replay.storage.parts import BatchParts, CodedBatch
 from flappy_dist.replay.stored import Chunk, StoredEpisode
 
 
@@ -72,10 +75,10 @@ class Table:
         self.deleted_by_key = 0
         self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
         self._episodes: dict[int, StoredEpisode] = {}
-        self.codebook = None  # a table without a stacked field codes no rows
+        self.row_store = None  # a table without a stacked field stores no rows
         if self.signature.stacked is not None:
             stacked = self.signature.field(self.signature.stacked)
-            self.codebook = Codebook(stacked.dtype, int(np.prod(stacked.shape, dtype=np.int64)))
+            self.row_store = RowStore(stacked, stacked.codec)
         self.episodes_started = 0
         self.duplicate_chunks = 0  # resent chunks whose steps were stored already
         self.duplicate_items = 0  # resent items that existed already
@@ -180,7 +183,7 @@ class Table:
                 episode = self._open_episode(episode_id)
             if checked is not None and not resent:  # coded last: a refused chunk adds no codes
                 stacked, values = checked
-                rows = NO_ROWS if self.codebook is None else self.codebook.encode(stacked)
+                rows = NO_ROWS if self.row_store is None else self.row_store.encode(stacked)
                 self._store(episode, Chunk(first_step, steps, rows, values))
             return PendingInsert(episode, items, end_of_episode, priorities)
 
@@ -259,7 +262,14 @@ class Table:
         self.episodes_started += 1
         return episode
 
+    @property
+    def codebook(self):
+        """The stacked field's codebook (None: no stacked field, or a codec without one)."""
+        return self.row_store.codebook if self.row_store is not None else None
+
     def _store(self, episode: StoredEpisode, chunk: Chunk) -> None:
+        if self.row_store is not None:
+            self.row_store.count(chunk.rows, 1)
         episode.chunks.append(chunk)
         episode.firsts.append(chunk.first_step)
         episode.next_step = chunk.end
@@ -355,6 +365,8 @@ class Table:
                 break
             episode.chunks.pop(0)
             episode.firsts.pop(0)
+            if self.row_store is not None:
+                self.row_store.count(chunk.rows, -1)
             self.stored_bytes -= chunk.nbytes
             self.raw_bytes -= self._raw_bytes(chunk)
             self.chunks_stored -= 1
@@ -458,7 +470,7 @@ class Table:
         """What the items at ``positions`` read: the pieces of chunks that hold their windows'
         rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
         batch carries of each (spec.SAMPLE_INFO)."""
-        pieces = self._row_pieces(positions) if self.codebook is not None else []
+        pieces = self._row_pieces(positions) if self.row_store is not None else []
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if probabilities is not None:
             fields["key"] = self._ring.keys_at(positions)
@@ -467,34 +479,19 @@ class Table:
             fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
         return Draw(len(positions), pieces, fields)
 
-    def coded_pieces(self, draw: "Draw") -> tuple[list, list, list]:
-        """The mask, code and escape bytes that drawn items read, each a list of memoryviews
-        into the stored chunks in item order (no lock: chunks are immutable). Joined, each
-        item's stack + horizon rows, coded; nothing is copied here."""
-        book = self.codebook
-        mask_bytes, escape_bytes = (book.mask_bytes, book.dtype.itemsize) if book else (0, 0)
-        masks, codes, escapes = [], [], []
+    def parts(self, draw: "Draw") -> BatchParts:
+        """The stored bytes that drawn items read, as memoryviews into the chunks in item order
+        (no lock: chunks are immutable): joined, each item's stack + horizon rows, each in its
+        chunk's form. Nothing is copied here."""
+        parts = BatchParts()
         for rows, a, b in draw.pieces:
-            masks.append(rows.mask[a * mask_bytes : b * mask_bytes])
-            ends = rows.code_ends
-            codes.append(rows.codes[2 * ends[a] : 2 * ends[b]])
-            if rows.escape_ends is not None:
-                ends = rows.escape_ends
-                escapes.append(rows.escapes[escape_bytes * ends[a] : escape_bytes * ends[b]])
-        return masks, codes, escapes
+            rows.add_to(parts, a, b)
+        return parts
 
     def assemble(self, draw: "Draw") -> CodedBatch:
-        """The drawn items as one CodedBatch (``coded_pieces`` joined)."""
-        masks, codes, escapes = self.coded_pieces(draw)
-        return CodedBatch(
-            b"".join(masks),
-            b"".join(codes),
-            b"".join(escapes),
-            draw.items,
-            self.signature.window,
-            draw.fields,
-            self.signature.horizon,
-        )
+        """The drawn items as one CodedBatch (``parts`` joined)."""
+        sig = self.signature
+        return CodedBatch.joined(self.parts(draw), draw.items, sig.window, draw.fields, sig.horizon)
 
     def live_items(self, batch: int = 4096) -> list[tuple[list[tuple[int, int]], "Draw"]]:
         """Every live item, oldest first, ``batch`` at a time: (episode id, step t) of each, and
@@ -546,12 +543,10 @@ class Table:
 
     @property
     def max_item_bytes(self) -> int:
-        """The most one sampled item adds to a response: its stack + horizon rows coded at
-        worst (every value escaped), their indices, and its other fields."""
-        sig, book = self.signature, self.codebook
-        rows = 0
-        if book is not None:
-            rows = sig.window * (book.mask_bytes + book.width * (2 + book.dtype.itemsize) + 4)
+        """The most one sampled item adds to a response: its stack + horizon rows in their
+        forms at worst (``RowStore.worst_row_bytes``) and its other fields."""
+        sig = self.signature
+        rows = sig.window * self.row_store.worst_row_bytes() if self.row_store else 0
         return rows + sum(f.nbytes(sig.horizon) for f in sig.fields if f.name != sig.stacked)
 
     def stats(self) -> dict:
@@ -581,6 +576,7 @@ class Table:
                 "duplicate_chunks": self.duplicate_chunks,
                 "duplicate_items": self.duplicate_items,
                 "episodes_lost": self.episodes_lost,
+                "storage": field_storage(self.signature, self.row_store, self._ring.size),
                 "codebook_values": self.codebook.size if self.codebook else 0,
                 "escaped_values": self.codebook.escaped if self.codebook else 0,
                 "insertable_now": rl.insertable(),
@@ -609,6 +605,8 @@ class Table:
         with self._cond:
             self._ring.reset()
             self._episodes.clear()  # the codebook stays: it only grows
+            if self.row_store is not None:
+                self.row_store.clear_counts()
             self.stored_bytes = self.raw_bytes = self.chunks_stored = 0
             rl = self.limiter
             rl.inserts = rl.samples = rl.deletes = 0
@@ -628,6 +626,7 @@ class Table:
                 "episodes_started": self.episodes_started,
                 "codebook": self.codebook.values() if self.codebook else np.zeros(0, np.uint8),
                 "escaped_values": self.codebook.escaped if self.codebook else 0,
+                "row_form": self.row_store.chosen if self.row_store else None,
                 "episodes": [
                     {
                         "id": e.id,
@@ -658,8 +657,10 @@ class Table:
         """Replace the contents with a snapshot's: items in their FIFO order, counters as saved."""
         with self._cond:
             self.reset()
-            if self.codebook is not None:
-                self.codebook.restore(snap["codebook"], snap["escaped_values"])
+            if self.row_store is not None:
+                self.row_store.restore(
+                    snap["codebook"], snap["escaped_values"], snap.get("row_form")
+                )
             for saved in snap["episodes"]:
                 episode = self._open_episode(saved["id"])
                 for first_step, steps, rows, values in saved["chunks"]:

@@ -6,8 +6,8 @@ The only replay module that imports torch (a core install has none)."""
 import numpy as np
 import torch
 
-from flappy_dist.replay.codebook import ESCAPE
-from flappy_dist.replay.decode import coded_arrays
+from flappy_dist.replay.storage.codebook import ESCAPE
+from flappy_dist.replay.storage.decode import coded_arrays
 
 BIT_ORDER = np.arange(7, -1, -1, dtype=np.uint8)  # np.packbits' order: the first bit is the MSB
 
@@ -29,7 +29,8 @@ def torch_dtype(dtype: np.dtype) -> torch.dtype:
 
 
 def decode_with_torch(mask, codes, escapes, codebook, width: int) -> torch.Tensor:
-    """``decode.decode`` with torch ops on the tensors' device (a GPU's); ``codebook`` padded."""
+    """``decode.decode_codebook`` with torch ops on the tensors' device (a GPU's); ``codebook``
+    padded."""
     bits = (mask.unsqueeze(-1) >> torch.from_numpy(BIT_ORDER).to(mask.device)) & 1
     differs = bits.flatten(1)[:, :width].bool()
     codes = codes.int()
@@ -41,7 +42,8 @@ def decode_with_torch(mask, codes, escapes, codebook, width: int) -> torch.Tenso
 
 
 def decode_windows(batch, codebook: torch.Tensor, dtype, shape) -> torch.Tensor:
-    """``decode.decode_windows`` on the codebook's device (a GPU)."""
-    arrays = (to_device(a, codebook.device) for a in coded_arrays(batch, dtype))
-    rows = decode_with_torch(*arrays, codebook, int(np.prod(shape, dtype=np.int64)))
+    """``decode.decode_rows`` of a batch of codebook rows only, on the codebook's device."""
+    width = int(np.prod(shape, dtype=np.int64))
+    coded = coded_arrays(batch.mask, batch.codes, batch.escapes, dtype, width)
+    rows = decode_with_torch(*(to_device(a, codebook.device) for a in coded), codebook, width)
     return rows.view(batch.items, batch.window, *shape)

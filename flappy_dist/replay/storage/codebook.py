@@ -7,15 +7,20 @@ codebook of up to 65,535 entries, and stores a row as a bit mask of the position
 not the codebook's first entry (the most frequent value of the first rows it saw) and one 16-bit
 code for each of those. A 180-ray frame of 720 B becomes ~250 B, and nothing is decompressed
 when an item is sampled: a batch is slices of the stored bytes, and the learner turns it into
-values on its own device (``replay/decode.py``). Once the codebook is
+values on its own device (``storage/decode.py``). Once the codebook is
 full, new values are kept as they are behind the code ESCAPE: any data round-trip exactly; they
-only take more room.
+only take more room, and the table stores such chunks in another form (``storage/forms.py``).
+
+Size bound of a row of w values: w / 8 bytes of mask, then 2 bytes of code and the value itself
+for each escaped one (``worst_row_bytes``).
 """
 
 import threading
 from dataclasses import dataclass
 
 import numpy as np
+
+from flappy_dist.replay.storage.parts import CODEBOOK, BatchParts
 
 ESCAPE = 0xFFFF  # the value is not in the codebook: it is the next of the escaped values
 CAPACITY = ESCAPE  # codes 0 .. 65534
@@ -32,31 +37,67 @@ class CodedRows:
     code_ends: memoryview  # of int32: indexing gives Python ints, fast
     escapes: memoryview
     escape_ends: memoryview | None
+    mask_bytes: int
+    value_bytes: int
+    form = CODEBOOK
+
+    @property
+    def steps(self) -> int:
+        return len(self.code_ends) - 1
 
     @property
     def nbytes(self) -> int:
         ends = self.escape_ends.nbytes if self.escape_ends is not None else 0
         return len(self.mask) + len(self.codes) + len(self.escapes) + self.code_ends.nbytes + ends
 
+    def add_to(self, parts: BatchParts, a: int, b: int) -> None:
+        """Rows a..b-1 into a batch's parts."""
+        parts.add_forms(CODEBOOK, b - a)
+        parts.mask.append(self.mask[a * self.mask_bytes : b * self.mask_bytes])
+        ends = self.code_ends
+        parts.codes.append(self.codes[2 * ends[a] : 2 * ends[b]])
+        if self.escape_ends is not None:
+            ends, size = self.escape_ends, self.value_bytes
+            parts.escapes.append(self.escapes[size * ends[a] : size * ends[b]])
+
+    @property
+    def layout(self) -> dict[str, int]:
+        """What ``from_arrays`` needs beside the arrays."""
+        return {"mask_bytes": self.mask_bytes, "value_bytes": self.value_bytes}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What a checkpoint keeps of it (``from_arrays`` builds it again)."""
+        arrays = {
+            "mask": np.frombuffer(self.mask, np.uint8),
+            "codes": np.frombuffer(self.codes, np.uint8),
+            "code_ends": np.asarray(self.code_ends),
+            "escapes": np.frombuffer(self.escapes, np.uint8),
+        }
+        if self.escape_ends is not None:
+            arrays["escape_ends"] = np.asarray(self.escape_ends)
+        return arrays
+
+    @staticmethod
+    def from_arrays(arrays: dict[str, np.ndarray], mask_bytes: int, value_bytes: int):
+        ends = arrays.get("escape_ends")
+        return CodedRows(
+            memoryview(arrays["mask"].tobytes()),
+            memoryview(arrays["codes"].tobytes()),
+            memoryview(arrays["code_ends"].astype(np.int32)),
+            memoryview(arrays["escapes"].tobytes()),
+            None if ends is None else memoryview(ends.astype(np.int32)),
+            mask_bytes,
+            value_bytes,
+        )
+
+
+def worst_row_bytes(width: int, value_bytes: int) -> int:
+    """The most a coded row of ``width`` values can take: every value escaped."""
+    return (width + 7) // 8 + width * (2 + value_bytes)
+
 
 _EMPTY = memoryview(b"")
-NO_ROWS = CodedRows(_EMPTY, _EMPTY, memoryview(np.zeros(0, np.int32)), _EMPTY, None)  # no field
-
-
-@dataclass
-class CodedBatch:
-    """A batch as sent: each item's ``window`` rows (its stack + horizon steps t - stack + 1 ..
-    t + horizon, step 0 repeated before the episode's start and an ended episode's last step
-    after its end), coded, in item order (``mask``, ``codes``, ``escapes`` as in CodedRows),
-    and ``fields``, the other fields at each item's steps t .. t + horizon - 1."""
-
-    mask: bytes
-    codes: bytes
-    escapes: bytes
-    items: int
-    window: int
-    fields: dict[str, np.ndarray]
-    horizon: int = 1
+NO_ROWS = CodedRows(_EMPTY, _EMPTY, memoryview(np.zeros(1, np.int32)), _EMPTY, None, 0, 0)
 
 
 def _unsigned(dtype: np.dtype) -> np.dtype:
@@ -115,7 +156,13 @@ class Codebook:
             memoryview(code_ends),
             memoryview(values[escaped].tobytes()),
             escape_ends,
+            self.mask_bytes,
+            self.dtype.itemsize,
         )
+
+    @property
+    def full(self) -> bool:
+        return self.size == len(self._values)
 
     def _codes(self, values: np.ndarray) -> np.ndarray:
         """The code of each value, adding the new ones while there is room (else ESCAPE)."""
