@@ -15,6 +15,7 @@ switches; on CUDA, batches are decoded on the GPU.
 """
 
 import copy
+import dataclasses
 import itertools
 import math
 import pathlib
@@ -28,7 +29,8 @@ import torch
 from flappy_dist.agent.memory import FrameMemory
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann
-from flappy_dist.bench.replay import record_episodes, server_process
+from flappy_dist.bench.replay import server_process
+from flappy_dist.bench.workloads import WORKLOADS
 from flappy_dist.config import load
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.learner import Learner, open_learner_sampler, pick_device
@@ -83,8 +85,8 @@ def bench_config(path: str, seconds: float, data: dict, device: str | None, log)
     device = pick_device(device or config.learner.device)
     with tempfile.TemporaryDirectory() as tmp:
         horizon = config.learner.n_step
-        table = {"max_size": 200_000, "stack": config.model.frames, "horizon": horizon}
-        with server_process(tmp, **table) as (_, address):
+        workload = dataclasses.replace(WORKLOADS["flappy"], stack=config.model.frames)
+        with server_process(tmp, 200_000, workload, horizon=horizon) as (_, address):
             fill(address, data)
             torch.manual_seed(0)
             torch.set_num_threads(config.learner.threads)
@@ -133,7 +135,7 @@ def run(
     log=lambda line: print(line, file=sys.stderr),
 ):
     log("recording 16 x 1000 scripted LIDAR steps ...")
-    data = record_episodes(16, 1000)
+    data = WORKLOADS["flappy"].record(16, 1000)
     return {
         pathlib.Path(path).stem: bench_config(path, seconds, data, device, log) for path in configs
     }

@@ -1,12 +1,13 @@
 """``flappy-dist bench replay``: the replay server's speed and memory, and Reverb's beside it.
 
 Three processes, as in production: ``flappy-dist server`` on a free local port, one writer
-process and one sampler process. Items are DQN transitions of 16-frame stacks of real LIDAR
-frames, recorded from 64 games (FlappyBirdGame) driven by the scripted policy (so the frames
-code as real ones do, not as random data). Server memory and CPU are read from /proc. Sampled
-items are counted as the learner gets them: decoded arrays of floats. With ``--peer reverb``
-the same recorded frames go through Reverb 0.14.0 (``bench/reverb_peer.py``, in Reverb's own
-venv) right after, and the ratios are of figures measured in this one run.
+process and one sampler process. Items are DQN transitions of stacked frames recorded from a
+real env (``--workload``, bench/workloads.py: Flappy Bird's LIDAR, ALE Pong or Breakout, MuJoCo
+HalfCheetah). Server memory and CPU are read from /proc. Sampled items are counted as the
+learner gets them: decoded arrays. With ``--peer reverb`` the same recorded frames go through
+Reverb 0.14.0 (``bench/reverb_peer.py``, in Reverb's own venv) right after, and the ratios are
+of figures measured in this one run. A child process that fails ends the bench at once with
+its error (``BenchError``).
 """
 
 import contextlib
@@ -14,6 +15,7 @@ import json
 import multiprocessing as mp
 import os
 import pathlib
+import queue
 import subprocess
 import sys
 import tempfile
@@ -23,49 +25,48 @@ import numpy as np
 
 from flappy_dist import children
 from flappy_dist.bench.proc import priority_updates_for, proc_cpu_seconds, proc_rss_bytes
-from flappy_dist.env.game import FlappyBirdGame
-from flappy_dist.env.lidar import lidar_observation
-from flappy_dist.env.scripted import ScriptedPolicy
+from flappy_dist.bench.workloads import WORKLOADS, Workload
 
 REVERB_PYTHON = ".venv-reverb/bin/python"  # made by `make bench-peers`
 PEER = pathlib.Path(__file__).with_name("reverb_peer.py")
 BATCH = 256
 UPDATE_KEYS = 256  # keys per MutatePriorities call (a learner's batch)
-CONFIG = """
-replay:
-  tables:
-    - name: experience
-      max_size: {max_size}
-      sampler: {sampler}
-      rate_limiter: {{min_size_to_sample: 1}}
-      signature:
-        stack: {stack}
-        horizon: {horizon}
-        fields:
-          obs: {{dtype: float32, shape: [180]}}
-          action: {{dtype: int64}}
-          reward: {{dtype: float32}}
-          terminal: {{dtype: bool}}
-"""
+CHILD_TIMEOUT_S = 600  # the longest one child's part may take
+
+
+class BenchError(RuntimeError):
+    """A part of the bench failed: a child process's error, or a peer that is missing."""
+
+
+def table_config(workload: Workload, max_size: int, sampler: str, horizon: int = 1) -> str:
+    """The server's config: one table of the workload's items, MinSize(1), so that nothing
+    throttles a measurement (JSON, which YAML reads)."""
+    table = {
+        "name": "experience",
+        "max_size": max_size,
+        "sampler": sampler,
+        "rate_limiter": {"min_size_to_sample": 1},
+        "signature": {"stack": workload.stack, "horizon": horizon, "fields": workload.signature()},
+    }
+    return json.dumps({"replay": {"tables": [table]}})
 
 
 @contextlib.contextmanager
 def server_process(
     folder,
     max_size: int,
-    stack: int = 16,
+    workload: Workload = WORKLOADS["flappy"],
     args: tuple = (),
     horizon: int = 1,
     sampler="uniform",
     checkout=None,
 ):
-    """``flappy-dist server`` on a free local port with one table of CONFIG (MinSize(1), so
-    nothing throttles a measurement) and ``args``; yields (the process, its address), stops
-    it after. ``checkout``: a folder holding another build of flappy-dist (a git worktree of
-    an older commit) whose server to run instead of this one's, to compare builds in one run."""
+    """``flappy-dist server`` on a free local port with one table of ``workload``'s items
+    (``table_config``) and ``args``; yields (the process, its address), stops it after.
+    ``checkout``: a folder holding another build of flappy-dist (a git worktree of an older
+    commit) whose server to run instead of this one's, to compare builds in one run."""
     config = pathlib.Path(folder) / "replay.yaml"
-    text = CONFIG.format(max_size=max_size, stack=stack, horizon=horizon, sampler=sampler)
-    config.write_text(text)
+    config.write_text(table_config(workload, max_size, sampler, horizon))
     port = children.free_port()
     elsewhere = {}
     if checkout is not None:  # python -m puts the working folder first on the import path
@@ -84,34 +85,43 @@ def server_process(
         server.wait(30)
 
 
-def record_episodes(num_envs: int, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """``num_envs`` scripted games of ``steps`` transitions each (the policy rarely crashes; a
-    game that does goes on at once with a new one, as the vector env's next reset would)."""
-    game = FlappyBirdGame(num_envs, private_zone=15, score_limit=None)
-    rngs = [np.random.default_rng(seed + i) for i in range(num_envs)]
-    game.reset(np.arange(num_envs), rngs)
-    policy = ScriptedPolicy()
-    frames, actions, rewards, terminals = [lidar_observation(game.distances)], [], [], []
-    for _ in range(steps):
-        action = policy(game)
-        reward, terminated, _, _ = game.step(action, rngs)
-        if terminated.any():
-            game.reset(np.flatnonzero(terminated), rngs)
-        frames.append(lidar_observation(game.distances))
-        actions.append(action)
-        rewards.append(reward)
-        terminals.append(terminated)
-    return {
-        "frames": np.stack(frames, axis=1).astype(np.float32),  # (envs, steps + 1, 180)
-        "actions": np.stack(actions, axis=1),
-        "rewards": np.stack(rewards, axis=1).astype(np.float32),
-        "terminals": np.stack(terminals, axis=1),
-    }
+@contextlib.contextmanager
+def reporting(results):
+    """In a child: an error goes to the parent on ``results`` (it ends the bench with it), not
+    as a traceback on the terminal."""
+    children.end_with_parent(mp.parent_process().pid)
+    try:
+        yield
+    except BaseException as error:  # the parent reports it; this process just ends
+        results.put({"error": f"{type(error).__name__}: {error}"})
+        sys.exit(1)
+
+
+def result_of(results, process, what: str) -> dict:
+    """The next result from child ``process`` (``what`` it is); BenchError at once if it
+    reported an error or ended without a result."""
+    deadline = time.monotonic() + CHILD_TIMEOUT_S
+    while time.monotonic() < deadline:
+        try:
+            result = results.get(timeout=0.2)
+        except queue.Empty:
+            if process.exitcode is not None and process.exitcode != 0:
+                raise BenchError(f"the {what} process ended (exit {process.exitcode})") from None
+            continue
+        if "error" in result:
+            raise BenchError(f"the {what} process failed: {result['error']}")
+        return result
+    process.kill()
+    raise BenchError(f"the {what} process gave no result within {CHILD_TIMEOUT_S} s: killed")
 
 
 def write_all(address: str, data_path: str, chunk_length: int, results, security=None):
     """Writer process: every recorded game as an episode; reports items/s and flush latency."""
-    children.end_with_parent(mp.parent_process().pid)
+    with reporting(results):
+        _write_all(address, data_path, chunk_length, results, security)
+
+
+def _write_all(address: str, data_path: str, chunk_length: int, results, security):
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.writer import Writer
 
@@ -137,7 +147,7 @@ def write_all(address: str, data_path: str, chunk_length: int, results, security
         latencies = []
         writer.begin_episode(frames[0, 0])
         for k in range(200 * chunk_length):
-            writer.step(0, 0.0, False, frames[0, (k + 1) % frames.shape[1]])
+            writer.step(actions[0, 0], 0.0, False, frames[0, (k + 1) % frames.shape[1]])
             if (k + 1) % chunk_length == 0:
                 t = time.perf_counter()
                 writer.flush()
@@ -149,8 +159,13 @@ def write_all(address: str, data_path: str, chunk_length: int, results, security
 
 
 def sample_for(address: str, seconds: float, batch_size: int, results, security=None):
-    """Sampler process: batches for ``seconds``; reports sampled items per second."""
-    children.end_with_parent(mp.parent_process().pid)
+    """Sampler process: batches for ``seconds``; reports sampled items per second and the
+    shape of what a batch's "obs" holds."""
+    with reporting(results):
+        _sample_for(address, seconds, batch_size, results, security)
+
+
+def _sample_for(address: str, seconds: float, batch_size: int, results, security):
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.sampler import Sampler
 
@@ -163,8 +178,8 @@ def sample_for(address: str, seconds: float, batch_size: int, results, security=
             batches += 1
         elapsed = time.perf_counter() - start
         sampler.close()
-    assert batch["obs"].shape == (batch_size, 16, 180)
-    results.put({"items": batches * batch_size, "seconds": elapsed})
+    shape = list(batch["obs"].shape)
+    results.put({"items": batches * batch_size, "seconds": elapsed, "obs_shape": shape})
 
 
 def update_for(address: str, seconds: float, keys_per_call: int, results, security=None):
@@ -172,14 +187,18 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
     priorities, for ``seconds`` each way: sent on a MutatePrioritiesStream (the learner's way),
     then as unary MutatePriorities calls; reports the priority updates per second that the
     server applied each way."""
-    children.end_with_parent(mp.parent_process().pid)
+    with reporting(results):
+        _update_for(address, seconds, keys_per_call, results, security)
+
+
+def _update_for(address: str, seconds: float, keys_per_call: int, results, security):
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.priority_stream import PriorityStream
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
         sampler = Sampler(client, "experience", 2048, prefetch=1)
-        keys = np.unique(np.concatenate([sampler.next()["key"].numpy() for _ in range(8)]))
+        keys = np.unique(np.concatenate([sampler.next()["key"] for _ in range(8)]))
         sampler.close()
         with PriorityStream(client, "experience") as stream:
             streamed = priority_updates_for(
@@ -194,43 +213,40 @@ def update_for(address: str, seconds: float, keys_per_call: int, results, securi
     results.put({"streamed": streamed, "unary": unary})
 
 
-def measure(
-    tmp, data_path, items, sample_seconds, chunk_length, args, security, log, sampler="uniform"
-) -> dict:
-    """The figures of one server (started with ``args``, its table sampling by ``sampler``)
-    and clients (with ``security``); with the prioritized sampler, priority updates/s too."""
+def measure(setup: "Setup", args, security, log) -> dict:
+    """The figures of one server (started with ``args``) and clients (with ``security``) on
+    ``setup``'s recorded data; with the prioritized sampler, priority updates/s too."""
     ctx = mp.get_context("spawn")
-    max_size = 2 * items + 100_000
-    with server_process(tmp, max_size, args=args, sampler=sampler) as (server, address):
+    w, sampler = setup.workload, setup.sampler
+    max_size = 2 * setup.items + 100_000
+    with server_process(setup.tmp, max_size, w, args=args, sampler=sampler) as (server, address):
         results = ctx.Queue()
         from flappy_dist.replay.client import ReplayClient
+
+        def child(target, what: str, *extra):
+            process = ctx.Process(target=target, args=(address, *extra, results, security))
+            process.start()
+            return process, what
+
+        def result(started) -> dict:
+            process, what = started
+            found = result_of(results, process, what)
+            process.join()
+            return found
 
         with ReplayClient(address, 30, security) as client:
             client.server_info()  # opens the control port's connection: not an item's memory
             rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
-            print("filling the table ...", file=log, flush=True)
-            writer = ctx.Process(
-                target=write_all, args=(address, data_path, chunk_length, results, security)
-            )
-            writer.start()
-            filled = results.get(timeout=600)
-            writer.join()
+            print(f"{w.name}: filling the table ...", file=log, flush=True)
+            filled = result(child(write_all, "writer", setup.data_path, setup.chunk_length))
             info = client.server_info().tables[0]
             rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
             fill_items = filled["items"]
             print(f"  {fill_items / filled['seconds']:,.0f} inserts/s", file=log, flush=True)
             updated = None
             if sampler == "prioritized":  # random priorities first: sampling then meets them
-                updater = ctx.Process(
-                    target=update_for,
-                    args=(address, sample_seconds, UPDATE_KEYS, results, security),
-                )
-                updater.start()
-                updated = {
-                    way: timed["updates"] / timed["seconds"]
-                    for way, timed in results.get(timeout=600).items()
-                }
-                updater.join()
+                timed = result(child(update_for, "priority updater", setup.seconds, UPDATE_KEYS))
+                updated = {way: t["updates"] / t["seconds"] for way, t in timed.items()}
                 print(
                     f"  {updated['streamed']:,.0f} priority updates/s on a stream, "
                     f"{updated['unary']:,.0f} in unary calls",
@@ -239,31 +255,18 @@ def measure(
                 )
             cpu_sampling = proc_cpu_seconds(server.pid)
             print("  sampling ...", file=log, flush=True)
-            reader = ctx.Process(
-                target=sample_for, args=(address, sample_seconds, BATCH, results, security)
-            )
-            reader.start()
-            sampled = results.get(timeout=600)
-            reader.join()
+            sampled = result(child(sample_for, "sampler", setup.seconds, BATCH))
             cpu2 = proc_cpu_seconds(server.pid)
             print(
                 f"  {sampled['items'] / sampled['seconds']:,.0f} samples/s; mixed ...",
                 file=log,
                 flush=True,
             )
-            mixed_writer = ctx.Process(
-                target=write_all, args=(address, data_path, chunk_length, results, security)
-            )
-            mixed_sampler = ctx.Process(
-                target=sample_for, args=(address, sample_seconds, BATCH, results, security)
-            )
-            mixed_writer.start()
-            mixed_sampler.start()
-            mixed = [results.get(timeout=600), results.get(timeout=600)]
-            mixed_writer.join()
-            mixed_sampler.join()
-            mixed_w = next(m for m in mixed if "flush_p50_us" in m)
-            mixed_s = next(m for m in mixed if "flush_p50_us" not in m)
+            both = [
+                child(write_all, "writer (mixed)", setup.data_path, setup.chunk_length),
+                child(sample_for, "sampler (mixed)", setup.seconds, BATCH),
+            ]
+            mixed_w, mixed_s = (result(started) for started in both)
             blob = np.random.default_rng(0).bytes(4_300_000)  # the paper model's size
             push = []
             pull = []
@@ -274,15 +277,18 @@ def measure(
                 t = time.perf_counter()
                 client.get_params(version - 1)
                 pull.append(time.perf_counter() - t)
+    expected = [BATCH, w.stack, *w.obs_shape]
+    if sampled["obs_shape"] != expected:
+        raise BenchError(f"sampled obs of shape {sampled['obs_shape']}, expected {expected}")
     inserts_per_s = fill_items / filled["seconds"]
     samples_per_s = sampled["items"] / sampled["seconds"]
     inserted = info.inserts  # the fill, then the chunks timed one by one
-    bytes_per_item = (rss1 - rss0) / inserted
     return {
         "inserts_per_s": round(inserts_per_s),
         "samples_per_s": round(samples_per_s),
-        "bytes_per_item": round(bytes_per_item),
-        "stored_bytes_per_item": round(info.stored_bytes / info.size),
+        "rss_bytes_per_item": round((rss1 - rss0) / inserted),
+        "bytes_per_item": round(info.stored_bytes / info.size),
+        "raw_bytes_per_item": round(info.raw_bytes / info.size),
         "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / inserted, 1),
         "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu_sampling) / sampled["items"], 1),
         "mixed_inserts_per_s": round(mixed_w["items"] / mixed_w["seconds"]),
@@ -291,8 +297,10 @@ def measure(
         "param_push_ms": round(1e3 * float(np.median(push)), 2),
         "param_pull_ms": round(1e3 * float(np.median(pull)), 2),
         "items": inserted,
-        "chunk_length": chunk_length,
+        "chunk_length": setup.chunk_length,
         "sampler": sampler,
+        "workload": w.name,
+        "obs_form": info.storage["obs"].form,
         **(
             {
                 "priority_updates_per_s": round(updated["streamed"]),
@@ -307,26 +315,22 @@ def measure(
 RATIOS = ("inserts_per_s", "samples_per_s", "mixed_inserts_per_s", "mixed_samples_per_s")
 PEER_RATIOS = (
     *RATIOS,
-    "bytes_per_item",
+    "rss_bytes_per_item",
     "server_cpu_us_per_insert",
     "server_cpu_us_per_sample",
     "priority_updates_per_s",  # with the prioritized sampler
 )
 
 
-class PeerError(RuntimeError):
-    """The peer's venv is missing, or its run failed."""
-
-
-def reverb(
-    data_path: str, items: int, sample_seconds: float, python: str, log, sampler="uniform"
-) -> dict:
+def reverb(setup: "Setup", python: str, log) -> dict:
     """The Reverb peer's figures for the same recorded frames (its venv's ``python``), its
-    table sampling by ``sampler`` (Reverb's Uniform or Prioritized selector)."""
-    print("the same on Reverb 0.14.0 ...", file=log, flush=True)
-    args = [data_path, str(sample_seconds), str(BATCH), str(2 * items + 100_000), sampler]
+    table sampling by the setup's sampler (Reverb's Uniform or Prioritized selector)."""
+    print(f"{setup.workload.name}: the same on Reverb 0.14.0 ...", file=log, flush=True)
+    w = setup.workload
+    spec = {"stack": w.stack, "fields": w.signature()}
+    args = [setup.data_path, str(setup.seconds), str(BATCH), str(2 * setup.items + 100_000)]
     run = children.start_program(
-        [python, str(PEER), *args, str(UPDATE_KEYS)],
+        [python, str(PEER), *args, setup.sampler, str(UPDATE_KEYS), json.dumps(spec)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -336,9 +340,9 @@ def reverb(
     except subprocess.TimeoutExpired:
         run.kill()
         run.communicate()
-        raise PeerError("the Reverb peer ran over an hour: killed") from None
+        raise BenchError("the Reverb peer ran over an hour: killed") from None
     if run.returncode != 0:
-        raise PeerError(f"the Reverb peer failed (exit {run.returncode}):\n{err[-3000:]}")
+        raise BenchError(f"the Reverb peer failed (exit {run.returncode}):\n{err[-3000:]}")
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -358,54 +362,71 @@ def secure(folder) -> tuple[tuple, object]:
     return args, Security(token=token, tls_ca=str(files["ca.pem"]))
 
 
+class Setup:
+    """One workload's recorded data and how it is measured."""
+
+    def __init__(self, tmp, workload, envs, steps, seconds, chunk_length, sampler, log):
+        self.workload, self.seconds, self.chunk_length = workload, seconds, chunk_length
+        self.sampler, self.tmp = sampler, tmp
+        print(f"{workload.name}: recording {envs} x {steps} steps ...", file=log, flush=True)
+        self.data_path = os.path.join(tmp, f"{workload.name}.npz")
+        np.savez(self.data_path, **workload.record(envs, steps))
+        self.items = envs * steps
+
+
 def run(
-    envs,
-    steps,
-    sample_seconds,
-    chunk_length,
+    envs=None,
+    steps=None,
+    sample_seconds=10.0,
+    chunk_length=64,
     tls=False,
     peer=None,
     peer_python=REVERB_PYTHON,
     log=sys.stderr,
     sampler="uniform",
     rounds=1,
+    workloads=("flappy",),
 ) -> dict:
-    """The figures on plaintext, the table sampling by ``sampler`` (uniform, prioritized);
-    with ``tls``, also over TLS with a token, and with ``peer`` ("reverb"), Reverb's, each
-    side by side with the ratios. ``rounds`` > 1: all of it that many times in turn, each
-    round's figures and, under "median", every figure's median over the rounds (a ratio
-    against a peer whose speed swings between minutes, taken round by round)."""
+    """The figures on plaintext of each of ``workloads`` (its ``envs`` x ``steps``, default the
+    workload's), the table sampling by ``sampler`` (uniform, prioritized); with ``tls``, also
+    over TLS with a token, and with ``peer`` ("reverb"), Reverb's, each side by side with the
+    ratios. ``rounds`` > 1: all of it that many times in turn, each round's figures and, under
+    "median", every figure's median over the rounds (a ratio against a peer whose speed swings
+    between minutes, taken round by round). Several workloads: their results by name."""
     if peer == "reverb" and not pathlib.Path(peer_python).exists():
-        raise PeerError(
+        raise BenchError(
             f"no Reverb venv at {peer_python}: `make bench-peers` builds .venv-reverb "
             "(dm-reverb 0.14.0 with TensorFlow, Python 3.11), or give --peer-python"
         )
+    found = {}
     with tempfile.TemporaryDirectory() as tmp:
-        print(f"recording {envs} x {steps} scripted LIDAR steps ...", file=log, flush=True)
-        data_path = os.path.join(tmp, "episodes.npz")
-        np.savez(data_path, **record_episodes(envs, steps))
-        figures = (tmp, data_path, envs * steps, sample_seconds, chunk_length)
-        results = []
-        for number in range(1, rounds + 1):
+        for name in workloads:
+            w = WORKLOADS[name]
+            setup = Setup(
+                tmp, w, envs or w.default_envs, steps or w.default_steps, sample_seconds,
+                chunk_length, sampler, log,
+            )  # fmt: skip
+            results = []
+            for number in range(1, rounds + 1):
+                if rounds > 1:
+                    print(f"{name}: round {number} of {rounds}", file=log, flush=True)
+                results.append(one_round(setup, tls, peer, peer_python, log))
+            found[name] = results[0]
             if rounds > 1:
-                print(f"round {number} of {rounds}", file=log, flush=True)
-            results.append(one_round(figures, tls, peer, peer_python, log, sampler))
-    if rounds == 1:
-        return results[0]
-    return {"rounds": results, "median": medians(results)}
+                found[name] = {"rounds": results, "median": medians(results)}
+    return found[workloads[0]] if len(workloads) == 1 else found
 
 
-def one_round(figures, tls, peer, peer_python, log, sampler) -> dict:
-    tmp, data_path, items, sample_seconds, _ = figures
-    plain = measure(*figures, (), None, log, sampler)
+def one_round(setup: Setup, tls, peer, peer_python, log) -> dict:
+    plain = measure(setup, (), None, log)
     result = {"flappy_dist": plain}
     if tls:
         print("the same over TLS, with a token ...", file=log, flush=True)
-        secured = measure(*figures, *secure(tmp), log, sampler)
+        secured = measure(setup, *secure(setup.tmp), log)
         result["tls_with_token"] = secured
         result["tls_vs_plaintext"] = {k: round(secured[k] / plain[k], 3) for k in RATIOS}
     if peer == "reverb":
-        theirs = reverb(data_path, items, sample_seconds, peer_python, log, sampler)
+        theirs = reverb(setup, peer_python, log)
         result["reverb"] = theirs
         result["flappy_dist_vs_reverb"] = {
             k: round(plain[k] / theirs[k], 3) for k in PEER_RATIOS if k in plain and k in theirs
@@ -422,6 +443,8 @@ def medians(results: list[dict]) -> dict:
 
 
 def format_table(result: dict) -> str:
+    if set(result) <= set(WORKLOADS):  # several workloads: each in turn
+        return "\n\n".join(f"workload {name}:\n{format_table(r)}" for name, r in result.items())
     if "rounds" in result:
         parts = [f"round {i}:\n{format_table(r)}" for i, r in enumerate(result["rounds"], 1)]
         return "\n\n".join(

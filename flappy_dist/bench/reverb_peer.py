@@ -2,13 +2,14 @@
 
 Run by the bench with the Python of Reverb's own venv (``make bench-peers`` builds it:
 dm-reverb 0.14.0 needs TensorFlow and has no wheel past Python 3.11), never imported by
-flappy-dist: ``python reverb_peer.py EPISODES.npz SECONDS BATCH`` prints one JSON line.
+flappy-dist: ``python reverb_peer.py EPISODES.npz SECONDS BATCH MAX_SIZE SAMPLER KEYS SPEC``
+prints one JSON line; SPEC is the workload's stack and fields as JSON (bench/workloads.py).
 
 The same processes as ours: a Reverb server, one writer process, one sampler process. The
 writer appends every recorded step once (``TrajectoryWriter``) and creates, for each
-transition t >= 16 - 1, an item of the last 17 observations (obs and next_obs of a 16-frame
-stack, stored once and referenced) and the action, reward and terminal flag of step t: Reverb
-cannot repeat an episode's first step as flappy-dist's windows do, so the first 15 transitions
+transition t >= stack - 1, an item of the last stack + 1 observations (obs and next_obs,
+stored once and referenced) and the action, reward and terminal flag of step t: Reverb cannot
+repeat an episode's first step as flappy-dist's windows do, so the first stack - 1 transitions
 of an episode have no item. The sampler reads batches from ``TrajectoryDataset``, Reverb's
 fastest path, into tensors. The figures mean what ours do (bench/replay.py).
 """
@@ -28,22 +29,21 @@ from flappy_dist.bench.proc import (  # noqa: E402
     proc_rss_bytes,
 )
 
-STACK = 16
 TABLE = "experience"
 FLUSH_EVERY = 64  # items; our writer sends chunks of 64 steps
 PRIORITY_EXPONENT = 1.0  # our bench table's (the config's default)
 
 
-def signature(tf):
-    return {
-        "obs": tf.TensorSpec([STACK + 1, 180], tf.float32),
-        "action": tf.TensorSpec([], tf.int64),
-        "reward": tf.TensorSpec([], tf.float32),
-        "terminal": tf.TensorSpec([], tf.bool),
-    }
+def signature(tf, spec: dict) -> dict:
+    """The items' TensorSpecs: obs of stack + 1 steps, the other fields of one."""
+    found = {}
+    for name, field in spec["fields"].items():
+        steps = [spec["stack"] + 1] if name == "obs" else []
+        found[name] = tf.TensorSpec([*steps, *field["shape"]], tf.as_dtype(field["dtype"]))
+    return found
 
 
-def serve(max_size: int, sampler: str, ports) -> None:
+def serve(max_size: int, sampler: str, spec: dict, ports) -> None:
     children.end_with_parent(mp.parent_process().pid)
     import reverb
     import tensorflow as tf
@@ -59,14 +59,14 @@ def serve(max_size: int, sampler: str, ports) -> None:
         remover=reverb.selectors.Fifo(),
         max_size=max_size,
         rate_limiter=reverb.rate_limiters.MinSize(1),
-        signature=signature(tf),
+        signature=signature(tf, spec),
     )
     server = reverb.Server(tables=[table])
     ports.put(server.port)
     server.wait()
 
 
-def write_all(address: str, data_path: str, results) -> None:
+def write_all(address: str, data_path: str, spec: dict, results) -> None:
     children.end_with_parent(mp.parent_process().pid)
     import numpy as np
     import reverb
@@ -75,9 +75,11 @@ def write_all(address: str, data_path: str, results) -> None:
     frames, actions, rewards = data["frames"], data["actions"], data["rewards"]
     terminals = data["terminals"]
     client = reverb.Client(address)
+    stack = spec["stack"]
+    no_action = np.zeros(spec["fields"]["action"]["shape"], spec["fields"]["action"]["dtype"])
     items = 0
     start = time.perf_counter()
-    with client.trajectory_writer(num_keep_alive_refs=STACK + 1) as writer:
+    with client.trajectory_writer(num_keep_alive_refs=stack + 1) as writer:
         for e in range(len(frames)):
             steps = actions.shape[1]
             for k in range(steps + 1):
@@ -85,18 +87,18 @@ def write_all(address: str, data_path: str, results) -> None:
                 writer.append(
                     {
                         "obs": frames[e, k],
-                        "action": np.int64(0 if last else actions[e, k]),
+                        "action": no_action if last else actions[e, k],
                         "reward": np.float32(0 if last else rewards[e, k]),
                         "terminal": bool(False if last else terminals[e, k]),
                     }
                 )
-                if k >= STACK:  # transition t = k - 1 has its 17 observations
+                if k >= stack:  # transition t = k - 1 has its stack + 1 observations
                     history = writer.history
                     writer.create_item(
                         TABLE,
                         1.0,
                         {
-                            "obs": history["obs"][-(STACK + 1) :],
+                            "obs": history["obs"][-(stack + 1) :],
                             "action": history["action"][-2],
                             "reward": history["reward"][-2],
                             "terminal": history["terminal"][-2],
@@ -110,7 +112,7 @@ def write_all(address: str, data_path: str, results) -> None:
     results.put({"kind": "writer", "items": items, "seconds": time.perf_counter() - start})
 
 
-def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
+def sample_for(address: str, seconds: float, batch_size: int, spec: dict, results) -> None:
     children.end_with_parent(mp.parent_process().pid)
     import reverb
 
@@ -124,7 +126,8 @@ def sample_for(address: str, seconds: float, batch_size: int, results) -> None:
         batch = next(batches)
         count += 1
     elapsed = time.perf_counter() - start
-    assert tuple(batch.data["obs"].shape) == (batch_size, STACK + 1, 180)
+    expected = (batch_size, spec["stack"] + 1, *spec["fields"]["obs"]["shape"])
+    assert tuple(batch.data["obs"].shape) == expected, (batch.data["obs"].shape, expected)
     results.put({"kind": "sampler", "items": count * batch_size, "seconds": elapsed})
 
 
@@ -147,17 +150,23 @@ def update_for(address: str, seconds: float, keys_per_call: int, results) -> Non
 
 
 def measure(
-    data_path: str, seconds: float, batch_size: int, max_size: int, sampler: str, keys: int
+    data_path: str,
+    seconds: float,
+    batch_size: int,
+    max_size: int,
+    sampler: str,
+    keys: int,
+    spec: dict,
 ) -> dict:
     ctx = mp.get_context("spawn")
     ports, results = ctx.Queue(), ctx.Queue()
-    server = ctx.Process(target=serve, args=(max_size, sampler, ports), daemon=True)
+    server = ctx.Process(target=serve, args=(max_size, sampler, spec, ports), daemon=True)
     server.start()
     try:
         address = f"localhost:{ports.get(timeout=120)}"
         time.sleep(1.0)  # the server's imports and threads settle before the baseline
         rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
-        writer = ctx.Process(target=write_all, args=(address, data_path, results))
+        writer = ctx.Process(target=write_all, args=(address, data_path, spec, results))
         writer.start()
         filled = results.get(timeout=3600)
         writer.join()
@@ -169,14 +178,14 @@ def measure(
             updated = results.get(timeout=3600)
             updater.join()
         cpu_sampling = proc_cpu_seconds(server.pid)
-        reader = ctx.Process(target=sample_for, args=(address, seconds, batch_size, results))
+        reader = ctx.Process(target=sample_for, args=(address, seconds, batch_size, spec, results))
         reader.start()
         sampled = results.get(timeout=3600)
         reader.join()
         cpu2 = proc_cpu_seconds(server.pid)
         mixed = [
-            ctx.Process(target=write_all, args=(address, data_path, results)),
-            ctx.Process(target=sample_for, args=(address, seconds, batch_size, results)),
+            ctx.Process(target=write_all, args=(address, data_path, spec, results)),
+            ctx.Process(target=sample_for, args=(address, seconds, batch_size, spec, results)),
         ]
         for process in mixed:
             process.start()
@@ -189,7 +198,7 @@ def measure(
     return {
         "inserts_per_s": round(filled["items"] / filled["seconds"]),
         "samples_per_s": round(sampled["items"] / sampled["seconds"]),
-        "bytes_per_item": round((rss1 - rss0) / filled["items"]),
+        "rss_bytes_per_item": round((rss1 - rss0) / filled["items"]),
         "server_cpu_us_per_insert": round(1e6 * (cpu1 - cpu0) / filled["items"], 1),
         "server_cpu_us_per_sample": round(1e6 * (cpu2 - cpu_sampling) / sampled["items"], 1),
         "mixed_inserts_per_s": round(both["writer"]["items"] / both["writer"]["seconds"]),
@@ -208,4 +217,5 @@ if __name__ == "__main__":
     children.end_with_parent()
     path, seconds, batch = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
     max_size, sampler, keys = int(sys.argv[4]), sys.argv[5], int(sys.argv[6])
-    print(json.dumps(measure(path, seconds, batch, max_size, sampler, keys)))
+    spec = json.loads(sys.argv[7])
+    print(json.dumps(measure(path, seconds, batch, max_size, sampler, keys, spec)))

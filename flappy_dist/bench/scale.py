@@ -29,7 +29,8 @@ import numpy as np
 
 from flappy_dist import children, published
 from flappy_dist.bench.proc import proc_rss_bytes
-from flappy_dist.bench.replay import record_episodes, server_process
+from flappy_dist.bench.replay import server_process
+from flappy_dist.bench.workloads import WORKLOADS
 
 LEVELS = (1, 16, 64, 256, 1024)
 CHUNK = 64
@@ -139,7 +140,7 @@ def streams(levels, seconds: float, spread: float, info_every: float, checkout, 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         data_path = os.path.join(tmp, "episodes.npz")
-        np.savez(data_path, **record_episodes(8, CHUNK))
+        np.savez(data_path, **WORKLOADS["flappy"].record(8, CHUNK))
         with server_process(tmp, max_size=20_000, checkout=checkout) as (server, address):
             with ReplayClient(address, timeout=30) as client:
                 first_id = 1

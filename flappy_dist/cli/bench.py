@@ -51,7 +51,9 @@ def add_env_parser(targets, name: str):
 
 def bench_replay(args) -> int:
     from flappy_dist.bench import replay
+    from flappy_dist.bench.workloads import WORKLOADS
 
+    workloads = list(WORKLOADS) if args.workload == "all" else [args.workload]
     result = replay.run(
         args.games,
         args.steps,
@@ -62,6 +64,7 @@ def bench_replay(args) -> int:
         args.peer_python,
         sampler=args.sampler,
         rounds=args.rounds,
+        workloads=workloads,
     )
     print(json.dumps(result) if args.json else replay.format_table(result))
     return 0
@@ -71,21 +74,31 @@ def add_replay_parser(targets, name: str):
     replay = targets.add_parser(
         name,
         help="replay server speed and memory: server, writer and sampler in three processes",
-        description="Fill a replay server with items of real LIDAR frames, sample batches of 256, "
-        "then both at once; server memory and CPU per item from /proc; 4.3 MB parameter push/pull.",
+        description="Fill a replay server with items of frames recorded from a real env "
+        "(--workload), sample batches of 256, then both at once; server memory and CPU per item "
+        "from /proc; 4.3 MB parameter push/pull. The envs come with the extra bench "
+        "(pip install 'flappy-dist[bench]'; make install has it).",
     )
     add_json_argument(replay)
     replay.add_argument(
+        "--workload",
+        choices=["flappy", "pong", "breakout", "cheetah", "all"],
+        default="flappy",
+        help="what the items hold (default flappy): flappy, 16 stacked 180-ray LIDAR frames "
+        "(float32) of scripted play; pong and breakout, 4 stacked 84x84 grayscale ALE v5 frames "
+        "(uint8, frameskip 4) of random play; cheetah, MuJoCo HalfCheetah-v5 transitions (17 "
+        "float32, 6 float32 actions) of random play; all: each of them in turn",
+    )
+    replay.add_argument(
         "--games",
         type=positive_int,
-        default=64,
-        help="recorded games, one episode each (default 64)",
+        help="recorded episodes, one per env played (default: flappy 64, the others 4)",
     )
     replay.add_argument(
         "--steps",
         type=positive_int,
-        default=1600,
-        help="transitions per game (default 1600: 102,400 items)",
+        help="transitions per episode (default: flappy 1600, 102,400 items; the others 5000, "
+        "20,000 items)",
     )
     replay.add_argument(
         "--sample-seconds",

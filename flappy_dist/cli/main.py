@@ -47,7 +47,8 @@ EXIT_CODES = {
     "flappy_dist.replay.protocol.ReplayError": 1,
     "flappy_dist.agent.weights.WeightsError": 1,
     "flappy_dist.analysis.eval_figures.EvalFileError": 1,
-    "flappy_dist.bench.replay.PeerError": 1,
+    "flappy_dist.bench.replay.BenchError": 1,
+    "flappy_dist.bench.workloads.MissingEnv": 2,
 }
 # The commands whose RuntimeError is a failure to report, exit 1 (no matplotlib or Pillow, an
 # eval process that died, a chaos run that did not train); elsewhere it is a bug: a traceback.

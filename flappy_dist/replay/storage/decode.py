@@ -71,48 +71,54 @@ def decode_rows(batch: CodedBatch, codebook: np.ndarray, dtype, shape) -> np.nda
     forms = np.frombuffer(batch.forms, np.uint8)
     if len(forms) != count:
         raise BatchError(f"{len(forms)} row forms for {batch.items} items of {batch.window} rows")
-    out = np.empty((count, width), dtype)
     coded = forms == CODEBOOK
-    if coded.any():
-        arrays = coded_arrays(batch.mask, batch.codes, batch.escapes, dtype, width)
-        if len(arrays[0]) != np.count_nonzero(coded):
-            raise BatchError(f"{len(arrays[0])} codebook rows sent, the forms name {coded.sum()}")
-        rows = decode_codebook(*arrays, codebook, width)
-        if coded.all():
-            return rows.reshape(batch.items, batch.window, *shape)
+    if not coded.any():
+        if batch.mask or batch.codes or batch.escapes:
+            raise BatchError("codebook bytes in a batch without codebook rows")
+        return _decode_blocks(batch, forms, dtype, width).reshape(batch.items, batch.window, *shape)
+    arrays = coded_arrays(batch.mask, batch.codes, batch.escapes, dtype, width)
+    if len(arrays[0]) != np.count_nonzero(coded):
+        raise BatchError(f"{len(arrays[0])} codebook rows sent, the forms name {coded.sum()}")
+    rows = decode_codebook(*arrays, codebook, width)
+    if not coded.all():  # mixed forms: both into one array
+        out = np.empty((count, width), dtype)
         out[coded] = rows
-    elif batch.mask or batch.codes or batch.escapes:
-        raise BatchError("codebook bytes in a batch without codebook rows")
-    _decode_blocks(batch, forms, out)
-    return out.reshape(batch.items, batch.window, *shape)
+        out[~coded] = _decode_blocks(batch, forms, dtype, width)
+        rows = out
+    elif batch.data or batch.sizes:
+        raise BatchError("lz4 or raw bytes in a batch of codebook rows only")
+    return rows.reshape(batch.items, batch.window, *shape)
 
 
-def _decode_blocks(batch: CodedBatch, forms: np.ndarray, out: np.ndarray) -> None:
-    """The lz4 and raw rows into ``out`` (rows, width)."""
-    row_bytes = out.shape[1] * out.itemsize
+def _decode_blocks(batch: CodedBatch, forms: np.ndarray, dtype, width: int) -> np.ndarray:
+    """The (rows, width) values of the lz4 and raw rows, in order: their bytes joined once."""
+    row_bytes = width * dtype.itemsize
     bad = (forms != CODEBOOK) & (forms != LZ4) & (forms != RAW)
     if bad.any():
         raise BatchError(f"unknown row form {int(forms[bad][0])}")
     lz4_rows = forms == LZ4
     if len(batch.sizes) != 4 * np.count_nonzero(lz4_rows):
         raise BatchError(f"{len(batch.sizes) // 4} lz4 sizes for {lz4_rows.sum()} lz4 rows")
+    blocks = forms != CODEBOOK
     sizes = np.full(len(forms), row_bytes, np.int64)
     sizes[lz4_rows] = np.frombuffer(batch.sizes, "<u4")
-    sizes[forms == CODEBOOK] = 0
+    sizes = sizes[blocks]
     if sizes.max(initial=0) > worst_row_bytes(row_bytes) or sizes.sum() != len(batch.data):
         raise BatchError(f"row sizes add up to {sizes.sum()}, {len(batch.data)} bytes came")
-    if (forms == RAW).all():  # one copy
-        out[:] = np.frombuffer(batch.data, out.dtype).reshape(out.shape)
-        return
-    starts, sizes, kinds = (np.cumsum(sizes) - sizes).tolist(), sizes.tolist(), forms.tolist()
-    data, flat = memoryview(batch.data), out.view(np.uint8)
-    for row in np.flatnonzero(forms != CODEBOOK).tolist():
-        block = data[starts[row] : starts[row] + sizes[row]]
-        if kinds[row] == LZ4:
-            try:
-                block = lz4.block.decompress(block, uncompressed_size=row_bytes)
-            except lz4.block.LZ4BlockError as error:
-                raise BatchError(f"row {row}: not an lz4 block of one row ({error})") from None
-            if len(block) != row_bytes:
-                raise BatchError(f"row {row}: decompressed to {len(block)} bytes, not {row_bytes}")
-        flat[row] = np.frombuffer(block, np.uint8)
+    if not lz4_rows.any():  # raw rows only
+        rows = bytearray(batch.data)
+    else:
+        data, ends, kinds = memoryview(batch.data), np.cumsum(sizes).tolist(), forms[blocks]
+        decompress = lz4.block.decompress
+        try:  # a block decompresses into a row at most: lz4 is given the row's size
+            rows = bytearray().join(
+                decompress(data[end - size : end], uncompressed_size=row_bytes)
+                if kind == LZ4
+                else data[end - size : end]
+                for kind, size, end in zip(kinds.tolist(), sizes.tolist(), ends, strict=True)
+            )
+        except lz4.block.LZ4BlockError as error:
+            raise BatchError(f"a row is not an lz4 block of one row ({error})") from None
+    if len(rows) != len(sizes) * row_bytes:  # a block that decompressed short
+        raise BatchError(f"the rows decompressed to {len(rows)} bytes, not rows of {row_bytes}")
+    return np.frombuffer(rows, dtype).reshape(len(sizes), width)  # writable: a bytearray
