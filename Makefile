@@ -60,7 +60,7 @@ test-core:             ## the replay tests on the core install (no torch) of Pyt
 	  if [ ! -f $$venv/.installed ] || [ pyproject.toml -nt $$venv/.installed ]; then \
 	    rm -rf $$venv; $$prefix/bin/python3 -m venv $$venv; \
 	    $$venv/bin/pip install --quiet --upgrade pip; \
-	    $$venv/bin/pip install --quiet . gymnasium pytest pytest-xdist hypothesis; \
+	    $$venv/bin/pip install --quiet . gymnasium ale-py pytest pytest-xdist hypothesis; \
 	    touch $$venv/.installed; \
 	  fi; \
 	  echo "test-core: Python $$version, core install, no torch"; \

@@ -3,9 +3,12 @@
 import importlib
 import json
 import math
+import os
 import pathlib
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from replay_helpers import ServerProcess, flappy_dist
@@ -347,6 +350,7 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
     for key in (
         "inserts_per_s",
         "samples_per_s",
+        "rss_bytes_per_item",
         "bytes_per_item",
         "server_cpu_us_per_insert",
         "server_cpu_us_per_sample",
@@ -374,6 +378,76 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
     )
     assert missing.returncode == 1 and "Traceback" not in missing.stderr
     assert "no Reverb venv at /nonexistent/python: `make bench-peers`" in missing.stderr
+
+
+@pytest.mark.parametrize(
+    "workload, form", [("pong", "lz4"), ("breakout", "lz4"), ("cheetah", "raw")]
+)
+def test_bench_replay_workloads_store_real_frames_in_their_form(workload, form):
+    """Each real env's frames through the server: sampled in their shape (the bench checks
+    it), stored in the form
+    that suits them and in less than (lz4) or exactly (raw) their raw bytes."""
+    result = flappy_dist(
+        "bench", "replay", "--workload", workload, "--json", "--games", "1", "--steps", "200",
+        "--sample-seconds", "0.3",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["workload"] == workload and figures["obs_form"].startswith(f"auto: {form}")
+    assert figures["samples_per_s"] > 0 and figures["inserts_per_s"] > 0
+    assert figures["bytes_per_item"] <= figures["raw_bytes_per_item"]
+    if form == "lz4":
+        assert figures["bytes_per_item"] < figures["raw_bytes_per_item"] / 5
+
+
+def test_bench_replay_prioritized_and_tls_run_and_report_their_figures():
+    result = flappy_dist(
+        "bench", "replay", "--json", "--games", "1", "--steps", "200", "--sample-seconds", "0.3",
+        "--sampler", "prioritized", "--tls",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for part in ("flappy_dist", "tls_with_token"):
+        assert figures[part]["priority_updates_per_s"] > 0, part
+        assert figures[part]["sampler"] == "prioritized"
+    assert figures["tls_vs_plaintext"]["samples_per_s"] > 0
+
+
+def test_a_bench_child_that_dies_ends_the_bench_at_once_with_its_error():
+    """The sampler process killed (-9) while it samples for 60 s: the bench stops within
+    seconds, exit 1, saying which process ended, with no traceback."""
+    bench = subprocess.Popen(
+        [sys.executable, "-m", "flappy_dist", "bench", "replay", "--games", "1", "--steps",
+         "200", "--sample-seconds", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        lines = []
+        while "sampling ..." not in "".join(lines):
+            line = bench.stderr.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        time.sleep(1.0)  # the sampler has started
+        sampler = [
+            pid
+            for pid in children_of(bench.pid)
+            if "multiprocessing" in pathlib.Path(f"/proc/{pid}/cmdline").read_text()
+        ]
+        assert len(sampler) == 1, sampler
+        killed = time.monotonic()
+        os.kill(sampler[0], signal.SIGKILL)
+        _, err = bench.communicate(timeout=30)
+        assert time.monotonic() - killed < 10
+    finally:
+        bench.kill()
+        bench.wait()
+    assert bench.returncode == 1, err
+    assert "the sampler process ended (exit -9)" in err and "Traceback" not in err, err
+
+
+def children_of(pid: int) -> list[int]:
+    tasks = pathlib.Path(f"/proc/{pid}/task")
+    return [int(c) for t in tasks.iterdir() for c in (t / "children").read_text().split()]
 
 
 def test_bench_replay_rounds_give_each_round_and_the_median_of_every_figure():

@@ -1,6 +1,7 @@
-"""docs/examples/replay_cartpole.py end to end: CartPole-v1 steps written to a real server,
-sampled by priority and their priorities sent back, on a server of its own and on one given
-with --server. With torch it trains a DQN; on the core install it plays at random."""
+"""docs/examples/replay_cartpole.py and replay_atari.py end to end: CartPole-v1 steps, and ALE
+Pong frames stacked 4 in the table, written to a real server, sampled by priority and their
+priorities sent back, on a server of its own and on one given with --server. With torch they
+train a DQN; on the core install they play at random."""
 
 import pathlib
 import subprocess
@@ -13,11 +14,13 @@ pytest.importorskip("gymnasium", reason="the example plays gymnasium's CartPole-
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "docs/examples/replay_cartpole.py"
+ATARI = ROOT / "docs/examples/replay_atari.py"
 
 
-def run_example(*args: str) -> subprocess.CompletedProcess:
+def run_example(*args: str, example=EXAMPLE) -> subprocess.CompletedProcess:
+    budget = ["--episodes", "60"] if example == EXAMPLE else ["--steps", "1500"]
     return subprocess.run(
-        [sys.executable, str(EXAMPLE), "--episodes", "60", *args],
+        [sys.executable, str(example), *budget, *args],
         capture_output=True,
         text=True,
         timeout=300,
@@ -44,5 +47,23 @@ def test_the_example_writes_to_a_server_it_is_given(tmp_path):
     server = ServerProcess(tmp_path, config_text=config)
     try:
         assert_it_wrote_sampled_and_sent_priorities(run_example("--server", server.address))
+    finally:
+        server.stop()
+
+
+def test_the_atari_example_stores_frames_once_as_lz4_rows(tmp_path):
+    """Its own server, then one given with --server: 4-frame stacks sampled and priorities
+    applied; the frames kept as lz4 rows, a few percent of their raw bytes."""
+    pytest.importorskip("ale_py", reason="the example plays ALE Pong (pip install ale-py)")
+    done = run_example(example=ATARI)
+    assert_it_wrote_sampled_and_sent_priorities(done)
+    assert "frames stored as lz4: lz4 (chunks: lz4 " in done.stdout, done.stdout
+    stored = float(done.stdout.split("% of their raw bytes")[0].split()[-1])
+    assert stored < 10, done.stdout
+    config = (ROOT / "docs/examples/replay_atari.yaml").read_text()
+    server = ServerProcess(tmp_path, config_text=config)
+    try:
+        given = run_example("--server", server.address, example=ATARI)
+        assert_it_wrote_sampled_and_sent_priorities(given)
     finally:
         server.stop()

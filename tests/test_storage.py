@@ -17,7 +17,7 @@ from flappy_dist.replay.storage.decode import (
     decode_rows,
     padded,
 )
-from flappy_dist.replay.storage.forms import RowStore
+from flappy_dist.replay.storage.forms import TRIAL_EVERY, RowStore
 from flappy_dist.replay.storage.parts import CODEBOOK, LZ4, RAW, BatchParts, CodedBatch
 
 try:
@@ -107,10 +107,7 @@ def test_lidar_frames_take_about_a_third_of_their_values():
     coded = [book.encode(frames[s : s + 64]) for s in range(0, len(frames), 64)]
     per_row = sum(c.nbytes for c in coded) / len(frames)
     assert per_row < 720 / 2.5, per_row
-    parts = BatchParts()  # every frame once, as items of 4 consecutive rows
-    for c in coded:
-        c.add_to(parts, 0, c.steps)
-    batch = CodedBatch.joined(parts, len(frames) // 4, 4, {})
+    batch = batch_of(coded, 4)  # every frame once, as items of 4 consecutive rows
     got = decode_rows(batch, padded(book.values()), np.float32, (180,))
     np.testing.assert_array_equal(got, frames.reshape(-1, 4, 180))
 
@@ -118,9 +115,11 @@ def test_lidar_frames_take_about_a_third_of_their_values():
 def batch_of(chunks: list, window: int) -> CodedBatch:
     """Every row of ``chunks`` (stored rows, in order) once, as items of ``window`` rows."""
     parts = BatchParts()
-    for rows in chunks:
-        rows.add_to(parts, 0, rows.steps)
+    pieces = [(rows, 0, rows.steps) for rows in chunks]
+    for rows, a, b in pieces:
+        rows.add_to(parts, a, b)
     total = sum(rows.steps for rows in chunks)
+    parts.add_forms(pieces, {rows.form for rows in chunks}, total)
     return CodedBatch.joined(parts, total // window, window, {})
 
 
@@ -177,19 +176,23 @@ def test_any_data_comes_back_exactly_and_never_takes_more_than_raw(codec, dtype,
 
 def test_auto_keeps_the_smallest_form_for_each_kind_of_data():
     """LIDAR-like rows (few values, many 1.0): the codebook; an Atari-like frame (one
-    background value, a few objects): lz4; random float32 state vectors: raw."""
+    background value, a few objects): lz4; random float32 state vectors: the codebook while
+    the first trial fills it, raw from the next (its values never repeat)."""
     rng = np.random.default_rng(6)
     lidar = rng.choice(np.float32([1.0, 1.0, 1.0, 0.25, 0.5, 0.75]), size=(64, 180))
     frame = np.full((64, 84, 84), 87, np.uint8)
     frame[:, 10:14, 20:60] = 236
     frame[np.arange(64), rng.integers(0, 84, 64), rng.integers(0, 84, 64)] = 200
-    state = rng.standard_normal((64, 17)).astype(np.float32)
-    for rows, form in ((lidar, CODEBOOK), (frame, LZ4), (state, RAW)):
+    for rows, form, name in ((lidar, CODEBOOK, "codebook"), (frame, LZ4, "lz4")):
         store = RowStore(Field("obs", rows.dtype, rows.shape[1:]))
-        assert [store.encode(rows).form for _ in range(3)] == [form] * 3
-        assert store.described().startswith(
-            f"auto: {({CODEBOOK: 'codebook', LZ4: 'lz4', RAW: 'raw'})[form]}"
+        assert [store.encode(rows).form for _ in range(TRIAL_EVERY + 2)] == [form] * (
+            TRIAL_EVERY + 2
         )
+        assert store.described() == f"auto: {name}"
+    store = RowStore(Field("obs", np.float32, (17,)))
+    forms = [store.encode(rng.standard_normal((64, 17)).astype(np.float32)) for _ in range(80)]
+    assert forms[0].form == CODEBOOK and {f.form for f in forms[TRIAL_EVERY + 1 :]} == {RAW}
+    assert all(f.nbytes <= 64 * 68 for f in forms)
 
 
 def test_a_batch_whose_parts_do_not_add_up_is_refused():

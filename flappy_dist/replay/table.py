@@ -477,7 +477,8 @@ class Table:
             fields["probability"] = probabilities
             fields["priority"] = self.priorities.of(positions)
             fields["table_size"] = np.full(len(positions), self._ring.size, np.int64)
-        return Draw(len(positions), pieces, fields)
+        forms = self.row_store.held() if self.row_store is not None else frozenset()
+        return Draw(len(positions), pieces, fields, forms)
 
     def parts(self, draw: "Draw") -> BatchParts:
         """The stored bytes that drawn items read, as memoryviews into the chunks in item order
@@ -486,6 +487,7 @@ class Table:
         parts = BatchParts()
         for rows, a, b in draw.pieces:
             rows.add_to(parts, a, b)
+        parts.add_forms(draw.pieces, draw.forms, draw.items * self.signature.window)
         return parts
 
     def assemble(self, draw: "Draw") -> CodedBatch:
@@ -732,13 +734,17 @@ class PendingInsert:
 
 @dataclass
 class Draw:
-    """Drawn items: how many, the chunk pieces they read, their fields."""
+    """Drawn items: how many, the chunk pieces they read, their fields, and the forms of the
+    chunks the table held then (a superset of the pieces')."""
 
     items: int
     pieces: list
     fields: dict[str, np.ndarray]
+    forms: frozenset = frozenset()
 
     @staticmethod
     def joined(draws: list["Draw"]) -> "Draw":
         fields = {n: np.concatenate([d.fields[n] for d in draws]) for n in draws[0].fields}
-        return Draw(sum(d.items for d in draws), [p for d in draws for p in d.pieces], fields)
+        pieces = [p for d in draws for p in d.pieces]
+        forms = frozenset().union(*(d.forms for d in draws))
+        return Draw(sum(d.items for d in draws), pieces, fields, forms)

@@ -51,9 +51,10 @@ class CodedRows:
         return len(self.mask) + len(self.codes) + len(self.escapes) + self.code_ends.nbytes + ends
 
     def add_to(self, parts: BatchParts, a: int, b: int) -> None:
-        """Rows a..b-1 into a batch's parts."""
-        parts.add_forms(CODEBOOK, b - a)
-        parts.mask.append(self.mask[a * self.mask_bytes : b * self.mask_bytes])
+        """Rows a..b-1 into a batch's parts, but their forms (``BatchParts.add_forms``): the
+        hot loop of sampling, no call in it."""
+        size = self.mask_bytes
+        parts.mask.append(self.mask[a * size : b * size])
         ends = self.code_ends
         parts.codes.append(self.codes[2 * ends[a] : 2 * ends[b]])
         if self.escape_ends is not None:

@@ -4,10 +4,10 @@ A field's ``codec`` (its signature's) says which: ``codebook`` (``storage/codebo
 frames, whose values repeat), ``lz4`` (``storage/lz4_rows.py``: images), ``raw``
 (``storage/raw_rows.py``: values nothing compresses), or ``auto`` (the default): the table codes
 the first chunk and every TRIAL_EVERY-th in each form and keeps the smallest for the chunks after
-it (a codebook's counting the values it had to add); a chunk that the kept form would store in more
-than its raw bytes is tried in every form at once, and the choice follows it. Whatever the codec, a
-chunk is never stored in more than its raw bytes, its forms' indices included: a form that would
-take more stores the chunk raw."""
+it (a codebook's counting the values it had to add, but at the first trial); a chunk that the kept
+form would store in more than its raw bytes is tried in every form at once, and the choice follows
+it. Whatever the codec, a chunk is never stored in more than its raw bytes, its forms' indices
+included: a form that would take more stores the chunk raw."""
 
 import threading
 
@@ -48,18 +48,21 @@ class RowStore:
             return self.codebook.encode(rows)
         return Lz4Rows.encode(rows) if form == LZ4 else RawRows.encode(rows)
 
-    def _trial(self, form: int, rows: np.ndarray) -> tuple[int, Rows]:
-        """``rows`` coded in ``form``, and what that costs: its bytes, and for the codebook the
-        values it had to add (random values cost a code and a codebook entry each)."""
-        before = self.codebook.size if form == CODEBOOK else 0
+    def _trial(self, form: int, rows: np.ndarray, first: bool) -> tuple[int, Rows]:
+        """``rows`` coded in ``form``, and what that costs: its bytes, and for the codebook past
+        the ``first`` trial the values it had to add (values that never repeat cost a code and
+        an entry each; the first chunk fills an empty codebook, whatever the data)."""
+        counted = form == CODEBOOK and not first
+        before = self.codebook.size if counted else 0
         coded = self._encode_as(form, rows)
-        added = self.codebook.size - before if form == CODEBOOK else 0
+        added = self.codebook.size - before if counted else 0
         return coded.nbytes + added * self.field.dtype.itemsize, coded
 
     def encode(self, rows: np.ndarray) -> Rows:
         """(steps, *shape) values of the field, in the form chosen for them."""
         with self._lock:
             trial = self.codec == "auto" and self._coded % TRIAL_EVERY == 0
+            first = self._coded == 0
             self._coded += 1
             chosen = self.chosen
         if not trial:
@@ -68,7 +71,8 @@ class RowStore:
                 return coded
             if self.codec != "auto":
                 return RawRows.encode(rows)
-        best = min((self._trial(form, rows) for form in NAMES), key=lambda tried: tried[0])[1]
+        tried = (self._trial(form, rows, first) for form in NAMES)
+        best = min(tried, key=lambda cost_and_rows: cost_and_rows[0])[1]
         with self._lock:
             self.chosen = best.form
         return best
@@ -80,6 +84,11 @@ class RowStore:
             self.chunks[name] += sign
             self.stored_bytes[name] += sign * rows.nbytes
             self.raw_bytes[name] += sign * rows.steps * self.row_bytes
+
+    def held(self) -> frozenset:
+        """The forms of the chunks held now."""
+        with self._lock:
+            return frozenset(form for form, name in NAMES.items() if self.chunks[name])
 
     def clear_counts(self) -> None:
         """Every chunk freed at once (a reset table's)."""

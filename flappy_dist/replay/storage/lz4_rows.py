@@ -57,7 +57,6 @@ class Lz4Rows:
 
     def add_to(self, parts: BatchParts, a: int, b: int) -> None:
         """Rows a..b-1 into a batch's parts."""
-        parts.add_forms(LZ4, b - a)
         parts.data.append(self.data[self.ends[a] : self.ends[b]])
         parts.sizes.append(self.sizes[4 * a : 4 * b])
 

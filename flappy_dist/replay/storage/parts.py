@@ -6,10 +6,6 @@ from dataclasses import dataclass, field
 CODEBOOK, LZ4, RAW = 0, 1, 2  # a row's form, one byte per row in SampleResponse.forms
 NAMES = {CODEBOOK: "codebook", LZ4: "lz4", RAW: "raw"}
 CODECS = ("auto", "codebook", "lz4", "raw")  # a signature field's `codec`
-FORM_RUN = 1 << 16  # rows of one form a piece may name at once (a chunk's steps are fewer)
-_RUNS = {form: memoryview(bytes([form]) * FORM_RUN) for form in NAMES}
-
-
 @dataclass(eq=False, slots=True)
 class BatchParts:
     """The rows of a batch as the stored bytes they are read from, in row order (memoryviews:
@@ -24,8 +20,15 @@ class BatchParts:
     data: list = field(default_factory=list)
     sizes: list = field(default_factory=list)
 
-    def add_forms(self, form: int, rows: int) -> None:
-        self.forms.append(_RUNS[form][:rows])
+    def add_forms(self, pieces: list, forms_held, rows: int) -> None:
+        """The forms of ``pieces`` ((rows, first, end) in batch order, ``rows`` in all) of a
+        table whose chunks are in ``forms_held``: one run when they are all in one form (the
+        common case: no pass over the pieces)."""
+        if len(forms_held) == 1:
+            (form,) = forms_held
+            self.forms.append(bytes([form]) * rows)
+        else:
+            self.forms.extend(bytes([rows.form]) * (b - a) for rows, a, b in pieces)
 
 
 @dataclass(eq=False)

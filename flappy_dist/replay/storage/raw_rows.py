@@ -29,7 +29,6 @@ class RawRows:
         return len(self.data)
 
     def add_to(self, parts: BatchParts, a: int, b: int) -> None:
-        parts.add_forms(RAW, b - a)
         parts.data.append(self.data[a * self.row_bytes : b * self.row_bytes])
 
     @property
