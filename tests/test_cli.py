@@ -361,7 +361,7 @@ def test_bench_replay_json_prints_the_figures_of_three_processes():
         "param_pull_ms",
     ):
         assert figures[key] > 0, key
-    assert figures["items"] == 2 * 300 + 200 * 64  # the fill, then 200 chunks timed one by one
+    assert figures["items"] == 2 * 300  # the fill (200 chunks timed one by one after it)
     missing = flappy_dist(
         "bench",
         "replay",
@@ -388,7 +388,7 @@ def test_bench_replay_workloads_store_real_frames_in_their_form(workload, form):
     it), stored in the form
     that suits them and in less than (lz4) or exactly (raw) their raw bytes."""
     result = flappy_dist(
-        "bench", "replay", "--workload", workload, "--json", "--games", "1", "--steps", "200",
+        "bench", "replay", "--workload", workload, "--json", "--games", "1", "--steps", "5000",
         "--sample-seconds", "0.3",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -431,7 +431,7 @@ def test_a_bench_child_that_dies_ends_the_bench_at_once_with_its_error():
         sampler = [
             pid
             for pid in children_of(bench.pid)
-            if "multiprocessing" in pathlib.Path(f"/proc/{pid}/cmdline").read_text()
+            if "spawn_main" in pathlib.Path(f"/proc/{pid}/cmdline").read_text()
         ]
         assert len(sampler) == 1, sampler
         killed = time.monotonic()

@@ -115,13 +115,15 @@ def result_of(results, process, what: str) -> dict:
     raise BenchError(f"the {what} process gave no result within {CHILD_TIMEOUT_S} s: killed")
 
 
-def write_all(address: str, data_path: str, chunk_length: int, results, security=None):
-    """Writer process: every recorded game as an episode; reports items/s and flush latency."""
+def write_all(address: str, data_path: str, chunk_length: int, results, security=None, go_on=None):
+    """Writer process: every recorded game as an episode; reports items/s. With ``go_on`` (an
+    event), then waits for it (the parent reads the table as the fill left it) and reports one
+    chunk's round trip (flush latency), of 200 chunks of repeated steps."""
     with reporting(results):
-        _write_all(address, data_path, chunk_length, results, security)
+        _write_all(address, data_path, chunk_length, results, security, go_on)
 
 
-def _write_all(address: str, data_path: str, chunk_length: int, results, security):
+def _write_all(address: str, data_path: str, chunk_length: int, results, security, go_on):
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.writer import Writer
 
@@ -141,8 +143,10 @@ def _write_all(address: str, data_path: str, chunk_length: int, results, securit
                 writer.step(actions[e, k], rewards[e, k], terminals[e, k], frames[e, k + 1])
             writer.end_episode()
         writer.flush()
-        elapsed = time.perf_counter() - start
-        items = writer.items_confirmed
+        results.put({"items": writer.items_confirmed, "seconds": time.perf_counter() - start})
+        if go_on is None or not go_on.wait(CHILD_TIMEOUT_S):
+            writer.close()
+            return
         # One chunk's round trip: send it, wait for the confirmation.
         latencies = []
         writer.begin_episode(frames[0, 0])
@@ -153,9 +157,7 @@ def _write_all(address: str, data_path: str, chunk_length: int, results, securit
                 writer.flush()
                 latencies.append(time.perf_counter() - t)
         writer.close()
-    results.put(
-        {"items": items, "seconds": elapsed, "flush_p50_us": 1e6 * float(np.median(latencies))}
-    )
+    results.put({"flush_p50_us": 1e6 * float(np.median(latencies))})
 
 
 def sample_for(address: str, seconds: float, batch_size: int, results, security=None):
@@ -223,24 +225,30 @@ def measure(setup: "Setup", args, security, log) -> dict:
         results = ctx.Queue()
         from flappy_dist.replay.client import ReplayClient
 
-        def child(target, what: str, *extra):
-            process = ctx.Process(target=target, args=(address, *extra, results, security))
+        def child(target, what: str, *extra, after=()):
+            args = (address, *extra, results, security, *after)
+            process = ctx.Process(target=target, args=args)
             process.start()
             return process, what
 
-        def result(started) -> dict:
+        def result(started, join=True) -> dict:
             process, what = started
             found = result_of(results, process, what)
-            process.join()
+            if join:
+                process.join()
             return found
 
         with ReplayClient(address, 30, security) as client:
             client.server_info()  # opens the control port's connection: not an item's memory
             rss0, cpu0 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
             print(f"{w.name}: filling the table ...", file=log, flush=True)
-            filled = result(child(write_all, "writer", setup.data_path, setup.chunk_length))
-            info = client.server_info().tables[0]
+            go_on = ctx.Event()
+            writer = child(write_all, "writer", setup.data_path, setup.chunk_length, after=(go_on,))
+            filled = result(writer, join=False)
+            info = client.server_info().tables[0]  # the table as the fill left it
             rss1, cpu1 = proc_rss_bytes(server.pid), proc_cpu_seconds(server.pid)
+            go_on.set()
+            filled |= result(writer)
             fill_items = filled["items"]
             print(f"  {fill_items / filled['seconds']:,.0f} inserts/s", file=log, flush=True)
             updated = None
@@ -266,7 +274,9 @@ def measure(setup: "Setup", args, security, log) -> dict:
                 child(write_all, "writer (mixed)", setup.data_path, setup.chunk_length),
                 child(sample_for, "sampler (mixed)", setup.seconds, BATCH),
             ]
-            mixed_w, mixed_s = (result(started) for started in both)
+            mixed = [result(started) for started in both]  # in the order they came
+            mixed_s = next(r for r in mixed if "obs_shape" in r)
+            mixed_w = next(r for r in mixed if "obs_shape" not in r)
             blob = np.random.default_rng(0).bytes(4_300_000)  # the paper model's size
             push = []
             pull = []
@@ -282,7 +292,7 @@ def measure(setup: "Setup", args, security, log) -> dict:
         raise BenchError(f"sampled obs of shape {sampled['obs_shape']}, expected {expected}")
     inserts_per_s = fill_items / filled["seconds"]
     samples_per_s = sampled["items"] / sampled["seconds"]
-    inserted = info.inserts  # the fill, then the chunks timed one by one
+    inserted = info.inserts  # the fill
     return {
         "inserts_per_s": round(inserts_per_s),
         "samples_per_s": round(samples_per_s),
