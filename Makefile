@@ -144,9 +144,11 @@ $(REVERB_VENV)/.installed:
 	$(REVERB_VENV)/bin/pip install --quiet 'dm-reverb[tensorflow]==0.14.0'
 	touch $@
 
-PEER_ROUNDS ?= 5
-bench-peers: install $(REVERB_VENV)/.installed  ## bench replay and Reverb 0.14.0 side by side, PEER_ROUNDS rounds in turn and their medians (~7 minutes; builds .venv-reverb)
-	$(FD) bench replay --peer reverb --peer-python $(REVERB_VENV)/bin/python --rounds $(PEER_ROUNDS)
+PEER_ROUNDS ?= 3
+WORKLOAD    ?= all
+bench-peers: install $(REVERB_VENV)/.installed  ## bench replay and Reverb 0.14.0 side by side on WORKLOAD (all: the LIDAR, ALE Pong and Breakout, MuJoCo HalfCheetah), PEER_ROUNDS rounds in turn and their medians (~25 minutes; builds .venv-reverb)
+	$(FD) bench replay --workload $(WORKLOAD) --peer reverb --peer-python $(REVERB_VENV)/bin/python \
+	  --rounds $(PEER_ROUNDS)
 
 bench-learner: install ## learner updates/s on batches in memory and from a server
 	$(FD) bench learner

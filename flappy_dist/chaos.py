@@ -14,7 +14,7 @@ or an actor's link down for ``stall_s`` s; ``slow``: one host's link at ~1 Mbit/
 for ``stall_s`` s; ``partition``: the server's link down, so that no other host reaches it.
 
 Before each fault the server writes a checkpoint; after it, once training goes on, another;
-the two are compared item by item (replay/audit.py): every item of the first is in the second
+the two are compared item by item (replay/server/audit.py): every item of the first is in the second
 unchanged (but for the oldest ones FIFO deleted meanwhile), no item is there twice, the
 table's counters add up, and every episode's chunks follow each other with no gap or overlap
 (a writer's unconfirmed chunks resent once, after a cut link, and only once). A killed
@@ -42,9 +42,9 @@ import time
 from flappy_dist import children, lab, published
 from flappy_dist.config import load
 from flappy_dist.learner import newest_checkpoint
-from flappy_dist.replay import audit, checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.server import audit, checkpoint
 
 NETWORK_KINDS = ("link", "slow", "partition")  # with hosts="netns" only
 KINDS = ("server", "learner", "actor", "stall", "disk-full", "torn-checkpoint", *NETWORK_KINDS)

@@ -39,15 +39,15 @@ import numpy as np
 import yaml
 
 from flappy_dist.replay.chunk_codec import Field
-from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.spec import (
+    CODECS,
     STACKED,
+    RateLimiterConfig,
     ServerLimits,
     Signature,
     TableConfig,
     transition_problem,
 )
-from flappy_dist.replay.storage.parts import CODECS
 
 
 class ConfigError(ValueError):

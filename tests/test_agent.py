@@ -174,7 +174,7 @@ def test_the_ladder_spans_the_fleet_geometrically_with_greedy_rungs_last():
 
 def test_episodes_are_scored_by_rung_and_a_bad_temperature_is_refused():
     from flappy_dist.proto import replay_pb2
-    from flappy_dist.replay.episodes import RUNG_RECENT, EpisodeLog
+    from flappy_dist.replay.server.episodes import RUNG_RECENT, EpisodeLog
 
     log = EpisodeLog()
     log.add([replay_pb2.Episode(score=s, exploration=0.2) for s in range(30)])

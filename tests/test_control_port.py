@@ -15,10 +15,10 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from replay_helpers import flappy_dist, free_port, hold
 
 from flappy_dist.config import replay_config
-from flappy_dist.replay import server as server_module
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
-from flappy_dist.replay.server import ReplayServer
+from flappy_dist.replay.server import process as server_module
+from flappy_dist.replay.server.process import ReplayServer
 
 
 def tables() -> list:

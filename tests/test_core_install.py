@@ -1,12 +1,12 @@
-"""The core install: the replay server and its clients load without torch, gymnasium or
-tensorboard, and a command that needs one of them says which extra to install. Here those
+"""The core install: the replay server and its clients load without torch, gymnasium,
+tensorboard or numba, and a command that needs one of them says which extra to install. Here those
 modules are blocked (an import of one fails as where it is not installed); `make test-core`
 runs this file in a venv that lacks them for real."""
 
 import subprocess
 import sys
 
-BLOCK = "import sys; sys.modules.update(torch=None, gymnasium=None, tensorboard=None); "
+BLOCK = "import sys; sys.modules.update(torch=None, gymnasium=None, tensorboard=None, numba=None); "
 
 
 def python(code: str) -> subprocess.CompletedProcess:
@@ -17,9 +17,9 @@ def python(code: str) -> subprocess.CompletedProcess:
 
 def test_the_replay_server_and_its_clients_load_without_the_training_extra():
     done = python(
-        "import flappy_dist.replay.server, flappy_dist.replay.writer, "
-        "flappy_dist.replay.sampler, flappy_dist.replay.audit, flappy_dist.bench.replay, "
-        "flappy_dist.env.game, flappy_dist.cli.main; print('loaded')"
+        "import flappy_dist.replay.server.process, flappy_dist.replay.writer, "
+        "flappy_dist.replay.sampler, flappy_dist.replay.server.audit, flappy_dist.bench.replay, "
+        "flappy_dist.cli.main; print('loaded')"
     )
     assert done.returncode == 0 and done.stdout.strip() == "loaded", done.stderr
 

@@ -19,9 +19,9 @@ from replay_helpers import ServerProcess, free_port, require, running, step_obs,
 from flappy_dist import lab
 from flappy_dist.config import replay_config
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay import audit
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.server import audit
 from flappy_dist.replay.writer import Writer
 
 STACK = 4  # SMALL_CONFIG's

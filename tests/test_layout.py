@@ -112,17 +112,52 @@ def reached(name: str) -> set[str]:
     return seen
 
 
+CONTRACTS = {f"flappy_dist.replay.{name}" for name in ("protocol", "spec", "chunk_codec", "tls")}
+
+
+def replay_side(name: str) -> str:
+    """contracts, storage, server or client (the rest of replay/): where a module lives."""
+    if name in CONTRACTS:
+        return "contracts"
+    for side in ("storage", "server"):
+        if name.startswith(f"flappy_dist.replay.{side}"):
+            return side
+    return "client"
+
+
+def test_replay_is_laid_out_by_side_with_no_arrow_back_up():
+    """The contracts import no other replay module; the storage forms only the contracts; the
+    server's part and the client's each the contracts, the storage forms and their own side,
+    never the other's."""
+    allowed = {
+        "contracts": {"contracts"},
+        "storage": {"contracts", "storage"},
+        "server": {"contracts", "storage", "server"},
+        "client": {"contracts", "storage", "client"},
+    }
+    for name, imported in GRAPH.items():
+        if not name.startswith("flappy_dist.replay."):
+            continue
+        side = replay_side(name)
+        wrong = sorted(
+            i
+            for i in imported
+            if i.startswith("flappy_dist.replay.") and replay_side(i) not in allowed[side]
+        )
+        assert not wrong, f"{name} ({side}) imports {wrong}"
+
+
 def test_the_actor_side_never_loads_the_server_or_the_sampler():
     for side in ("flappy_dist.replay.client", "flappy_dist.replay.writer"):
         loaded = reached(side)
-        for heavy in ("flappy_dist.replay.server", "flappy_dist.replay.service"):
-            assert heavy not in loaded, f"{side} loads {heavy}"
+        server = sorted(m for m in loaded if m.startswith("flappy_dist.replay.server"))
+        assert not server, f"{side} loads {server}"
         assert "flappy_dist.replay.sampler" not in loaded, f"{side} loads the sampler (torch)"
-        assert "flappy_dist.replay.table" not in loaded, f"{side} loads the table"
 
 
-def test_the_sampler_does_not_load_the_table():
-    assert "flappy_dist.replay.table" not in reached("flappy_dist.replay.sampler")
+def test_the_sampler_does_not_load_the_server():
+    loaded = reached("flappy_dist.replay.sampler")
+    assert not [m for m in loaded if m.startswith("flappy_dist.replay.server")]
 
 
 def test_modules_stay_readable_in_size():

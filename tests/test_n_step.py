@@ -7,13 +7,12 @@ import pytest
 import torch
 
 from flappy_dist.learner import n_step_target
-from flappy_dist.replay import readback
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.process_sampler import ProcessSampler
-from flappy_dist.replay.rate_limiter import RateLimiterConfig
-from flappy_dist.replay.spec import Signature, TableConfig
-from flappy_dist.replay.table import InvalidInsert, Table
+from flappy_dist.replay.server import readback
+from flappy_dist.replay.server.table import InvalidInsert, Table
+from flappy_dist.replay.spec import RateLimiterConfig, Signature, TableConfig
 from flappy_dist.replay.writer import Writer
 from tests.replay_helpers import ServerProcess, step_obs
 

@@ -7,12 +7,8 @@ import numpy as np
 import pytest
 from replay_helpers import wait_until
 
-from flappy_dist.replay.rate_limiter import (
-    Cancelled,
-    DeadlineExceeded,
-    RateLimiter,
-    RateLimiterConfig,
-)
+from flappy_dist.replay.server.rate_limiter import Cancelled, DeadlineExceeded, RateLimiter
+from flappy_dist.replay.spec import RateLimiterConfig
 
 PAPER = RateLimiterConfig.sample_to_insert_ratio(32, 1000, 3200)
 

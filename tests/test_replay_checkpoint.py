@@ -18,9 +18,9 @@ from replay_helpers import (
 )
 
 from flappy_dist.lab import LabError, SmallDisk
-from flappy_dist.replay import checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.server import checkpoint
 from flappy_dist.replay.writer import Writer
 
 

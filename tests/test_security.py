@@ -27,9 +27,9 @@ from replay_helpers import (
 
 from flappy_dist.bench.proc import proc_rss_bytes
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
-from flappy_dist.replay.auth import token_hash
 from flappy_dist.replay.client import ReplayClient, Security
 from flappy_dist.replay.protocol import ReplayError
+from flappy_dist.replay.server.auth import token_hash
 from flappy_dist.replay.writer import Writer
 
 ROLES = ("actor", "learner", "viewer")

@@ -13,13 +13,12 @@ from test_table import SIGNATURE, columns, steps_of
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError
-from flappy_dist.replay.rate_limiter import RateLimiterConfig
 from flappy_dist.replay.sampler import Sampler
-from flappy_dist.replay.selectors import Priorities
-from flappy_dist.replay.server import ReplayServer
-from flappy_dist.replay.spec import TableConfig
-from flappy_dist.replay.table import InvalidInsert, Table
-from flappy_dist.replay.trees import COMPILED, ExtremeTree, SumTree
+from flappy_dist.replay.server.process import ReplayServer
+from flappy_dist.replay.server.selectors import Priorities
+from flappy_dist.replay.server.table import InvalidInsert, Table
+from flappy_dist.replay.server.trees import COMPILED, ExtremeTree, SumTree
+from flappy_dist.replay.spec import RateLimiterConfig, TableConfig
 from flappy_dist.replay.writer import Writer
 
 
@@ -251,7 +250,7 @@ def test_mutations_count_unknown_keys_and_refuse_bad_priorities_before_any_chang
 
 
 def test_a_restored_table_samples_from_the_same_distribution(tmp_path):
-    from flappy_dist.replay import checkpoint
+    from flappy_dist.replay.server import checkpoint
 
     for kind in ("prioritized", "max_heap"):
         table = make_table(kind, max_size=30)

@@ -180,9 +180,9 @@ def test_a_table_without_a_stacked_field_survives_a_checkpoint(tmp_path):
     """Its chunks hold no coded rows: the items read back the same after a checkpoint file
     is written, read and restored."""
     from flappy_dist.config import replay_config
-    from flappy_dist.replay import checkpoint, readback
     from flappy_dist.replay.chunk_codec import encode_column
-    from flappy_dist.replay.table import Table
+    from flappy_dist.replay.server import checkpoint, readback
+    from flappy_dist.replay.server.table import Table
 
     (tmp_path / "steps.yaml").write_text(
         "replay:\n  tables:" + TABLE.format(name="steps", signature=SIGNATURES["steps"])

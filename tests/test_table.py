@@ -5,12 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flappy_dist.replay import checkpoint, readback
 from flappy_dist.replay.chunk_codec import ChunkError, Field, encode_column
-from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded, RateLimiterConfig
-from flappy_dist.replay.spec import Signature, TableConfig
+from flappy_dist.replay.server import checkpoint, readback
+from flappy_dist.replay.server.rate_limiter import Cancelled, DeadlineExceeded
+from flappy_dist.replay.server.table import EpisodeLost, InvalidInsert, Table
+from flappy_dist.replay.spec import RateLimiterConfig, Signature, TableConfig
 from flappy_dist.replay.storage.codebook import Codebook
-from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
 
 STACK = 4
 SIGNATURE = Signature(

@@ -359,8 +359,8 @@ def reverb(setup: "Setup", python: str, log) -> dict:
 def secure(folder) -> tuple[tuple, object]:
     """TLS files and a learner token in ``folder``: the server's flags and the clients'
     Security."""
-    from flappy_dist.replay.auth import add_token, new_token, token_hash
     from flappy_dist.replay.client import Security
+    from flappy_dist.replay.server.auth import add_token, new_token, token_hash
     from flappy_dist.replay.tls import make_certs
 
     files = make_certs(pathlib.Path(folder) / "tls", ["127.0.0.1"])

@@ -41,7 +41,7 @@ BENCH_TARGETS = {  # flappy-dist bench TARGET
 # Named, not imported: most live beside torch or grpc, which the light commands never load.
 EXIT_CODES = {
     "flappy_dist.config.ConfigError": 2,
-    "flappy_dist.replay.auth.AuthError": 2,
+    "flappy_dist.replay.server.auth.AuthError": 2,
     "flappy_dist.learner.RunDirInUse": 2,
     "flappy_dist.learner.TableMismatch": 2,
     "flappy_dist.replay.protocol.ReplayError": 1,

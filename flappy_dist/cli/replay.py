@@ -21,7 +21,7 @@ from flappy_dist.cli.options import (
 
 def serve(args) -> int:
     from flappy_dist.config import replay_config
-    from flappy_dist.replay.server import PortTaken, ReplayServer, TlsFiles
+    from flappy_dist.replay.server.process import PortTaken, ReplayServer, TlsFiles
 
     problem = server_flags_problem(args)
     if problem:
@@ -50,7 +50,7 @@ def serve(args) -> int:
         raise CommandError(str(error), 2) from None
     metrics = None
     if args.metrics_port is not None:
-        from flappy_dist.replay.metrics import serve_metrics
+        from flappy_dist.replay.server.metrics import serve_metrics
 
         try:
             metrics = serve_metrics(server.service.info, args.host, args.metrics_port)
@@ -274,7 +274,13 @@ def add_stats_parser(roles, name: str):
 
 
 def new_token(args) -> int:
-    from flappy_dist.replay.auth import AuthError, add_token, auth_entry, new_token, token_hash
+    from flappy_dist.replay.server.auth import (
+        AuthError,
+        add_token,
+        auth_entry,
+        new_token,
+        token_hash,
+    )
 
     token = new_token()
     entry = auth_entry(token_hash(token), args.expires)

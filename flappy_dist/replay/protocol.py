@@ -11,11 +11,11 @@ import numpy as np
 from flappy_dist.proto import replay_pb2
 
 SERVICE = "flappy_dist.v1.Replay"
-# The calls the server also serves on its control port (replay/server.py), and that clients
+# The calls the server also serves on its control port (replay/server/process.py), and that clients
 # send there once they know it: none waits behind insert traffic
 CONTROL_METHODS = ("ServerInfo", "Checkpoint", "GetParams", "SetParams")
 HEALTH_SERVICE = "grpc.health.v1.Health"
-TOKEN_METADATA = "authorization"  # 'Bearer <token>' (replay/auth.py)
+TOKEN_METADATA = "authorization"  # 'Bearer <token>' (replay/server/auth.py)
 ACTOR_METADATA = "flappy-actor"  # an insert stream's metadata: the actor's name, for the fleet
 MAX_MESSAGE_BYTES = 64 << 20  # gRPC's default of 4 MiB is less than a batch of 256 items
 PARAMS_PIECE_BYTES = 1 << 20  # a parameter blob travels in pieces of this size

@@ -30,7 +30,7 @@ class Sampler:
     ``next()`` returns a dict of arrays: with a stacked field (say ``obs``), ``obs`` (B, stack,
     ...) and ``next_obs``, the window ``horizon`` steps on; every other field of the signature
     at the item's step t, (B, ...), or at steps t .. t + horizon - 1, (B, horizon, ...), when the
-    horizon is > 1 (see replay/table.py); and what the server says of each item (spec.
+    horizon is > 1 (see replay/server/table.py); and what the server says of each item (spec.
     SAMPLE_INFO: ``key`` for ``update_priorities``, ``probability``, ``priority``,
     ``table_size``). ``device=None``: numpy arrays; a torch device ("cpu", "cuda"): tensors
     there (torch must be installed). On the CPU the thread decodes with numpy

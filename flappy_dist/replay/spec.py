@@ -11,9 +11,60 @@ from dataclasses import dataclass
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import Field
-from flappy_dist.replay.rate_limiter import RateLimiterConfig
-from flappy_dist.replay.selectors import KINDS
-from flappy_dist.replay.storage.parts import CODECS
+
+# The selectors a table's sampler and remover may be (server/selectors.py)
+KINDS = ("uniform", "fifo", "lifo", "prioritized", "max_heap", "min_heap")
+DETERMINISTIC = ("fifo", "lifo", "max_heap", "min_heap")  # the same item until it changes
+# A signature field's `codec`: how a table stores it (storage/forms.py)
+CODECS = ("auto", "codebook", "lz4", "raw")  # a signature field's `codec`
+
+
+@dataclass(frozen=True)
+class RateLimiterConfig:
+    samples_per_insert: float
+    min_size_to_sample: int
+    min_diff: float
+    max_diff: float
+
+    def __post_init__(self):
+        if not self.samples_per_insert > 0:
+            raise ValueError(f"samples_per_insert must be > 0, got {self.samples_per_insert}")
+        if isinstance(self.min_size_to_sample, bool) or not isinstance(
+            self.min_size_to_sample, int
+        ):
+            raise ValueError(f"min_size_to_sample must be an int, got {self.min_size_to_sample!r}")
+        if self.min_size_to_sample < 1:
+            raise ValueError(f"min_size_to_sample must be >= 1, got {self.min_size_to_sample}")
+        if not self.min_diff <= self.max_diff:
+            raise ValueError(
+                f"min_diff ({self.min_diff}) must not exceed max_diff ({self.max_diff})"
+            )
+
+    @classmethod
+    def sample_to_insert_ratio(
+        cls, samples_per_insert: float, min_size_to_sample: int, error_buffer: float
+    ) -> "RateLimiterConfig":
+        """Keep samples / inserts near ``samples_per_insert``, within ``error_buffer`` samples.
+
+        The paper's "32 with 10% tolerance" is (32, 1000, 3200): inserts block once the table
+        holds 1,100 items that nobody samples.
+        """
+        min_diff = samples_per_insert * min_size_to_sample - error_buffer
+        max_diff = samples_per_insert * min_size_to_sample + error_buffer
+        smallest = 2 * max(1.0, samples_per_insert)
+        if max_diff - min_diff < smallest:
+            raise ValueError(
+                f"error_buffer={error_buffer} is too small for samples_per_insert="
+                f"{samples_per_insert}: use at least max(1, samples_per_insert) = "
+                f"{smallest / 2:g}, or inserts and samples could block each other for ever"
+            )
+        return cls(float(samples_per_insert), min_size_to_sample, min_diff, max_diff)
+
+    @classmethod
+    def min_size(cls, min_size_to_sample: int) -> "RateLimiterConfig":
+        """Block sampling until the table holds ``min_size_to_sample`` items; nothing else."""
+        return cls(1.0, min_size_to_sample, -math.inf, math.inf)
+
 
 # One step k of an episode as an actor writes it: the observation at k, then the action taken,
 # the reward it brought and whether it ended the episode. Items stack STACKED over several

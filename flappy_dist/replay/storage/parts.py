@@ -5,7 +5,6 @@ from dataclasses import dataclass, field
 
 CODEBOOK, LZ4, RAW = 0, 1, 2  # a row's form, one byte per row in SampleResponse.forms
 NAMES = {CODEBOOK: "codebook", LZ4: "lz4", RAW: "raw"}
-CODECS = ("auto", "codebook", "lz4", "raw")  # a signature field's `codec`
 
 
 @dataclass(eq=False, slots=True)

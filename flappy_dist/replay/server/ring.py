@@ -14,7 +14,7 @@ table's items cost no 8 bytes each for them.
 
 import numpy as np
 
-from flappy_dist.replay.selectors import Priorities
+from flappy_dist.replay.server.selectors import Priorities
 from flappy_dist.replay.spec import Signature
 
 

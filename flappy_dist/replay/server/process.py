@@ -1,5 +1,5 @@
 """The replay server: tables and the parameter store behind the gRPC service of replay.proto
-(its handlers: replay/service.py), with its ports, TLS, health service, checkpoints, timers and
+(its handlers: service.py), with its ports, TLS, health service, checkpoints, timers and
 graceful stop.
 
 The service runs on one asyncio event loop (``grpc.aio``): an open stream costs a coroutine and
@@ -12,7 +12,7 @@ when it changes and on SIGHUP.
 
 The control plane (ServerInfo, Checkpoint, GetParams, SetParams and health: CONTROL_METHODS)
 is also served on a port of its own (``control_port``, announced in ServerInfo), by a second,
-synchronous gRPC server (replay/control.py) with threads of its own: a loop serves its calls in
+synchronous gRPC server (control.py) with threads of its own: a loop serves its calls in
 the order their events came, so on the replay port a ServerInfo waits behind a chunk of every
 busy insert stream (a second at 1,024 of them), while the control port's threads have nothing
 else to do. Clients move their control calls there by themselves (``ReplayClient``). Tables,
@@ -35,14 +35,14 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay.auth import AuthError, Roles
-from flappy_dist.replay.checkpointer import Checkpointer
-from flappy_dist.replay.control import ControlEndpoint, bind_port
-from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import CONTROL_METHODS, MAX_MESSAGE_BYTES, SERVICE
-from flappy_dist.replay.service import AuthInterceptor, ReplayService, method_handlers
+from flappy_dist.replay.server.auth import AuthError, Roles
+from flappy_dist.replay.server.checkpointer import Checkpointer
+from flappy_dist.replay.server.control import ControlEndpoint, bind_port
+from flappy_dist.replay.server.params import ParamStore
+from flappy_dist.replay.server.service import AuthInterceptor, ReplayService, method_handlers
+from flappy_dist.replay.server.table import Table
 from flappy_dist.replay.spec import ServerLimits, TableConfig
-from flappy_dist.replay.table import Table
 
 AUTH_POLL_S = 1.0  # how often the server looks whether --auth-file changed
 LOOP_CALL_TIMEOUT_S = 10.0  # the most a start or stop step may take on the event loop

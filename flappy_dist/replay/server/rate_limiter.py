@@ -19,7 +19,8 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
+
+from flappy_dist.replay.spec import RateLimiterConfig
 
 
 class DeadlineExceeded(TimeoutError):
@@ -28,53 +29,6 @@ class DeadlineExceeded(TimeoutError):
 
 class Cancelled(RuntimeError):
     """The table was closed (server shutdown or reset) while a call waited."""
-
-
-@dataclass(frozen=True)
-class RateLimiterConfig:
-    samples_per_insert: float
-    min_size_to_sample: int
-    min_diff: float
-    max_diff: float
-
-    def __post_init__(self):
-        if not self.samples_per_insert > 0:
-            raise ValueError(f"samples_per_insert must be > 0, got {self.samples_per_insert}")
-        if isinstance(self.min_size_to_sample, bool) or not isinstance(
-            self.min_size_to_sample, int
-        ):
-            raise ValueError(f"min_size_to_sample must be an int, got {self.min_size_to_sample!r}")
-        if self.min_size_to_sample < 1:
-            raise ValueError(f"min_size_to_sample must be >= 1, got {self.min_size_to_sample}")
-        if not self.min_diff <= self.max_diff:
-            raise ValueError(
-                f"min_diff ({self.min_diff}) must not exceed max_diff ({self.max_diff})"
-            )
-
-    @classmethod
-    def sample_to_insert_ratio(
-        cls, samples_per_insert: float, min_size_to_sample: int, error_buffer: float
-    ) -> "RateLimiterConfig":
-        """Keep samples / inserts near ``samples_per_insert``, within ``error_buffer`` samples.
-
-        The paper's "32 with 10% tolerance" is (32, 1000, 3200): inserts block once the table
-        holds 1,100 items that nobody samples.
-        """
-        min_diff = samples_per_insert * min_size_to_sample - error_buffer
-        max_diff = samples_per_insert * min_size_to_sample + error_buffer
-        smallest = 2 * max(1.0, samples_per_insert)
-        if max_diff - min_diff < smallest:
-            raise ValueError(
-                f"error_buffer={error_buffer} is too small for samples_per_insert="
-                f"{samples_per_insert}: use at least max(1, samples_per_insert) = "
-                f"{smallest / 2:g}, or inserts and samples could block each other for ever"
-            )
-        return cls(float(samples_per_insert), min_size_to_sample, min_diff, max_diff)
-
-    @classmethod
-    def min_size(cls, min_size_to_sample: int) -> "RateLimiterConfig":
-        """Block sampling until the table holds ``min_size_to_sample`` items; nothing else."""
-        return cls(1.0, min_size_to_sample, -math.inf, math.inf)
 
 
 class RateLimiter:

@@ -1,5 +1,5 @@
 """What a table holds of an episode: its chunks of steps, in order, and how far its steps and
-items have come (replay/table.py stores and frees them)."""
+items have come (table.py stores and frees them)."""
 
 import bisect
 from dataclasses import dataclass, field

@@ -5,9 +5,9 @@ import hashlib
 
 import numpy as np
 
+from flappy_dist.replay.server.table import Table
 from flappy_dist.replay.storage.decode import decode_rows, padded
 from flappy_dist.replay.storage.parts import CodedBatch
-from flappy_dist.replay.table import Table
 
 
 def windows(table: Table, batch: CodedBatch) -> np.ndarray:

@@ -4,13 +4,10 @@
 order; ``prioritized`` (probability p^a / sum p^a, ``priority_exponent`` a; a priority of 0 is
 never drawn, unless every priority is 0: then uniformly) keeps a sum tree of the weights, and
 ``max_heap`` / ``min_heap`` (the item of the largest / smallest priority; of equal ones, the
-one whose priority was set first) an extreme tree (replay/trees.py).
+one whose priority was set first) an extreme tree (trees.py).
 """
 
 import numpy as np
-
-KINDS = ("uniform", "fifo", "lifo", "prioritized", "max_heap", "min_heap")
-DETERMINISTIC = ("fifo", "lifo", "max_heap", "min_heap")  # the same item until it changes
 
 
 def check_priorities(priorities) -> None:
@@ -47,7 +44,7 @@ class Priorities:
         heaps = [kind for kind in ("max_heap", "min_heap") if kind in kinds]
         self.sum, self.heaps = None, {}
         if "prioritized" in kinds or heaps:  # only tables with a tree hold one
-            from flappy_dist.replay.trees import ExtremeTree, SumTree
+            from flappy_dist.replay.server.trees import ExtremeTree, SumTree
 
             self.sum = SumTree(capacity) if "prioritized" in kinds else None
             self.heaps = {kind: ExtremeTree(capacity) for kind in heaps}

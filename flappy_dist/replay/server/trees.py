@@ -13,7 +13,7 @@ worth of memory per slot, where a binary tree over a power of two of leaves take
 import numpy as np
 
 try:
-    from flappy_dist.replay import trees_compiled
+    from flappy_dist.replay.server import trees_compiled
 except ModuleNotFoundError:  # no numba: the numpy passes
     trees_compiled = None
 COMPILED = trees_compiled is not None

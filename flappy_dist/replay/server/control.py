@@ -19,7 +19,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from flappy_dist.replay.protocol import SERVICE
-from flappy_dist.replay.service import behavior_of, with_behavior
+from flappy_dist.replay.server.service import behavior_of, with_behavior
 
 WORKERS = 8  # control calls at once (each holds a thread while it runs)
 

@@ -14,7 +14,7 @@ import threading
 import time
 
 from flappy_dist.proto import replay_pb2
-from flappy_dist.replay import checkpoint
+from flappy_dist.replay.server import checkpoint
 
 KEEP_CHECKPOINTS = 3
 

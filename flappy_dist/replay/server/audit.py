@@ -17,9 +17,9 @@ of order, and its missing items would count as lost.
 import collections
 import dataclasses
 
-from flappy_dist.replay import checkpoint, readback
+from flappy_dist.replay.server import checkpoint, readback
+from flappy_dist.replay.server.table import Table
 from flappy_dist.replay.spec import TableConfig
-from flappy_dist.replay.table import Table
 
 
 @dataclasses.dataclass

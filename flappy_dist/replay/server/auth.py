@@ -11,11 +11,11 @@ to the SHA-256 hashes of its tokens::
 
 A token may expire: ``- {hash: sha256:..., expires: 2027-01-31T00:00:00Z}`` (a date or a time;
 UTC unless it names a zone). From then on it is refused, and its open calls end within the
-server's auth poll (replay/server.py). ``flappy-dist token new --role actor [--expires WHEN]``
+server's auth poll (process.py). ``flappy-dist token new --role actor [--expires WHEN]``
 prints a new token and the line to add. Clients send the
 token as gRPC metadata ``authorization: Bearer <token>``. The server keeps hashes only, compares
 them in constant time, and never logs a token. Health checks need no token (probes). The server
-reads the file again on SIGHUP and when it changes (replay/server.py): a removed token is
+reads the file again on SIGHUP and when it changes (process.py): a removed token is
 refused from its next call, and the calls it has open are ended.
 """
 

@@ -1,6 +1,6 @@
 """The replay service's handlers (replay.proto's Replay), the token check in front of them and
 the limits every request is checked against before any work. They run on the server's event
-loop (replay/server.py owns it, the ports and the timers).
+loop (process.py owns it, the ports and the timers).
 
 Every handler turns the table's errors into gRPC status codes and leaves the server running:
 NOT_FOUND for an unknown table, INVALID_ARGUMENT for data that do not fit (the table is left
@@ -24,11 +24,7 @@ import grpc
 import numpy as np
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
-from flappy_dist.replay.auth import Roles, Verdict
 from flappy_dist.replay.chunk_codec import ChunkError
-from flappy_dist.replay.episodes import MAX_TEXT, EpisodeLog
-from flappy_dist.replay.fleet import Fleet
-from flappy_dist.replay.params import ParamStore
 from flappy_dist.replay.protocol import (
     ACTOR_METADATA,
     MAX_MESSAGE_BYTES,
@@ -37,9 +33,13 @@ from flappy_dist.replay.protocol import (
     SERVICE,
     fill_tensor,
 )
-from flappy_dist.replay.rate_limiter import Cancelled, DeadlineExceeded
+from flappy_dist.replay.server.auth import Roles, Verdict
+from flappy_dist.replay.server.episodes import MAX_TEXT, EpisodeLog
+from flappy_dist.replay.server.fleet import Fleet
+from flappy_dist.replay.server.params import ParamStore
+from flappy_dist.replay.server.rate_limiter import Cancelled, DeadlineExceeded
+from flappy_dist.replay.server.table import EpisodeLost, InvalidInsert, Table
 from flappy_dist.replay.spec import ServerLimits
-from flappy_dist.replay.table import EpisodeLost, InvalidInsert, Table
 
 DEFAULT_TIMEOUT_S = 10.0
 MAX_TIMEOUT_S = 3600.0  # the longest a call may ask to wait for the rate limiter
@@ -195,7 +195,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
     def replace(self, roles: Roles) -> int:
         """Put ``roles`` in force; end the open calls whose token they lack, give another
         role, or that has expired. Returns how many calls it ended. Runs on the replay port's
-        loop; a control port's call runs on a loop of its own (replay/control.py)."""
+        loop; a control port's call runs on a loop of its own (control.py)."""
         self.roles = roles
         ended = [
             task

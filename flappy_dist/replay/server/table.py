@@ -1,6 +1,6 @@
 """A replay table: items over compressed, reference-counted chunks of episode steps, held in
-the slots of a ring (replay/ring.py), sampled and removed by the table's selectors (uniform,
-fifo, lifo, prioritized, heaps: replay/selectors.py).
+the slots of a ring (ring.py), sampled and removed by the table's selectors (uniform,
+fifo, lifo, prioritized, heaps: selectors.py).
 
 Steps arrive in chunks: consecutive steps of one episode, one lz4 column per field of the signature
 (``Signature``). The stacked field's rows are kept in the form that suits them, chunk by chunk
@@ -36,14 +36,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
-from flappy_dist.replay.rate_limiter import RateLimiter
-from flappy_dist.replay.ring import Ring
-from flappy_dist.replay.selectors import DETERMINISTIC, Priorities, check_priorities
-from flappy_dist.replay.spec import TableConfig
+from flappy_dist.replay.server.rate_limiter import RateLimiter
+from flappy_dist.replay.server.ring import Ring
+from flappy_dist.replay.server.selectors import Priorities, check_priorities
+from flappy_dist.replay.server.stored import Chunk, StoredEpisode
+from flappy_dist.replay.spec import DETERMINISTIC, TableConfig
 from flappy_dist.replay.storage.codebook import NO_ROWS
 from flappy_dist.replay.storage.forms import RowStore, field_storage
 from flappy_dist.replay.storage.parts import BatchParts, CodedBatch
-from flappy_dist.replay.stored import Chunk, StoredEpisode
 
 
 class InvalidInsert(ValueError):
