@@ -124,9 +124,8 @@ def batch_of(chunks: list, window: int) -> CodedBatch:
 
 
 def decoded_batch(store: RowStore, chunks: list, window: int) -> np.ndarray:
-    book = store.codebook.values() if store.codebook else np.zeros(0, store.field.dtype)
     batch = batch_of(chunks, window)
-    return decode_rows(batch, padded(book), store.field.dtype, store.field.shape)
+    return decode_rows(batch, padded(store.codebook.values()), store.field.dtype, store.field.shape)
 
 
 def random_rows(rng, dtype, steps: int, shape) -> np.ndarray:
@@ -152,8 +151,7 @@ def test_any_data_comes_back_exactly_and_never_takes_more_than_raw(codec, dtype,
     every row back bit for bit, the forms mixed in one batch."""
     rng = np.random.default_rng(5)
     store = RowStore(Field("obs", dtype, shape), codec)
-    if store.codebook is not None:  # a small one: random values fill it at once
-        store.codebook = Codebook(dtype, store.width, capacity=300)
+    store.codebook = Codebook(dtype, store.width, capacity=300)  # random values fill it at once
     chunks, values = [], []
     for k in range(12):
         rows = random_rows(rng, dtype, 16, shape)

@@ -1,6 +1,7 @@
 """The table: windows of steps, padding, FIFO eviction, chunk lifetimes, checks, the limiter."""
 
 import dataclasses
+import pathlib
 
 import numpy as np
 import pytest
@@ -324,3 +325,20 @@ def test_rows_in_every_form_survive_a_checkpoint(tmp_path, codec):
     restored.restore(snap)
     assert stats_without_time(restored) == stats_without_time(table)
     check_batch(readback.sample(restored, 3000, timeout=1), lengths)
+
+
+@pytest.mark.parametrize("codec", ["auto", "lz4", "raw"])
+def test_a_format_3_checkpoint_restores_into_a_table_of_any_codec(codec):
+    """tests/data/format3-table.fdckpt, written by 9fe6a99 (every chunk coded against the
+    codebook, the arrays unprefixed): its items come back exactly in a table of any codec,
+    and new episodes stored in that codec's form are sampled beside them."""
+    path = pathlib.Path(__file__).with_name("data") / "format3-table.fdckpt"
+    (snap,), _ = checkpoint.read(path)
+    table = make_table(codec=codec)
+    table.restore(snap)
+    assert table.size == 60 and table.row_store.chunks["codebook"] == 8
+    check_batch(readback.sample(table, 500, timeout=1), {1: 30, 2: 30})
+    insert_episode(table, 3, 40, chunk=8)
+    new_form = {"auto": "lz4"}.get(codec, codec)  # these steps' values repeat: lz4 wins
+    assert table.row_store.chunks[new_form] == 6
+    check_batch(readback.sample(table, 2000, timeout=1), {1: 30, 2: 30, 3: 40})

@@ -17,8 +17,7 @@ def windows(table: Table, batch: CodedBatch) -> np.ndarray:
     if sig.stacked is None:
         return np.zeros((batch.items, 0))
     field = sig.field(sig.stacked)
-    book = table.codebook.values() if table.codebook else np.zeros(0, field.dtype)
-    return decode_rows(batch, padded(book), field.dtype, field.shape)
+    return decode_rows(batch, padded(table.codebook.values()), field.dtype, field.shape)
 
 
 def stack(table: Table, batch: CodedBatch) -> dict[str, np.ndarray]:

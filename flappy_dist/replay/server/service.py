@@ -21,7 +21,6 @@ import secrets
 import time
 
 import grpc
-import numpy as np
 
 from flappy_dist.proto import replay_pb2, replay_pb2_grpc
 from flappy_dist.replay.chunk_codec import ChunkError
@@ -104,10 +103,8 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
         stacked=sig.stacked or "",
         codebook_start=sent.size,
     )
-    if sig.stacked:  # codes not sent yet; none (but the dtype) with a codec of no codebook
-        book = table.codebook
-        new = book.values(sent.size, size) if book else np.zeros(0, sig.field(sig.stacked).dtype)
-        fill_tensor(head.codebook, new)
+    if sig.stacked:  # the codes this stream was not sent yet (none: still the dtype)
+        fill_tensor(head.codebook, table.codebook.values(sent.size, size))
     sent.size = size
     for name, values in draw.fields.items():
         fill_tensor(head.fields[name], values)

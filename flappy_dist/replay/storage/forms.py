@@ -33,9 +33,8 @@ class RowStore:
         self.field, self.codec = field, codec
         self.width = int(np.prod(field.shape, dtype=np.int64))
         self.row_bytes = field.step_bytes
-        self.codebook = None
-        if codec in ("auto", "codebook"):
-            self.codebook = Codebook(field.dtype, self.width)
+        # whatever the codec: a checkpoint may bring chunks coded against it (format 3's all)
+        self.codebook = Codebook(field.dtype, self.width)
         self.chosen = {"auto": CODEBOOK, "codebook": CODEBOOK, "lz4": LZ4, "raw": RAW}[codec]
         self._lock = threading.Lock()
         self._coded = 0  # chunks coded so far
@@ -99,20 +98,18 @@ class RowStore:
     def worst_row_bytes(self) -> int:
         """The most one row may add to a sampled batch, in any form, with its form byte and
         index."""
-        coded = 0
-        if self.codebook is not None:
-            coded = codebook_form.worst_row_bytes(self.width, self.field.dtype.itemsize)
+        coded = codebook_form.worst_row_bytes(self.width, self.field.dtype.itemsize)
         return 1 + 4 + max(coded, lz4_rows.worst_row_bytes(self.row_bytes), self.row_bytes)
 
     def described(self) -> str:
-        """The codec and the forms of the chunks held, e.g. 'auto: lz4 (312 chunks)'."""
+        """The codec, the form it codes in now and the forms of the chunks held, e.g.
+        'auto: lz4 (chunks: codebook 12, lz4 312)'."""
         held = ", ".join(f"{n} {c:,}" for n, c in self.chunks.items() if c)
         return f"{self.codec}: {NAMES[self.chosen]}" + (f" (chunks: {held})" if held else "")
 
     def restore(self, codebook_values: np.ndarray, escaped: int, chosen: int | None) -> None:
         """A checkpoint's codebook, and the form auto had chosen (None: older checkpoints)."""
-        if self.codebook is not None:
-            self.codebook.restore(codebook_values, escaped)
+        self.codebook.restore(codebook_values, escaped)
         if self.codec == "auto" and chosen in NAMES:
             self.chosen = chosen
 
