@@ -13,6 +13,8 @@ extra ``bench`` (``pip install 'flappy-dist[bench]'``), never with the core.
 """
 
 import importlib
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,6 +120,18 @@ ATARI_COLUMNS = (np.arange(84) * 160 / 84).astype(int)
 
 
 def _gym(workload: Workload, envs: int, steps: int, seed: int) -> dict[str, np.ndarray]:
+    """The envs played in a folder of their own: MuJoCo writes its warnings (a deprecated
+    attribute of HalfCheetah's model) to MUJOCO_LOG.TXT in the working folder."""
+    here = os.getcwd()
+    with tempfile.TemporaryDirectory() as folder:
+        os.chdir(folder)
+        try:
+            return _play(workload, envs, steps, seed)
+        finally:
+            os.chdir(here)
+
+
+def _play(workload: Workload, envs: int, steps: int, seed: int) -> dict[str, np.ndarray]:
     import gymnasium
 
     if workload.name == "cheetah":
