@@ -17,7 +17,6 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 # a venv of each other Python (FLAPPY_DIST_CORE=1: only these files are collected, those marked
 # full left out), and `make test` runs every other test here (-m "not core"), so each runs once.
 CORE_FILES = {
-    "test_codebook.py",
     "test_control_port.py",
     "test_core_install.py",
     "test_rate_limiter.py",
@@ -27,6 +26,7 @@ CORE_FILES = {
     "test_security.py",
     "test_selectors.py",
     "test_signatures.py",
+    "test_storage.py",
     "test_table.py",
 }
 

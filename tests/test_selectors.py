@@ -271,7 +271,9 @@ def test_a_restored_table_samples_from_the_same_distribution(tmp_path):
 
 
 # the trees' numpy passes, and their compiled loops where numba is installed
-BUILDS = [False, pytest.param(True, marks=pytest.mark.skipif(not COMPILED, reason="no numba"))]
+# (the compiled ones need numba: run on the full install, `make test`'s first part)
+NO_NUMBA = pytest.mark.skipif(not COMPILED, reason="no numba")
+BUILDS = [False, pytest.param(True, marks=[pytest.mark.full, NO_NUMBA])]
 
 
 @pytest.mark.parametrize("compiled", BUILDS)
@@ -493,7 +495,8 @@ def test_the_learners_sampler_process_sends_priorities_back(tmp_path):
         assert server.stop() == 0
 
 
-@pytest.mark.skipif(not COMPILED, reason="no numba: the numpy passes alone")
+@pytest.mark.full
+@NO_NUMBA
 def test_the_numpy_trees_give_what_the_compiled_ones_give():
     """The same sets and draws on 200,000 slots: the same totals, slots and extremes."""
     rng = np.random.default_rng(12)

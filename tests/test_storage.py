@@ -91,6 +91,7 @@ def test_other_dtypes(dtype):
     np.testing.assert_array_equal(decoded(book, coded, 10).reshape(rows.shape), rows)
 
 
+@pytest.mark.full  # the env's LIDAR needs numba: the full install
 def test_lidar_frames_take_about_a_third_of_their_values():
     pytest.importorskip("gymnasium", reason="the env comes with flappy-dist[train]")
     pytest.importorskip("numba", reason="the LIDAR comes with flappy-dist[train] or [bench]")
