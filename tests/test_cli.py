@@ -400,6 +400,18 @@ def test_bench_replay_workloads_store_real_frames_in_their_form(workload, form):
         assert figures["bytes_per_item"] < figures["raw_bytes_per_item"] / 5
 
 
+def test_bench_replay_all_workloads_prints_a_table_of_each():
+    result = flappy_dist(
+        "bench", "replay", "--workload", "all", "--games", "1", "--steps", "100",
+        "--sample-seconds", "0.2",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    for name in ("flappy", "pong", "breakout", "cheetah"):
+        assert f"workload {name}:" in result.stdout, result.stdout
+    lines = result.stdout.splitlines()
+    assert sum(line.startswith("samples_per_s ") for line in lines) == 4
+
+
 def test_bench_replay_prioritized_and_tls_run_and_report_their_figures():
     result = flappy_dist(
         "bench", "replay", "--json", "--games", "1", "--steps", "200", "--sample-seconds", "0.3",

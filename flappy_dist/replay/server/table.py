@@ -8,9 +8,9 @@ Steps arrive in chunks: consecutive steps of one episode, one lz4 column per fie
 more than raw), and sent in it; the small fields as they are. Step k holds the observation at k and
 the action, reward and terminal flag that followed it. An item is transition t of an episode seen
 over the signature's ``horizon`` h of steps (n-step returns; 1: a plain transition): the ``stack``
-observations ending at step t, the ``stack`` ending at t + h, and the other fields of steps t .. t
-+ h - 1 (shape (h, ...) per item when h > 1). Windows that reach before the episode's first step
-repeat step 0, as the actor's frame memory does, so no transition is skipped; an item of an
+observations ending at step t, the ``stack`` ending at t + h, and the other fields of steps
+t .. t + h - 1 (shape (h, ...) per item when h > 1). Windows that reach before the episode's first
+step repeat step 0, as the actor's frame memory does, so no transition is skipped; an item of an
 episode's last h - 1 steps (created once the episode has ended) repeats its last step after it, and
 its fields past the last transition are zeros: the episode's terminal flag comes first, so a
 learner bootstraps nothing past the end. Each step's observation is stored once, however many items
@@ -264,7 +264,7 @@ class Table:
 
     @property
     def codebook(self):
-        """The stacked field's codebook (None: no stacked field, or a codec without one)."""
+        """The stacked field's codebook, whatever its codec (None: no stacked field)."""
         return self.row_store.codebook if self.row_store is not None else None
 
     def _store(self, episode: StoredEpisode, chunk: Chunk) -> None:
