@@ -17,6 +17,7 @@ A config has four sections, each optional but ``replay`` (defaults are the paper
           signature:
             stacked: obs            # the field each item stacks `stack` steps of (null: none)
             stack: 16               # (docs/replay.md: signatures of your own)
+            # sequence: {length: 80, period: 40}   items of 80 steps, one every 40 (stacked: null)
             fields:
               obs: {dtype: float32, shape: [180]}
               action: {dtype: int64}
@@ -43,6 +44,7 @@ from flappy_dist.replay.spec import (
     CODECS,
     STACKED,
     RateLimiterConfig,
+    Sequence,
     ServerLimits,
     Signature,
     TableConfig,
@@ -140,7 +142,9 @@ def _rate_limiter(value, where: str) -> RateLimiterConfig:
 
 
 def _signature(value, where: str) -> Signature:
-    value = _mapping(value, where, {"stacked", "stack", "horizon", "fields"}, {"fields"})
+    value = _mapping(
+        value, where, {"stacked", "stack", "horizon", "fields", "sequence"}, {"fields"}
+    )
     fields = value["fields"]
     if not isinstance(fields, dict) or not fields:
         raise ConfigError(f"{where}.fields: expected a mapping of field names, got {fields!r}")
@@ -160,7 +164,16 @@ def _signature(value, where: str) -> Signature:
             raise ConfigError(f"{at}.codec: {codec!r} is not one of {', '.join(CODECS)}")
         sizes = tuple(_int(d, f"{at}.shape", 1) for d in shape)
         parsed.append(Field(str(name), dtype, sizes, codec))
-    stacked = value.get("stacked", STACKED)  # null: no stacked field
+    sequence = None
+    if "sequence" in value:  # items of `length` steps, one every `period`
+        at = f"{where}.sequence"
+        spec = _mapping(value["sequence"], at, {"length", "period"}, {"length", "period"})
+        sequence = (
+            _int(spec["length"], f"{at}.length", 1),
+            _int(spec["period"], f"{at}.period", 1),
+        )
+    # null: no stacked field (a sequence table's default: it has none)
+    stacked = value.get("stacked", None if sequence else STACKED)
     if stacked is not None and not isinstance(stacked, str):
         raise ConfigError(f"{where}.stacked: expected a field's name or null, got {stacked!r}")
     try:
@@ -169,6 +182,7 @@ def _signature(value, where: str) -> Signature:
             stacked=stacked,
             stack=_int(value.get("stack", 16 if stacked else 1), f"{where}.stack", 1),
             horizon=_int(value.get("horizon", 1), f"{where}.horizon", 1),
+            sequence=Sequence(*sequence) if sequence else None,
         )
     except ValueError as error:
         raise ConfigError(f"{where}: {error}") from None
@@ -380,7 +394,8 @@ class LearnerConfig:
     # killed learner loses little whatever its speed (null: by updates only)
     checkpoint_every_s: float | None = 60.0
     log_every_updates: int = 100  # updates between TensorBoard points and progress lines
-    prefetch: int = 4  # batches the sampler thread keeps ready
+    # batches fetched ahead of use: the server runs at most this many ahead of those taken
+    prefetch: int = 4
     threads: int = 1  # torch CPU threads for the train step
     seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch
     device: str = "auto"  # where to train: auto (cuda if there is one), cpu or cuda

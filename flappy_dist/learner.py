@@ -94,7 +94,7 @@ def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
 
     if device.type == "cpu":
         return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)
-    return Sampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout, device)
+    return Sampler(client, cfg.table, cfg.batch_size, cfg.prefetch * cfg.batch_size, timeout, device)
 
 
 def pick_device(name: str) -> torch.device:

@@ -78,12 +78,12 @@ def test_a_broken_stream_is_resent_and_the_server_stores_each_item_once(tmp_path
         link.wait()
         assert wait_until(lambda: direct.server_info().limits.episodes_awaiting_writer == 1)
         link = proxy(port, server.address)
-        one = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1, timeout_s=1)
+        one = replay_pb2.SampleRequest(table="experience", batch_size=1, credit=1, timeout_s=1)
         deadline = time.monotonic() + 60
         while not done.wait(0.01):  # sampling lets the limiter admit the rest
             assert time.monotonic() < deadline, "the writer did not finish"
             try:
-                list(direct.stub.SampleStream(one, timeout=5))
+                list(direct.stub.SampleStream(iter([one]), timeout=5))
             except grpc.RpcError as error:  # past the last item a sample waits in vain (1 s)
                 assert error.code() == grpc.StatusCode.DEADLINE_EXCEEDED, error
         player.join(5)

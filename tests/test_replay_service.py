@@ -265,7 +265,7 @@ def test_a_writer_killed_while_the_limiter_holds_it_frees_its_server_thread(tmp_
 
 # spi 1, min_size 1, error_buffer 10: 11 items go in, then one per item sampled.
 RATIONED = "{samples_per_insert: 1, min_size_to_sample: 1, error_buffer: 10}"
-ONE_ITEM = replay_pb2.SampleRequest(table="experience", batch_size=1, batches=1)
+ONE_ITEM = [replay_pb2.SampleRequest(table="experience", batch_size=1, credit=1)]
 
 
 @contextlib.contextmanager
@@ -322,7 +322,7 @@ def test_a_writer_the_limiter_rations_takes_a_step_per_admitted_item(tmp_path):
         held_at = len(steps)
         assert held_at == 49 + 11 - 1 + 1
         for admitted in range(1, 41):  # a chunk is 16 items: two and a half of them
-            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+            assert len(list(client.stub.SampleStream(iter(ONE_ITEM), timeout=10))) == 1
             assert wait_until(lambda a=admitted: len(steps) == held_at + a, timeout=5), (
                 admitted,
                 len(steps) - held_at,
@@ -354,7 +354,7 @@ def test_a_rationed_writer_keeps_its_room_while_its_envs_begin_episodes_anew(tmp
         idle = longest = 0  # admitted items in a row that gave no step
         for _ in range(60):
             before = len(steps)
-            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+            assert len(list(client.stub.SampleStream(iter(ONE_ITEM), timeout=10))) == 1
             moved = wait_until(lambda b=before: len(steps) > b, timeout=0.5)
             idle = 0 if moved else idle + 1
             longest = max(longest, idle)
@@ -367,7 +367,7 @@ def test_rationed_writers_take_turns_at_what_the_limiter_admits(tmp_path):
     with rationed_writers(tmp_path, one_episode, count=3) as (client, taken):
         before = [len(steps) for steps in taken]
         for _ in range(60):
-            assert len(list(client.stub.SampleStream(ONE_ITEM, timeout=10))) == 1
+            assert len(list(client.stub.SampleStream(iter(ONE_ITEM), timeout=10))) == 1
         assert wait_until(lambda: sum(map(len, taken)) - sum(before) == 60, timeout=5)
         moved = [len(steps) - b for steps, b in zip(taken, before, strict=True)]
         assert all(17 <= m <= 23 for m in moved), moved
@@ -421,10 +421,10 @@ def test_a_sample_the_limiter_holds_past_its_deadline_ends_as_deadline_exceeded(
     try:
         with ReplayClient(server.address) as client:
             stub = replay_pb2_grpc.ReplayStub(client.channel)
-            request = replay_pb2.SampleRequest(table="experience", batch_size=8, batches=1)
+            request = replay_pb2.SampleRequest(table="experience", batch_size=8, credit=8)
             start = time.monotonic()
             with pytest.raises(grpc.RpcError) as caught:
-                list(stub.SampleStream(request, timeout=1.0))
+                list(stub.SampleStream(iter([request]), timeout=1.0))
             waited = time.monotonic() - start
             assert caught.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
             assert 1.0 <= waited < 5.0, waited

@@ -130,7 +130,7 @@ def call(channel, method: str, token: str | None):
         ),
         "SampleStream": lambda: list(
             stub.SampleStream(
-                replay_pb2.SampleRequest(table="experience", batch_size=2, batches=1),
+                iter([replay_pb2.SampleRequest(table="experience", batch_size=2, credit=2)]),
                 metadata=metadata,
                 timeout=10,
             )
@@ -510,13 +510,17 @@ def test_requests_built_to_hurt_are_refused_at_once_and_change_nothing(locked):
     hostile = [
         (
             "SampleStream",
-            replay_pb2.SampleRequest(table="experience", batch_size=2**31 - 1),
+            [replay_pb2.SampleRequest(table="experience", batch_size=2**31 - 1, credit=1)],
             grpc.StatusCode.INVALID_ARGUMENT,
             "replay.max_batch_size",
         ),
         (
             "SampleStream",
-            replay_pb2.SampleRequest(table="experience", batch_size=256, timeout_s=float("nan")),
+            [
+                replay_pb2.SampleRequest(
+                    table="experience", batch_size=256, timeout_s=float("nan"), credit=256
+                )
+            ],
             None,
             None,
         ),
@@ -615,7 +619,7 @@ def test_requests_built_to_hurt_are_refused_at_once_and_change_nothing(locked):
 
 RPCS = {
     "InsertStream": (True, True),
-    "SampleStream": (False, True),
+    "SampleStream": (True, True),
     "ServerInfo": (False, False),
     "Reset": (False, False),
     "Checkpoint": (False, False),
@@ -626,7 +630,7 @@ RPCS = {
 VALID = {
     "InsertStream": chunk(5).SerializeToString(),
     "SampleStream": replay_pb2.SampleRequest(
-        table="experience", batch_size=4, batches=2
+        table="experience", batch_size=4, batches=2, credit=8
     ).SerializeToString(),
     "ServerInfo": b"",
     "Reset": replay_pb2.ResetRequest(table="nope").SerializeToString(),

@@ -146,7 +146,7 @@ def play(client: ReplayClient, args) -> int:
         if sampler is None and step % 250 == 0:
             writer.flush()
             if table_info(client).size >= 1000:  # min_size_to_sample
-                sampler = Sampler(client, TABLE, args.batch_size, prefetch=2)
+                sampler = Sampler(client, TABLE, args.batch_size)
         if sampler is not None and step % args.learn_every == 0:
             batch = sampler.next()  # obs, next_obs: (B, 4, 84, 84) uint8
             sampler.update_priorities(batch["key"], agent.learn(batch))

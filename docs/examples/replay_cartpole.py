@@ -145,7 +145,7 @@ def play(client: ReplayClient, args) -> int:
         writer.flush()  # every step in the table before the next episode
         returns.append(total)
         if sampler is None and table_info(client).size >= 500:  # min_size_to_sample
-            sampler = Sampler(client, TABLE, args.batch_size, prefetch=2)
+            sampler = Sampler(client, TABLE, args.batch_size)
         if (episode + 1) % 20 == 0:
             print(
                 f"episode {episode + 1}: mean return of the last 20 {np.mean(returns[-20:]):.1f}"

@@ -172,7 +172,7 @@ def _sample_for(address: str, seconds: float, batch_size: int, results, security
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
-        sampler = Sampler(client, "experience", batch_size, prefetch=4)
+        sampler = Sampler(client, "experience", batch_size)
         sampler.next()  # the stream is open and the table has items
         start, batches = time.perf_counter(), 0
         while time.perf_counter() - start < seconds:
@@ -199,7 +199,7 @@ def _update_for(address: str, seconds: float, keys_per_call: int, results, secur
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
-        sampler = Sampler(client, "experience", 2048, prefetch=1)
+        sampler = Sampler(client, "experience", 2048, max_in_flight=2048)
         keys = np.unique(np.concatenate([sampler.next()["key"] for _ in range(8)]))
         sampler.close()
         with PriorityStream(client, "experience") as stream:

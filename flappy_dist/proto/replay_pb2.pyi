@@ -51,16 +51,18 @@ class InsertResponse(_message.Message):
     def __init__(self, request_id: _Optional[int] = ..., items_inserted: _Optional[int] = ..., episode_lost: _Optional[bool] = ..., progress: _Optional[bool] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
-    __slots__ = ("table", "batch_size", "timeout_s", "batches")
+    __slots__ = ("table", "batch_size", "timeout_s", "batches", "credit")
     TABLE_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
     BATCHES_FIELD_NUMBER: _ClassVar[int]
+    CREDIT_FIELD_NUMBER: _ClassVar[int]
     table: str
     batch_size: int
     timeout_s: float
     batches: int
-    def __init__(self, table: _Optional[str] = ..., batch_size: _Optional[int] = ..., timeout_s: _Optional[float] = ..., batches: _Optional[int] = ...) -> None: ...
+    credit: int
+    def __init__(self, table: _Optional[str] = ..., batch_size: _Optional[int] = ..., timeout_s: _Optional[float] = ..., batches: _Optional[int] = ..., credit: _Optional[int] = ...) -> None: ...
 
 class Tensor(_message.Message):
     __slots__ = ("dtype", "shape", "data")
@@ -122,7 +124,7 @@ class TableSignatureRequest(_message.Message):
     def __init__(self, table: _Optional[str] = ...) -> None: ...
 
 class TableSignatureResponse(_message.Message):
-    __slots__ = ("fields", "stacked", "stack", "horizon")
+    __slots__ = ("fields", "stacked", "stack", "horizon", "sequence_length", "sequence_period")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -134,14 +136,18 @@ class TableSignatureResponse(_message.Message):
     STACKED_FIELD_NUMBER: _ClassVar[int]
     STACK_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_LENGTH_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_PERIOD_FIELD_NUMBER: _ClassVar[int]
     fields: _containers.ScalarMap[str, str]
     stacked: str
     stack: int
     horizon: int
-    def __init__(self, fields: _Optional[_Mapping[str, str]] = ..., stacked: _Optional[str] = ..., stack: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
+    sequence_length: int
+    sequence_period: int
+    def __init__(self, fields: _Optional[_Mapping[str, str]] = ..., stacked: _Optional[str] = ..., stack: _Optional[int] = ..., horizon: _Optional[int] = ..., sequence_length: _Optional[int] = ..., sequence_period: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys", "storage")
+    __slots__ = ("name", "size", "max_size", "inserts", "samples", "deletes", "samples_per_insert", "min_size_to_sample", "min_diff", "max_diff", "blocked_insert_seconds", "blocked_sample_seconds", "waiting_inserts", "waiting_samples", "stored_bytes", "raw_bytes", "chunks", "episodes", "episodes_started", "insertable_now", "sampleable_now", "stack", "stacked", "fields", "duplicate_chunks", "duplicate_items", "episodes_lost", "codebook_values", "escaped_values", "horizon", "sampler", "remover", "priority_exponent", "priority_min", "priority_mean", "priority_max", "priority_updates", "deleted_by_key", "unknown_keys", "storage", "sequence_length", "sequence_period")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -196,6 +202,8 @@ class TableInfo(_message.Message):
     DELETED_BY_KEY_FIELD_NUMBER: _ClassVar[int]
     UNKNOWN_KEYS_FIELD_NUMBER: _ClassVar[int]
     STORAGE_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_LENGTH_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_PERIOD_FIELD_NUMBER: _ClassVar[int]
     name: str
     size: int
     max_size: int
@@ -236,7 +244,9 @@ class TableInfo(_message.Message):
     deleted_by_key: int
     unknown_keys: int
     storage: _containers.MessageMap[str, FieldStorage]
-    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ..., sampler: _Optional[str] = ..., remover: _Optional[str] = ..., priority_exponent: _Optional[float] = ..., priority_min: _Optional[float] = ..., priority_mean: _Optional[float] = ..., priority_max: _Optional[float] = ..., priority_updates: _Optional[int] = ..., deleted_by_key: _Optional[int] = ..., unknown_keys: _Optional[int] = ..., storage: _Optional[_Mapping[str, FieldStorage]] = ...) -> None: ...
+    sequence_length: int
+    sequence_period: int
+    def __init__(self, name: _Optional[str] = ..., size: _Optional[int] = ..., max_size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., deletes: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., blocked_insert_seconds: _Optional[float] = ..., blocked_sample_seconds: _Optional[float] = ..., waiting_inserts: _Optional[int] = ..., waiting_samples: _Optional[int] = ..., stored_bytes: _Optional[int] = ..., raw_bytes: _Optional[int] = ..., chunks: _Optional[int] = ..., episodes: _Optional[int] = ..., episodes_started: _Optional[int] = ..., insertable_now: _Optional[int] = ..., sampleable_now: _Optional[int] = ..., stack: _Optional[int] = ..., stacked: _Optional[str] = ..., fields: _Optional[_Mapping[str, str]] = ..., duplicate_chunks: _Optional[int] = ..., duplicate_items: _Optional[int] = ..., episodes_lost: _Optional[int] = ..., codebook_values: _Optional[int] = ..., escaped_values: _Optional[int] = ..., horizon: _Optional[int] = ..., sampler: _Optional[str] = ..., remover: _Optional[str] = ..., priority_exponent: _Optional[float] = ..., priority_min: _Optional[float] = ..., priority_mean: _Optional[float] = ..., priority_max: _Optional[float] = ..., priority_updates: _Optional[int] = ..., deleted_by_key: _Optional[int] = ..., unknown_keys: _Optional[int] = ..., storage: _Optional[_Mapping[str, FieldStorage]] = ..., sequence_length: _Optional[int] = ..., sequence_period: _Optional[int] = ...) -> None: ...
 
 class FieldStorage(_message.Message):
     __slots__ = ("form", "stored_bytes", "raw_bytes")

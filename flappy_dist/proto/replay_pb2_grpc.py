@@ -39,7 +39,7 @@ class ReplayStub:
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.InsertRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.InsertResponse.FromString,
                 _registered_method=True)
-        self.SampleStream = channel.unary_stream(
+        self.SampleStream = channel.stream_stream(
                 '/flappy_dist.v1.Replay/SampleStream',
                 request_serializer=flappy__dist_dot_proto_dot_replay__pb2.SampleRequest.SerializeToString,
                 response_deserializer=flappy__dist_dot_proto_dot_replay__pb2.SampleResponse.FromString,
@@ -103,8 +103,12 @@ class ReplayServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
-    def SampleStream(self, request, context):
-        """One request, then batches until the client closes the call or `batches` have been sent.
+    def SampleStream(self, request_iterator, context):
+        """Flow control by credit: the first request names the table and the batch size and grants
+        `credit` items; each later request grants `credit` more. The server draws a batch only
+        within the credit left, so the rate limiter counts no more samples than the client took
+        plus what it allows in flight. Batches go on until the client closes the call, `batches`
+        have been sent, or the client half-closed and its credit is spent.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -180,7 +184,7 @@ def add_ReplayServicer_to_server(servicer, server):
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.InsertRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.InsertResponse.SerializeToString,
             ),
-            'SampleStream': grpc.unary_stream_rpc_method_handler(
+            'SampleStream': grpc.stream_stream_rpc_method_handler(
                     servicer.SampleStream,
                     request_deserializer=flappy__dist_dot_proto_dot_replay__pb2.SampleRequest.FromString,
                     response_serializer=flappy__dist_dot_proto_dot_replay__pb2.SampleResponse.SerializeToString,
@@ -269,7 +273,7 @@ class Replay:
             _registered_method=True)
 
     @staticmethod
-    def SampleStream(request,
+    def SampleStream(request_iterator,
             target,
             options=(),
             channel_credentials=None,
@@ -279,8 +283,8 @@ class Replay:
             wait_for_ready=None,
             timeout=None,
             metadata=None):
-        return grpc.experimental.unary_stream(
-            request,
+        return grpc.experimental.stream_stream(
+            request_iterator,
             target,
             '/flappy_dist.v1.Replay/SampleStream',
             flappy__dist_dot_proto_dot_replay__pb2.SampleRequest.SerializeToString,

@@ -289,7 +289,14 @@ class ReplayClient:
         tables it has if it has no such table."""
         request = replay_pb2.TableSignatureRequest(table=table)
         got = self._call(self.stub.TableSignature, request)
-        return Signature.from_described(dict(got.fields), got.stacked, got.stack, got.horizon)
+        return Signature.from_described(
+            dict(got.fields),
+            got.stacked,
+            got.stack,
+            got.horizon,
+            got.sequence_length,
+            got.sequence_period,
+        )
 
     def checkpoint(self) -> str:
         """Have the server write a checkpoint; returns its path on the server's machine."""

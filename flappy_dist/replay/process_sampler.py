@@ -38,8 +38,8 @@ class ProcessSampler:
         self._stop = context.Event()
         self._process = context.Process(
             target=_serve_batches,
-            args=(client.address, client.timeout, client.security, table, batch_size, prefetch)
-            + (timeout, prefetch + 2, ready, self._free, self._stop, updates),
+            args=(client.address, client.timeout, client.security, table, batch_size, timeout)
+            + (prefetch + 2, ready, self._free, self._stop, updates),
             daemon=True,
             name="sampler",
         )
@@ -104,7 +104,6 @@ def _serve_batches(
     security,
     table,
     batch_size,
-    prefetch,
     timeout,
     slots,
     ready,
@@ -127,7 +126,7 @@ def _serve_batches(
 
     try:
         with ReplayClient(address, connect_timeout, security) as client:
-            sampler = Sampler(client, table, batch_size, prefetch, timeout, device="cpu")
+            sampler = Sampler(client, table, batch_size, timeout=timeout, device="cpu")
 
             def forward_priorities() -> None:
                 with contextlib.suppress(EOFError, OSError):  # the learner closed its end

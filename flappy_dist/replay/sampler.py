@@ -40,9 +40,21 @@ class Sampler:
     """
 
     def __init__(
-        self, client, table: str, batch_size: int, prefetch: int = 4, timeout=None, device=None
+        self,
+        client,
+        table: str,
+        batch_size: int,
+        max_in_flight: int | None = None,
+        timeout=None,
+        device=None,
     ):
         timeout = client.timeout if timeout is None else timeout
+        max_in_flight = 2 * batch_size if max_in_flight is None else max_in_flight
+        if max_in_flight < batch_size:
+            raise ValueError(
+                f"max_in_flight ({max_in_flight} items) must hold at least one batch of "
+                f"{batch_size}"
+            )
         self.client, self.table, self.timeout = client, table, timeout
         self.device = None
         if device is not None:
@@ -50,9 +62,15 @@ class Sampler:
 
             self.device = torch.device(device)
         self.priorities: PriorityUpdates | None = None  # from the first update_priorities on
-        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
-        request = replay_pb2.SampleRequest(table=table, batch_size=batch_size, timeout_s=timeout)
-        self._call = client.stub.SampleStream(request)
+        self._queue: queue.Queue = queue.Queue()  # bounded by the credit: max_in_flight
+        self._grants: queue.Queue = queue.Queue()  # the stream's requests: credit
+        self._grants.put(
+            replay_pb2.SampleRequest(
+                table=table, batch_size=batch_size, timeout_s=timeout, credit=max_in_flight
+            )
+        )
+        self._grant = replay_pb2.SampleRequest(credit=batch_size)  # one for each batch taken
+        self._call = client.stub.SampleStream(iter(self._grants.get, None))
         self._codebook = np.zeros(0)
         self._padded = self._on_device = None  # the codebook as the decode reads it
         self.horizon = 1  # the table's, from its first batch on
@@ -156,6 +174,7 @@ class Sampler:
             return None
         if isinstance(item, ReplayError):
             raise item
+        self._grants.put(self._grant)  # room for one batch more
         if self._cuda:  # made on the sampler's stream, used on this one
             import torch
 
@@ -172,6 +191,7 @@ class Sampler:
     def close(self) -> None:
         """Stop fetching; send the priorities not sent yet (waiting for their answers)."""
         self._closing = True
+        self._grants.put(None)
         self._call.cancel()
         deadline = time.monotonic() + 5.0
         while self._thread.is_alive() and time.monotonic() < deadline:

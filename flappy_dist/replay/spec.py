@@ -79,6 +79,8 @@ TRANSITION = {
 STACKED = "obs"
 NEXT_STACKED = f"next_{STACKED}"
 MAX_HORIZON = 64  # the most steps an item may look ahead (n-step returns), past its stack too
+MAX_SEQUENCE_LENGTH = 4096  # the most steps a sequence table's item may hold
+MASK = "mask"  # a sequence table's batch: which of each item's steps are the episode's
 # What a sampled batch carries of each item besides its fields (Reverb's SampleInfo): its key
 # (for MutatePriorities), the probability it had of being drawn, its priority, and the table's
 # size then (with the probability: importance weights).
@@ -103,21 +105,44 @@ def transition_problem(signature: "Signature") -> str | None:
 
 
 @dataclass(frozen=True)
+class Sequence:
+    """A sequence table's items: ``length`` consecutive steps of an episode, one beginning at
+    each ``period``-th step (0, period, 2 x period, ...)."""
+
+    length: int
+    period: int
+
+    def __post_init__(self):
+        if not 1 <= self.length <= MAX_SEQUENCE_LENGTH:
+            raise ValueError(
+                f"sequence length must be >= 1 and at most {MAX_SEQUENCE_LENGTH}, got {self.length}"
+            )
+        if self.period < 1:
+            raise ValueError(f"sequence period must be >= 1, got {self.period}")
+
+
+@dataclass(frozen=True)
 class Signature:
     """Per-step fields; ``stacked`` names the field that items stack ``stack`` steps of (None:
     no stacked field, every field is read at the item's own steps); ``horizon``: the steps an
-    item looks ahead.
+    item looks ahead; ``sequence``: items of consecutive steps (``Sequence``; no stacked field).
 
     With a stacked field, step k holds the observation at k and what followed it (the action,
     reward, ...); item t reads the stacked field at steps t - stack + 1 .. t + horizon (the
     window ending at t, and the one ending at t + horizon) and the other fields at t .. t +
     horizon - 1, so an episode's last step (its last observation) is no item's own. Without one,
-    item t reads every field at steps t .. t + horizon - 1, and every step is an item's own."""
+    item t reads every field at steps t .. t + horizon - 1, and every step is an item's own.
+
+    A sequence table's item t (t = 0, period, 2 x period, ...) reads every field at steps t ..
+    t + length - 1, as stored once in the table's chunks; at the end of an episode (terminated or
+    cut short) the items that begin before it and were not made yet are made, their steps past
+    the end padded with zeros and marked false in the batch's ``mask``."""
 
     fields: tuple[Field, ...]
     stacked: str | None = STACKED
     stack: int = 16
     horizon: int = 1
+    sequence: Sequence | None = None
 
     def __post_init__(self):
         names = [f.name for f in self.fields]
@@ -149,25 +174,54 @@ class Signature:
             raise ValueError(f"stack {self.stack} needs a stacked field (stacked: null)")
         if not 1 <= self.horizon <= MAX_HORIZON:
             raise ValueError(f"horizon must be >= 1 and at most {MAX_HORIZON}, got {self.horizon}")
+        if self.sequence is not None:
+            if self.stacked is not None or self.horizon != 1:
+                raise ValueError(
+                    "a sequence table has no stacked field and no horizon (each item holds "
+                    "every field of its steps): set stacked: null and leave out horizon"
+                )
+            if MASK in names:
+                raise ValueError(
+                    f"a sequence table's field may not be named {MASK!r}: batches carry it"
+                )
 
     @property
     def window(self) -> int:
         """Rows of the stacked field each item reads: its stack, then horizon more (0: none)."""
         return self.stack + self.horizon if self.stacked else 0
 
-    def steps_of(self, t: int) -> tuple[int, int]:
-        """The first and last step that item t reads (before the episode's start clipped)."""
+    def steps_of(self, t):
+        """The first and last step that item t reads (the episode's start clipped); of each,
+        for an array of items."""
+        if self.sequence is not None:
+            return t, t + self.sequence.length - 1
         if self.stacked is None:
             return t, t + self.horizon - 1
-        return max(0, t - self.stack + 1), t + self.horizon
+        return np.maximum(0, t - self.stack + 1), t + self.horizon
 
     def ahead(self, end_of_episode: bool) -> int:
         """How many steps past t must be stored for item t: its whole window, or, at the end of
         an episode (its later steps then repeat the last one), the step after t where the
-        window needs the next observation."""
+        window needs the next observation. A sequence's item needs its steps, or at the end of
+        an episode only its first."""
+        if self.sequence is not None:
+            return 0 if end_of_episode else self.sequence.length - 1
         if self.stacked is None:
             return 0 if end_of_episode else self.horizon - 1
         return 1 if end_of_episode else self.horizon
+
+    def items_in(self, first: int, end: int) -> list[int]:
+        """The steps of ``first`` .. ``end`` - 1 that begin an item: every one, or a sequence
+        table's every period-th."""
+        if self.sequence is None:
+            return list(range(first, end))
+        period = self.sequence.period
+        return list(range(-(-first // period) * period, end, period))
+
+    @property
+    def lookahead(self) -> int:
+        """The most items an episode's end adds beyond one per step sent."""
+        return self.sequence.length if self.sequence else self.horizon
 
     def field(self, name: str) -> Field:
         return next(f for f in self.fields if f.name == name)
@@ -181,15 +235,18 @@ class Signature:
         return {f.name: f"{f.dtype.name}{list(f.shape)}" for f in self.fields}
 
     @staticmethod
-    def from_described(fields: dict[str, str], stacked: str, stack: int, horizon: int):
+    def from_described(
+        fields: dict[str, str], stacked: str, stack: int, horizon: int, length=0, period=0
+    ):
         """The signature that ``described()`` (a server's TableInfo) tells of; ``stacked``
-        "" for none."""
+        "" for none; ``length`` and ``period`` 0: not a sequence table."""
         parsed = []
         for name, text in fields.items():
             dtype, _, shape = text.partition("[")
             sizes = shape.rstrip("]").replace(",", " ").split()
             parsed.append(Field(name, np.dtype(dtype), tuple(int(d) for d in sizes)))
-        return Signature(tuple(parsed), stacked or None, max(1, stack), max(1, horizon))
+        sequence = Sequence(length, period) if length else None
+        return Signature(tuple(parsed), stacked or None, max(1, stack), max(1, horizon), sequence)
 
 
 @dataclass(frozen=True)

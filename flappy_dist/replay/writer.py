@@ -339,8 +339,11 @@ class Writer:
             self._begin_lost_episodes_anew()
         steps = episode.steps[:count]
         stored = episode.next_step + len(steps)  # steps sent once this one is
-        # items whose window is sent, up to the episode's end if it terminated
-        items_end = max(0, stored - self.signature.ahead(end and episode.terminated))
+        # items whose window is sent, up to the episode's end if it terminated (a sequence
+        # table's whenever it ends: its last sequences are padded)
+        final = end and (episode.terminated or self.signature.sequence is not None)
+        items_end = max(0, stored - self.signature.ahead(final))
+        items = self.signature.items_in(episode.next_item, items_end)
         columns = []
         for field in self.signature.fields:
             values = np.asarray([s[field.name] for s in steps], dtype=field.dtype)
@@ -352,13 +355,16 @@ class Writer:
             first_step=episode.next_step,
             steps=len(steps),
             columns=columns,
-            items=list(range(episode.next_item, items_end)),
+            items=items,
             end_of_episode=end,
             request_id=next(self._ids),
             timeout_s=self.timeout,
-            priorities=episode.priorities[: max(0, items_end - episode.next_item)],
+            # each item's is the one given with its first step
+            priorities=[episode.priorities[t - episode.next_item] for t in items]
+            if episode.priorities
+            else [],
         )
-        del episode.priorities[: len(request.priorities)]
+        del episode.priorities[: max(0, items_end - episode.next_item)]
         episode.next_step = stored
         episode.next_item = max(episode.next_item, items_end)
         episode.steps = episode.steps[count:]
@@ -388,6 +394,7 @@ class Writer:
         with self._lock:
             lost, self._lost = self._lost, []
         renamed: dict[int, tuple[int, int]] = {}  # old id -> (new id, its first step's old)
+        begun: dict[int, int] = {}  # a sequence table's new episodes: items considered so far
         for request in lost:
             if request.episode_id not in renamed:
                 renamed[request.episode_id] = (next(self._episode_ids), request.first_step)
@@ -397,10 +404,15 @@ class Writer:
             again.CopyFrom(request)
             again.episode_id, again.first_step = new_id, request.first_step - offset
             again.request_id = next(self._ids)
-            kept = [i for i, t in enumerate(request.items) if t >= offset]
             del again.items[:], again.priorities[:]
-            again.items.extend(request.items[i] - offset for i in kept)
-            again.priorities.extend(request.priorities[i] for i in kept if request.priorities)
+            if self.signature.sequence is None:
+                kept = [i for i, t in enumerate(request.items) if t >= offset]
+                again.items.extend(request.items[i] - offset for i in kept)
+                again.priorities.extend(request.priorities[i] for i in kept if request.priorities)
+            else:  # the new episode's sequences begin at its first step (default priorities)
+                end = again.first_step + again.steps - self.signature.ahead(again.end_of_episode)
+                again.items.extend(self.signature.items_in(begun.get(new_id, 0), end))
+                begun[new_id] = max(begun.get(new_id, 0), end)
             self._put(again)
         for episode in self._episodes.values():
             if episode.id in renamed:

@@ -31,7 +31,7 @@ class Ring:
         self.fields = {  # each item's other fields at its steps t .. t + horizon - 1
             f.name: np.zeros((capacity, *([horizon] if horizon > 1 else []), *f.shape), f.dtype)
             for f in signature.fields
-            if f.name != signature.stacked
+            if f.name != signature.stacked and signature.sequence is None  # read from chunks
         }
         self.alive = np.zeros(capacity, dtype=bool)
         self.priorities = priorities

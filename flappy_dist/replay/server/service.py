@@ -47,6 +47,8 @@ EXPIRE_EVERY_S = 1.0  # how often episodes awaiting a gone writer are looked at
 MAX_CHUNK_STEPS = 1 << 16  # steps one insert request may carry (a writer sends 64)
 MAX_REPORT_EPISODES = 10_000  # episodes one report may carry
 MAX_METADATA = 64  # entries of a parameter blob's metadata, each key and value <= MAX_TEXT
+FIRST_REQUEST_S = 30.0  # how long a new sample stream may take to send its first request
+MAX_CREDIT = 1 << 40  # items a sample stream's client may have granted and not taken
 
 
 def wait_limit(timeout_s: float) -> float:
@@ -55,6 +57,50 @@ def wait_limit(timeout_s: float) -> float:
     if not math.isfinite(timeout_s) or timeout_s <= 0:
         return DEFAULT_TIMEOUT_S
     return min(timeout_s, MAX_TIMEOUT_S)
+
+
+class CreditError(ValueError):
+    """A sample stream's client granted credit that is not a count of items."""
+
+
+class _Credit:
+    """The items a sample stream's client has granted and the server not yet drawn: a batch
+    is drawn only within it (``take``); the client's later requests add to it (``read``)."""
+
+    def __init__(self, items: int):
+        self.items = items
+        self.closed = False  # the client half-closed: it grants no more
+        self.error: str | None = None
+        self._changed = asyncio.Event()
+
+    async def read(self, requests) -> None:
+        """Add each later request's credit, until the client half-closes."""
+        try:
+            async for request in requests:
+                if not 0 < request.credit <= MAX_CREDIT - self.items:
+                    self.error = (
+                        f"a sample stream's request granted credit {request.credit}: grant "
+                        f"from 1 item to {MAX_CREDIT:,} held at once"
+                    )
+                    return
+                self.items += request.credit
+                self._changed.set()
+        finally:
+            self.closed = True
+            self._changed.set()
+
+    async def take(self, count: int) -> bool:
+        """Wait until ``count`` items are granted and take them; False once the client
+        half-closed with fewer left. CreditError for a malformed grant."""
+        while self.items < count and self.error is None:
+            if self.closed:
+                return False
+            self._changed.clear()
+            await self._changed.wait()
+        if self.error is not None:
+            raise CreditError(self.error)
+        self.items -= count
+        return True
 
 
 class _CodebookSent:
@@ -415,13 +461,13 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         """The answers to one chunk: a progress report each time the rate limiter admits some of
         its items while it waits, then its own answer. The wait may last ``timeout_s`` without
         an item admitted."""
-        horizon = table.signature.horizon  # an episode's end brings its last horizon items
-        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + horizon:
+        ahead = table.signature.lookahead  # an episode's end brings its last items
+        if request.steps > MAX_CHUNK_STEPS or len(request.items) > request.steps + ahead:
             await context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
-                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and {horizon} "
-                f"item(s) more than its steps (the table's horizon); this one: {request.steps} "
-                f"steps, {len(request.items)} items",
+                f"an insert request carries at most {MAX_CHUNK_STEPS} steps and {ahead} "
+                f"item(s) more than its steps (the steps the table's items look on); this one: "
+                f"{request.steps} steps, {len(request.items)} items",
             )
         key = (request.table, request.episode_id)
         self.awaiting_writer.pop(key, None)  # its writer is back
@@ -485,9 +531,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                     self.tables[key[0]].end_episode(key[1])
                     self.episodes_abandoned += 1
 
-    async def _batch(self, table: Table, request, sent) -> bytes:
-        """Wait for the rate limiter, draw a batch, and build its response (on the loop: a
-        thread of its own for it only traded the GIL back and forth)."""
+    async def _batch(self, table: Table, request, sent, credit: "_Credit") -> bytes | None:
+        """Once the client's credit covers a batch, wait for the rate limiter, draw one, and
+        build its response (on the loop: a thread of its own for it only traded the GIL back
+        and forth). None: the client half-closed and its credit is spent."""
+        if not await credit.take(request.batch_size):
+            return None
         drawn = None
 
         def draw() -> bool:
@@ -498,13 +547,31 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
         await self._wait(table, draw, wait_limit(request.timeout_s), False)
         return sample_response(table, drawn, sent)
 
-    async def SampleStream(self, request, context):
+    async def SampleStream(self, requests, context):
+        requests = requests.__aiter__()
+        try:
+            request = await asyncio.wait_for(anext(requests, None), FIRST_REQUEST_S)
+        except TimeoutError:
+            request = None
+        if request is None:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"a sample stream begins with a SampleRequest (table, batch_size, credit) "
+                f"within {FIRST_REQUEST_S:g} s",
+            )
         table = await self._table(request.table, context)
         if not 1 <= request.batch_size <= self.limits.max_batch_size:
             await context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
                 f"batch_size must be from 1 to {self.limits.max_batch_size} "
                 f"(replay.max_batch_size), got {request.batch_size}",
+            )
+        if not request.batch_size <= request.credit <= MAX_CREDIT:
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"a sample stream's first request grants credit for at least one batch "
+                f"({request.batch_size} items) and at most {MAX_CREDIT:,}, got {request.credit} "
+                "(a sampler older than this server's flow control? update flappy-dist)",
             )
         size = request.batch_size * table.max_item_bytes
         if size > self.max_message_bytes:
@@ -515,10 +582,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                 f"ask for at most {self.max_message_bytes // table.max_item_bytes} items",
             )
         async with self._stream("samplers", context):
-            # One batch ahead: the next is drawn and built while this one is on its way (a
-            # closed stream leaves one drawn batch unsent, counted by the limiter).
+            # One batch ahead, within the credit: the next is drawn and built while this one
+            # is on its way (a closed stream may leave one drawn batch unsent, counted).
+            credit = _Credit(request.credit)
+            grants = asyncio.ensure_future(credit.read(requests))
             codebook = _CodebookSent()
-            sent, pending = 0, asyncio.ensure_future(self._batch(table, request, codebook))
+            sent, pending = 0, asyncio.ensure_future(self._batch(table, request, codebook, credit))
             try:
                 while True:
                     try:
@@ -527,15 +596,22 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
                         await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(error))
                     except Cancelled as error:
                         await context.abort(grpc.StatusCode.CANCELLED, str(error))
+                    except CreditError as error:
+                        await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+                    if response is None:  # half-closed, its credit spent
+                        return
                     sent += 1
                     more = request.batches == 0 or sent < request.batches
                     if more:
-                        pending = asyncio.ensure_future(self._batch(table, request, codebook))
+                        pending = asyncio.ensure_future(
+                            self._batch(table, request, codebook, credit)
+                        )
                     yield response
                     if not more:
                         return
             finally:
                 pending.cancel()
+                grants.cancel()
 
     async def ServerInfo(self, request, context):
         return self.info()
@@ -543,7 +619,12 @@ class ReplayService(replay_pb2_grpc.ReplayServicer):
     async def TableSignature(self, request, context):
         sig = (await self._table(request.table, context)).signature
         return replay_pb2.TableSignatureResponse(
-            fields=sig.described(), stacked=sig.stacked or "", stack=sig.stack, horizon=sig.horizon
+            fields=sig.described(),
+            stacked=sig.stacked or "",
+            stack=sig.stack,
+            horizon=sig.horizon,
+            sequence_length=sig.sequence.length if sig.sequence else 0,
+            sequence_period=sig.sequence.period if sig.sequence else 0,
         )
 
     def info(self) -> replay_pb2.ServerInfoResponse:

@@ -40,7 +40,7 @@ from flappy_dist.replay.server.rate_limiter import RateLimiter
 from flappy_dist.replay.server.ring import Ring
 from flappy_dist.replay.server.selectors import Priorities, check_priorities
 from flappy_dist.replay.server.stored import Chunk, StoredEpisode
-from flappy_dist.replay.spec import DETERMINISTIC, TableConfig
+from flappy_dist.replay.spec import DETERMINISTIC, MASK, TableConfig
 from flappy_dist.replay.storage.codebook import NO_ROWS
 from flappy_dist.replay.storage.forms import RowStore, field_storage
 from flappy_dist.replay.storage.parts import BatchParts, CodedBatch
@@ -75,6 +75,12 @@ class Table:
         self.deleted_by_key = 0
         self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
         self._episodes: dict[int, StoredEpisode] = {}
+        self._padding = {}  # a sequence table's: a sequence's length of zeros per field
+        if self.signature.sequence is not None:
+            length = self.signature.sequence.length
+            self._padding = {
+                f.name: np.zeros((length, *f.shape), f.dtype) for f in self.signature.fields
+            }
         self.row_store = None  # a table without a stacked field stores no rows
         if self.signature.stacked is not None:
             stacked = self.signature.field(self.signature.stacked)
@@ -242,16 +248,27 @@ class Table:
         of the episode the last items' windows repeat the last step)."""
         next_item = episode.next_item if episode else 0
         ahead = self.signature.ahead(end_of_episode)
+        sequence = self.signature.sequence
+        reach = (
+            f"the table's sequences are {sequence.length} steps"
+            if sequence
+            else f"the table's horizon is {self.signature.horizon}"
+        )
         for t in items:
             if t < next_item:
                 raise InvalidInsert(
                     f"episode {episode_id}: item {t} comes after item {next_item - 1}: "
                     "create items in step order, each once"
                 )
+            if sequence is not None and t % sequence.period:
+                raise InvalidInsert(
+                    f"episode {episode_id}: item {t} does not begin a sequence: this table's "
+                    f"items begin every {sequence.period} steps (0, {sequence.period}, ...)"
+                )
             if t + ahead >= stored:
                 raise InvalidInsert(
-                    f"episode {episode_id}: item {t} needs steps {t} to {t + ahead} (the "
-                    f"table's horizon is {self.signature.horizon}), only steps "
+                    f"episode {episode_id}: item {t} needs steps {t} to {t + ahead} ({reach}), "
+                    "only steps "
                     f"0..{stored - 1} are stored"
                 )
             next_item = t + 1
@@ -309,17 +326,14 @@ class Table:
         default = self.priorities.max_seen
         positions = self._ring.append(episode, steps, default if priorities is None else priorities)
         sig = self.signature
-        if sig.stacked is None:
-            first, last = steps, steps + sig.horizon - 1
-        else:
-            first, last = np.maximum(0, steps - sig.stack + 1), steps + sig.horizon
+        first, last = sig.steps_of(steps)
         for i in episode.chunk_range(int(first[0]), int(last[-1])):
             chunk = episode.chunks[i]
             # items whose steps first..last meet the chunk's
             chunk.refs += max(
                 0, np.searchsorted(first, chunk.end) - np.searchsorted(last, chunk.first_step)
             )
-            if chunk.values is None:
+            if chunk.values is None or sig.sequence:  # a sequence's steps stay in the chunk
                 continue
             for j in range(sig.horizon):  # the items whose step t + j the chunk holds
                 a, b = np.searchsorted(steps, (chunk.first_step - j, chunk.end - j))
@@ -466,12 +480,41 @@ class Table:
                 pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
         return pieces
 
+    def _sequences(self, positions: np.ndarray) -> dict[str, np.ndarray]:
+        """Every field of the sequences at ``positions``, (items, length, ...), copied once from
+        the chunks that hold their steps, zeros after an ended episode's last step; and
+        ``mask``, (items, length), true at the episode's steps."""
+        length, fields = self.signature.sequence.length, self.signature.fields
+        pieces: list[tuple[dict | None, int, int]] = []  # (chunk values or None: zeros, a, b)
+        mask = np.zeros((len(positions), length), dtype=bool)
+        for i, (episode, t) in enumerate(
+            zip(self._ring.episode[positions], self._ring.step[positions].tolist(), strict=True)
+        ):
+            end = min(t + length, episode.next_step)
+            mask[i, : end - t] = True
+            for c in episode.chunk_range(t, end - 1):
+                chunk = episode.chunks[c]
+                first = chunk.first_step
+                pieces.append((chunk.values, max(t, first) - first, min(end, chunk.end) - first))
+            if end < t + length:
+                pieces.append((None, 0, t + length - end))
+        out = {MASK: mask}
+        for f in fields:
+            zeros = self._padding[f.name]
+            out[f.name] = np.concatenate(
+                [zeros[a:b] if values is None else values[f.name][a:b] for values, a, b in pieces]
+            ).reshape(len(positions), length, *f.shape)
+        return out
+
     def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
         """What the items at ``positions`` read: the pieces of chunks that hold their windows'
         rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
         batch carries of each (spec.SAMPLE_INFO)."""
         pieces = self._row_pieces(positions) if self.row_store is not None else []
-        fields = {name: column[positions] for name, column in self._ring.fields.items()}
+        if self.signature.sequence is not None:
+            fields = self._sequences(positions)
+        else:
+            fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if probabilities is not None:
             fields["key"] = self._ring.keys_at(positions)
             fields["probability"] = probabilities
@@ -546,8 +589,12 @@ class Table:
     @property
     def max_item_bytes(self) -> int:
         """The most one sampled item adds to a response: its stack + horizon rows in their
-        forms at worst (``RowStore.worst_row_bytes``) and its other fields."""
+        forms at worst (``RowStore.worst_row_bytes``) and its other fields; a sequence's
+        fields and mask."""
         sig = self.signature
+        if sig.sequence is not None:
+            length = sig.sequence.length
+            return length + sum(f.nbytes(length) for f in sig.fields)
         rows = sig.window * self.row_store.worst_row_bytes() if self.row_store else 0
         return rows + sum(f.nbytes(sig.horizon) for f in sig.fields if f.name != sig.stacked)
 
@@ -585,6 +632,8 @@ class Table:
                 "sampleable_now": rl.sampleable(),
                 "stack": self.signature.stack,
                 "horizon": self.signature.horizon,
+                "sequence_length": self.signature.sequence.length if self.signature.sequence else 0,
+                "sequence_period": self.signature.sequence.period if self.signature.sequence else 0,
                 "stacked": self.signature.stacked or "",
                 "fields": self.signature.described(),
                 "sampler": self.config.sampler,

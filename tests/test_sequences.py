@@ -1,0 +1,212 @@
+"""Sequence tables over a real server: items of `length` consecutive steps, one every `period`,
+every field (B, length, ...) with a mask; exact across chunk boundaries, episode ends (terminated,
+cut short, shorter than a sequence), two envs on one writer, priorities per sequence, every
+selector, and a server restarted from its checkpoint. A sequence's steps are stored once."""
+
+import numpy as np
+import pytest
+from replay_helpers import ServerProcess
+
+from flappy_dist.config import ConfigError, replay_config
+from flappy_dist.replay.client import ReplayClient
+from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.writer import Writer
+
+LENGTH, PERIOD = 10, 4
+TABLE = """
+    - name: {name}
+      max_size: 1000
+      sampler: {sampler}
+      max_times_sampled: {max_times_sampled}
+      rate_limiter: {{min_size_to_sample: 1}}
+      signature:
+        sequence: {{length: 10, period: 4}}
+        fields:
+          obs: {{dtype: float32, shape: [3]}}
+          action: {{dtype: int64}}
+          reward: {{dtype: float32}}
+          terminal: {{dtype: bool}}
+"""
+# fifo + max_times_sampled 1: a batch is every item once, oldest first
+CONFIG = "replay:\n  tables:" + "".join(
+    TABLE.format(name=name, sampler=sampler, max_times_sampled=times)
+    for name, sampler, times in (
+        ("fifo", "fifo", 1),
+        ("uniform", "uniform", 0),
+        ("prioritized", "prioritized", 0),
+        ("lifo", "lifo", 0),
+        ("max_heap", "max_heap", 0),
+    )
+)
+# (length, terminated): ends at a chunk's boundary (4), inside one, shorter than a sequence
+EPISODES = [(23, True), (17, False), (3, True), (12, False), (10, True)]
+
+
+def episode_steps(rng, length: int, terminated: bool) -> dict[str, np.ndarray]:
+    return {
+        "obs": rng.standard_normal((length, 3)).astype(np.float32),
+        "action": rng.integers(0, 1 << 40, length),
+        "reward": rng.standard_normal(length).astype(np.float32),
+        "terminal": np.arange(length) == (length - 1 if terminated else -1),
+    }
+
+
+def expected(episodes) -> list[dict]:
+    """Each sequence: its steps' fields, zeros after the episode's end, and its mask."""
+    items = []
+    for steps in episodes:
+        length = len(steps["action"])
+        for t in range(0, length, PERIOD):
+            item = {"mask": np.arange(t, t + LENGTH) < length}
+            for name, values in steps.items():
+                padded = np.zeros((LENGTH, *values.shape[1:]), values.dtype)
+                real = values[t : t + LENGTH]
+                padded[: len(real)] = real
+                item[name] = padded
+            items.append(item)
+    return items
+
+
+def write_interleaved(writer, episodes, priority=None) -> None:
+    """Two envs on one writer, their steps interleaved: env 0 the even episodes, env 1 the odd."""
+    queues = [list(episodes[env::2]) for env in (0, 1)]
+    at = [0, 0]
+    while any(queues):
+        for env in (0, 1):
+            if not queues[env]:
+                continue
+            steps = queues[env][0]
+            k = at[env]
+            given = None if priority is None else priority(steps, k)
+            writer.append({n: v[k] for n, v in steps.items()}, env=env, priority=given)
+            at[env] += 1
+            if at[env] == len(steps["action"]):
+                writer.end_episode(env=env)
+                queues[env].pop(0)
+                at[env] = 0
+
+
+def sample_all(client, table: str, count: int) -> dict[str, np.ndarray]:
+    sampler = Sampler(client, table, batch_size=count, timeout=10)
+    try:
+        return sampler.next()
+    finally:
+        sampler.close()
+
+
+def check_same(batch: dict, wanted: list[dict]) -> None:
+    """The batch holds exactly the wanted items, in whatever order (matched by their obs)."""
+    order = {item["obs"].tobytes(): i for i, item in enumerate(wanted)}
+    assert len(order) == len(wanted) == len(batch["obs"])
+    index = [order[obs.tobytes()] for obs in batch["obs"]]
+    assert sorted(index) == list(range(len(wanted)))
+    for name in wanted[0]:
+        want = np.stack([wanted[i][name] for i in index])
+        assert batch[name].dtype == want.dtype, name
+        np.testing.assert_array_equal(batch[name], want, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sequences")
+    process = ServerProcess(folder, config_text=CONFIG)
+    yield process
+    process.stop()
+
+
+def test_sequences_come_back_exactly_across_chunks_episode_ends_and_two_envs(server):
+    rng = np.random.default_rng(3)
+    episodes = [episode_steps(rng, n, done) for n, done in EPISODES]
+    wanted = expected(episodes)
+    with ReplayClient(server.address) as client:
+        writer = Writer(client, "fifo", chunk_length=4)  # a sequence spans three chunks
+        write_interleaved(writer, episodes)
+        writer.close()
+        assert writer.items_confirmed == len(wanted) == 6 + 5 + 1 + 3 + 3
+        info = next(t for t in client.server_info().tables if t.name == "fifo")
+        assert (info.sequence_length, info.sequence_period) == (LENGTH, PERIOD)
+        assert info.size == len(wanted)
+        steps = sum(n for n, _ in EPISODES)
+        raw = steps * (3 * 4 + 8 + 4 + 1)
+        assert info.raw_bytes == raw  # every step once, though most are in two or three items
+        batch = sample_all(client, "fifo", len(wanted))
+    assert set(batch) == {*wanted[0], "key", "probability", "priority", "table_size"}
+    assert batch["mask"].shape == (len(wanted), LENGTH) and batch["obs"].shape[1:] == (10, 3)
+    check_same(batch, wanted)
+
+
+@pytest.mark.parametrize("table", ["uniform", "prioritized", "lifo", "max_heap"])
+def test_every_selector_draws_whole_sequences_with_the_priority_of_their_first_step(server, table):
+    rng = np.random.default_rng(5)
+    episodes = [episode_steps(rng, n, done) for n, done in EPISODES[:2]]
+    wanted = expected(episodes)
+    with ReplayClient(server.address) as client:
+        writer = Writer(client, table, chunk_length=5)
+        write_interleaved(writer, episodes, priority=lambda steps, k: 1.0 + k)
+        writer.close()
+        batch = sample_all(client, table, 64)
+        first = {item["obs"].tobytes(): item for item in wanted}
+        for i, obs in enumerate(batch["obs"]):
+            item = first[obs.tobytes()]  # a whole sequence, as written
+            for name in item:
+                np.testing.assert_array_equal(batch[name][i], item[name], err_msg=name)
+        # each item's priority: the one its first step was given (1 + its start)
+        starts = {item["obs"].tobytes(): t for t, item in _starts(episodes)}
+        want = [1.0 + starts[obs.tobytes()] for obs in batch["obs"]]
+        np.testing.assert_array_equal(batch["priority"], want)
+        client.reset(table)
+
+
+def _starts(episodes):
+    wanted = iter(expected(episodes))
+    for steps in episodes:
+        for t in range(0, len(steps["action"]), PERIOD):
+            yield t, next(wanted)
+
+
+def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path):
+    folder = tmp_path / "checkpoints"
+    config = "replay:\n  tables:" + TABLE.format(name="fifo", sampler="fifo", max_times_sampled=1)
+    rng = np.random.default_rng(11)
+    episodes = [episode_steps(rng, n, done) for n, done in EPISODES]
+    args = ("--checkpoint-dir", str(folder))
+    server = ServerProcess(tmp_path, 1000, "", *args, config_text=config)
+    try:
+        with ReplayClient(server.address) as client:
+            writer = Writer(client, "fifo", chunk_length=6)
+            write_interleaved(writer, episodes)
+            writer.close()
+            client.checkpoint()
+        assert server.stop() == 0
+        server = ServerProcess(tmp_path, 1000, "", *args, config_text=config)
+        with ReplayClient(server.address) as client:
+            check_same(sample_all(client, "fifo", 18), expected(episodes))
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize(
+    "signature, message",
+    [
+        ("sequence: {length: 8, period: 4}\n        stacked: obs", "no stacked field"),
+        ("sequence: {length: 0, period: 4}", "sequence.length: expected a whole number >= 1"),
+        ("sequence: {length: 5000, period: 4}", "at most 4096"),
+        ("sequence: {length: 8}", "period"),
+        ("sequence: {length: 8, period: 4}\n        horizon: 3", "leave out horizon"),
+    ],
+)
+def test_a_bad_sequence_signature_is_refused_naming_what_to_change(tmp_path, signature, message):
+    text = f"""
+replay:
+  tables:
+    - name: s
+      max_size: 10
+      rate_limiter: {{min_size_to_sample: 1}}
+      signature:
+        {signature}
+        fields:
+          obs: {{dtype: float32, shape: [3]}}
+"""
+    (tmp_path / "replay.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        replay_config(tmp_path / "replay.yaml")
