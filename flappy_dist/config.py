@@ -394,7 +394,7 @@ class LearnerConfig:
     # killed learner loses little whatever its speed (null: by updates only)
     checkpoint_every_s: float | None = 60.0
     log_every_updates: int = 100  # updates between TensorBoard points and progress lines
-    # batches fetched ahead of use: the server runs at most this many ahead of those taken
+    # batches fetched ahead of the train step (docs/replay.md, flow control)
     prefetch: int = 4
     threads: int = 1  # torch CPU threads for the train step
     seed: int | None = None  # seeds the networks' initialisation; None: drawn by torch

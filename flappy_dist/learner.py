@@ -94,7 +94,8 @@ def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
 
     if device.type == "cpu":
         return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)
-    return Sampler(client, cfg.table, cfg.batch_size, cfg.prefetch * cfg.batch_size, timeout, device)
+    in_flight = cfg.prefetch * cfg.batch_size
+    return Sampler(client, cfg.table, cfg.batch_size, in_flight, timeout, device)
 
 
 def pick_device(name: str) -> torch.device:

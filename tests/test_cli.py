@@ -400,6 +400,24 @@ def test_bench_replay_workloads_store_real_frames_in_their_form(workload, form):
         assert figures["bytes_per_item"] < figures["raw_bytes_per_item"] / 5
 
 
+def test_bench_replay_sequences_stores_each_step_once_and_samples_whole_sequences():
+    """80-step sequences every 40: the bench checks the batches' shapes (B, 80, 64) and masks;
+    each step is stored once, raw (a float32 [64], an int64, a float32, a bool: 269 bytes)."""
+    result = flappy_dist(
+        "bench", "replay", "--workload", "sequences", "--json", "--games", "3",
+        "--sample-seconds", "0.3",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["bytes_per_step"] == figures["raw_bytes_per_step"] == 64 * 4 + 8 + 4 + 1
+    assert figures["samples_per_s"] > 0 and figures["inserts_per_s"] > 0
+    from flappy_dist.bench.sequences import episodes
+
+    lengths = [len(e["action"]) for e in episodes(3)]  # the bench's episodes, as it made them
+    assert figures["steps"] == sum(lengths)
+    assert figures["sequences"] == sum(-(-n // 40) for n in lengths)  # the last ones padded
+
+
 def test_bench_replay_all_workloads_prints_a_table_of_each():
     result = flappy_dist(
         "bench", "replay", "--workload", "all", "--games", "1", "--steps", "100",

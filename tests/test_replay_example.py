@@ -67,3 +67,32 @@ def test_the_atari_example_stores_frames_once_as_lz4_rows(tmp_path):
         assert_it_wrote_sampled_and_sent_priorities(given)
     finally:
         server.stop()
+
+
+SEQUENCES = ROOT / "docs/examples/replay_sequences.py"
+
+
+def test_the_sequences_example_samples_masked_sequences_and_sends_their_priorities(tmp_path):
+    """CartPole with its velocities hidden, as sequences of 40 steps every 20: on its own
+    server, then on one given with --server."""
+    config = (ROOT / "docs/examples/replay_sequences.yaml").read_text()
+    server = ServerProcess(tmp_path, config_text=config)
+    try:
+        for given in ([], ["--server", server.address]):
+            done = subprocess.run(
+                [sys.executable, str(SEQUENCES), "--episodes", "60", *given],
+                capture_output=True,
+                text=True,
+                timeout=300,
+                cwd=ROOT,
+            )
+            assert done.returncode == 0, done.stdout + done.stderr
+            summary = done.stdout.strip().splitlines()[-1]
+            assert "sequences of 40 steps written (one every 20)" in summary, summary
+            written, sampled, applied = (
+                int(summary.split(word)[0].split()[-1].replace(",", ""))
+                for word in (" sequences of", " sampled", " priorities applied")
+            )
+            assert written >= 50 and sampled > 0 and applied > 0, summary
+    finally:
+        server.stop()

@@ -2,6 +2,7 @@
 
 import json
 import pathlib
+import sys
 
 from flappy_dist.cli.options import (
     CommandError,
@@ -53,6 +54,13 @@ def bench_replay(args) -> int:
     from flappy_dist.bench import replay
     from flappy_dist.bench.workloads import WORKLOADS
 
+    if args.workload == "sequences":
+        from flappy_dist.bench import sequences
+
+        count = args.games or sequences.DEFAULT_EPISODES
+        result = sequences.run(args.sample_seconds, count, args.peer, args.peer_python, sys.stderr)
+        print(json.dumps(result) if args.json else replay.format_table(result))
+        return 0
     workloads = list(WORKLOADS) if args.workload == "all" else [args.workload]
     result = replay.run(
         args.games,
@@ -82,12 +90,15 @@ def add_replay_parser(targets, name: str):
     add_json_argument(replay)
     replay.add_argument(
         "--workload",
-        choices=["flappy", "pong", "breakout", "cheetah", "all"],
+        choices=["flappy", "pong", "breakout", "cheetah", "all", "sequences"],
         default="flappy",
         help="what the items hold (default flappy): flappy, 16 stacked 180-ray LIDAR frames "
         "(float32) of scripted play; pong and breakout, 4 stacked 84x84 grayscale ALE v5 frames "
         "(uint8, frameskip 4) of random play; cheetah, MuJoCo HalfCheetah-v5 transitions (17 "
-        "float32, 6 float32 actions) of random play; all: each of them in turn",
+        "float32, 6 float32 actions) of random play; all: each of them in turn; sequences: "
+        "R2D2-style items of 80 steps every 40 (a float32 [64] observation, batches of 32 "
+        "sequences; inserts in steps/s, samples in sequences/s, memory per step; --games: "
+        "episodes of 500-1,500 steps, default 200)",
     )
     replay.add_argument(
         "--games",
