@@ -210,3 +210,41 @@ replay:
     (tmp_path / "replay.yaml").write_text(text)
     with pytest.raises(ConfigError, match=message):
         replay_config(tmp_path / "replay.yaml")
+
+
+def test_a_writer_whose_server_restarted_empty_goes_on_with_whole_sequences(tmp_path):
+    """The server killed mid-episode and restarted empty: the writer's episode goes on there as
+    a new one from its first unconfirmed chunk, whose sequences begin at its own first step."""
+    config = "replay:\n  tables:" + TABLE.format(name="fifo", sampler="fifo", max_times_sampled=1)
+    server = ServerProcess(tmp_path, config_text=config)
+    port = server.port
+    client = ReplayClient(server.address, timeout=20)
+    writer = Writer(client, "fifo", chunk_length=3)  # the lost chunk begins off the period
+
+    def step(k: int) -> None:  # every field holds the step's number
+        writer.append(obs=np.full(3, k, np.float32), action=k, reward=float(k), terminal=k == 29)
+
+    for k in range(10):
+        step(k)
+    writer.flush()  # steps 0..8 confirmed (three chunks), 9 kept
+    server.process.kill()
+    server.process.wait()
+    restarted = ServerProcess(tmp_path, config_text=config, port=port)
+    try:
+        for k in range(10, 30):
+            step(k)
+        writer.end_episode()
+        writer.close()
+        assert writer.reconnects == 1 and writer.episodes_lost == 1
+        batch = sample_all(client, "fifo", 6)  # steps 9..29: sequences at 9, 13, ..., 29
+        starts = batch["action"][:, 0]
+        np.testing.assert_array_equal(np.sort(starts), [9, 13, 17, 21, 25, 29])
+        for i, t in enumerate(starts):
+            steps = np.arange(t, t + LENGTH)
+            real = steps <= 29
+            np.testing.assert_array_equal(batch["mask"][i], real)
+            np.testing.assert_array_equal(batch["action"][i], np.where(real, steps, 0))
+            np.testing.assert_array_equal(batch["obs"][i, :, 0], np.where(real, steps, 0))
+    finally:
+        client.close()
+        restarted.stop()

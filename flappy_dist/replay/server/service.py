@@ -134,10 +134,16 @@ _BIG_FIELDS = {
 }
 
 
+_FIELDS = replay_pb2.SampleResponse.DESCRIPTOR.fields_by_name["fields"].number  # a map:
+# entries of key 1, value 2
+_TENSOR_DATA = replay_pb2.Tensor.DESCRIPTOR.fields_by_name["data"].number
+
+
 def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
-    """A SampleResponse, serialized. The megabyte of stored rows goes from the stored chunks into
-    the message in one copy, appended as serialized fields (setting them on the message and
-    serializing would copy them three times more: join, set, serialize)."""
+    """A SampleResponse, serialized. The megabyte of stored rows (a sequence table's fields)
+    goes from the stored chunks into the message in one copy, appended as serialized fields
+    (setting them on the message and serializing would copy them three times more: join, set,
+    serialize)."""
     parts = table.parts(draw)
     size = table.codebook.size if table.codebook else 0  # after the draw: codes are below it
     sig = table.signature
@@ -160,6 +166,15 @@ def sample_response(table: Table, draw, sent: _CodebookSent) -> bytes:
         if length := sum(map(len, views)):
             out.append(_field_header(number, length))
             out.extend(views)
+    for name, views in table.sequence_views(draw).items():  # entries of `fields`, appended
+        field = sig.field(name)
+        shape = (draw.items, sig.sequence.length, *field.shape)
+        data = sum(view.nbytes for view in views)
+        tensor = replay_pb2.Tensor(dtype=field.dtype.str, shape=shape).SerializeToString()
+        tensor += _field_header(_TENSOR_DATA, data)
+        key = name.encode()
+        entry = _field_header(1, len(key)) + key + _field_header(2, len(tensor) + data) + tensor
+        out += [_field_header(_FIELDS, len(entry) + data), entry, *views]
     return b"".join(out)
 
 

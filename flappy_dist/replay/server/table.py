@@ -168,7 +168,7 @@ class Table:
                 self.duplicate_items += len(items) - len(kept)
                 items = [items[i] for i in kept]
                 priorities = None if priorities is None else [priorities[i] for i in kept]
-            elif steps and first_step != stored:
+            elif first_step > stored:  # steps missing before it (an end with no steps too)
                 self.episodes_lost += 1
                 raise EpisodeLost(
                     f"episode {episode_id}: chunk starts at step {first_step}, but this table "
@@ -480,41 +480,36 @@ class Table:
                 pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
         return pieces
 
-    def _sequences(self, positions: np.ndarray) -> dict[str, np.ndarray]:
-        """Every field of the sequences at ``positions``, (items, length, ...), copied once from
-        the chunks that hold their steps, zeros after an ended episode's last step; and
-        ``mask``, (items, length), true at the episode's steps."""
-        length, fields = self.signature.sequence.length, self.signature.fields
-        pieces: list[tuple[dict | None, int, int]] = []  # (chunk values or None: zeros, a, b)
-        mask = np.zeros((len(positions), length), dtype=bool)
+    def _sequence_pieces(self, positions: np.ndarray) -> tuple[list, np.ndarray]:
+        """The (chunk values, first row, end row) pieces that hold the steps of the sequences
+        at ``positions``, in order (None for the zeros after an ended episode's last step), and
+        each sequence's ``mask`` (items, length): true at the episode's steps."""
+        length = self.signature.sequence.length
+        pieces = []
+        append = pieces.append
+        ends = np.empty(len(positions), np.int64)
         for i, (episode, t) in enumerate(
             zip(self._ring.episode[positions], self._ring.step[positions].tolist(), strict=True)
         ):
             end = min(t + length, episode.next_step)
-            mask[i, : end - t] = True
+            ends[i] = end - t
+            chunks = episode.chunks
             for c in episode.chunk_range(t, end - 1):
-                chunk = episode.chunks[c]
+                chunk = chunks[c]
                 first = chunk.first_step
-                pieces.append((chunk.values, max(t, first) - first, min(end, chunk.end) - first))
+                append((chunk.values, max(t, first) - first, min(end, chunk.end) - first))
             if end < t + length:
-                pieces.append((None, 0, t + length - end))
-        out = {MASK: mask}
-        for f in fields:
-            zeros = self._padding[f.name]
-            out[f.name] = np.concatenate(
-                [zeros[a:b] if values is None else values[f.name][a:b] for values, a, b in pieces]
-            ).reshape(len(positions), length, *f.shape)
-        return out
+                append((None, 0, t + length - end))
+        return pieces, np.arange(length) < ends[:, None]
 
     def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
         """What the items at ``positions`` read: the pieces of chunks that hold their windows'
         rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
         batch carries of each (spec.SAMPLE_INFO)."""
         pieces = self._row_pieces(positions) if self.row_store is not None else []
+        fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if self.signature.sequence is not None:
-            fields = self._sequences(positions)
-        else:
-            fields = {name: column[positions] for name, column in self._ring.fields.items()}
+            pieces, fields[MASK] = self._sequence_pieces(positions)
         if probabilities is not None:
             fields["key"] = self._ring.keys_at(positions)
             fields["probability"] = probabilities
@@ -528,15 +523,37 @@ class Table:
         (no lock: chunks are immutable): joined, each item's stack + horizon rows, each in its
         chunk's form. Nothing is copied here."""
         parts = BatchParts()
+        if self.signature.sequence is not None:  # no rows: its fields are sequence_views'
+            return parts
         for rows, a, b in draw.pieces:
             rows.add_to(parts, a, b)
         parts.add_forms(draw.pieces, draw.forms, draw.items * self.signature.window)
         return parts
 
+    def sequence_views(self, draw: "Draw") -> dict[str, list[memoryview]]:
+        """A sequence table's drawn sequences: each field's bytes, (items, length, ...) once
+        joined, as memoryviews into the chunks (zeros for the padding), in order; no lock
+        (chunks are immutable). Nothing is copied here. Empty for other tables."""
+        if self.signature.sequence is None:
+            return {}
+        return {
+            name: [
+                (zeros[a:b] if values is None else values[name][a:b]).data
+                for values, a, b in draw.pieces
+            ]
+            for name, zeros in self._padding.items()
+        }
+
     def assemble(self, draw: "Draw") -> CodedBatch:
-        """The drawn items as one CodedBatch (``parts`` joined)."""
+        """The drawn items as one CodedBatch (``parts`` joined; a sequence table's fields as
+        arrays)."""
         sig = self.signature
-        return CodedBatch.joined(self.parts(draw), draw.items, sig.window, draw.fields, sig.horizon)
+        fields = dict(draw.fields)
+        for name, views in self.sequence_views(draw).items():
+            f, length = sig.field(name), sig.sequence.length
+            joined = np.frombuffer(bytearray().join(views), f.dtype)
+            fields[name] = joined.reshape(draw.items, length, *f.shape)
+        return CodedBatch.joined(self.parts(draw), draw.items, sig.window, fields, sig.horizon)
 
     def live_items(self, batch: int = 4096) -> list[tuple[list[tuple[int, int]], "Draw"]]:
         """Every live item, oldest first, ``batch`` at a time: (episode id, step t) of each, and
@@ -783,8 +800,9 @@ class PendingInsert:
 
 @dataclass
 class Draw:
-    """Drawn items: how many, the chunk pieces they read, their fields, and the forms of the
-    chunks the table held then (a superset of the pieces')."""
+    """Drawn items: how many, the chunk pieces they read (a sequence table's: of its fields'
+    values, ``sequence_views``), their fields, and the forms of the chunks the table held then
+    (a superset of the pieces')."""
 
     items: int
     pieces: list
