@@ -5,7 +5,7 @@ selector, and a server restarted from its checkpoint. A sequence's steps are sto
 
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess
+from replay_helpers import ServerProcess, flappy_dist
 
 from flappy_dist.config import ConfigError, replay_config
 from flappy_dist.replay.client import ReplayClient
@@ -130,6 +130,10 @@ def test_sequences_come_back_exactly_across_chunks_episode_ends_and_two_envs(ser
         raw = steps * (3 * 4 + 8 + 4 + 1)
         assert info.raw_bytes == raw  # every step once, though most are in two or three items
         batch = sample_all(client, "fifo", len(wanted))
+    shown = flappy_dist("stats", "--server", server.address, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    assert "table fifo: 0 / 1,000 items" in shown.stdout  # each sampled once: deleted
+    assert "an item is a sequence of 10 steps, one every 4" in shown.stdout, shown.stdout
     assert set(batch) == {*wanted[0], "key", "probability", "priority", "table_size"}
     assert batch["mask"].shape == (len(wanted), LENGTH) and batch["obs"].shape[1:] == (10, 3)
     check_same(batch, wanted)

@@ -131,10 +131,15 @@ def format_info(info: dict, rates: dict | None = None) -> str:
     for t in info["tables"]:
         size, stored, raw = t["size"], t["stored_bytes"], t["raw_bytes"]
         observed = t["samples"] / max(1, t["inserts"])
+        shape = f"an item stacks {t['stack']} steps and looks {t['horizon']} ahead"
+        if t.get("sequence_length"):
+            shape = (
+                f"an item is a sequence of {t['sequence_length']} steps, one every "
+                f"{t['sequence_period']}"
+            )
         lines += [
             f"table {t['name']}: {size:,} / {t['max_size']:,} items, "
-            f"{t['episodes']:,} episodes, {t['chunks']:,} chunks; an item stacks "
-            f"{t['stack']} steps and looks {t['horizon']} ahead",
+            f"{t['episodes']:,} episodes, {t['chunks']:,} chunks; {shape}",
             f"  inserts {t['inserts']:,}  samples {t['samples']:,}  "
             f"deletes {t['deletes']:,}  samples/insert {observed:.2f}",
             f"  limiter: spi {t['samples_per_insert']:g}, min_size {t['min_size_to_sample']}, "

@@ -14,7 +14,9 @@ step repeat step 0, as the actor's frame memory does, so no transition is skippe
 episode's last h - 1 steps (created once the episode has ended) repeats its last step after it, and
 its fields past the last transition are zeros: the episode's terminal flag comes first, so a
 learner bootstraps nothing past the end. Each step's observation is stored once, however many items
-see it.
+see it. A sequence table's item (``Signature.sequence``) is instead ``length``
+consecutive steps of every field, read from its chunks, which keep every field while an item
+reads them: each step is stored once there too (``reads.py``).
 
 A chunk counts the items that reference it and is freed once none do and no later item of its
 episode can (items of an episode are created in step order).
@@ -29,7 +31,6 @@ The table uses one ``threading.Condition``: the rate limiter waits on it, and ev
 sample and delete notifies it.
 """
 
-import bisect
 import threading
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
 from flappy_dist.replay.server.rate_limiter import RateLimiter
+from flappy_dist.replay.server.reads import Draw, row_pieces, sequence_pieces, sequence_views
 from flappy_dist.replay.server.ring import Ring
 from flappy_dist.replay.server.selectors import Priorities, check_priorities
 from flappy_dist.replay.server.stored import Chunk, StoredEpisode
@@ -449,67 +451,15 @@ class Table:
             self._delete(position)
         return len(spent)
 
-    def _row_pieces(self, positions: np.ndarray) -> list:
-        """The (rows, first row, end row) pieces of chunks that hold the stack + horizon rows
-        of the items at ``positions``, in item order (a window that reaches before step 0
-        repeats step 0's row, one past an ended episode's last step repeats that step's row)."""
-        stack, horizon = self.signature.stack, self.signature.horizon
-        pieces = []
-        append = pieces.append
-        for episode, t in zip(
-            self._ring.episode[positions].tolist(), self._ring.step[positions].tolist(), strict=True
-        ):
-            lo, end = t - stack + 1, t + horizon + 1  # steps lo .. t + horizon
-            if lo < 0:
-                pieces.extend([(episode.chunks[0].rows, 0, 1)] * -lo)
-                lo = 0
-            past_end = end - episode.next_step  # > 0 only for an ended episode's last items
-            if past_end > 0:
-                end = episode.next_step
-            i = bisect.bisect_right(episode.firsts, lo) - 1
-            chunk = episode.chunks[i]
-            first = chunk.first_step
-            if end <= first + chunk.steps:  # the whole window in one chunk: most items
-                append((chunk.rows, lo - first, end - first))
-            else:
-                for chunk in episode.chunks[i : bisect.bisect_right(episode.firsts, end - 1)]:
-                    first = chunk.first_step
-                    append((chunk.rows, max(lo, first) - first, min(end, chunk.end) - first))
-            if past_end > 0:
-                last = episode.chunks[-1]
-                pieces.extend([(last.rows, last.steps - 1, last.steps)] * past_end)
-        return pieces
-
-    def _sequence_pieces(self, positions: np.ndarray) -> tuple[list, np.ndarray]:
-        """The (chunk values, first row, end row) pieces that hold the steps of the sequences
-        at ``positions``, in order (None for the zeros after an ended episode's last step), and
-        each sequence's ``mask`` (items, length): true at the episode's steps."""
-        length = self.signature.sequence.length
-        pieces = []
-        append = pieces.append
-        ends = np.empty(len(positions), np.int64)
-        for i, (episode, t) in enumerate(
-            zip(self._ring.episode[positions], self._ring.step[positions].tolist(), strict=True)
-        ):
-            end = min(t + length, episode.next_step)
-            ends[i] = end - t
-            chunks = episode.chunks
-            for c in episode.chunk_range(t, end - 1):
-                chunk = chunks[c]
-                first = chunk.first_step
-                append((chunk.values, max(t, first) - first, min(end, chunk.end) - first))
-            if end < t + length:
-                append((None, 0, t + length - end))
-        return pieces, np.arange(length) < ends[:, None]
-
     def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
         """What the items at ``positions`` read: the pieces of chunks that hold their windows'
         rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
         batch carries of each (spec.SAMPLE_INFO)."""
-        pieces = self._row_pieces(positions) if self.row_store is not None else []
+        pieces = row_pieces(self._ring, self.signature, positions) if self.row_store else []
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if self.signature.sequence is not None:
-            pieces, fields[MASK] = self._sequence_pieces(positions)
+            length = self.signature.sequence.length
+            pieces, fields[MASK] = sequence_pieces(self._ring, length, positions)
         if probabilities is not None:
             fields["key"] = self._ring.keys_at(positions)
             fields["probability"] = probabilities
@@ -531,18 +481,9 @@ class Table:
         return parts
 
     def sequence_views(self, draw: "Draw") -> dict[str, list[memoryview]]:
-        """A sequence table's drawn sequences: each field's bytes, (items, length, ...) once
-        joined, as memoryviews into the chunks (zeros for the padding), in order; no lock
-        (chunks are immutable). Nothing is copied here. Empty for other tables."""
-        if self.signature.sequence is None:
-            return {}
-        return {
-            name: [
-                (zeros[a:b] if values is None else values[name][a:b]).data
-                for values, a, b in draw.pieces
-            ]
-            for name, zeros in self._padding.items()
-        }
+        """A sequence table's drawn fields as memoryviews (``reads.sequence_views``); empty for
+        other tables."""
+        return sequence_views(draw, self._padding) if self.signature.sequence else {}
 
     def assemble(self, draw: "Draw") -> CodedBatch:
         """The drawn items as one CodedBatch (``parts`` joined; a sequence table's fields as
@@ -796,22 +737,3 @@ class PendingInsert:
     @property
     def done(self) -> bool:
         return self.created == len(self.items)
-
-
-@dataclass
-class Draw:
-    """Drawn items: how many, the chunk pieces they read (a sequence table's: of its fields'
-    values, ``sequence_views``), their fields, and the forms of the chunks the table held then
-    (a superset of the pieces')."""
-
-    items: int
-    pieces: list
-    fields: dict[str, np.ndarray]
-    forms: frozenset = frozenset()
-
-    @staticmethod
-    def joined(draws: list["Draw"]) -> "Draw":
-        fields = {n: np.concatenate([d.fields[n] for d in draws]) for n in draws[0].fields}
-        pieces = [p for d in draws for p in d.pieces]
-        forms = frozenset().union(*(d.forms for d in draws))
-        return Draw(sum(d.items for d in draws), pieces, fields, forms)
