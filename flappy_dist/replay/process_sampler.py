@@ -39,7 +39,7 @@ class ProcessSampler:
         self._process = context.Process(
             target=_serve_batches,
             args=(client.address, client.timeout, client.security, table, batch_size, timeout)
-            + (prefetch + 2, ready, self._free, self._stop, updates),
+            + (prefetch * batch_size, prefetch + 2, ready, self._free, self._stop, updates),
             daemon=True,
             name="sampler",
         )
@@ -105,6 +105,7 @@ def _serve_batches(
     table,
     batch_size,
     timeout,
+    in_flight,
     slots,
     ready,
     free,
@@ -126,7 +127,7 @@ def _serve_batches(
 
     try:
         with ReplayClient(address, connect_timeout, security) as client:
-            sampler = Sampler(client, table, batch_size, timeout=timeout, device="cpu")
+            sampler = Sampler(client, table, batch_size, in_flight, timeout, device="cpu")
 
             def forward_priorities() -> None:
                 with contextlib.suppress(EOFError, OSError):  # the learner closed its end
