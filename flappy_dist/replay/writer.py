@@ -62,7 +62,10 @@ class Writer:
     field was true, or ``end_episode(terminated=True)``), its last items too (their windows
     repeat the last step and their fields past it are zeros), while an episode cut short (a
     score limit, a stop) keeps out the items whose windows it did not fill. A step that does
-    not fit the signature raises ValueError naming the field, and nothing of it is kept.
+    not fit the signature raises ValueError naming the field, and nothing of it is kept. In a
+    sequence table (``Signature.sequence``) every period-th step begins an item, made once its
+    length of steps is sent, and at any end of the episode its last ones (padded by the table);
+    an item's priority is the one its first step was given.
 
     The steps not yet admitted to the table (kept here or sent and waiting for the rate
     limiter) are at most ``max_in_flight`` chunks' worth beyond a chunk per env: the server

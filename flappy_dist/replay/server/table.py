@@ -270,8 +270,7 @@ class Table:
             if t + ahead >= stored:
                 raise InvalidInsert(
                     f"episode {episode_id}: item {t} needs steps {t} to {t + ahead} ({reach}), "
-                    "only steps "
-                    f"0..{stored - 1} are stored"
+                    f"only steps 0..{stored - 1} are stored"
                 )
             next_item = t + 1
 
@@ -453,9 +452,11 @@ class Table:
 
     def _read_plan(self, positions: np.ndarray, probabilities=None) -> "Draw":
         """What the items at ``positions`` read: the pieces of chunks that hold their windows'
-        rows (``_row_pieces``) and their fields; drawn with ``probabilities``, also what a
-        batch carries of each (spec.SAMPLE_INFO)."""
-        pieces = row_pieces(self._ring, self.signature, positions) if self.row_store else []
+        rows or a sequence's steps (``reads.py``) and their fields; drawn with
+        ``probabilities``, also what a batch carries of each (spec.SAMPLE_INFO)."""
+        pieces = []
+        if self.row_store is not None:
+            pieces = row_pieces(self._ring, self.signature, positions)
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if self.signature.sequence is not None:
             length = self.signature.sequence.length
