@@ -171,20 +171,22 @@ def test_a_full_checkpoint_disk_never_stops_the_server_nor_leaves_a_partial_file
     except LabError as error:
         require(False, str(error))
     args = (tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
-    server = ServerProcess(*args, "--checkpoint-every-seconds", "0.5")
+    server = ServerProcess(*args)
     try:
         with ReplayClient(server.address) as client:
             writer = fill(client)
-            good = client.checkpoint()
+            good = client.checkpoint()  # the only one: the newest valid, which never goes
             disk.fill()
             held_when_full = state(client)[1]
             write_episode(writer, 30, start=2000)
             writer.flush()
-            with pytest.raises(ReplayError, match="No space left on device.*serves on"):
-                client.checkpoint()
-            assert wait_until(lambda: client.server_info().checkpoints.failed >= 2)  # the timer
+            for _ in range(2):
+                with pytest.raises(ReplayError, match="No space left on device.*serves on"):
+                    client.checkpoint()
             shown = client.server_info().checkpoints
+            assert shown.failed == 2 and shown.removed_for_room == 0
             assert "No space left on device" in shown.last_error
+            assert "too small for a checkpoint" in shown.last_error
             shown = flappy_dist("stats", "--server", server.address).stdout
             assert f"checkpoints in {disk.folder}: " in shown
             assert "FAILING: No space left on device" in shown
@@ -206,6 +208,69 @@ def test_a_full_checkpoint_disk_never_stops_the_server_nor_leaves_a_partial_file
         printed = server.process.stdout.read()
         assert "checkpoint failed: No space left on device" in printed
         assert "Traceback" not in printed
+    finally:
+        server.stop()
+        disk.close()
+
+
+def random_steps(client, steps: int, seed: int) -> None:
+    """``steps`` steps of random observations: 720 bytes each in a checkpoint, whatever the form."""
+    rng = np.random.default_rng(seed)
+    writer = Writer(client, "experience")
+    writer.begin_episode(rng.standard_normal(180).astype(np.float32))
+    for k in range(steps):
+        writer.step(k % 2, 0.0, False, rng.standard_normal(180).astype(np.float32))
+    writer.close()
+
+
+def test_a_checkpoint_folder_short_of_room_removes_the_oldest_and_keeps_writing(tmp_path):
+    """A 4 MB folder holds two checkpoints of ~1.5 MB, not the three kept: each checkpoint
+    removes the oldest (never the newest valid one), says so, and is written whole."""
+    try:
+        disk = SmallDisk(tmp_path / "ckpt", megabytes=4)
+    except LabError as error:
+        require(False, str(error))
+    args = (tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
+    server = ServerProcess(*args)
+    try:
+        with ReplayClient(server.address) as client:
+            random_steps(client, 2000, seed=1)
+            written = []
+            for round_ in range(5):
+                written.append(client.checkpoint())
+                random_steps(client, 20, seed=10 + round_)  # each a little larger
+            shown = client.server_info().checkpoints
+            assert shown.failed == 0 and shown.written == 5
+            assert shown.removed_for_room >= 2 and 1 << 20 < shown.last_bytes < 2 << 20
+            kept = sorted(disk.folder.glob(f"*{checkpoint.SUFFIX}"))
+            assert 1 <= len(kept) <= 2 and str(kept[-1]) == written[-1]
+            assert checkpoint.read(kept[-1])[0][0]["inserts"] == 2000 + 4 * 20
+            text = flappy_dist("stats", "--server", server.address).stdout
+            assert "older removed to make room" in text and "the last took 1." in text
+        assert server.stop() == 0
+        printed = server.process.stdout.read()
+        assert "is short of room" in printed and "to make room" in printed
+        assert "Traceback" not in printed
+    finally:
+        server.stop()
+        disk.close()
+
+
+def test_a_checkpoint_folder_too_small_for_one_says_so_and_the_server_serves_on(tmp_path):
+    try:
+        disk = SmallDisk(tmp_path / "ckpt", megabytes=1)
+    except LabError as error:
+        require(False, str(error))
+    args = (tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
+    server = ServerProcess(*args)
+    try:
+        with ReplayClient(server.address) as client:
+            random_steps(client, 2000, seed=1)  # a checkpoint of ~1.5 MB
+            with pytest.raises(ReplayError, match="too small for a checkpoint.*empty.*serves on"):
+                client.checkpoint()
+            assert list(disk.folder.iterdir()) == []  # nothing left behind
+            random_steps(client, 10, seed=2)  # it serves on
+            assert state(client)[0] == 2010
     finally:
         server.stop()
         disk.close()

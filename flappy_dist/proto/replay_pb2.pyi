@@ -306,7 +306,7 @@ class ServerInfoResponse(_message.Message):
     def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ..., params: _Optional[_Union[ParamsInfo, _Mapping]] = ..., writers: _Optional[int] = ..., samplers: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., episodes: _Optional[_Union[EpisodesInfo, _Mapping]] = ..., actors: _Optional[_Iterable[_Union[ActorStatus, _Mapping]]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., auth: _Optional[_Union[AuthInfo, _Mapping]] = ..., control_port: _Optional[int] = ..., server_id: _Optional[str] = ..., checkpoints: _Optional[_Union[CheckpointInfo, _Mapping]] = ...) -> None: ...
 
 class CheckpointInfo(_message.Message):
-    __slots__ = ("directory", "written", "failed", "last_error", "last_written_age_seconds", "restored", "skipped", "free_bytes")
+    __slots__ = ("directory", "written", "failed", "last_error", "last_written_age_seconds", "restored", "skipped", "free_bytes", "last_bytes", "removed_for_room")
     DIRECTORY_FIELD_NUMBER: _ClassVar[int]
     WRITTEN_FIELD_NUMBER: _ClassVar[int]
     FAILED_FIELD_NUMBER: _ClassVar[int]
@@ -315,6 +315,8 @@ class CheckpointInfo(_message.Message):
     RESTORED_FIELD_NUMBER: _ClassVar[int]
     SKIPPED_FIELD_NUMBER: _ClassVar[int]
     FREE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    LAST_BYTES_FIELD_NUMBER: _ClassVar[int]
+    REMOVED_FOR_ROOM_FIELD_NUMBER: _ClassVar[int]
     directory: str
     written: int
     failed: int
@@ -323,7 +325,9 @@ class CheckpointInfo(_message.Message):
     restored: str
     skipped: _containers.RepeatedScalarFieldContainer[str]
     free_bytes: int
-    def __init__(self, directory: _Optional[str] = ..., written: _Optional[int] = ..., failed: _Optional[int] = ..., last_error: _Optional[str] = ..., last_written_age_seconds: _Optional[float] = ..., restored: _Optional[str] = ..., skipped: _Optional[_Iterable[str]] = ..., free_bytes: _Optional[int] = ...) -> None: ...
+    last_bytes: int
+    removed_for_room: int
+    def __init__(self, directory: _Optional[str] = ..., written: _Optional[int] = ..., failed: _Optional[int] = ..., last_error: _Optional[str] = ..., last_written_age_seconds: _Optional[float] = ..., restored: _Optional[str] = ..., skipped: _Optional[_Iterable[str]] = ..., free_bytes: _Optional[int] = ..., last_bytes: _Optional[int] = ..., removed_for_room: _Optional[int] = ...) -> None: ...
 
 class AuthInfo(_message.Message):
     __slots__ = ("tokens", "tls", "mutual_tls", "unauthenticated", "permission_denied")

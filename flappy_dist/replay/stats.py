@@ -73,6 +73,12 @@ def format_checkpoints(c: dict) -> str:
         f"checkpoints in {c['directory']}: {c['written']:,} written, {c['failed']:,} failed, "
         + ("none since the start" if age < 0 else f"the last {age:.0f} s ago")
         + f"; {c['free_bytes'] / 2**20:,.0f} MiB free"
+        + (f", the last took {c['last_bytes'] / 2**20:,.1f} MiB" if c.get("last_bytes") else "")
+        + (
+            f"; {c['removed_for_room']:,} older removed to make room"
+            if c.get("removed_for_room")
+            else ""
+        )
     )
     if c["last_error"]:
         line += f"\n  FAILING: {c['last_error']} (the server serves on and tries again)"
