@@ -20,10 +20,11 @@ EPISODES   ?= 20
 SCORE_LIMIT ?= 100
 FAULTS     ?= 40
 NET_FAULTS ?= 100
+CHAOS_CONFIG ?= cpu
 SEED       ?= 0
 
 .PHONY: help install test test-core test-fast fuzz lint proto bench-env bench-replay bench-peers bench-learner bench-scale clean \
-        run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos chaos-net soak \
+        run ablate gpu-check server actor learner stats eval play analyze plot tensorboard chaos chaos-net chaos-net-quick soak \
         k8s-configs k8s-render k8s-eval k8s-scale compose-up deploy-secrets k8s-secrets
 
 help:                  ## this list
@@ -123,11 +124,14 @@ chaos: install         ## FAULTS (40) seeded faults (SEED) in a small training r
 	$(FD) chaos --config tests/tiny.yaml --set learner.train_steps=60000 --faults $(FAULTS) \
 	  --seed $(SEED) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
-chaos-net: install     ## NET_FAULTS (100) seeded faults of nine kinds (SEED), each process on a network namespace of its own (root): cut, slow and partitioned links, a full disk, a torn checkpoint, kills, stalls (docs/reliability.md)
-	$(FD) chaos --hosts netns --config tests/tiny.yaml \
-	  --set learner.train_minutes=60 --set learner.train_steps=null \
+chaos-net: install     ## NET_FAULTS (100) seeded faults of nine kinds (SEED) on the config users train with (CHAOS_CONFIG, cpu: a 200,000-item table), each process on a network namespace of its own (root): cut, slow and partitioned links, a full disk, a torn checkpoint, kills, stalls; then 3 minutes of training and a stop (docs/reliability.md)
+	$(FD) chaos --hosts netns --config $(CHAOS_CONFIG) \
+	  --set learner.train_minutes=240 --set learner.train_steps=null \
 	  --faults $(NET_FAULTS) --seed $(SEED) --min-gap-seconds 1 --max-gap-seconds 4 \
-	  --stall-seconds 16 $(if $(RUN_DIR),--run-dir $(RUN_DIR)) $(if $(JSON),--json $(JSON))
+	  --stall-seconds 16 --finish-minutes 3 $(if $(RUN_DIR),--run-dir $(RUN_DIR)) $(if $(JSON),--json $(JSON))
+
+chaos-net-quick: install  ## chaos-net on tests/tiny.yaml (a small table: faster faults)
+	$(MAKE) --no-print-directory chaos-net CHAOS_CONFIG=tests/tiny.yaml
 
 soak: install          ## 30 minutes of a server, a learner and 4 actors (CONFIG, a 50k table): memory slopes, errors
 	$(FD) chaos --config $(CONFIG) --set replay.tables.0.max_size=50000 --actors 4 --faults 0 \

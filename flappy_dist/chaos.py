@@ -4,8 +4,10 @@ at random moments, seeded, and what survived each fault, checked.
 Faults (``KINDS``): kill -9 of the server, of the learner, of an actor; ``stall``: the server
 stopped (SIGSTOP) for ``stall_s`` s and let go, which its clients meet as a cut link does (no
 answer, keepalive and deadlines expire); ``disk-full``: the server's checkpoint folder (a
-small tmpfs of its own) filled for ``stall_s`` s: a checkpoint asked for meanwhile must be
-refused, none left half-written, training must go on, and the next one after must be whole;
+tmpfs of its own, sized from the tables: ``checkpoint_disk_mb``) filled up for ``stall_s`` s: a
+checkpoint asked for meanwhile must be written whole by removing older ones to make room, or
+refused saying so, none left half-written, training must go on, and the next one after must
+be whole;
 ``torn-checkpoint``: the server's newest checkpoint cut to half its length, then kill -9 of
 the server: its restart must pass over the torn one, say so, and load the one before.
 With ``hosts="netns"`` (lab.py) each process runs on a host of its own (a network namespace
@@ -25,6 +27,10 @@ past the step it resumed at).
 Every minute the resident memory of each process of the run is sampled; the report gives
 each one's slope (MB per hour, least squares, after a warm-up). With no faults this is the
 soak; with faults a restarted process starts low again, so its slope means little.
+
+A fault whose precondition fails (its process not running, the table not readable through a
+checkpoint) is recorded as skipped, with why, and the next one goes on. After the last fault
+the run trains on for ``finish_s`` (it must move on), then is stopped, unless it ended first.
 """
 
 import dataclasses
@@ -45,12 +51,13 @@ from flappy_dist.learner import newest_checkpoint
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.server import audit, checkpoint
+from flappy_dist.replay.server.checkpointer import KEEP_CHECKPOINTS
 
 NETWORK_KINDS = ("link", "slow", "partition")  # with hosts="netns" only
 KINDS = ("server", "learner", "actor", "stall", "disk-full", "torn-checkpoint", *NETWORK_KINDS)
 LOCAL_KINDS = ("server", "learner", "actor", "stall")  # `make chaos`'s
 SLOW_RATE = "1mbit"
-DISK_MB = 256  # the server's checkpoint folder's own disk, for disk-full
+ITEM_OVERHEAD = 64  # bytes a checkpoint holds per item beyond its step's fields (at most)
 # A full disk stays full until training is seen going on, for at least the fault's stall and
 # up to this: a learner a restart held back can take more than a 4 s stall to go on (seen so
 # under a loaded machine's tests), a server that blocks on the full disk never does.
@@ -82,6 +89,7 @@ class FaultResult:
     learner_went_back: bool = False  # a learner that came back before its last checkpoint
     updates_lost: int = 0  # a killed learner's: published before the fault - where it resumed
     note: str = ""
+    skipped: bool = False  # not injected: its precondition failed (the note says which)
 
     @property
     def survived(self) -> bool:
@@ -258,15 +266,15 @@ class Chaos:
             time.sleep(POLL_S)
         return None
 
-    def items(self) -> audit.TableItems | None:
+    def items(self) -> tuple[audit.TableItems | None, str]:
         """The table's items, through a checkpoint the server writes now (its path in
-        ``self.saved``)."""
+        ``self.saved``), or None and why not."""
         try:
             self.saved = pathlib.Path(self.client.checkpoint())
-        except ReplayError:
-            return None
+        except ReplayError as error:
+            return None, str(error)
         name = self.config.learner.table
-        return audit.read_items(self.saved, list(self.config.tables))[name]
+        return audit.read_items(self.saved, list(self.config.tables))[name], ""
 
     def fleet_resends(self) -> tuple[int, int]:
         """(reconnects, chunks resent) of the actors' writers, summed; (0, 0) while the server
@@ -277,7 +285,7 @@ class Chaos:
         return sum(a.reconnects for a in info.actors), sum(a.chunks_resent for a in info.actors)
 
     def fault(self, kind: str, rng: random.Random, stall_s: float) -> FaultResult:
-        before_items = self.items()
+        before_items, why = self.items()
         step_before, version_before = self.published()
         step_before = step_before or 0
         resends_before = self.fleet_resends()
@@ -292,8 +300,12 @@ class Chaos:
             "slow": rng.choice(["server", "learner", *actors]),
         }.get(kind, "server")
         result = FaultResult(kind, time.monotonic() - self.started, step_before, False, None)
-        if target not in names or before_items is None:
-            result.note = f"{target} was not running"
+        if target not in names:
+            result.note, result.skipped = f"{target} was not running", True
+            return result
+        if before_items is None:
+            result.note = f"the table could not be read before the fault ({why})"
+            result.skipped = True
             return result
         hit = time.monotonic()
         self._inject(kind, target, names[target], stall_s, step_before, result)
@@ -319,10 +331,13 @@ class Chaos:
             result.updates_lost = max(0, step_before - lowest[0])
         if kind == "torn-checkpoint" and result.recovered:
             self._check_torn(result)
-        after_items = self.items() if result.recovered else None
+        if not result.recovered:
+            result.note = result.note or "training did not resume"
+            return result
+        after_items, why = self.items()
         if after_items is None:
             result.recovered = False
-            result.note = result.note or "training did not resume"
+            result.note = f"the table could not be read after the fault ({why})"
             return result
         finding = audit.compare(before_items, after_items)
         result.items_checked = len(before_items.items)
@@ -372,21 +387,30 @@ class Chaos:
         return None
 
     def _fill_disk(self, full_s: float, step_before: int, result: FaultResult) -> None:
-        """The checkpoint folder full for ``full_s`` s (longer, up to DISK_FULL_PROGRESS_S, until
-        training goes on): a checkpoint asked for must be refused, training must go on, no
-        partial file may stay."""
+        """The checkpoint folder's disk filled up (what its checkpoints leave) for ``full_s`` s
+        (longer, up to DISK_FULL_PROGRESS_S, until training goes on): a checkpoint asked for
+        must be written whole by making room (older checkpoints of its own removed, as
+        ServerInfo counts) or refused saying there is no room, as ServerInfo says; training
+        must go on, no partial file may stay."""
         wrong = []
+        before = self.info()
+        removed = before.checkpoints.removed_for_room if before is not None else 0
         self.disk.fill()
         try:
             try:
-                self.client.checkpoint()
-                wrong.append("a checkpoint was written on a full disk")
+                path = self.client.checkpoint()
+                info = self.info()
+                if info is not None and info.checkpoints.removed_for_room <= removed:
+                    wrong.append("a checkpoint was written on a full disk, no room made")
+                checkpoint.read(path)  # whole
             except ReplayError as error:
+                info = self.info()
                 if "No space left" not in str(error):
                     wrong.append(f"the refusal does not say the disk is full: {error}")
-            info = self.info()
-            if info is not None and "No space left" not in info.checkpoints.last_error:
-                wrong.append("ServerInfo's checkpoints do not say the disk is full")
+                elif info is not None and "No space left" not in info.checkpoints.last_error:
+                    wrong.append("ServerInfo's checkpoints do not say the disk is full")
+            except checkpoint.CorruptCheckpoint as error:
+                wrong.append(f"the checkpoint written on a full disk does not read: {error}")
             window = max(full_s, DISK_FULL_PROGRESS_S)
             went_on = self.wait_for(lambda: (self.train_step() or 0) > step_before, window)
             if went_on is None:
@@ -411,12 +435,16 @@ class Chaos:
         elif not shown.restored or shown.restored == str(self.torn):
             result.broken_rule = f"the restart loaded {shown.restored or 'nothing'}"
 
-    def finish(self, timeout: float) -> tuple[int | None, str]:
-        """Wait for the run to end by itself (its learner done), for up to ``timeout`` s (0:
-        stop it now, as Ctrl-C does); its exit code (None: stopped) and run.log."""
+    def finish(self, timeout: float) -> tuple[int | None, str, int]:
+        """Let the run train on for up to ``timeout`` s (0: stop it now, as Ctrl-C does), then
+        stop it, unless it ended by itself first (its learner done); its exit code (None:
+        stopped), run.log, and the train steps it published meanwhile."""
         deadline = time.monotonic() + timeout
+        first = last = None
         while self.run.poll() is None and time.monotonic() < deadline:
-            self._sample_memory()
+            step = self.train_step()
+            if step is not None:
+                first, last = first if first is not None else step, step
             time.sleep(1.0)
         if self.run.poll() is None:
             self.run.send_signal(signal.SIGINT)
@@ -424,7 +452,19 @@ class Chaos:
             code = None
         else:
             code = self.run.returncode
-        return code, (self.run_dir / "logs" / "run.log").read_text()
+        trained = 0 if first is None else last - first
+        return code, (self.run_dir / "logs" / "run.log").read_text(), trained
+
+
+def checkpoint_disk_mb(config) -> int:
+    """The size of the server's checkpoint disk for disk-full: room for the checkpoints the
+    server keeps and one more being written, each at most its full tables' raw bytes, and
+    64 MB (the disk-full fault fills what they leave)."""
+    full = sum(
+        t.max_size * (sum(f.nbytes(1) for f in t.signature.fields) + ITEM_OVERHEAD)
+        for t in config.tables
+    )
+    return (KEEP_CHECKPOINTS + 1) * full // (1 << 20) + 64
 
 
 def run_chaos(
@@ -437,7 +477,7 @@ def run_chaos(
     gap_s: tuple[float, float] = (5.0, 15.0),
     stall_s: float = 15.0,
     kinds: tuple[str, ...] = LOCAL_KINDS,
-    finish_timeout_s: float = 1800.0,
+    finish_timeout_s: float = 300.0,
     minutes: float | None = None,
     log=print,
     hosts: str = "local",
@@ -452,7 +492,7 @@ def run_chaos(
             "give --hosts netns"
         )
     rng = random.Random(seed)
-    disk_mb = DISK_MB if "disk-full" in kinds else None
+    disk_mb = checkpoint_disk_mb(load(config, overrides)) if "disk-full" in kinds else None
     chaos = Chaos(config, overrides, actors, run_dir, minutes, hosts, disk_mb)
     results: list[FaultResult] = []
     interrupted = False
@@ -478,6 +518,9 @@ def run_chaos(
                 break
             result = chaos.fault(kind, rng, stall_s)
             results.append(result)
+            if result.skipped:
+                log(f"chaos: fault {i + 1} {kind}: skipped ({result.note})")
+                continue
             log(
                 f"chaos: fault {i + 1} {kind}: "
                 + (
@@ -496,14 +539,11 @@ def run_chaos(
         interrupted = True
         raise
     finally:
-        # A budget of minutes (--minutes, or the config's learner.train_minutes) is of the
-        # learner's training time, which the faults hold back: the run needs up to all of it
-        # after the last fault (a 60-minute learner was stopped at 93 % after 30 minutes)
-        budget = minutes or chaos.config.learner.train_minutes
-        if budget:
-            finish_timeout_s = max(finish_timeout_s, 60 * budget + 300)
+        if minutes:  # a run of so many minutes (a soak) lasts them, whatever the faults took
+            left = 60 * minutes - (time.monotonic() - chaos.started)
+            finish_timeout_s = max(finish_timeout_s, left + 300)
         try:
-            code, run_log = chaos.finish(0 if interrupted else finish_timeout_s)
+            code, run_log, trained = chaos.finish(0 if interrupted else finish_timeout_s)
         finally:
             chaos.close()
     report = summary(results, chaos.memory)
@@ -511,6 +551,9 @@ def run_chaos(
     report["run"] = {
         "exit_code": code,
         "finished": "learner: finished at step" in learner_log,  # its whole budget
+        "stopped": code is None and not interrupted,  # by chaos, once the finish time was up
+        "finish_s": finish_timeout_s,
+        "finish_steps": trained,  # train steps published after the last fault
         "restarts": _last_restarts(run_log),
         "errors": sum(log_text.count("Traceback") for log_text in _logs(run_dir)),
     }
@@ -544,6 +587,7 @@ def summary(results: list[FaultResult], memory: dict) -> dict:
             "reconnects": sum(r.reconnects for r in rows),
             "chunks_resent": sum(r.chunks_resent for r in rows),
             "rule_broken": sum(bool(r.broken_rule) for r in rows),
+            "skipped": sum(r.skipped for r in rows),
             "recover_p50_s": round(statistics.median(times), 1) if times else None,
             "recover_max_s": round(times[-1], 1) if times else None,
             "updates_lost_max": max((r.updates_lost for r in rows), default=0),
@@ -580,6 +624,8 @@ def print_report(report: dict, out=sys.stdout) -> None:
             file=out,
         )
     for r in report["details"]:
+        if r["skipped"]:
+            print(f"  {r['kind']} at {r['at_s']:.0f} s: skipped: {r['note']}", file=out)
         if r["broken_rule"] or r["broken_episodes"]:
             print(
                 f"  {r['kind']} at {r['at_s']:.0f} s: {r['broken_rule'] or ''}"
@@ -588,6 +634,11 @@ def print_report(report: dict, out=sys.stdout) -> None:
             )
     run = report["run"]
     finished = "finished its training" if run["finished"] else "NOT finished"
+    if run["stopped"]:
+        finished = (
+            f"stopped {run['finish_s'] / 60:g} min after the last fault, "
+            f"{run['finish_steps']:,} train steps in them"
+        )
     print(
         f"run: exit {'- (stopped by chaos)' if run['exit_code'] is None else run['exit_code']}, "
         f"{finished}, restarts: {run['restarts'] or 'none'}, "

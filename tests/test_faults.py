@@ -274,7 +274,8 @@ def test_a_run_on_four_hosts_survives_bad_links_a_full_disk_and_a_torn_checkpoin
     assert result["run"]["finished"] and result["run"]["errors"] == 0
     server_log = (tmp_path / "run/logs/server.log").read_text()
     assert server_log.count("skipping checkpoint") >= 2  # the torn ones, said so
-    assert "checkpoint failed: No space left on device" in server_log
+    # the full disk: older checkpoints removed to make room, or (none to remove) a refusal
+    assert "to make room" in server_log or "checkpoint failed: No space left" in server_log
     hosts = json.loads((tmp_path / "run/hosts.json").read_text())
     namespaces = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not any(h["netns"] in namespaces for h in hosts.values())
@@ -442,3 +443,44 @@ def test_retry_waits_out_an_absent_server_then_names_it_and_other_errors_pass_at
 
     with pytest.raises(ReplayError, match="no such table"):
         fresh.call(refused)
+
+
+def test_the_chaos_harness_reports_a_failed_read_as_such_and_not_as_a_dead_process(tmp_path):
+    """A server whose checkpoint folder is too small for one: the harness cannot read the
+    table before a fault, says why, and skips the fault (the server still runs, untouched),
+    rather than calling the server not running."""
+    import random
+    import types
+
+    from flappy_dist import chaos
+    from flappy_dist.config import load
+
+    try:
+        disk = lab.SmallDisk(tmp_path / "ckpt", megabytes=1)
+    except lab.LabError as error:
+        require(False, str(error))
+    server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir",
+                           str(disk.folder))  # fmt: skip
+    try:
+        with ReplayClient(server.address) as client:
+            rng = np.random.default_rng(0)
+            writer = Writer(client, "experience")
+            writer.begin_episode(rng.standard_normal(180).astype(np.float32))
+            for k in range(2000):  # ~1.5 MB in a checkpoint: more than the folder holds
+                writer.step(k % 2, 0.0, False, rng.standard_normal(180).astype(np.float32))
+            writer.close()
+            harness = object.__new__(chaos.Chaos)  # the harness's own state, on this server
+            harness.client, harness.config = client, load("tests/tiny.yaml")
+            # the run whose children the harness looks at: this test's (the server)
+            harness.run = types.SimpleNamespace(pid=os.getpid(), poll=lambda: None)
+            harness.run_dir, harness.started = tmp_path, time.monotonic()
+            harness.memory, harness._memory_at = {}, time.monotonic()
+            result = harness.fault("server", random.Random(0), 1.0)
+            assert result.skipped and not result.recovered
+            assert "could not be read before the fault" in result.note, result.note
+            assert "too small for a checkpoint" in result.note, result.note
+            assert "not running" not in result.note
+            assert server.process.poll() is None  # not killed: the fault was not injected
+    finally:
+        server.stop()
+        disk.close()

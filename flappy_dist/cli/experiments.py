@@ -166,8 +166,8 @@ def run_chaos_command(args) -> int:
     if args.json:
         chaos.to_json(report, args.json)
     run = report["run"]
-    good = report["all_survived"] and run["exit_code"] == 0 and run["finished"]
-    return 0 if good and not run["errors"] else 1
+    ended = (run["exit_code"] == 0 and run["finished"]) or (run["stopped"] and run["finish_steps"])
+    return 0 if report["all_survived"] and ended and not run["errors"] else 1
 
 
 def add_chaos_parser(roles, name: str):
@@ -183,8 +183,10 @@ def add_chaos_parser(roles, name: str):
         "1 Mbit/s or partition the server. After each fault check that every item "
         "checkpointed before it is back unchanged, none twice, the table's counters add up, "
         "every episode's chunks follow each other, the learner did not go back past its "
-        "checkpoint, and how long training took to resume. Then let the run finish its train "
-        "steps. Samples every process's memory each minute (with --faults 0: a soak). Exit 0 "
+        "checkpoint, and how long training took to resume. A fault whose process is not "
+        "running, or whose table cannot be read first, is recorded as skipped. After the last "
+        "fault the run trains on for --finish-minutes, then is stopped. Samples every "
+        "process's memory each minute (with --faults 0: a soak). Exit 0 "
         "if all held.",
     )
     add_config_arguments(chaos)
@@ -222,8 +224,10 @@ def add_chaos_parser(roles, name: str):
     chaos.add_argument(
         "--finish-minutes",
         type=float,
-        default=30.0,
-        help="after the faults, how long the run may take to finish its train steps (default 30)",
+        default=5.0,
+        help="after the last fault, how long the run trains on (it must move on) before it is "
+        "stopped, unless its budget ends it first; --minutes runs last their minutes "
+        "(default 5)",
     )
     chaos.add_argument(
         "--minutes",
