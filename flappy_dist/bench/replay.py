@@ -339,12 +339,13 @@ def reverb(setup: "Setup", python: str, log) -> dict:
     w = setup.workload
     spec = {"stack": w.stack, "fields": w.signature()}
     args = [setup.data_path, str(setup.seconds), str(BATCH), str(2 * setup.items + 100_000)]
-    run = children.start_program(
-        [python, str(PEER), *args, setup.sampler, str(UPDATE_KEYS), json.dumps(spec)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    return run_peer([python, str(PEER), *args, setup.sampler, str(UPDATE_KEYS), json.dumps(spec)])
+
+
+def run_peer(argv: list[str]) -> dict:
+    """The one JSON line the Reverb peer program ``argv`` prints last; BenchError if it fails
+    or runs over an hour."""
+    run = children.start_program(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         out, err = run.communicate(timeout=3600)
     except subprocess.TimeoutExpired:

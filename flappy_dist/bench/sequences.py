@@ -165,29 +165,15 @@ def figures(filled: dict, sampled: dict, rss_growth: int) -> dict:
 
 def run(seconds: float, count: int, peer: str | None, peer_python: str, log) -> dict:
     """Ours, then (``peer`` "reverb") Reverb's on the same episodes, and the ratios."""
-    from flappy_dist.bench.replay import BenchError
+    from flappy_dist.bench.replay import BenchError, run_peer
 
+    if peer is not None and not pathlib.Path(peer_python).exists():
+        raise BenchError(f"no Reverb venv at {peer_python}: `make bench-peers` builds it")
     ours = measure(seconds, count, log)
     if peer is None:
         return ours
     print("sequences: the same on Reverb 0.14.0 ...", file=log, flush=True)
-    if not pathlib.Path(peer_python).exists():
-        raise BenchError(f"no Reverb venv at {peer_python}: `make bench-peers` builds it")
-    peer_run = children.start_program(
-        [peer_python, __file__, "reverb", str(seconds), str(count)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        out, err = peer_run.communicate(timeout=3600)
-    except subprocess.TimeoutExpired:
-        peer_run.kill()
-        peer_run.communicate()
-        raise BenchError("the Reverb peer ran over an hour: killed") from None
-    if peer_run.returncode != 0:
-        raise BenchError(f"the Reverb peer failed (exit {peer_run.returncode}):\n{err[-3000:]}")
-    theirs = json.loads(out.strip().splitlines()[-1])
+    theirs = run_peer([peer_python, __file__, "reverb", str(seconds), str(count)])
     ratios = ("inserts_per_s", "samples_per_s", "rss_bytes_per_step")
     return {
         "flappy_dist": ours,
