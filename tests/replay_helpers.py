@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 from flappy_dist.children import free_port
+from flappy_dist.lab import LabError, SmallDisk
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.chunk_codec import Field, encode_column
 from flappy_dist.replay.sampler import Sampler
+from flappy_dist.replay.writer import Writer
 
 SMALL_CONFIG = """
 replay:
@@ -198,3 +200,22 @@ def hold(loop, seconds: float) -> None:
 
     loop.call_soon_threadsafe(busy)
     assert holding.wait(5)
+
+
+def small_disk(folder, megabytes: int) -> SmallDisk:
+    """A tmpfs of ``megabytes`` MB mounted on ``folder``: a disk that fills (needs root)."""
+    try:
+        return SmallDisk(folder, megabytes)
+    except LabError as error:
+        require(False, str(error))
+
+
+def random_steps(client, steps: int, seed: int) -> None:
+    """``steps`` steps of random observations into SMALL_CONFIG's table, one episode cut
+    short: 720 bytes each in a checkpoint, whatever the form."""
+    rng = np.random.default_rng(seed)
+    writer = Writer(client, "experience")
+    writer.begin_episode(rng.standard_normal(180).astype(np.float32))
+    for k in range(steps):
+        writer.step(k % 2, 0.0, False, rng.standard_normal(180).astype(np.float32))
+    writer.close()

@@ -14,7 +14,16 @@ import time
 import grpc
 import numpy as np
 import pytest
-from replay_helpers import ServerProcess, free_port, require, running, step_obs, wait_until
+from replay_helpers import (
+    ServerProcess,
+    free_port,
+    random_steps,
+    require,
+    running,
+    small_disk,
+    step_obs,
+    wait_until,
+)
 
 from flappy_dist import lab
 from flappy_dist.config import replay_config
@@ -455,20 +464,12 @@ def test_the_chaos_harness_reports_a_failed_read_as_such_and_not_as_a_dead_proce
     from flappy_dist import chaos
     from flappy_dist.config import load
 
-    try:
-        disk = lab.SmallDisk(tmp_path / "ckpt", megabytes=1)
-    except lab.LabError as error:
-        require(False, str(error))
+    disk = small_disk(tmp_path / "ckpt", megabytes=1)
     server = ServerProcess(tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir",
                            str(disk.folder))  # fmt: skip
     try:
         with ReplayClient(server.address) as client:
-            rng = np.random.default_rng(0)
-            writer = Writer(client, "experience")
-            writer.begin_episode(rng.standard_normal(180).astype(np.float32))
-            for k in range(2000):  # ~1.5 MB in a checkpoint: more than the folder holds
-                writer.step(k % 2, 0.0, False, rng.standard_normal(180).astype(np.float32))
-            writer.close()
+            random_steps(client, 2000, seed=0)  # ~1.5 MB in a checkpoint: more than it holds
             harness = object.__new__(chaos.Chaos)  # the harness's own state, on this server
             harness.client, harness.config = client, load("tests/tiny.yaml")
             # the run whose children the harness looks at: this test's (the server)

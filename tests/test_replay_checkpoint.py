@@ -12,12 +12,12 @@ from replay_helpers import (
     ServerProcess,
     all_items,
     flappy_dist,
-    require,
+    random_steps,
+    small_disk,
     wait_until,
     write_episode,
 )
 
-from flappy_dist.lab import LabError, SmallDisk
 from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 from flappy_dist.replay.server import checkpoint
@@ -166,10 +166,7 @@ def test_a_server_killed_while_it_writes_a_checkpoint_restarts_from_the_one_befo
 
 
 def test_a_full_checkpoint_disk_never_stops_the_server_nor_leaves_a_partial_file(tmp_path):
-    try:
-        disk = SmallDisk(tmp_path / "ckpt", megabytes=4)
-    except LabError as error:
-        require(False, str(error))
+    disk = small_disk(tmp_path / "ckpt", megabytes=4)
     args = (tmp_path, 1000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
     server = ServerProcess(*args)
     try:
@@ -213,23 +210,10 @@ def test_a_full_checkpoint_disk_never_stops_the_server_nor_leaves_a_partial_file
         disk.close()
 
 
-def random_steps(client, steps: int, seed: int) -> None:
-    """``steps`` steps of random observations: 720 bytes each in a checkpoint, whatever the form."""
-    rng = np.random.default_rng(seed)
-    writer = Writer(client, "experience")
-    writer.begin_episode(rng.standard_normal(180).astype(np.float32))
-    for k in range(steps):
-        writer.step(k % 2, 0.0, False, rng.standard_normal(180).astype(np.float32))
-    writer.close()
-
-
 def test_a_checkpoint_folder_short_of_room_removes_the_oldest_and_keeps_writing(tmp_path):
     """A 4 MB folder holds two checkpoints of ~1.5 MB, not the three kept: each checkpoint
     removes the oldest (never the newest valid one), says so, and is written whole."""
-    try:
-        disk = SmallDisk(tmp_path / "ckpt", megabytes=4)
-    except LabError as error:
-        require(False, str(error))
+    disk = small_disk(tmp_path / "ckpt", megabytes=4)
     args = (tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
     server = ServerProcess(*args)
     try:
@@ -257,10 +241,7 @@ def test_a_checkpoint_folder_short_of_room_removes_the_oldest_and_keeps_writing(
 
 
 def test_a_checkpoint_folder_too_small_for_one_says_so_and_the_server_serves_on(tmp_path):
-    try:
-        disk = SmallDisk(tmp_path / "ckpt", megabytes=1)
-    except LabError as error:
-        require(False, str(error))
+    disk = small_disk(tmp_path / "ckpt", megabytes=1)
     args = (tmp_path, 10_000, "{min_size_to_sample: 1}", "--checkpoint-dir", str(disk.folder))
     server = ServerProcess(*args)
     try:

@@ -172,16 +172,22 @@ def _sample_for(address: str, seconds: float, batch_size: int, results, security
     from flappy_dist.replay.sampler import Sampler
 
     with ReplayClient(address, 30, security) as client:
-        sampler = Sampler(client, "experience", batch_size)
-        sampler.next()  # the stream is open and the table has items
-        start, batches = time.perf_counter(), 0
-        while time.perf_counter() - start < seconds:
-            batch = sampler.next()
-            batches += 1
-        elapsed = time.perf_counter() - start
-        sampler.close()
+        batches, elapsed, batch = timed_batches(Sampler(client, "experience", batch_size), seconds)
     shape = list(batch["obs"].shape)
     results.put({"items": batches * batch_size, "seconds": elapsed, "obs_shape": shape})
+
+
+def timed_batches(sampler, seconds: float) -> tuple[int, float, dict]:
+    """Batches ``sampler`` gives for ``seconds`` once its first came (the stream open, the
+    table filled), and the last one; closes it."""
+    sampler.next()
+    start, batches = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        batch = sampler.next()
+        batches += 1
+    elapsed = time.perf_counter() - start
+    sampler.close()
+    return batches, elapsed, batch
 
 
 def update_for(address: str, seconds: float, keys_per_call: int, results, security=None):

@@ -89,20 +89,13 @@ def _write(address: str, count: int, results) -> None:
 
 
 def _sample(address: str, seconds: float, results) -> None:
-    from flappy_dist.bench.replay import reporting
+    from flappy_dist.bench.replay import reporting, timed_batches
     from flappy_dist.replay.client import ReplayClient
     from flappy_dist.replay.sampler import Sampler
 
     with reporting(results):
         with ReplayClient(address, 30) as client:
-            sampler = Sampler(client, "sequences", BATCH)
-            sampler.next()
-            start, batches = time.perf_counter(), 0
-            while time.perf_counter() - start < seconds:
-                batch = sampler.next()
-                batches += 1
-            elapsed = time.perf_counter() - start
-            sampler.close()
+            batches, elapsed, batch = timed_batches(Sampler(client, "sequences", BATCH), seconds)
         shape = [list(batch["obs"].shape), list(batch["mask"].shape)]
         results.put({"items": batches * BATCH, "seconds": elapsed, "shapes": shape})
 
