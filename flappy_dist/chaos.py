@@ -63,6 +63,9 @@ ITEM_OVERHEAD = 64  # bytes a checkpoint holds per item beyond its step's fields
 # under a loaded machine's tests), a server that blocks on the full disk never does.
 DISK_FULL_PROGRESS_S = 20.0
 RECOVER_TIMEOUT_S = 180.0
+# A checkpoint being written (a 200,000-item table's ~75 MB: about a second) is not one left
+# behind: a partial file counts as left only if it is still there after this.
+PARTIAL_GRACE_S = 30.0
 START_TIMEOUT_S = 300.0
 POLL_S = 0.2
 MEMORY_EVERY_S = 60.0
@@ -102,6 +105,28 @@ class FaultResult:
             or self.learner_went_back
             or self.broken_rule
         )
+
+
+def stall(pid: int, seconds: float) -> None:
+    """Stop process ``pid`` (SIGSTOP) for ``seconds``; it goes on (SIGCONT) whatever ends the
+    wait, Ctrl-C included: an interrupted harness leaves no process stopped."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def left_behind(folder: pathlib.Path, grace_s: float = PARTIAL_GRACE_S) -> list[str]:
+    """The partial checkpoints (``.NAME.tmp``) in ``folder`` still there after ``grace_s``:
+    one the server is writing now (its timer's, or one making room) is renamed or removed
+    within it; one left behind stays until the server starts again."""
+    deadline = time.monotonic() + grace_s
+    partial = sorted(p.name for p in folder.glob(".*.tmp"))
+    while partial and time.monotonic() < deadline:
+        time.sleep(POLL_S)
+        partial = [n for n in partial if (folder / n).exists()]
+    return partial
 
 
 def run_processes(pid: int) -> dict[str, int]:
@@ -352,9 +377,7 @@ class Chaos:
     def _inject(self, kind, target, pid, stall_s, step_before, result) -> None:
         """The fault itself; what its own rule finds wrong goes in ``result.broken_rule``."""
         if kind == "stall":
-            os.kill(pid, signal.SIGSTOP)
-            time.sleep(stall_s)
-            os.kill(pid, signal.SIGCONT)
+            stall(pid, stall_s)
         elif kind in ("link", "partition"):
             self.hosts.link(target, "down")
             try:
@@ -416,7 +439,7 @@ class Chaos:
             if went_on is None:
                 wrong.append(f"training stood still for the {window:g} s the disk was full")
             time.sleep(max(0.0, full_s - (went_on or full_s)))
-            partial = [p.name for p in self.disk.folder.glob(".*.tmp")]
+            partial = left_behind(self.disk.folder)
             if partial:
                 wrong.append(f"partial checkpoints left behind: {partial}")
         finally:

@@ -485,3 +485,53 @@ def test_the_chaos_harness_reports_a_failed_read_as_such_and_not_as_a_dead_proce
     finally:
         server.stop()
         disk.close()
+
+
+def test_a_stall_cut_short_by_ctrl_c_leaves_the_process_running():
+    """The harness stopped (Ctrl-C) during a stall fault: the stalled process goes on, not
+    left stopped (a stopped server held the run's stop for as long as one waited)."""
+    from flappy_dist import chaos
+
+    sleeper = subprocess.Popen(["sleep", "60"])
+
+    def state() -> str:
+        return pathlib.Path(f"/proc/{sleeper.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGALRM, interrupt)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.5)
+        with pytest.raises(KeyboardInterrupt):
+            chaos.stall(sleeper.pid, 30.0)
+        deadline = time.monotonic() + 5
+        while state() == "T" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert state() != "T"
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, before)
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_a_checkpoint_being_written_is_not_a_partial_one_left_behind(tmp_path):
+    """The disk-full rule's check: a .tmp the server renames within the grace (its timer's
+    checkpoint, written while the harness looked) is not reported; one that stays is."""
+    from flappy_dist import chaos
+
+    (tmp_path / ".left.fdckpt.tmp").write_bytes(b"cut short")
+    (tmp_path / ".writing.fdckpt.tmp").write_bytes(b"half")
+    done = threading.Timer(
+        0.5, os.replace, (tmp_path / ".writing.fdckpt.tmp", tmp_path / "writing.fdckpt")
+    )
+    done.start()
+    try:
+        assert chaos.left_behind(tmp_path, grace_s=3.0) == [".left.fdckpt.tmp"]
+    finally:
+        done.join()
+    os.unlink(tmp_path / ".left.fdckpt.tmp")
+    started = time.monotonic()
+    assert chaos.left_behind(tmp_path, grace_s=30.0) == []
+    assert time.monotonic() - started < 1.0  # nothing partial: no wait
