@@ -388,6 +388,10 @@ class LearnerConfig:
     # PrioritizedConfig); null: uniform
     prioritized: PrioritizedConfig | None = None
     tau: float = 0.005  # EMA (target network) step after every update
+    # From this share of the budget on (0 to 1), a uniform average of the EMA network's weights
+    # after every update (stochastic weight averaging of the policy): checkpoints hold it, and
+    # the final selection plays it as one more candidate for best.pt. null: none.
+    average_from: float | None = None
     publish_every_updates: int = 100  # updates between publications of the EMA weights
     checkpoint_every_updates: int = 5000  # updates between checkpoints (and one at the end)
     # and one at least this often (seconds), the first 10 s after the first batch, so that a
@@ -422,6 +426,11 @@ class LearnerConfig:
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)
+        if self.average_from is not None and not 0.0 <= self.average_from < 1.0:
+            raise ValueError(
+                f"average_from must be a share of the budget, >= 0 and < 1 (or null), got "
+                f"{self.average_from}"
+            )
         if self.train_steps is not None and self.warmup_steps >= self.train_steps:
             raise ValueError(
                 f"warmup_steps ({self.warmup_steps}) must be < train_steps ({self.train_steps})"

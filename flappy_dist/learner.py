@@ -137,6 +137,9 @@ class Learner:
         self.trained_s = 0.0  # time spent training (the clock of a train_minutes budget)
         self.version = 0  # of the last weights published
         self.new_priorities: torch.Tensor | None = None  # |TD error| + epsilon of the last batch
+        # learner.average_from: the mean of the EMA network's weights after each update since
+        self.average: MotionTransformer | None = None
+        self.averaged = 0  # updates in it
 
     def progress(self, warmup: int = 0) -> float:
         return progress(self.config.learner, self.step, self.trained_s, warmup)
@@ -172,15 +175,28 @@ class Learner:
                     next_q = next_values.amax(dim=1)
         target = n_step_target(reward, terminal, next_q, cfg.gamma)
         errors = target - q
-        metrics = {}
+        # items whose n steps end in a crash: how often the learner sees one, and its values
+        crashing = (terminal.amax(dim=1) if terminal.dim() > 1 else terminal) > 0
+        metrics = {
+            "target_mean": target.mean().item(),
+            "td_error": errors.detach().abs().mean().item(),
+            "crash_share": crashing.float().mean().item(),
+        }
+        if crashing.any():
+            metrics["q_before_crash"] = q.detach()[crashing].mean().item()
         if cfg.prioritized is None:
             loss = log_cosh(errors).mean()
+            metrics["table_crash_share"] = metrics["crash_share"]
         else:  # importance weights undo the prioritized draw's bias
             exponent = self.importance_exponent()
             weights = importance_weights(batch["probability"], batch["table_size"], exponent)
             loss = (weights.to(to) * log_cosh(errors)).mean()
             self.new_priorities = errors.detach().abs().cpu() + cfg.prioritized.epsilon
             metrics["importance_exponent"] = exponent
+            # the table's share, each drawn item weighted by 1 / its probability
+            inverse = 1.0 / torch.as_tensor(batch["probability"], dtype=torch.float64)
+            share = (inverse * crashing.cpu()).sum() / inverse.sum()
+            metrics["table_crash_share"] = share.item()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(
@@ -193,6 +209,8 @@ class Learner:
         with torch.no_grad():
             torch._foreach_lerp_(self._ema_parameters, self._online_parameters, cfg.tau)
         self.step += 1
+        if cfg.average_from is not None and self.progress() >= cfg.average_from:
+            self._add_to_average()
         return {
             "loss": loss.item(),
             "q_mean": q.mean().item(),
@@ -200,6 +218,16 @@ class Learner:
             "learning_rate": rate,
             **metrics,
         }
+
+    def _add_to_average(self) -> None:
+        if self.average is None:
+            self.average = copy.deepcopy(self.ema)
+        else:
+            with torch.no_grad():
+                torch._foreach_lerp_(
+                    list(self.average.parameters()), self._ema_parameters, 1.0 / (self.averaged + 1)
+                )
+        self.averaged += 1
 
     def importance_exponent(self) -> float:
         """b of the importance weights now: from start to end over the budget."""
@@ -221,6 +249,11 @@ class Learner:
             "version": self.version,
             "torch_rng": torch.get_rng_state(),
             "config": dataclasses.asdict(self.config.learner),
+            **(
+                {}
+                if self.average is None
+                else {"average": self.average.state_dict(), "averaged": self.averaged}
+            ),
         }
 
     def load_state(self, state: dict) -> None:
@@ -230,6 +263,10 @@ class Learner:
         self.step, self.version = state["step"], state["version"]
         self.trained_s = state.get("trained_s", 0.0)  # checkpoints before time budgets: none
         torch.set_rng_state(state["torch_rng"])
+        if "average" in state:
+            self.average = copy.deepcopy(self.ema)
+            self.average.load_state_dict(state["average"])
+            self.averaged = state["averaged"]
 
     def save(self, folder: pathlib.Path) -> pathlib.Path:
         """Write ``learner-STEP.pt`` atomically; keep the newest KEEP_CHECKPOINTS."""
@@ -284,8 +321,28 @@ def budget_text(config) -> str:
     return " or ".join(parts)
 
 
+class Means:
+    """Each train-step metric's mean over the updates since the last ``take`` (a metric
+    that some updates lack, such as ``q_before_crash``, over those that have it)."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, metrics: dict[str, float]) -> None:
+        for name, value in metrics.items():
+            self.sums[name] = self.sums.get(name, 0.0) + value
+            self.counts[name] = self.counts.get(name, 0) + 1
+
+    def take(self) -> dict[str, float]:
+        means = {name: total / self.counts[name] for name, total in self.sums.items()}
+        self.sums, self.counts = {}, {}
+        return means
+
+
 class Progress:
-    """Console line and TensorBoard scalars every ``log_every_updates``."""
+    """Console line and TensorBoard scalars every ``log_every_updates``: the train step's
+    metrics as means over the updates since the last line."""
 
     def __init__(self, run_dir: pathlib.Path, budget: str, table: str, log):
         from torch.utils.tensorboard import SummaryWriter
@@ -338,7 +395,10 @@ class Progress:
         self.log(
             f"learner: step {step:,} ({100 * progress:.1f}% of {self.budget}), "
             f"{rate:,.1f} updates/s, loss {metrics['loss']:.4f}, mean Q {metrics['q_mean']:.3f}, "
-            f"lr {metrics['learning_rate']:.2e}, table {table.size:,} items, "
+            f"lr {metrics['learning_rate']:.2e}, items before a crash "
+            f"{100 * metrics['crash_share']:.2f}% of sampled "
+            f"(~{100 * metrics['table_crash_share']:.2f}% of the table), "
+            f"table {table.size:,} items, "
             f"env steps {table.inserts:,}, actors' mean score {score}, ETA {_duration(eta)}"
             + (f", {retries} calls retried while the server was away" if retries else "")
         )
@@ -532,6 +592,7 @@ def train(
         publish()
         progress = Progress(run_dir, budget_text(cfg), cfg.table, log)
         batches, clock = Batches(client, cfg, learner.device, retry), TrainingClock(learner)
+        means = Means()
         try:
             while not learner.done() and not stop.is_set():
                 clock.tick()
@@ -539,7 +600,8 @@ def train(
                 if batch is None:
                     continue
                 clock.batch_came()
-                metrics, step = learner.train_step(batch), learner.step
+                means.add(learner.train_step(batch))
+                step = learner.step
                 if cfg.prioritized is not None:
                     batches.prioritize(batch, learner.new_priorities)
                 if step % cfg.publish_every_updates == 0:
@@ -549,8 +611,8 @@ def train(
                     clock.saved()
                 if step % cfg.log_every_updates == 0 or step == 1:
                     info = retry.call(client.server_info, what="ServerInfo")
-                    shown = (learner.progress(), metrics, info, cfg.batch_size, learner.version)
-                    progress.update(step, *shown, retry.retries)
+                    shown = (learner.progress(), means.take(), info, cfg.batch_size)
+                    progress.update(step, *shown, learner.version, retry.retries)
         except ReplayError:  # the server stayed away: keep what was learnt
             log(f"learner: checkpoint {learner.save(folder)} before giving up")
             raise

@@ -4,7 +4,8 @@ budget that can rank strong birds.
 An in-run evaluation (curve.py) plays a fixed, small budget so that it never eats the run: a
 strong bird crashes 0-2 times in it, too few to rank the later checkpoints. So when a run ends,
 the K best checkpoints of its in-run evaluations (the last checkpoint always one of them: the
-K - 1 best others and the last) play ``steps`` greedy env steps each (fewer for one that crashes
+K - 1 best others and the last; and the last's weight average, learner.average_from) play
+``steps`` greedy env steps each (fewer for one that crashes
 FINAL_CRASHES times first), on the same games (seeds from FINAL_SEED, apart from the in-run
 evaluations' and from ablate's), spread over the cores, with no score limit; the one with
 the most pipes per crash becomes ``RUN_DIR/best.pt``. The table (checkpoint, update, in-run
@@ -130,6 +131,24 @@ def candidates(rows: list[dict], last: str, k: int) -> list[str]:
     return [r["checkpoint"] for r in others[: max(k - 1, 0)]] + [last]
 
 
+def average_candidate(last: pathlib.Path, folder: pathlib.Path) -> pathlib.Path | None:
+    """The weight average that learner checkpoint ``last`` holds (learner.average_from), as a
+    model file ``average-STEP.pt`` in ``folder``; None if it holds none."""
+    import torch
+
+    from flappy_dist.learner import load_checkpoint
+
+    state = load_checkpoint(last)
+    if "average" not in state:
+        return None
+    folder.mkdir(exist_ok=True)
+    path = folder / f"average-{state['step']:09d}.pt"
+    record = {"model_config": state["model_config"], "policy": state["average"]}
+    torch.save(record | {"averaged": state["averaged"]}, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+    return path
+
+
 def choose(
     run_dir: pathlib.Path,
     last: pathlib.Path,
@@ -138,7 +157,8 @@ def choose(
     log,
     stop: threading.Event | None = None,
 ) -> list[dict] | None:
-    """Play the candidates again and make the winner best.pt; the rows of final.csv (in
+    """Play the candidates again (and the weight average of ``last``, if it holds one) and
+    make the winner best.pt; the rows of final.csv (in
     candidate order), or None when there is nothing to choose (fewer than two candidates) or
     ``stop`` cut it short (best.pt then stays the in-run evaluations' best)."""
     with open(run_dir / "curve.csv", newline="") as f:
@@ -147,6 +167,10 @@ def choose(
     files = {n: run_dir / CANDIDATES_DIR / n for n in names[:-1]}
     files[last.name] = last
     names = [n for n in names if files[n].is_file()]
+    average = average_candidate(last, run_dir / CANDIDATES_DIR)
+    if average is not None:
+        names.append(average.name)
+        files[average.name] = average
     if len(names) < 2:
         return None
     processes = max(1, min(os.cpu_count() or 1, MAX_PROCESSES))

@@ -197,6 +197,39 @@ def test_a_prioritized_step_weighs_rows_by_importance_and_gives_new_priorities()
     assert uniform.train_step(batch)["loss"] == pytest.approx(unweighed, rel=1e-5)
 
 
+def test_the_step_reports_how_often_it_sees_an_item_before_a_crash():
+    """crash_share: the batch's share of items whose n steps reach a terminal one;
+    table_crash_share: the table's share estimated from the draw (each item weighted by
+    1 / its probability, so items drawn often by priority do not inflate it); q_before_crash:
+    the mean Q of those items (absent from a batch without one)."""
+    settings = "{priority_exponent: 0.6, importance_exponent: [0.5, 1.0], epsilon: 0.01}"
+    config = load("tests/tiny.yaml", ["learner.n_step=3", f"learner.prioritized={settings}"])
+    learner = Learner(config, torch.device("cpu"))
+    b, t = 8, config.model.frames
+    terminal = np.zeros((b, 3), dtype=bool)
+    terminal[0, 2] = terminal[1, 0] = True  # items 0 and 1 reach a crash, in step 3 and 1
+    rng = np.random.default_rng(2)
+    batch = {
+        "obs": rng.random((b, t, 180), dtype=np.float32),
+        "next_obs": rng.random((b, t, 180), dtype=np.float32),
+        "action": np.zeros((b, 3), dtype=np.int64),
+        "reward": np.full((b, 3), 0.1, dtype=np.float32),
+        "terminal": terminal,
+        # the two crash items drawn 4x as likely as the rest, as a prioritized draw would
+        "probability": np.array([4, 4, 1, 1, 1, 1, 1, 1]) / 1000.0,
+        "table_size": np.full(b, 1000, np.int64),
+    }
+    with torch.no_grad():
+        q = learner.model(torch.as_tensor(batch["obs"]))[:, 0]
+    metrics = learner.train_step(batch)
+    assert metrics["crash_share"] == pytest.approx(2 / 8)
+    # weights 1/4, 1/4 and six 1: (0.5) / (6.5)
+    assert metrics["table_crash_share"] == pytest.approx(0.5 / 6.5)
+    assert metrics["q_before_crash"] == pytest.approx(q[:2].mean().item(), rel=1e-5)
+    batch["terminal"] = np.zeros((b, 3), dtype=bool)
+    assert "q_before_crash" not in learner.train_step(batch)
+
+
 def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):
     config = load("tests/tiny.yaml", ["model.dropout=0.1"])  # dropout: the RNG state matters
     data = list(batches(config, 30))
@@ -222,6 +255,35 @@ def test_a_resumed_learner_continues_as_if_never_stopped(tmp_path):
         for name, value in getattr(straight, net).state_dict().items():
             assert torch.equal(ours[name], value), f"{net}.{name}"
     assert resumed.learning_rate() == straight.learning_rate()
+
+
+def test_the_weight_average_is_the_ema_network_after_each_update_from_its_share_on(tmp_path):
+    """learner.average_from 0.5 of 30 updates: the mean of the EMA weights after updates 15 to
+    30 (16 of them), in the checkpoint, and a resumed learner goes on averaging from it."""
+    config = load("tests/tiny.yaml", ["learner.train_steps=30", "learner.average_from=0.5"])
+    data = list(batches(config, 30))
+    learner = Learner(config, torch.device("cpu"))
+    after = []
+    for batch in data:
+        learner.train_step(batch)
+        after.append({k: v.clone() for k, v in learner.ema.state_dict().items()})
+        if learner.step == 20:
+            path = learner.save(tmp_path)
+            assert learner.averaged == 6 and load_checkpoint(path)["averaged"] == 6
+    assert learner.averaged == 16
+    for name, value in learner.average.state_dict().items():
+        expected = torch.stack([a[name] for a in after[14:]]).mean(dim=0)
+        torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-6)
+    resumed = Learner(config, torch.device("cpu"))
+    resumed.load_state(load_checkpoint(path))
+    for batch in data[20:]:
+        resumed.train_step(batch)
+    assert resumed.averaged == 16
+    for name, value in learner.average.state_dict().items():
+        torch.testing.assert_close(resumed.average.state_dict()[name], value)
+    none = Learner(load("tests/tiny.yaml", ["learner.train_steps=30"]), torch.device("cpu"))
+    none.train_step(data[0])
+    assert none.average is None and "average" not in none.state()
 
 
 def test_only_the_newest_three_checkpoints_are_kept(tmp_path):

@@ -124,3 +124,26 @@ def test_nothing_to_choose_from_one_candidate(tmp_path):
     write_curve(tmp_path, [curve_row(last.name, 300, 10.0)])
     assert selection.choose(tmp_path, last, 3, 1000, print) is None
     assert not (tmp_path / "best.pt").exists() and not (tmp_path / selection.TABLE).exists()
+
+
+def test_the_weight_average_the_last_checkpoint_holds_is_a_candidate(tmp_path):
+    """learner.average_from: the last checkpoint's weight average is played as one more
+    candidate, and chosen when it flies better (here the shipped model's weights as the
+    average of an untrained learner, whose own policy crashes at once)."""
+    from flappy_dist.agent.weights import model_from_record
+
+    learner = Learner(load("configs/cpu.yaml"), torch.device("cpu"))
+    shipped = torch.load(SHIPPED, weights_only=True)
+    learner.average = model_from_record(shipped, SHIPPED)
+    learner.averaged = 7
+    learner.step = 300
+    last = learner.save(tmp_path / "checkpoints")
+    write_curve(tmp_path, [curve_row(last.name, 300, 10.0)])
+    rows = selection.choose(tmp_path, last, 3, 8_000, print)
+    assert [r["checkpoint"] for r in rows] == [last.name, "average-000000300.pt"]
+    assert [r["chosen"] for r in rows] == [0, 1]
+    assert rows[1]["in_run_pipes_per_crash"] == "" and rows[1]["train_step"] == 300
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["averaged"] == 7
+    for name, value in model_from_record(best, "best.pt").state_dict().items():
+        assert torch.equal(value, shipped["policy"][name])
