@@ -4,7 +4,8 @@ another on this machine, then each run's best.pt (the final selection's winner, 
 evaluated on the same fixed step budget.
 
 Every run lands in OUT/<variant>-s<seed>/ (a whole run directory: curve.csv, logs, ...). The
-result, printed as a table and written to OUT/ablation.json, has per run: pipes per crash and
+result, printed as a table and written to OUT/ablation.json, has per variant its pipes per
+crash over the seeds (median, worst, best: ``variants``) and per run: pipes per crash and
 its 95 % interval, the mean and median of the episodes that ended, updates/s and env steps/s
 over the run, the minutes to the first pipe (the first in-run evaluation whose greedy bird
 passed one), and the final selection's table (``final``: each candidate's update, in-run and
@@ -19,6 +20,7 @@ import dataclasses
 import json
 import math
 import pathlib
+import statistics
 import subprocess
 import time
 
@@ -189,13 +191,40 @@ def ablate(
     return rows
 
 
+def distributions(rows: list[dict]) -> dict[str, dict]:
+    """Per variant, its runs' pipes per crash as a distribution over seeds: ``seeds`` (the runs
+    that gave a figure), ``failed``, ``median``, ``worst``, ``best`` (None: no run gave one; a
+    run whose bird never crashed counts as above any that did, and shows as inf)."""
+    found = {}
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        runs = [r for r in rows if r["variant"] == name]
+        values = sorted(
+            math.inf if r["pipes_per_crash"] is None else r["pipes_per_crash"]
+            for r in runs
+            if "error" not in r
+        )
+        found[name] = {
+            "seeds": len(values),
+            "failed": len(runs) - len(values),
+            "median": statistics.median(values) if values else None,
+            "worst": values[0] if values else None,
+            "best": values[-1] if values else None,
+        }
+    return found
+
+
 def write(out: pathlib.Path, config: str, budget: Budget, eval_steps: int, rows) -> None:
+    spread = {
+        name: {k: "no crash" if v == math.inf else v for k, v in figures.items()}
+        for name, figures in distributions(rows).items()
+    }
     result = {
         "config": config,
         "minutes": budget.minutes,
         "train_steps": budget.train_steps,
         "eval": {"steps": eval_steps, "envs": EVAL_ENVS, "seed": EVAL_SEED, "limit": SCORE_LIMIT},
         "runs": rows,
+        "variants": spread,  # pipes per crash over the seeds (distributions)
     }
     (out / "ablation.json").write_text(json.dumps(result, indent=1) + "\n")
 
@@ -241,6 +270,25 @@ def table(rows: list[dict]) -> str:
             f"| {_number(r['env_steps_per_s'], ',.0f')} "
             f"| {_number(r['minutes_to_first_pipe'], '.0f')} | {r['best_step']:,} "
             f"| {_number(r['last_pipes_per_crash'], ',.1f')} |"
+        )
+    return "\n".join(lines)
+
+
+def distribution_table(rows: list[dict]) -> str:
+    """Each variant's pipes per crash over its seeds, as a Markdown table."""
+
+    def figure(value) -> str:
+        return "no crash" if value == math.inf else _number(value, ",.1f")
+
+    lines = [
+        "| variant | seeds | median pipes per crash | worst | best |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, d in distributions(rows).items():
+        failed = f" ({d['failed']} failed)" if d["failed"] else ""
+        lines.append(
+            f"| {name} | {d['seeds']}{failed} | {figure(d['median'])} | {figure(d['worst'])} "
+            f"| {figure(d['best'])} |"
         )
     return "\n".join(lines)
 

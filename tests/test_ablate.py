@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from flappy_dist.ablate import read_variants
+from flappy_dist.ablate import distribution_table, distributions, read_variants
 
 
 @pytest.mark.slow
@@ -45,6 +45,8 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
     assert result["train_steps"] == 60 and result["minutes"] is None
     assert "| three-step | 3 |" in done.stdout and "| 60 in " in done.stdout
     assert (out / "ablation.png").is_file()
+    assert result["variants"]["three-step"]["seeds"] == 1
+    assert "| median pipes per crash |" in done.stdout and "| base | 1 |" in done.stdout
     again = subprocess.run(
         [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
         + ["--variant", "base", "--seeds", "3", "--out", str(out)],
@@ -70,3 +72,21 @@ def test_a_variants_file_is_checked_with_a_message(tmp_path):
     )
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert "n_step must be >= 1" in refused.stderr
+
+
+def test_each_variant_is_summed_up_as_a_distribution_over_its_seeds():
+    """Median, worst and best of pipes per crash over a variant's seeds; a bird that never
+    crashed ranks above every one that did; a failed run is counted apart, not as a zero."""
+    runs = [(3, 400.0), (0, 1300.0), (1, 280.0), (2, None), (4, 900.0)]
+    rows = [{"variant": "recipe", "seed": s, "pipes_per_crash": v} for s, v in runs]
+    rows.append({"variant": "lever", "seed": 0, "pipes_per_crash": 50.0})
+    rows.append({"variant": "lever", "seed": 1, "pipes_per_crash": 70.0})
+    rows.append({"variant": "lever", "seed": 2, "error": "the run exited 1"})
+    found = distributions(rows)
+    assert found["recipe"] == {
+        "seeds": 5, "failed": 0, "median": 900.0, "worst": 280.0, "best": float("inf")
+    }  # fmt: skip
+    assert found["lever"] == {"seeds": 2, "failed": 1, "median": 60.0, "worst": 50.0, "best": 70.0}
+    text = distribution_table(rows)
+    assert "| recipe | 5 | 900.0 | 280.0 | no crash |" in text
+    assert "| lever | 2 (1 failed) | 60.0 | 50.0 | 70.0 |" in text

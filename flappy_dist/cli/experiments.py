@@ -63,6 +63,7 @@ def run_ablate(args) -> int:
         log=lambda line: print(line, flush=True),
     )
     print(ablate.table(rows))
+    print(ablate.distribution_table(rows))
     try:
         print(f"wrote {out / 'ablation.json'} and {ablate.plot(out, rows)}")
     except RuntimeError as error:  # no matplotlib: the table and the JSON are there
