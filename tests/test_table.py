@@ -282,6 +282,24 @@ def test_items_sampled_max_times_sampled_times_are_deleted():
         readback.sample(table, 1, timeout=0.05)
 
 
+def test_a_fifo_batch_larger_than_the_samples_its_items_have_left_waits_for_more():
+    """fifo with max_times_sampled 2 draws one item at a time, each deleted when spent: 3
+    items allow 6 samples; a batch of 7 waits (it used to spin on an empty ring for ever,
+    holding the server's event loop), one of 6 takes each item twice, oldest first."""
+    config = TableConfig(
+        "experience", 100, RateLimiterConfig.min_size(1), SIGNATURE, sampler="fifo",
+        max_times_sampled=2,
+    )  # fmt: skip
+    table = Table(config, seed=0)
+    insert_episode(table, 1, 3, chunk=4)
+    with pytest.raises(DeadlineExceeded):
+        readback.sample(table, 7, timeout=0.2)
+    assert table.stats()["samples"] == 0
+    batch = readback.sample(table, 6, timeout=1)
+    assert batch["action"].tolist() == [0, 0, 1, 1, 2, 2]
+    assert table.stats()["size"] == 0
+
+
 def test_fifo_and_max_times_sampled_together_keep_max_size_live_items():
     table = make_table(max_size=6, max_times_sampled=3, seed=1)
     rng = np.random.default_rng(0)

@@ -407,7 +407,8 @@ class Table:
         """Draw ``batch_size`` items by the table's sampler if the rate limiter admits them now
         (None if not), for ``assemble``; never waits. A batch draws with replacement, and items
         spent (max_times_sampled) go after it; a deterministic sampler (fifo, lifo, a heap)
-        with max_times_sampled draws one item at a time, so that a spent one goes at once."""
+        with max_times_sampled draws one item at a time, so that a spent one goes at once, and
+        only a batch that the items' samples left can fill (None until then)."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         with self._cond:
@@ -416,12 +417,21 @@ class Table:
             kind = self.config.sampler
             draws, deleted = [], 0
             one_by_one = kind in DETERMINISTIC and self.config.max_times_sampled
+            if one_by_one and self._samples_left(batch_size) < batch_size:
+                return None  # the batch would spend every item first: wait for more
             for _ in range(batch_size if one_by_one else 1):
                 positions, probabilities = self._select(kind, 1 if one_by_one else batch_size)
                 draws.append(self._read_plan(positions, probabilities))
                 deleted += self._count_samples(positions)
             self.limiter.record(samples=batch_size, deletes=deleted)
             return draws[0] if len(draws) == 1 else Draw.joined(draws)
+
+    def _samples_left(self, wanted: int) -> int:
+        """The samples the items allow before max_times_sampled deletes them (or ``wanted``+)."""
+        ring = self._ring
+        if ring.size >= wanted:  # each allows one more at least
+            return ring.size
+        return int((self.config.max_times_sampled - ring.times_sampled[ring.live()]).sum())
 
     def _select(self, kind: str, count: int) -> tuple[np.ndarray, np.ndarray]:
         """(positions, probabilities) of ``count`` items picked by selector ``kind``."""
