@@ -30,6 +30,7 @@ from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.policy import boltzmann, fleet_rungs, ladder, temperature
 from flappy_dist.agent.weights import from_bytes
 from flappy_dist.config import Config
+from flappy_dist.crashes import CrashRecorder
 from flappy_dist.env import FlappyBirdVectorEnv
 from flappy_dist.replay.client import ReplayClient, Security
 from flappy_dist.replay.protocol import ReplayError
@@ -71,6 +72,7 @@ class Actor:
         self.recent_scores: list[int] = []  # of the last batch of episodes reported
         self._finished: list[dict] = []  # episodes not reported yet
         self.writer = None  # the replay writer, once open
+        self.crash_writer = None  # and the crash table's (learner.crashes)
         self._report_lock = threading.Lock()
 
     def run(self) -> None:
@@ -98,6 +100,7 @@ class Actor:
             timeout=cfg.reconnect_timeout_s,
             name=self.name,
         )
+        crashes = self._crash_recorder(client)
         env = FlappyBirdVectorEnv(n, private_zone=cfg.private_zone, score_limit=cfg.score_limit)
         obs, _ = env.reset(seed=self.seed)
         memory = FrameMemory(n, self.config.model.frames)
@@ -114,6 +117,7 @@ class Actor:
                     self._pull(client)
                     next_pull = self.env_steps + cfg.param_pull_steps
                 actions = self._act(memory, rng)
+                before = obs
                 obs, reward, terminated, truncated, infos = env.step(actions)
                 memory.push(obs)
                 memory.reset(starting, obs[starting])
@@ -121,8 +125,12 @@ class Actor:
                 for i in range(n):
                     if starting[i]:  # this step reset env i: a new episode begins
                         writer.begin_episode(obs[i], env=i)
+                        if crashes is not None:
+                            crashes.begin(i)
                         continue
                     writer.step(actions[i], reward[i], terminated[i], obs[i], env=i)
+                    if crashes is not None:
+                        crashes.step(i, before[i], actions[i], reward[i], terminated[i], obs[i])
                     lengths[i] += 1
                     if ended[i]:
                         writer.end_episode(env=i)
@@ -137,10 +145,28 @@ class Actor:
                     last_log, logged_steps = now, self.env_steps
         except WriterCancelled:
             pass  # stopped while the rate limiter held a chunk back
-        try:  # what is left of each episode, unless the limiter holds it
-            writer.close()
-        except WriterCancelled:
-            pass
+        for open_writer in (writer, self.crash_writer):
+            try:  # what is left of each episode, unless the limiter holds it
+                if open_writer is not None:
+                    open_writer.close()
+            except WriterCancelled:
+                pass
+
+    def _crash_recorder(self, client: ReplayClient) -> CrashRecorder | None:
+        """With learner.crashes: the steps before each crash, written into its table over an
+        insert stream of their own."""
+        crashes, cfg = self.config.learner.crashes, self.config.actor
+        if crashes is None:
+            return None
+        self.crash_writer = Writer(
+            client,
+            crashes.table,
+            cfg.chunk_length,
+            cancel=self.stop,
+            timeout=cfg.reconnect_timeout_s,
+            name=self.name,
+        )
+        return CrashRecorder(self.crash_writer, self.envs, crashes.steps, self.config.model.frames)
 
     def _temperatures(self):
         """Each env's temperature now (an array with a ladder, else one for all)."""

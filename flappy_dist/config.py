@@ -252,13 +252,15 @@ def _tables(data: dict, path) -> list[TableConfig]:
     if not isinstance(tables, list) or not tables:
         raise ConfigError(f"{path}: replay.tables: expected a list of tables, got {tables!r}")
     parsed = [_table(t, f"{path}: replay.tables[{i}]") for i, t in enumerate(tables)]
-    # The learner's table looks learner.n_step steps ahead (its items' horizon), whatever its
+    # The learner's tables look learner.n_step steps ahead (its items' horizon), whatever their
     # signature says (a config with no learner section, a server's, may set the horizon).
     learner = data.get("learner") if isinstance(data.get("learner"), dict) else {}
     n_step, name = learner.get("n_step"), learner.get("table", "experience")
+    crashes = learner.get("crashes")
+    horizon_of = {name, crashes.get("table") if isinstance(crashes, dict) else None}
     if isinstance(n_step, int) and not isinstance(n_step, bool) and n_step >= 1:
         for i, table in enumerate(parsed):
-            if table.name == name:
+            if table.name in horizon_of:
                 try:
                     signature = dataclasses.replace(table.signature, horizon=n_step)
                 except ValueError as error:
@@ -278,6 +280,39 @@ def _tables(data: dict, path) -> list[TableConfig]:
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: replay.tables: table names must differ, got {names}")
     return parsed
+
+
+def _check_crashes(config: "Config", crashes: "CrashesConfig", names: list[str], path) -> None:
+    """learner.crashes names a table of its own with the learner's table's signature, and
+    its share of a batch is at least one item and leaves one for the learner's table."""
+    where = f"{path}: learner.crashes"
+    if crashes.table not in names or crashes.table == config.learner.table:
+        raise ConfigError(
+            f"{where}.table: {crashes.table!r} must be a table of replay.tables other than "
+            f"the learner's {config.learner.table!r}; tables: {names}"
+        )
+    mine, theirs = (
+        next(t for t in config.tables if t.name == n).signature
+        for n in (config.learner.table, crashes.table)
+    )
+    if mine != theirs:
+        raise ConfigError(
+            f"{where}.table: table {crashes.table!r} must have the signature of "
+            f"{config.learner.table!r} (the same items go into both; a YAML anchor shares it)"
+        )
+    rows = crash_rows(config.learner)
+    if not 1 <= rows < config.learner.batch_size:
+        raise ConfigError(
+            f"{where}.share: {crashes.share:g} of a batch of {config.learner.batch_size} is "
+            f"{rows} items; it must be at least 1 and leave at least 1 to the learner's table"
+        )
+
+
+def crash_rows(learner: "LearnerConfig") -> int:
+    """The items of each batch drawn from the crash table (its last rows)."""
+    if learner.crashes is None:
+        return 0
+    return round(learner.crashes.share * learner.batch_size)
 
 
 PRIVATE_ZONES = (None, 0, 15, 30)
@@ -363,6 +398,25 @@ class PrioritizedConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class CrashesConfig:
+    """A second table of the steps before crashes, sampled at a fixed share of every batch
+    (Reverb's multi-table pattern): each actor writes the last ``steps`` transitions before
+    each crash into table ``table`` (their items; the frames before them go too, for the
+    windows), and ``share`` of each batch is drawn from it, the rest from the learner's table.
+    Its FIFO keeps the crashes of far more play than the learner's table holds."""
+
+    table: str
+    share: float = 0.125
+    steps: int = 32
+
+    def __post_init__(self):
+        if not 0.0 < self.share < 1.0:
+            raise ValueError(f"share must be > 0 and < 1, got {self.share}")
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerConfig:
     """The train step of SPEC section 2 and how often the learner publishes and saves."""
 
@@ -387,6 +441,9 @@ class LearnerConfig:
     # prioritized replay ({priority_exponent, importance_exponent: [start, end], epsilon}:
     # PrioritizedConfig); null: uniform
     prioritized: PrioritizedConfig | None = None
+    # a table of the steps before crashes sampled at a fixed share ({table, share, steps}:
+    # CrashesConfig); null: none
+    crashes: CrashesConfig | None = None
     tau: float = 0.005  # EMA (target network) step after every update
     # From this share of the budget on (0 to 1), a uniform average of the EMA network's weights
     # after every update (stochastic weight averaging of the policy): checkpoints hold it, and
@@ -582,17 +639,33 @@ def _prioritized(value, where: str) -> "PrioritizedConfig":
         raise ConfigError(f"{where}: {error}") from None
 
 
+def _crashes(value, where: str) -> CrashesConfig:
+    value = _mapping(value, where, {"table", "share", "steps"}, {"table"})
+    if not isinstance(value["table"], str):
+        raise ConfigError(f"{where}.table: expected a table's name, got {value['table']!r}")
+    try:
+        return CrashesConfig(
+            value["table"],
+            _number(value.get("share", 0.125), f"{where}.share"),
+            _int(value.get("steps", 32), f"{where}.steps", 1),
+        )
+    except ValueError as error:
+        if isinstance(error, ConfigError):
+            raise
+        raise ConfigError(f"{where}: {error}") from None
+
+
 def _learner(value, where: str) -> "LearnerConfig":
-    """The learner section; ``prioritized`` (a mapping, or null) read apart."""
-    if not isinstance(value, dict) or "prioritized" not in value:
+    """The learner section; ``prioritized`` and ``crashes`` (mappings, or null) read apart."""
+    if not isinstance(value, dict):
         return _dataclass_section(LearnerConfig, value, where)
     value = dict(value)
-    prioritized = value.pop("prioritized")
-    if prioritized is not None:
-        prioritized = _prioritized(prioritized, f"{where}.prioritized")
-    return dataclasses.replace(
-        _dataclass_section(LearnerConfig, value, where), prioritized=prioritized
-    )
+    apart = {}
+    for key, parse in (("prioritized", _prioritized), ("crashes", _crashes)):
+        if value.get(key) is not None:
+            apart[key] = parse(value[key], f"{where}.{key}")
+        value.pop(key, None)
+    return dataclasses.replace(_dataclass_section(LearnerConfig, value, where), **apart)
 
 
 def _config(data: dict, path) -> Config:
@@ -611,6 +684,9 @@ def _config(data: dict, path) -> Config:
         problem = transition_problem(next(t for t in config.tables if t.name == table).signature)
         if problem:
             raise ConfigError(f"{path}: {role}.table {table!r}: {problem}")
+    crashes = config.learner.crashes
+    if crashes is not None:
+        _check_crashes(config, crashes, names, path)
     stack = next(t for t in config.tables if t.name == config.learner.table).signature.stack
     if stack != config.model.frames:
         raise ConfigError(

@@ -30,7 +30,7 @@ from torch.nn import functional as F
 from flappy_dist import published
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.agent.weights import model_record, to_bytes
-from flappy_dist.config import Config
+from flappy_dist.config import Config, crash_rows
 
 CHECKPOINT_GLOB = "learner-*.pt"
 
@@ -87,15 +87,19 @@ def importance_weights(probability, table_size, exponent: float) -> torch.Tensor
 
 
 def open_learner_sampler(client, cfg, device: torch.device, timeout: float):
-    """The learner's batches: on the CPU from a sampler process (a sampler thread would slow the
-    train step), on a GPU from a thread that decodes on the device."""
+    """The learner's batches (with learner.crashes, its share of each from the crash table):
+    on the CPU from a sampler process (a sampler thread would slow the train step), on a GPU
+    from a thread that decodes on the device."""
     from flappy_dist.replay.process_sampler import ProcessSampler
-    from flappy_dist.replay.sampler import Sampler
+    from flappy_dist.replay.sampler import open_sampler
 
+    crashes = crash_rows(cfg)  # learner.crashes: the last rows of each batch from its table
+    first, also = (cfg.table, cfg.batch_size - crashes), []
+    if crashes:
+        also.append((cfg.crashes.table, crashes))
     if device.type == "cpu":
-        return ProcessSampler(client, cfg.table, cfg.batch_size, cfg.prefetch, timeout)
-    in_flight = cfg.prefetch * cfg.batch_size
-    return Sampler(client, cfg.table, cfg.batch_size, in_flight, timeout, device)
+        return ProcessSampler(client, *first, cfg.prefetch, timeout, also)
+    return open_sampler(client, [first, *also], cfg.prefetch, timeout, device)
 
 
 def pick_device(name: str) -> torch.device:
@@ -184,9 +188,10 @@ class Learner:
         }
         if crashing.any():
             metrics["q_before_crash"] = q.detach()[crashing].mean().item()
+        rows = len(q) - crash_rows(cfg)  # the learner's table's (the rest: the crash table's)
         if cfg.prioritized is None:
             loss = log_cosh(errors).mean()
-            metrics["table_crash_share"] = metrics["crash_share"]
+            metrics["table_crash_share"] = crashing[:rows].float().mean().item()
         else:  # importance weights undo the prioritized draw's bias
             exponent = self.importance_exponent()
             weights = importance_weights(batch["probability"], batch["table_size"], exponent)
@@ -194,8 +199,8 @@ class Learner:
             self.new_priorities = errors.detach().abs().cpu() + cfg.prioritized.epsilon
             metrics["importance_exponent"] = exponent
             # the table's share, each drawn item weighted by 1 / its probability
-            inverse = 1.0 / torch.as_tensor(batch["probability"], dtype=torch.float64)
-            share = (inverse * crashing.cpu()).sum() / inverse.sum()
+            inverse = 1.0 / torch.as_tensor(batch["probability"][:rows], dtype=torch.float64)
+            share = (inverse * crashing[:rows].cpu()).sum() / inverse.sum()
             metrics["table_crash_share"] = share.item()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -426,12 +431,7 @@ def check_table(info, config: Config, address: str) -> None:
             f"{[t.name for t in info.tables]}): start it with the learner's config"
         )
     horizon = theirs.horizon or 1  # 0 from servers that predate n-step tables
-    if (theirs.stack, horizon, theirs.stacked, dict(theirs.fields)) != (
-        mine.stack,
-        mine.horizon,
-        mine.stacked,
-        mine.described(),
-    ):
+    if _signature_of(theirs) != (mine.stack, mine.horizon, mine.stacked, mine.described()):
         raise TableMismatch(
             f"table {name!r} at {address} stacks {theirs.stack} steps of {theirs.stacked!r}, "
             f"{horizon} ahead, with fields {dict(theirs.fields)}; this learner's config has "
@@ -440,12 +440,28 @@ def check_table(info, config: Config, address: str) -> None:
             "and the learner the same --config"
         )
 
+    crashes = config.learner.crashes
+    if crashes is not None:
+        found = next((t for t in info.tables if t.name == crashes.table), None)
+        if found is None or _signature_of(found) != _signature_of(theirs):
+            raise TableMismatch(
+                f"learner.crashes: the server at {address} has "
+                + ("no table" if found is None else "a table of another signature as")
+                + f" {crashes.table!r} (its tables: {[t.name for t in info.tables]}): start "
+                "it with the learner's config"
+            )
+
     if config.learner.prioritized is not None and theirs.sampler != "prioritized":
         raise TableMismatch(
             f"learner.prioritized needs table {name!r} to sample by priority; at {address} it "
             f"samples {theirs.sampler or 'uniform'}: give the server and the learner the same "
             "--config"
         )
+
+
+def _signature_of(table) -> tuple:
+    """What a server's TableInfo says of its items: the stack, horizon, stacked field, fields."""
+    return (table.stack, table.horizon or 1, table.stacked, dict(table.fields))
 
 
 def resumed_learner(config: Config, device, run_dir: pathlib.Path, resume: bool, log) -> Learner:

@@ -144,7 +144,8 @@ def average_candidate(last: pathlib.Path, folder: pathlib.Path) -> pathlib.Path 
     folder.mkdir(exist_ok=True)
     path = folder / f"average-{state['step']:09d}.pt"
     record = {"model_config": state["model_config"], "policy": state["average"]}
-    torch.save(record | {"averaged": state["averaged"]}, path.with_suffix(".tmp"))
+    record |= {"averaged": state["averaged"], "step": state["step"]}
+    torch.save(record, path.with_suffix(".tmp"))
     os.replace(path.with_suffix(".tmp"), path)
     return path
 

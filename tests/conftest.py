@@ -18,6 +18,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 # full left out), and `make test` runs every other test here (-m "not core"), so each runs once.
 CORE_FILES = {
     "test_control_port.py",
+    "test_crash_table.py",
     "test_core_install.py",
     "test_flow_control.py",
     "test_rate_limiter.py",

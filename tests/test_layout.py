@@ -73,7 +73,7 @@ LAYERS = [
     ("__main__", "cli"),
     ("ablate", "chaos", "launch", "curve", "selection", "bench", "analysis"),  # beyond a process
     ("actor", "learner"),  # the processes
-    ("agent", "published", "children", "lab"),
+    ("agent", "published", "children", "lab", "crashes"),
     ("config",),
     ("replay", "env"),
     ("proto",),

@@ -15,7 +15,7 @@ import torch
 import torch.multiprocessing
 
 from flappy_dist.replay.protocol import ReplayError
-from flappy_dist.replay.sampler import CHILD_STOP_S, Sampler, as_batch
+from flappy_dist.replay.sampler import CHILD_STOP_S, as_batch, open_sampler
 from flappy_dist.replay.spec import NEXT_STACKED, STACKED
 
 
@@ -24,8 +24,11 @@ class ProcessSampler:
     of shared-memory slots, so that the learner's process runs nothing but its train step.
     Only slot numbers travel per batch; a batch stays valid until the next ``poll``/``next``."""
 
-    def __init__(self, client, table: str, batch_size: int, prefetch: int, timeout: float):
+    def __init__(self, client, table: str, batch_size: int, prefetch: int, timeout: float, also=()):
+        """Batches of ``batch_size`` items of ``table``, ``prefetch`` of them ahead; ``also``:
+        [(table, items), ...] drawn into each batch after them (``MixedSampler``)."""
         self.address, self.timeout = client.address, timeout
+        parts = [(table, batch_size), *also]
         context = torch.multiprocessing.get_context("spawn")
         # Pipes and a SimpleQueue, not Queues: those start a feeder thread in the learner.
         self._ready, ready = context.Pipe(duplex=False)  # the shared tensors once, then slots
@@ -38,8 +41,8 @@ class ProcessSampler:
         self._stop = context.Event()
         self._process = context.Process(
             target=_serve_batches,
-            args=(client.address, client.timeout, client.security, table, batch_size, timeout)
-            + (prefetch * batch_size, prefetch + 2, ready, self._free, self._stop, updates),
+            args=(client.address, client.timeout, client.security, parts, timeout)
+            + (prefetch, prefetch + 2, ready, self._free, self._stop, updates),
             daemon=True,
             name="sampler",
         )
@@ -102,10 +105,9 @@ def _serve_batches(
     address,
     connect_timeout,
     security,
-    table,
-    batch_size,
+    parts,
     timeout,
-    in_flight,
+    prefetch,
     slots,
     ready,
     free,
@@ -127,7 +129,7 @@ def _serve_batches(
 
     try:
         with ReplayClient(address, connect_timeout, security) as client:
-            sampler = Sampler(client, table, batch_size, in_flight, timeout, device="cpu")
+            sampler = open_sampler(client, parts, prefetch, timeout, device="cpu")
 
             def forward_priorities() -> None:
                 with contextlib.suppress(EOFError, OSError):  # the learner closed its end

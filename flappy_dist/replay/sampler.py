@@ -202,6 +202,77 @@ class Sampler:
             self.priorities.close()
 
 
+class MixedSampler:
+    """Each batch drawn from several tables at once (Reverb's multi-table pattern): ``parts``
+    [(table, items), ...], a ``Sampler`` of each with ``batches_in_flight`` of its batches in
+    flight; a batch is the first table's rows, then the next's, and so on (their signatures
+    alike). ``update_priorities`` takes a whole batch's keys and sends the first table's
+    rows' back to it; the other tables' items keep theirs."""
+
+    def __init__(self, client, parts, batches_in_flight: int, timeout=None, device=None):
+        self.client, self.timeout = client, client.timeout if timeout is None else timeout
+        self.first_rows = parts[0][1]
+        self.samplers = []
+        try:
+            for table, items in parts:
+                in_flight = batches_in_flight * items
+                self.samplers.append(Sampler(client, table, items, in_flight, timeout, device))
+        except BaseException:
+            self.close()
+            raise
+        self._held: list[dict | None] = [None] * len(parts)
+
+    @property
+    def horizon(self) -> int:
+        return self.samplers[0].horizon
+
+    def next(self) -> dict:
+        item = self.poll(self.timeout + 1.0)
+        if item is None:
+            raise ReplayError(
+                f"no batch from {self.client.address} within {self.timeout + 1:g} s", None
+            )
+        return item
+
+    def poll(self, timeout: float) -> dict | None:
+        """The next batch, or None if some table's part did not come within ``timeout`` s
+        (the parts that came are kept for the next call)."""
+        deadline = time.monotonic() + timeout
+        for i, sampler in enumerate(self.samplers):
+            if self._held[i] is None:
+                self._held[i] = sampler.poll(max(0.0, deadline - time.monotonic()))
+                if self._held[i] is None:
+                    return None
+        parts, self._held = self._held, [None] * len(self.samplers)
+        return {name: _concatenate([p[name] for p in parts]) for name in parts[0]}
+
+    def update_priorities(self, keys, priorities) -> None:
+        rows = self.first_rows
+        self.samplers[0].update_priorities(keys[:rows], priorities[:rows])
+
+    def close(self) -> None:
+        for sampler in self.samplers:
+            sampler.close()
+
+
+def open_sampler(client, parts, batches_in_flight: int, timeout=None, device=None):
+    """Batches of ``parts`` [(table, items), ...]: a ``Sampler`` of the one table, or a
+    ``MixedSampler`` of several; ``batches_in_flight`` batches fetched ahead."""
+    if len(parts) == 1:
+        (table, items), in_flight = parts[0], batches_in_flight * parts[0][1]
+        return Sampler(client, table, items, in_flight, timeout, device)
+    return MixedSampler(client, parts, batches_in_flight, timeout, device)
+
+
+def _concatenate(values: list):
+    """Arrays or tensors joined along their first axis."""
+    if isinstance(values[0], np.ndarray):
+        return np.concatenate(values)
+    import torch
+
+    return torch.cat(values)
+
+
 class PriorityUpdates:
     """Priorities sent back to the server (a PriorityStream) by a thread of their own, so that
     the learner never waits for it, not even for a stream to open again: what comes while the

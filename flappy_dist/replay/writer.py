@@ -181,12 +181,15 @@ class Writer:
             self._requests.put(request)
             self.resent += 1
 
-    def begin_episode(self, obs=None, env: int = 0) -> None:
+    def begin_episode(self, obs=None, env: int = 0, first_item: int = 0) -> None:
         """Begin env's episode (ending the one still open); ``obs``: its first observation,
-        the stacked field's value that ``step`` completes."""
+        the stacked field's value that ``step`` completes. ``first_item``: the steps before it
+        make no item, they are stored for the windows of later ones (a slice of an episode,
+        such as the steps before a crash, written with the frames that precede it); their
+        priorities, if given, are dropped."""
         if env in self._episodes:
             self.end_episode(env)
-        episode = _Episode(next(self._episode_ids), [])
+        episode = _Episode(next(self._episode_ids), [], next_item=first_item)
         if obs is not None:
             episode.awaiting = self._stacked_value(obs)
             self._kept += 1
@@ -270,7 +273,7 @@ class Writer:
             episode.prioritized = given
         elif episode.prioritized != given:
             raise ValueError(f"env {env}: give every step of an episode a priority, or none")
-        if given:
+        if given and episode.next_step + len(episode.steps) >= episode.next_item:
             episode.priorities.append(float(priority))
         terminal = step.get("terminal")
         if not episode.terminated and terminal is not None:
