@@ -279,6 +279,15 @@ def _tables(data: dict, path) -> list[TableConfig]:
     names = [t.name for t in parsed]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: replay.tables: table names must differ, got {names}")
+    own = next((t for t in parsed if t.name == name), None)
+    if crashes is not None and own is not None:  # learner.crashes of a table not declared
+        wanted = _crashes(crashes, f"{path}: learner.crashes")
+        if wanted.table not in names:
+            # sampled from its first crash on: the learner waits for both tables, and the
+            # learner's table's limiter holds the actors back meanwhile (a larger minimum
+            # could wait for more crashes than the actors may play)
+            limiter = RateLimiterConfig.min_size(wanted.steps)
+            parsed.append(TableConfig(wanted.table, wanted.max_size, limiter, own.signature))
     return parsed
 
 
@@ -403,17 +412,23 @@ class CrashesConfig:
     (Reverb's multi-table pattern): each actor writes the last ``steps`` transitions before
     each crash into table ``table`` (their items; the frames before them go too, for the
     windows), and ``share`` of each batch is drawn from it, the rest from the learner's table.
-    Its FIFO keeps the crashes of far more play than the learner's table holds."""
+    Its FIFO keeps the crashes of far more play than the learner's table holds. A table that
+    replay.tables does not declare is made (``max_size`` items)."""
 
     table: str
     share: float = 0.125
     steps: int = 32
+    # the table's size, where replay.tables does not declare it: then it is made with the
+    # learner's table's signature and a MinSize limiter of one crash's items (``steps``)
+    max_size: int = 20_000
 
     def __post_init__(self):
         if not 0.0 < self.share < 1.0:
             raise ValueError(f"share must be > 0 and < 1, got {self.share}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if self.max_size < 1:
+            raise ValueError(f"max_size must be >= 1, got {self.max_size}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -640,7 +655,7 @@ def _prioritized(value, where: str) -> "PrioritizedConfig":
 
 
 def _crashes(value, where: str) -> CrashesConfig:
-    value = _mapping(value, where, {"table", "share", "steps"}, {"table"})
+    value = _mapping(value, where, {"table", "share", "steps", "max_size"}, {"table"})
     if not isinstance(value["table"], str):
         raise ConfigError(f"{where}.table: expected a table's name, got {value['table']!r}")
     try:
@@ -648,6 +663,7 @@ def _crashes(value, where: str) -> CrashesConfig:
             value["table"],
             _number(value.get("share", 0.125), f"{where}.share"),
             _int(value.get("steps", 32), f"{where}.steps", 1),
+            _int(value.get("max_size", 20_000), f"{where}.max_size", 1),
         )
     except ValueError as error:
         if isinstance(error, ConfigError):

@@ -196,7 +196,8 @@ def choose(
         row = {
             "checkpoint": name,
             "train_step": int(pathlib.Path(name).stem.split("-")[1]),
-            "in_run_pipes_per_crash": in_run.get(name, {}).get("pipes_per_crash", ""),
+            # None: not played in the run (the weight average)
+            "in_run_pipes_per_crash": in_run[name]["pipes_per_crash"] if name in in_run else None,
             "pipes_per_crash": "" if ratio is None else round(ratio, 2),
             "pipes_per_crash_low": round(low, 2),
             "pipes_per_crash_high": "" if high is None else round(high, 2),
@@ -223,6 +224,10 @@ def _figure(value) -> str:
     return "no crash" if value in ("", None) else f"{float(value):,.1f}"
 
 
+def _in_run(value) -> str:
+    return "-" if value is None else _figure(value)
+
+
 def format_row(row: dict) -> str:
     high = row["pipes_per_crash_high"]
     return (
@@ -230,7 +235,7 @@ def format_row(row: dict) -> str:
         f"{_figure(row['pipes_per_crash'])} pipes per crash (95 %: "
         f"{float(row['pipes_per_crash_low']):,.0f} to {'-' if high == '' else f'{high:,.0f}'}; "
         f"{row['pipes']:,} pipes, {row['crashes']} crashes), in-run "
-        f"{_figure(row['in_run_pipes_per_crash'])}"
+        f"{_in_run(row['in_run_pipes_per_crash'])}"
     )
 
 
@@ -244,7 +249,7 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         high = r["pipes_per_crash_high"]
         lines.append(
-            f"| {r['checkpoint']} | {r['train_step']:,} | {_figure(r['in_run_pipes_per_crash'])} "
+            f"| {r['checkpoint']} | {r['train_step']:,} | {_in_run(r['in_run_pipes_per_crash'])} "
             f"| {_figure(r['pipes_per_crash'])} ({float(r['pipes_per_crash_low']):,.0f}-"
             f"{'' if high == '' else f'{high:,.0f}'}) | {r['crashes']} "
             f"| {'best.pt' if r['chosen'] else ''} |"

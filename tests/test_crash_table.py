@@ -135,3 +135,12 @@ def test_a_crash_table_must_be_another_table_of_the_same_signature(tmp_path):
             assert says in str(error), error
         else:
             raise AssertionError(f"{assignment} was taken")
+
+
+def test_a_crash_table_not_declared_is_made_from_the_learners():
+    config = load("configs/cpu.yaml", ["learner.crashes={table: crashes, max_size: 5000}"])
+    own, made = config.tables
+    assert (made.name, made.max_size, made.sampler) == ("crashes", 5000, "uniform")
+    assert made.signature == own.signature and made.signature.horizon == config.learner.n_step
+    assert made.rate_limiter.min_size_to_sample == 32  # sampled from the first crash on
+    assert made.rate_limiter.max_diff == float("inf")  # MinSize: never holds the actors back

@@ -142,7 +142,7 @@ def test_the_weight_average_the_last_checkpoint_holds_is_a_candidate(tmp_path):
     rows = selection.choose(tmp_path, last, 3, 8_000, print)
     assert [r["checkpoint"] for r in rows] == [last.name, "average-000000300.pt"]
     assert [r["chosen"] for r in rows] == [0, 1]
-    assert rows[1]["in_run_pipes_per_crash"] == "" and rows[1]["train_step"] == 300
+    assert rows[1]["in_run_pipes_per_crash"] is None and rows[1]["train_step"] == 300
     best = torch.load(tmp_path / "best.pt", weights_only=True)
     assert best["averaged"] == 7 and best["step"] == 300
     for name, value in model_from_record(best, "best.pt").state_dict().items():

@@ -422,31 +422,22 @@ def test_an_in_run_evaluation_of_a_weak_bird_ends_and_is_recorded(tmp_path):
 
 
 def test_a_run_with_a_crash_table_and_a_weight_average_trains_and_chooses_among_them(tmp_path):
-    """learner.crashes: the actors write the steps before each crash into a table of their own,
-    the learner draws a quarter of each batch from it; learner.average_from: the final
-    selection plays the weight average too."""
-    import yaml
-
+    """learner.crashes: the actors write the steps before each crash into a table of their own
+    (made from the learner's: none declared), the learner draws a quarter of each batch from
+    it; learner.average_from: the final selection plays the weight average too."""
     from flappy_dist.replay.server import checkpoint
 
-    config = yaml.safe_load(open(CONFIG))
-    crashes = {**config["replay"]["tables"][0], "name": "crashes", "max_size": 2000}
-    crashes["rate_limiter"] = {"min_size_to_sample": 32}
-    config["replay"]["tables"].append(crashes)
-    config["learner"] |= {"crashes": {"table": "crashes", "share": 0.25, "steps": 16}}
-    config["learner"] |= {"average_from": 0.5}
-    path = tmp_path / "crashes.yaml"
-    path.write_text(yaml.safe_dump(config))
+    crashes = "learner.crashes={table: crashes, share: 0.25, steps: 16, max_size: 2000}"
     run = tmp_path / "run"
     argv = run_argv(run, "--train-steps", "300", "--final-eval-steps", "2000")
-    argv[argv.index(CONFIG)] = str(path)
+    argv += ["--set", crashes, "--set", "learner.average_from=0.5"]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stdout + done.stderr
     learner_log = (run / "logs" / "learner.log").read_text()
     assert "finished at step 300" in learner_log
     newest = sorted((run / "replay").glob("*.fdckpt"))[-1]
     tables = {s["name"]: s for s in checkpoint.read(newest)[0]}
-    episodes = tables["crashes"]["episodes"]  # one a crash, of at most 16 + 3 steps
+    episodes = tables["crashes"]["episodes"]  # one a crash
     # each crash's last 16 transitions (and the 3 frames before, and the last observation)
     assert len(episodes) >= 5 and all(e["next_step"] <= 16 + 3 + 1 for e in episodes)
     assert len(episodes) <= tables["crashes"]["items"][0].size <= 16 * len(episodes)
