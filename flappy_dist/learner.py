@@ -141,7 +141,7 @@ class Learner:
         self.trained_s = 0.0  # time spent training (the clock of a train_minutes budget)
         self.version = 0  # of the last weights published
         self.new_priorities: torch.Tensor | None = None  # |TD error| + epsilon of the last batch
-        # learner.average_from: the mean of the EMA network's weights after each update since
+        # the mean of the EMA network's weights after each update from learner.average_from on
         self.average: MotionTransformer | None = None
         self.averaged = 0  # updates in it
 
