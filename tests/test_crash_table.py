@@ -2,7 +2,10 @@
 steps before each crash with their real windows, and the learner's batches take their share
 from it, priorities going to the learner's table only."""
 
+import re
+
 import numpy as np
+import pytest
 from replay_helpers import ServerProcess
 
 from flappy_dist.config import ConfigError, load
@@ -119,22 +122,22 @@ def test_a_mixed_batch_takes_its_share_from_each_table_and_priorities_go_to_the_
         server.stop()
 
 
-def test_a_crash_table_must_be_another_table_of_the_same_signature(tmp_path):
+@pytest.mark.parametrize(
+    "assignment, says",
+    [
+        ("learner.crashes={table: experience}", "other than the learner's"),
+        ("replay.tables.0.signature.stack=8", "must have the signature of 'experience'"),
+        ("learner.crashes={table: crashes, share: 0.01}", "is 0 items"),
+    ],
+)
+def test_a_crash_table_must_be_another_table_of_the_same_signature(tmp_path, assignment, says):
     (tmp_path / "c.yaml").write_text(
         "learner: {batch_size: 32, crashes: {table: crashes, share: 0.25}}\n" + CONFIG
     )
     config = load(str(tmp_path / "c.yaml"), ["model.frames=4"])
     assert config.learner.crashes.table == "crashes"
-    for assignment, says in (
-        ("learner.crashes={table: experience}", "other than the learner's"),
-        ("learner.crashes={table: crashes, share: 0.01}", "is 0 items"),
-    ):
-        try:
-            load(str(tmp_path / "c.yaml"), ["model.frames=4", assignment])
-        except ConfigError as error:
-            assert says in str(error), error
-        else:
-            raise AssertionError(f"{assignment} was taken")
+    with pytest.raises(ConfigError, match=re.escape(says)):
+        load(str(tmp_path / "c.yaml"), ["model.frames=4", assignment])
 
 
 def test_a_crash_table_not_declared_is_made_from_the_learners():
