@@ -1,7 +1,8 @@
 """Sequence tables over a real server: items of `length` consecutive steps, one every `period`,
 every field (B, length, ...) with a mask; exact across chunk boundaries, episode ends (terminated,
 cut short, shorter than a sequence), two envs on one writer, priorities per sequence, every
-selector, and a server restarted from its checkpoint. A sequence's steps are stored once."""
+selector, and a server restarted from its checkpoint; the same with the observation stored lz4
+or against a codebook. A sequence's steps are stored once."""
 
 import numpy as np
 import pytest
@@ -22,29 +23,42 @@ TABLE = """
       signature:
         sequence: {{length: 10, period: 4}}
         fields:
-          obs: {{dtype: float32, shape: [3]}}
+          obs: {{dtype: float32, shape: [{width}], codec: {codec}}}
           action: {{dtype: int64}}
           reward: {{dtype: float32}}
           terminal: {{dtype: bool}}
 """
-# fifo + max_times_sampled 1: a batch is every item once, oldest first
-CONFIG = "replay:\n  tables:" + "".join(
-    TABLE.format(name=name, sampler=sampler, max_times_sampled=times)
-    for name, sampler, times in (
-        ("fifo", "fifo", 1),
-        ("uniform", "uniform", 0),
-        ("prioritized", "prioritized", 0),
-        ("lifo", "lifo", 0),
-        ("max_heap", "max_heap", 0),
+
+
+def table(name, sampler="fifo", max_times_sampled=1, codec="auto") -> str:
+    """A table's config; a coded observation is 32 wide (3 otherwise), enough for lz4 and a
+    codebook to store it in less than raw. Fifo + max_times_sampled 1: a batch is every item
+    once, oldest first."""
+    width = 3 if codec == "auto" else 32
+    return TABLE.format(
+        name=name, sampler=sampler, max_times_sampled=max_times_sampled, codec=codec, width=width
     )
+
+
+CONFIG = "replay:\n  tables:" + "".join(
+    [
+        table("fifo"),
+        table("uniform", "uniform", 0),
+        table("prioritized", "prioritized", 0),
+        table("lifo", "lifo", 0),
+        table("max_heap", "max_heap", 0),
+        table("lz4", codec="lz4"),
+        table("codebook", codec="codebook"),
+    ]
 )
 # (length, terminated): ends at a chunk's boundary (4), inside one, shorter than a sequence
 EPISODES = [(23, True), (17, False), (3, True), (12, False), (10, True)]
 
 
-def episode_steps(rng, length: int, terminated: bool) -> dict[str, np.ndarray]:
+def episode_steps(rng, length: int, terminated: bool, width: int = 3) -> dict[str, np.ndarray]:
+    """Each step's obs is one value, ``width`` times (lz4 and a codebook shorten it)."""
     return {
-        "obs": rng.standard_normal((length, 3)).astype(np.float32),
+        "obs": np.repeat(rng.standard_normal((length, 1)), width, axis=1).astype(np.float32),
         "action": rng.integers(0, 1 << 40, length),
         "reward": rng.standard_normal(length).astype(np.float32),
         "terminal": np.arange(length) == (length - 1 if terminated else -1),
@@ -114,28 +128,38 @@ def server(tmp_path_factory):
     process.stop()
 
 
-def test_sequences_come_back_exactly_across_chunks_episode_ends_and_two_envs(server):
+@pytest.mark.parametrize(
+    "name, width, form",
+    [("fifo", 3, "raw, in the chunks"), ("lz4", 32, "lz4: lz4 ("), ("codebook", 32, "codebook: ")],
+)
+def test_sequences_come_back_exactly_across_chunks_episode_ends_and_two_envs(
+    server, name, width, form
+):
     rng = np.random.default_rng(3)
-    episodes = [episode_steps(rng, n, done) for n, done in EPISODES]
+    episodes = [episode_steps(rng, n, done, width) for n, done in EPISODES]
     wanted = expected(episodes)
     with ReplayClient(server.address) as client:
-        writer = Writer(client, "fifo", chunk_length=4)  # a sequence spans three chunks
+        writer = Writer(client, name, chunk_length=4)  # a sequence spans three chunks
         write_interleaved(writer, episodes)
         writer.close()
         assert writer.items_confirmed == len(wanted) == 6 + 5 + 1 + 3 + 3
-        info = next(t for t in client.server_info().tables if t.name == "fifo")
+        info = next(t for t in client.server_info().tables if t.name == name)
         assert (info.sequence_length, info.sequence_period) == (LENGTH, PERIOD)
         assert info.size == len(wanted)
         steps = sum(n for n, _ in EPISODES)
-        raw = steps * (3 * 4 + 8 + 4 + 1)
+        raw = steps * (width * 4 + 8 + 4 + 1)
         assert info.raw_bytes == raw  # every step once, though most are in two or three items
-        batch = sample_all(client, "fifo", len(wanted))
-    shown = flappy_dist("stats", "--server", server.address, timeout=60)
+        if name != "fifo":  # the observation in its codec's form: under 3/4 of its raw bytes
+            assert info.stored_bytes < raw - steps * width
+        shown = flappy_dist("stats", "--server", server.address, timeout=60)
+        batch = sample_all(client, name, len(wanted))
     assert shown.returncode == 0, shown.stderr
-    assert "table fifo: 0 / 1,000 items" in shown.stdout  # each sampled once: deleted
+    assert f"table {name}: {len(wanted)} / 1,000 items" in shown.stdout
     assert "an item is a sequence of 10 steps, one every 4" in shown.stdout, shown.stdout
+    assert f"field obs: {form}" in shown.stdout
+    assert "field action: raw, in the chunks" in shown.stdout
     assert set(batch) == {*wanted[0], "key", "probability", "priority", "table_size"}
-    assert batch["mask"].shape == (len(wanted), LENGTH) and batch["obs"].shape[1:] == (10, 3)
+    assert batch["mask"].shape == (len(wanted), LENGTH) and batch["obs"].shape[1:] == (10, width)
     check_same(batch, wanted)
 
 
@@ -168,11 +192,12 @@ def _starts(episodes):
             yield t, next(wanted)
 
 
-def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path):
+@pytest.mark.parametrize("codec", ["auto", "codebook"])
+def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path, codec):
     folder = tmp_path / "checkpoints"
-    config = "replay:\n  tables:" + TABLE.format(name="fifo", sampler="fifo", max_times_sampled=1)
+    config = "replay:\n  tables:" + table("fifo", codec=codec)
     rng = np.random.default_rng(11)
-    episodes = [episode_steps(rng, n, done) for n, done in EPISODES]
+    episodes = [episode_steps(rng, n, done, 3 if codec == "auto" else 32) for n, done in EPISODES]
     args = ("--checkpoint-dir", str(folder))
     server = ServerProcess(tmp_path, 1000, "", *args, config_text=config)
     try:
@@ -216,10 +241,29 @@ replay:
         replay_config(tmp_path / "replay.yaml")
 
 
+def test_a_sequence_table_with_two_coded_fields_is_refused_naming_them(tmp_path):
+    text = """
+replay:
+  tables:
+    - name: s
+      max_size: 10
+      rate_limiter: {min_size_to_sample: 1}
+      signature:
+        sequence: {length: 8, period: 4}
+        fields:
+          obs: {dtype: uint8, shape: [84, 84], codec: lz4}
+          goal: {dtype: uint8, shape: [84, 84], codec: codebook}
+          action: {dtype: int64, codec: raw}
+"""
+    (tmp_path / "replay.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=r"fields \['obs', 'goal'\]: a sequence table stores one"):
+        replay_config(tmp_path / "replay.yaml")
+
+
 def test_a_writer_whose_server_restarted_empty_goes_on_with_whole_sequences(tmp_path):
     """The server killed mid-episode and restarted empty: the writer's episode goes on there as
     a new one from its first unconfirmed chunk, whose sequences begin at its own first step."""
-    config = "replay:\n  tables:" + TABLE.format(name="fifo", sampler="fifo", max_times_sampled=1)
+    config = "replay:\n  tables:" + table("fifo")
     server = ServerProcess(tmp_path, config_text=config)
     port = server.port
     client = ReplayClient(server.address, timeout=20)

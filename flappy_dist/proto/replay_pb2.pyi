@@ -75,7 +75,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
-    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "stacked", "mask", "codes", "escapes", "codebook_start", "codebook", "forms", "row_data", "row_sizes")
+    __slots__ = ("fields", "items", "window", "horizon", "row_shape", "stacked", "mask", "codes", "escapes", "codebook_start", "codebook", "forms", "row_data", "row_sizes", "coded")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -97,6 +97,7 @@ class SampleResponse(_message.Message):
     FORMS_FIELD_NUMBER: _ClassVar[int]
     ROW_DATA_FIELD_NUMBER: _ClassVar[int]
     ROW_SIZES_FIELD_NUMBER: _ClassVar[int]
+    CODED_FIELD_NUMBER: _ClassVar[int]
     fields: _containers.MessageMap[str, Tensor]
     items: int
     window: int
@@ -111,7 +112,8 @@ class SampleResponse(_message.Message):
     forms: bytes
     row_data: bytes
     row_sizes: bytes
-    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., stacked: _Optional[str] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ..., forms: _Optional[bytes] = ..., row_data: _Optional[bytes] = ..., row_sizes: _Optional[bytes] = ...) -> None: ...
+    coded: str
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., items: _Optional[int] = ..., window: _Optional[int] = ..., horizon: _Optional[int] = ..., row_shape: _Optional[_Iterable[int]] = ..., stacked: _Optional[str] = ..., mask: _Optional[bytes] = ..., codes: _Optional[bytes] = ..., escapes: _Optional[bytes] = ..., codebook_start: _Optional[int] = ..., codebook: _Optional[_Union[Tensor, _Mapping]] = ..., forms: _Optional[bytes] = ..., row_data: _Optional[bytes] = ..., row_sizes: _Optional[bytes] = ..., coded: _Optional[str] = ...) -> None: ...
 
 class ServerInfoRequest(_message.Message):
     __slots__ = ()

@@ -16,9 +16,9 @@ import numpy as np
 from flappy_dist.proto import replay_pb2
 from flappy_dist.replay.priority_stream import PriorityStream
 from flappy_dist.replay.protocol import ReplayError, from_tensor, replay_error
-from flappy_dist.replay.spec import STACKED
+from flappy_dist.replay.spec import MASK, STACKED
 from flappy_dist.replay.storage.codebook import ESCAPE
-from flappy_dist.replay.storage.decode import BatchError, decode_rows, padded
+from flappy_dist.replay.storage.decode import BatchError, decode_rows, decode_sequence, padded
 from flappy_dist.replay.storage.parts import CODEBOOK, CodedBatch
 
 CHILD_STOP_S = 1.0  # how long a closing sampler waits (for its last answers, its child process)
@@ -32,11 +32,13 @@ class Sampler:
     at the item's step t, (B, ...), or at steps t .. t + horizon - 1, (B, horizon, ...), when the
     horizon is > 1 (see replay/server/table.py); and what the server says of each item (spec.
     SAMPLE_INFO: ``key`` for ``update_priorities``, ``probability``, ``priority``,
-    ``table_size``). ``device=None``: numpy arrays; a torch device ("cpu", "cuda"): tensors
-    there (torch must be installed). On the CPU the thread decodes with numpy
-    (``storage/decode.py``); for CUDA, a batch whose rows are all codebook rows goes to pinned
-    memory coded, then to the device without blocking, and is decoded there with torch ops on
-    a stream of the sampler's own (rows of other forms are decoded here, then sent).
+    ``table_size``). A sequence table's batch: every field (B, length, ...) and ``mask``
+    (B, length), true at the episode's steps. ``device=None``: numpy arrays; a torch device
+    ("cpu", "cuda"): tensors there (torch must be installed). On the CPU the thread decodes
+    with numpy (``storage/decode.py``); for CUDA, a batch whose rows are all codebook rows goes
+    to pinned memory coded, then to the device without blocking, and is decoded there with
+    torch ops on a stream of the sampler's own (rows of other forms, and a sequence table's,
+    are decoded here, then sent).
     """
 
     def __init__(
@@ -107,6 +109,9 @@ class Sampler:
 
     def _decode(self, response: replay_pb2.SampleResponse) -> dict:
         fields = {name: from_tensor(t) for name, t in response.fields.items()}
+        rows = None  # the stacked field's, or a sequence table's coded field
+        if response.window or response.coded:
+            rows = self._rows(response, fields.get(MASK) if response.coded else None)
         if self.device is None:
             fields = {name: values.copy() for name, values in fields.items()}  # writable
         else:
@@ -114,12 +119,15 @@ class Sampler:
 
             fields = {name: to_device(values, self.device) for name, values in fields.items()}
         self.horizon = response.horizon or 1
+        if response.coded:
+            return {**fields, response.coded: rows}
         if not response.window:  # no stacked field
             return fields
-        return as_batch(self._rows(response), fields, response.stacked or STACKED, self.horizon)
+        return as_batch(rows, fields, response.stacked or STACKED, self.horizon)
 
-    def _rows(self, response: replay_pb2.SampleResponse):
-        """The batch's stacked rows, (items, window, *row_shape), decoded."""
+    def _rows(self, response: replay_pb2.SampleResponse, mask=None):
+        """The batch's stacked rows, (items, window, *row_shape), decoded; with a sequence
+        table's ``mask``, its coded field's (items, length, *row_shape)."""
         added = from_tensor(response.codebook)
         if (
             response.codebook_start != len(self._codebook)
@@ -142,12 +150,16 @@ class Sampler:
             r.forms, r.mask, r.codes, r.escapes, r.row_data, r.row_sizes, r.items, r.window, {}
         )
         shape = tuple(response.row_shape)
-        if self._cuda and batch.forms == bytes([CODEBOOK]) * len(batch.forms):
+        coded_only = batch.forms == bytes([CODEBOOK]) * len(batch.forms)
+        if self._cuda and mask is None and coded_only:
             from flappy_dist.replay import tensors
 
             return tensors.decode_windows(batch, self._on_device, added.dtype, shape)
         try:
-            rows = decode_rows(batch, self._padded, added.dtype, shape)
+            if mask is None:
+                rows = decode_rows(batch, self._padded, added.dtype, shape)
+            else:
+                rows = decode_sequence(batch, mask, self._padded, added.dtype, shape)
         except BatchError as error:
             message = f"replay server {self.client.address} sent a bad batch: {error}"
             raise ReplayError(message) from None

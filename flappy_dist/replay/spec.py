@@ -17,6 +17,7 @@ KINDS = ("uniform", "fifo", "lifo", "prioritized", "max_heap", "min_heap")
 DETERMINISTIC = ("fifo", "lifo", "max_heap", "min_heap")  # the same item until it changes
 # A signature field's `codec`: how a table stores it (storage/forms.py)
 CODECS = ("auto", "codebook", "lz4", "raw")  # a signature field's `codec`
+RAW_CODECS = ("auto", "raw")  # what a field that is not coded may say (a sequence table's: raw)
 
 
 @dataclass(frozen=True)
@@ -156,12 +157,18 @@ class Signature:
         for f in self.fields:
             if f.codec not in CODECS:
                 raise ValueError(f"field {f.name!r}: codec {f.codec!r} is not one of {CODECS}")
-            if f.name != self.stacked and f.codec not in ("auto", "raw"):
+            if self.sequence is None and f.name != self.stacked and f.codec not in RAW_CODECS:
                 raise ValueError(
                     f"field {f.name!r}: codec {f.codec!r} is for the stacked field "
                     f"({self.stacked!r}); the other fields are kept raw with each item (set "
                     "auto or raw, or make it the stacked field with stack 1)"
                 )
+        coded = [f.name for f in self.fields if f.codec not in RAW_CODECS]
+        if self.sequence is not None and len(coded) > 1:
+            raise ValueError(
+                f"fields {coded}: a sequence table stores one field in a codec's form (its "
+                "observation, say codec: lz4); give the others codec raw, or none"
+            )
         if self.stacked is not None:
             if self.stacked not in names:
                 raise ValueError(f"the stacked field {self.stacked!r} is not one of {names}")
@@ -184,6 +191,14 @@ class Signature:
                 raise ValueError(
                     f"a sequence table's field may not be named {MASK!r}: batches carry it"
                 )
+
+    @property
+    def coded(self) -> str | None:
+        """The field whose steps the table keeps in a codec's form (storage/forms.py): the
+        stacked one, or a sequence table's field with codec codebook or lz4 (None: none)."""
+        if self.sequence is None:
+            return self.stacked
+        return next((f.name for f in self.fields if f.codec not in RAW_CODECS), None)
 
     @property
     def window(self) -> int:

@@ -41,8 +41,8 @@ def row_pieces(ring, signature, positions: np.ndarray) -> list:
 
 
 def sequence_pieces(ring, length: int, positions: np.ndarray) -> tuple[list, np.ndarray]:
-    """The (chunk values, first row, end row) pieces that hold the steps of the sequences
-    at ``positions``, in order (None for the zeros after an ended episode's last step), and
+    """The (chunk, first row, end row) pieces that hold the steps of the sequences at
+    ``positions``, in order (None for the zeros after an ended episode's last step), and
     each sequence's ``mask`` (items, length): true at the episode's steps."""
     pieces = []
     append = pieces.append
@@ -56,20 +56,33 @@ def sequence_pieces(ring, length: int, positions: np.ndarray) -> tuple[list, np.
         for c in episode.chunk_range(t, end - 1):
             chunk = chunks[c]
             first = chunk.first_step
-            append((chunk.values, max(t, first) - first, min(end, chunk.end) - first))
+            append((chunk, max(t, first) - first, min(end, chunk.end) - first))
         if end < t + length:
             append((None, 0, t + length - end))
     return pieces, np.arange(length) < ends[:, None]
 
 
+def sequence_padding(signature) -> dict[str, np.ndarray]:
+    """A sequence table's zeros after an episode's end: a sequence's length of each raw field
+    (not the coded one: its rows are the real steps'); none for other tables."""
+    if signature.sequence is None:
+        return {}
+    length = signature.sequence.length
+    return {
+        f.name: np.zeros((length, *f.shape), f.dtype)
+        for f in signature.fields
+        if f.name != signature.coded
+    }
+
+
 def sequence_views(draw: "Draw", padding: dict[str, np.ndarray]) -> dict[str, list[memoryview]]:
-    """A sequence table's drawn sequences: each field's bytes, (items, length, ...) once joined,
-    as memoryviews into the chunks (``padding``'s zeros after an episode's end), in order.
-    Nothing is copied here."""
+    """A sequence table's drawn sequences: the bytes of each field of ``padding`` (the raw
+    ones), (items, length, ...) once joined, as memoryviews into the chunks (``padding``'s
+    zeros after an episode's end), in order. Nothing is copied here."""
     return {
         name: [
-            (zeros[a:b] if values is None else values[name][a:b]).data
-            for values, a, b in draw.pieces
+            (zeros[a:b] if chunk is None else chunk.values[name][a:b]).data
+            for chunk, a, b in draw.pieces
         ]
         for name, zeros in padding.items()
     }
@@ -77,8 +90,8 @@ def sequence_views(draw: "Draw", padding: dict[str, np.ndarray]) -> dict[str, li
 
 @dataclass
 class Draw:
-    """Drawn items: how many, the chunk pieces they read (a sequence table's: of its fields'
-    values, ``sequence_views``), their fields, and the forms of the chunks the table held then
+    """Drawn items: how many, the chunk pieces they read (a sequence table's: of its chunks,
+    ``sequence_views``), their fields, and the forms of the chunks the table held then
     (a superset of the pieces')."""
 
     items: int

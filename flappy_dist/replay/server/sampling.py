@@ -91,7 +91,7 @@ _TENSOR_DATA = replay_pb2.Tensor.DESCRIPTOR.fields_by_name["data"].number
 
 
 def sample_response(table: Table, draw, sent: CodebookSent) -> bytes:
-    """A SampleResponse, serialized. The megabyte of stored rows (a sequence table's fields)
+    """A SampleResponse, serialized. The megabyte of stored rows (a sequence table's raw fields)
     goes from the stored chunks into the message in one copy, appended as serialized fields
     (setting them on the message and serializing would copy them three times more: join, set,
     serialize)."""
@@ -102,11 +102,12 @@ def sample_response(table: Table, draw, sent: CodebookSent) -> bytes:
         items=draw.items,
         window=sig.window,
         horizon=sig.horizon,
-        row_shape=sig.field(sig.stacked).shape if sig.stacked else (),
+        row_shape=sig.field(sig.coded).shape if sig.coded else (),
         stacked=sig.stacked or "",
+        coded=sig.coded if sig.sequence and sig.coded else "",
         codebook_start=sent.size,
     )
-    if sig.stacked:  # the codes this stream was not sent yet (none: still the dtype)
+    if sig.coded:  # the codes this stream was not sent yet (none: still the dtype)
         fill_tensor(head.codebook, table.codebook.values(sent.size, size))
     sent.size = size
     for name, values in draw.fields.items():

@@ -16,7 +16,8 @@ its fields past the last transition are zeros: the episode's terminal flag comes
 learner bootstraps nothing past the end. Each step's observation is stored once, however many items
 see it. A sequence table's item (``Signature.sequence``) is instead ``length``
 consecutive steps of every field, read from its chunks, which keep every field while an item
-reads them: each step is stored once there too (``reads.py``).
+reads them: each step is stored once there too (``reads.py``), one field (``Signature.coded``)
+in the form its codec asks for, the others raw.
 
 A chunk counts the items that reference it and is freed once none do and no later item of its
 episode can (items of an episode are created in step order).
@@ -37,8 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from flappy_dist.replay.chunk_codec import decode_column
+from flappy_dist.replay.server import reads
 from flappy_dist.replay.server.rate_limiter import RateLimiter
-from flappy_dist.replay.server.reads import Draw, row_pieces, sequence_pieces, sequence_views
+from flappy_dist.replay.server.reads import Draw, row_pieces
 from flappy_dist.replay.server.ring import Ring
 from flappy_dist.replay.server.selectors import Priorities, check_priorities
 from flappy_dist.replay.server.stored import Chunk, StoredEpisode
@@ -77,16 +79,11 @@ class Table:
         self.deleted_by_key = 0
         self.unknown_keys = 0  # keys asked for that the table no longer (or never) held
         self._episodes: dict[int, StoredEpisode] = {}
-        self._padding = {}  # a sequence table's: a sequence's length of zeros per field
-        if self.signature.sequence is not None:
-            length = self.signature.sequence.length
-            self._padding = {
-                f.name: np.zeros((length, *f.shape), f.dtype) for f in self.signature.fields
-            }
-        self.row_store = None  # a table without a stacked field stores no rows
-        if self.signature.stacked is not None:
-            stacked = self.signature.field(self.signature.stacked)
-            self.row_store = RowStore(stacked, stacked.codec)
+        sig = self.signature
+        self._padding = reads.sequence_padding(sig)
+        self.row_store = None  # a table without a coded field stores no rows
+        if sig.coded is not None:
+            self.row_store = RowStore(sig.field(sig.coded), sig.field(sig.coded).codec)
         self.episodes_started = 0
         self.duplicate_chunks = 0  # resent chunks whose steps were stored already
         self.duplicate_items = 0  # resent items that existed already
@@ -190,8 +187,8 @@ class Table:
             if episode is None:
                 episode = self._open_episode(episode_id)
             if checked is not None and not resent:  # coded last: a refused chunk adds no codes
-                stacked, values = checked
-                rows = NO_ROWS if self.row_store is None else self.row_store.encode(stacked)
+                coded, values = checked
+                rows = NO_ROWS if self.row_store is None else self.row_store.encode(coded)
                 self._store(episode, Chunk(first_step, steps, rows, values))
             return PendingInsert(episode, items, end_of_episode, priorities)
 
@@ -241,9 +238,9 @@ class Table:
                 f"table {self.config.name!r}: chunk has fields {sorted(columns)}, "
                 f"the signature has {sorted(names)}"
             )
-        # Decoding checks every column (ChunkError names the field), the stacked one included.
+        # Decoding checks every column (ChunkError names the field), the coded one included.
         values = {f.name: decode_column(f, columns[f.name], steps) for f in self.signature.fields}
-        return values.pop(self.signature.stacked, None), values
+        return values.pop(self.signature.coded, None), values
 
     def _check_items(self, episode_id, episode, items, stored, end_of_episode) -> None:
         """Items in step order, each with its window stored (``Signature.ahead``; at the end
@@ -282,7 +279,7 @@ class Table:
 
     @property
     def codebook(self):
-        """The stacked field's codebook, whatever its codec (None: no stacked field)."""
+        """The coded field's codebook, whatever its codec (None: no coded field)."""
         return self.row_store.codebook if self.row_store is not None else None
 
     def _store(self, episode: StoredEpisode, chunk: Chunk) -> None:
@@ -298,7 +295,7 @@ class Table:
     def _raw_bytes(self, chunk: Chunk) -> int:
         """What a chunk holds once decompressed."""
         sig = self.signature
-        held = [f for f in sig.fields if f.name == sig.stacked or chunk.values is not None]
+        held = [f for f in sig.fields if f.name == sig.coded or chunk.values is not None]
         return sum(f.nbytes(chunk.steps) for f in held)
 
     def _add_items(self, episode: StoredEpisode, items: list[int], priorities=None) -> int:
@@ -470,7 +467,7 @@ class Table:
         fields = {name: column[positions] for name, column in self._ring.fields.items()}
         if self.signature.sequence is not None:
             length = self.signature.sequence.length
-            pieces, fields[MASK] = sequence_pieces(self._ring, length, positions)
+            pieces, fields[MASK] = reads.sequence_pieces(self._ring, length, positions)
         if probabilities is not None:
             fields["key"] = self._ring.keys_at(positions)
             fields["probability"] = probabilities
@@ -483,22 +480,25 @@ class Table:
         """The stored bytes that drawn items read, as memoryviews into the chunks in item order
         (no lock: chunks are immutable): joined, each item's stack + horizon rows, each in its
         chunk's form. Nothing is copied here."""
-        parts = BatchParts()
-        if self.signature.sequence is not None:  # no rows: its fields are sequence_views'
-            return parts
-        for rows, a, b in draw.pieces:
-            rows.add_to(parts, a, b)
-        parts.add_forms(draw.pieces, draw.forms, draw.items * self.signature.window)
+        parts, pieces, rows = BatchParts(), draw.pieces, draw.items * self.signature.window
+        if self.signature.sequence is not None:  # the coded field's rows of the real steps
+            if self.row_store is None:
+                return parts
+            pieces = [(chunk.rows, a, b) for chunk, a, b in pieces if chunk is not None]
+            rows = int(np.count_nonzero(draw.fields[MASK]))
+        for coded, a, b in pieces:
+            coded.add_to(parts, a, b)
+        parts.add_forms(pieces, draw.forms, rows)
         return parts
 
     def sequence_views(self, draw: "Draw") -> dict[str, list[memoryview]]:
         """A sequence table's drawn fields as memoryviews (``reads.sequence_views``); empty for
         other tables."""
-        return sequence_views(draw, self._padding) if self.signature.sequence else {}
+        return reads.sequence_views(draw, self._padding) if self.signature.sequence else {}
 
     def assemble(self, draw: "Draw") -> CodedBatch:
-        """The drawn items as one CodedBatch (``parts`` joined; a sequence table's fields as
-        arrays)."""
+        """The drawn items as one CodedBatch (``parts`` joined; a sequence table's raw fields
+        as arrays)."""
         sig = self.signature
         fields = dict(draw.fields)
         for name, views in self.sequence_views(draw).items():
@@ -559,13 +559,12 @@ class Table:
     def max_item_bytes(self) -> int:
         """The most one sampled item adds to a response: its stack + horizon rows in their
         forms at worst (``RowStore.worst_row_bytes``) and its other fields; a sequence's
-        fields and mask."""
+        fields (its coded one's rows at worst) and mask."""
         sig = self.signature
-        if sig.sequence is not None:
-            length = sig.sequence.length
-            return length + sum(f.nbytes(length) for f in sig.fields)
-        rows = sig.window * self.row_store.worst_row_bytes() if self.row_store else 0
-        return rows + sum(f.nbytes(sig.horizon) for f in sig.fields if f.name != sig.stacked)
+        length = sig.sequence.length if sig.sequence else 0  # and the mask's bytes
+        rows = (length or sig.window) * self.row_store.worst_row_bytes() if self.row_store else 0
+        others = sum(f.nbytes(length or sig.horizon) for f in sig.fields if f.name != sig.coded)
+        return rows + length + others
 
     def stats(self) -> dict:
         """Counters that explain the table's behaviour, as plain numbers."""
@@ -594,7 +593,7 @@ class Table:
                 "duplicate_chunks": self.duplicate_chunks,
                 "duplicate_items": self.duplicate_items,
                 "episodes_lost": self.episodes_lost,
-                "storage": field_storage(self.signature, self.row_store, self._ring.size),
+                "storage": field_storage(self.signature, self.row_store, self.size, self.raw_bytes),
                 "codebook_values": self.codebook.size if self.codebook else 0,
                 "escaped_values": self.codebook.escaped if self.codebook else 0,
                 "insertable_now": rl.insertable(),

@@ -1,4 +1,5 @@
-"""A sampled batch's rows back to values, whatever form each row is stored in, with numpy.
+"""A sampled batch's rows back to values, whatever form each row is stored in, with numpy
+(a sequence table's coded field: ``decode_sequence``).
 
 Codebook rows (``storage/codebook.py``) decode in four vectorized passes (the mask's bits, the
 codes looked up, the escapes put in, the values scattered); lz4 rows (``storage/lz4_rows.py``)
@@ -8,6 +9,8 @@ and masks call for (``BatchError`` otherwise), checked before anything is decomp
 lz4 block must decompress to exactly one row. The server never imports this module (it sends
 rows as it stores them); a GPU's decode of codebook rows is ``replay/tensors.py``'s.
 """
+
+import dataclasses
 
 import lz4.block
 import numpy as np
@@ -88,6 +91,21 @@ def decode_rows(batch: CodedBatch, codebook: np.ndarray, dtype, shape) -> np.nda
     elif batch.data or batch.sizes:
         raise BatchError("lz4 or raw bytes in a batch of codebook rows only")
     return rows.reshape(batch.items, batch.window, *shape)
+
+
+def decode_sequence(batch: CodedBatch, mask, codebook: np.ndarray, dtype, shape) -> np.ndarray:
+    """A sequence table's coded field, (items, length, *shape): ``batch``'s rows, one per true
+    entry of ``mask`` (items, length; bool) in order, and zeros where it is false (the padding
+    after an episode's end)."""
+    if not isinstance(mask, np.ndarray) or mask.dtype != bool or mask.ndim != 2:
+        raise BatchError("a sequence batch's coded field needs its mask (items x length, bool)")
+    steps = int(np.count_nonzero(mask))
+    rows = decode_rows(dataclasses.replace(batch, items=steps, window=1), codebook, dtype, shape)
+    if steps == mask.size:  # no padding: most batches
+        return rows.reshape(*mask.shape, *shape)
+    out = np.zeros((*mask.shape, *shape), rows.dtype)
+    out[mask] = rows[:, 0]
+    return out
 
 
 def _decode_blocks(batch: CodedBatch, forms: np.ndarray, dtype, width: int) -> np.ndarray:

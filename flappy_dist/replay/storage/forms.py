@@ -1,4 +1,5 @@
-"""Which form a table stores the stacked field's rows in, chunk by chunk.
+"""Which form a table stores the coded field's rows in (``Signature.coded``: the stacked
+field, or a sequence table's field with codec lz4 or codebook), chunk by chunk.
 
 A field's ``codec`` (its signature's) says which: ``codebook`` (``storage/codebook.py``: LIDAR
 frames, whose values repeat), ``lz4`` (``storage/lz4_rows.py``: images), ``raw``
@@ -26,7 +27,7 @@ Rows = CodedRows | Lz4Rows | RawRows
 
 
 class RowStore:
-    """Codes one table's stacked rows, chunk by chunk, in the form its codec asks for; counts
+    """Codes one table's coded rows, chunk by chunk, in the form its codec asks for; counts
     the chunks and bytes each form holds. Thread-safe."""
 
     def __init__(self, field: Field, codec: str = "auto"):
@@ -114,15 +115,19 @@ class RowStore:
             self.chosen = chosen
 
 
-def field_storage(signature, store: RowStore | None, items: int) -> dict[str, dict]:
-    """Each field's form and its stored and raw bytes now: the stacked field's by its chunks'
+def field_storage(signature, store: RowStore | None, items: int, raw_bytes: int) -> dict:
+    """Each field's form and its stored and raw bytes now: the coded field's by its chunks'
     forms, the others kept raw with each of the table's ``items`` (and in chunks until their
-    items are made)."""
+    items are made), or a sequence table's raw in its chunks (``raw_bytes`` in all)."""
     found = {}
     for f in signature.fields:
-        if f.name == signature.stacked:
+        if f.name == signature.coded:
             stored, raw = sum(store.stored_bytes.values()), sum(store.raw_bytes.values())
             found[f.name] = {"form": store.described(), "stored_bytes": stored, "raw_bytes": raw}
+        elif signature.sequence is not None:  # every chunk keeps every field's steps
+            steps = raw_bytes // sum(g.step_bytes for g in signature.fields)
+            held = f.nbytes(steps)
+            found[f.name] = {"form": "raw, in the chunks", "stored_bytes": held, "raw_bytes": held}
         else:
             held = items * f.nbytes(signature.horizon)
             found[f.name] = {"form": "raw, with each item", "stored_bytes": held, "raw_bytes": held}
