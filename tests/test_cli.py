@@ -418,6 +418,20 @@ def test_bench_replay_sequences_stores_each_step_once_and_samples_whole_sequence
     assert figures["sequences"] == sum(-(-n // 40) for n in lengths)  # the last ones padded
 
 
+def test_bench_replay_sequences_of_pong_frames_stores_them_lz4_and_samples_whole_sequences():
+    """The bench checks the batches' shapes (B, 80, 84, 84) and masks; Pong's frames, lz4 row
+    by row, take a small part of their raw bytes (random play: most of the screen still)."""
+    result = flappy_dist(
+        "bench", "replay", "--workload", "sequences-pong", "--json", "--games", "1",
+        "--sample-seconds", "0.3",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["steps"] == 6000 and figures["raw_bytes_per_step"] == 84 * 84 + 8 + 4 + 1
+    assert figures["bytes_per_step"] < figures["raw_bytes_per_step"] / 10
+    assert figures["samples_per_s"] > 0 and figures["inserts_per_s"] > 0
+
+
 def test_bench_replay_all_workloads_prints_a_table_of_each():
     result = flappy_dist(
         "bench", "replay", "--workload", "all", "--games", "1", "--steps", "100",

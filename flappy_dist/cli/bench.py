@@ -54,11 +54,12 @@ def bench_replay(args) -> int:
     from flappy_dist.bench import replay
     from flappy_dist.bench.workloads import WORKLOADS
 
-    if args.workload == "sequences":
+    if args.workload.startswith("sequences"):
         from flappy_dist.bench import sequences
 
-        count = args.games or sequences.DEFAULT_EPISODES
-        result = sequences.run(args.sample_seconds, count, args.peer, args.peer_python, sys.stderr)
+        result = sequences.run(
+            args.sample_seconds, args.workload, args.games, args.peer, args.peer_python, sys.stderr
+        )
         print(json.dumps(result) if args.json else replay.format_table(result))
         return 0
     workloads = list(WORKLOADS) if args.workload == "all" else [args.workload]
@@ -90,7 +91,7 @@ def add_replay_parser(targets, name: str):
     add_json_argument(replay)
     replay.add_argument(
         "--workload",
-        choices=["flappy", "pong", "breakout", "cheetah", "all", "sequences"],
+        choices=["flappy", "pong", "breakout", "cheetah", "all", "sequences", "sequences-pong"],
         default="flappy",
         help="what the items hold (default flappy): flappy, 16 stacked 180-ray LIDAR frames "
         "(float32) of scripted play; pong and breakout, 4 stacked 84x84 grayscale ALE v5 frames "
@@ -98,7 +99,9 @@ def add_replay_parser(targets, name: str):
         "float32, 6 float32 actions) of random play; all: each of them in turn; sequences: "
         "R2D2-style items of 80 steps every 40 (a float32 [64] observation, batches of 32 "
         "sequences; inserts in steps/s, samples in sequences/s, memory per step; --games: "
-        "episodes of 500-1,500 steps, default 200)",
+        "episodes of 500-1,500 steps, default 200); sequences-pong: the same items of ALE Pong's "
+        "84x84 uint8 frames, stored lz4, one episode per game (--games: envs recorded, 6,000 "
+        "steps each, default 8)",
     )
     replay.add_argument(
         "--games",
