@@ -214,6 +214,37 @@ def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path, codec
         server.stop()
 
 
+def test_a_checkpoint_of_another_coded_field_is_dropped_and_the_server_goes_on(tmp_path):
+    """The observation lz4 at the checkpoint, raw in the config at the restart: the chunks
+    cannot be read as the table now stores them, so the table starts empty, saying why."""
+    folder = tmp_path / "checkpoints"
+    args = ("--checkpoint-dir", str(folder))
+    coded = "replay:\n  tables:" + table("fifo", codec="lz4")
+    raw = coded.replace("codec: lz4", "codec: raw")
+    rng = np.random.default_rng(13)
+    episodes = [episode_steps(rng, n, done, 32) for n, done in EPISODES]
+    server = ServerProcess(tmp_path, 1000, "", *args, config_text=coded)
+    try:
+        with ReplayClient(server.address) as client:
+            writer = Writer(client, "fifo", chunk_length=6)
+            write_interleaved(writer, episodes)
+            writer.close()
+            client.checkpoint()
+        assert server.stop() == 0
+        server = ServerProcess(tmp_path, 1000, "", *args, config_text=raw)
+        log = "".join(server.log)
+        assert "table 'fifo' was stored with the signature" in log, log
+        assert "'coded': 'obs'" in log and "its items are dropped" in log, log
+        with ReplayClient(server.address) as client:
+            assert client.server_info().tables[0].size == 0
+            writer = Writer(client, "fifo", chunk_length=6)
+            write_interleaved(writer, episodes)
+            writer.close()
+            check_same(sample_all(client, "fifo", 18), expected(episodes))
+    finally:
+        server.stop()
+
+
 @pytest.mark.parametrize(
     "signature, message",
     [

@@ -241,6 +241,15 @@ class Signature:
     def field(self, name: str) -> Field:
         return next(f for f in self.fields if f.name == name)
 
+    def layout(self) -> dict:
+        """What a table's stored chunks and items depend on (as JSON values): a checkpoint
+        restores into a table of the same layout only. A codec may change, but for which field
+        of a sequence table is coded (chunks keep each in its form)."""
+        length, period = (self.sequence.length, self.sequence.period) if self.sequence else (0, 0)
+        coded = self.coded if self.sequence else None
+        layout = {"fields": self.described(), "stacked": self.stacked, "stack": self.stack}
+        return layout | {"horizon": self.horizon, "sequence": [length, period], "coded": coded}
+
     def described(self) -> dict[str, str]:
         """Each field as 'dtype[shape]', e.g. {'obs': 'float32[180]', 'action': 'int64[]'}."""
         return dict(self._described)

@@ -378,6 +378,14 @@ class ReplayServer:
             if table is None:
                 self.log(f"checkpoint {path}: table {snap['name']!r} is not in the config, dropped")
                 continue
+            layout = table.signature.layout()
+            if snap.get("layout", layout) != layout:  # older checkpoints have none: as before
+                self.log(
+                    f"checkpoint {path}: table {snap['name']!r} was stored with the signature "
+                    f"{snap['layout']}, the config gives {layout}: its items are dropped (put "
+                    "the old signature back and restart to keep them)"
+                )
+                continue
             table.restore(snap)
         if params is not None and params[0] > 0:
             self.params.set(*params)

@@ -639,6 +639,7 @@ class Table:
             item_episodes = np.array([self._ring.episode[p].id for p in positions], np.int64)
             return {
                 "name": self.config.name,
+                "layout": self.signature.layout(),
                 "inserts": rl.inserts,
                 "samples": rl.samples,
                 "deletes": rl.deletes,
