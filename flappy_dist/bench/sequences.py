@@ -106,10 +106,6 @@ def load_episodes(path) -> list[dict[str, np.ndarray]]:
     ]
 
 
-def sequences_of(steps: int) -> int:
-    return len(range(0, steps, PERIOD))
-
-
 def config(max_size: int, workload: str) -> str:
     codec = {"obs": OBSERVATIONS[workload][2]}
     table = {
