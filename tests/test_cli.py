@@ -400,17 +400,23 @@ def test_bench_replay_workloads_store_real_frames_in_their_form(workload, form):
         assert figures["bytes_per_item"] < figures["raw_bytes_per_item"] / 5
 
 
-def test_bench_replay_sequences_stores_each_step_once_and_samples_whole_sequences():
-    """80-step sequences every 40: the bench checks the batches' shapes (B, 80, 64) and masks;
-    each step is stored once, raw (a float32 [64], an int64, a float32, a bool: 269 bytes)."""
+def bench_sequences(workload: str, games: int) -> dict:
+    """The sequences bench's figures (it checks the batches' shapes and masks itself)."""
     result = flappy_dist(
-        "bench", "replay", "--workload", "sequences", "--json", "--games", "3",
+        "bench", "replay", "--workload", workload, "--json", "--games", str(games),
         "--sample-seconds", "0.3",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
-    assert figures["bytes_per_step"] == figures["raw_bytes_per_step"] == 64 * 4 + 8 + 4 + 1
     assert figures["samples_per_s"] > 0 and figures["inserts_per_s"] > 0
+    return figures
+
+
+def test_bench_replay_sequences_stores_each_step_once_and_samples_whole_sequences():
+    """80-step sequences every 40, batches (B, 80, 64); each step is stored once, raw (a float32
+    [64], an int64, a float32, a bool: 269 bytes)."""
+    figures = bench_sequences("sequences", 3)
+    assert figures["bytes_per_step"] == figures["raw_bytes_per_step"] == 64 * 4 + 8 + 4 + 1
     from flappy_dist.bench.sequences import episodes
 
     lengths = [len(e["action"]) for e in episodes(3)]  # the bench's episodes, as it made them
@@ -419,17 +425,11 @@ def test_bench_replay_sequences_stores_each_step_once_and_samples_whole_sequence
 
 
 def test_bench_replay_sequences_of_pong_frames_stores_them_lz4_and_samples_whole_sequences():
-    """The bench checks the batches' shapes (B, 80, 84, 84) and masks; Pong's frames, lz4 row
-    by row, take a small part of their raw bytes (random play: most of the screen still)."""
-    result = flappy_dist(
-        "bench", "replay", "--workload", "sequences-pong", "--json", "--games", "1",
-        "--sample-seconds", "0.3",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    figures = json.loads(result.stdout)
+    """Batches (B, 80, 84, 84); Pong's frames, lz4 row by row, take a small part of their raw
+    bytes (random play: most of the screen still)."""
+    figures = bench_sequences("sequences-pong", 1)
     assert figures["steps"] == 6000 and figures["raw_bytes_per_step"] == 84 * 84 + 8 + 4 + 1
     assert figures["bytes_per_step"] < figures["raw_bytes_per_step"] / 10
-    assert figures["samples_per_s"] > 0 and figures["inserts_per_s"] > 0
 
 
 def test_bench_replay_all_workloads_prints_a_table_of_each():

@@ -192,22 +192,32 @@ def _starts(episodes):
             yield t, next(wanted)
 
 
-@pytest.mark.parametrize("codec", ["auto", "codebook"])
-def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path, codec):
-    folder = tmp_path / "checkpoints"
-    config = "replay:\n  tables:" + table("fifo", codec=codec)
-    rng = np.random.default_rng(11)
-    episodes = [episode_steps(rng, n, done, 3 if codec == "auto" else 32) for n, done in EPISODES]
-    args = ("--checkpoint-dir", str(folder))
+def write(client, episodes) -> None:
+    writer = Writer(client, "fifo", chunk_length=6)
+    write_interleaved(writer, episodes)
+    writer.close()
+
+
+def restarted(tmp_path, episodes, config: str, restart_config: str | None = None):
+    """A server of ``config`` given ``episodes``, checkpointed and stopped, then started again
+    from its checkpoint with ``restart_config`` (None: the same)."""
+    args = ("--checkpoint-dir", str(tmp_path / "checkpoints"))
     server = ServerProcess(tmp_path, 1000, "", *args, config_text=config)
     try:
         with ReplayClient(server.address) as client:
-            writer = Writer(client, "fifo", chunk_length=6)
-            write_interleaved(writer, episodes)
-            writer.close()
+            write(client, episodes)
             client.checkpoint()
+    finally:
         assert server.stop() == 0
-        server = ServerProcess(tmp_path, 1000, "", *args, config_text=config)
+    return ServerProcess(tmp_path, 1000, "", *args, config_text=restart_config or config)
+
+
+@pytest.mark.parametrize("codec", ["auto", "codebook"])
+def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path, codec):
+    rng = np.random.default_rng(11)
+    episodes = [episode_steps(rng, n, done, 3 if codec == "auto" else 32) for n, done in EPISODES]
+    server = restarted(tmp_path, episodes, "replay:\n  tables:" + table("fifo", codec=codec))
+    try:
         with ReplayClient(server.address) as client:
             check_same(sample_all(client, "fifo", 18), expected(episodes))
     finally:
@@ -217,29 +227,17 @@ def test_sequences_come_back_from_a_restarted_servers_checkpoint(tmp_path, codec
 def test_a_checkpoint_of_another_coded_field_is_dropped_and_the_server_goes_on(tmp_path):
     """The observation lz4 at the checkpoint, raw in the config at the restart: the chunks
     cannot be read as the table now stores them, so the table starts empty, saying why."""
-    folder = tmp_path / "checkpoints"
-    args = ("--checkpoint-dir", str(folder))
     coded = "replay:\n  tables:" + table("fifo", codec="lz4")
-    raw = coded.replace("codec: lz4", "codec: raw")
     rng = np.random.default_rng(13)
     episodes = [episode_steps(rng, n, done, 32) for n, done in EPISODES]
-    server = ServerProcess(tmp_path, 1000, "", *args, config_text=coded)
+    server = restarted(tmp_path, episodes, coded, coded.replace("codec: lz4", "codec: raw"))
     try:
-        with ReplayClient(server.address) as client:
-            writer = Writer(client, "fifo", chunk_length=6)
-            write_interleaved(writer, episodes)
-            writer.close()
-            client.checkpoint()
-        assert server.stop() == 0
-        server = ServerProcess(tmp_path, 1000, "", *args, config_text=raw)
         log = "".join(server.log)
         assert "table 'fifo' was stored with the signature" in log, log
         assert "'coded': 'obs'" in log and "its items are dropped" in log, log
         with ReplayClient(server.address) as client:
             assert client.server_info().tables[0].size == 0
-            writer = Writer(client, "fifo", chunk_length=6)
-            write_interleaved(writer, episodes)
-            writer.close()
+            write(client, episodes)
             check_same(sample_all(client, "fifo", 18), expected(episodes))
     finally:
         server.stop()
