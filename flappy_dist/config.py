@@ -453,6 +453,10 @@ class LearnerConfig:
     # double DQN (arXiv 1509.06461): the online network picks the next action, the EMA network
     # values it (false: the EMA network's max, as the paper)
     double: bool = False
+    # advantage learning (Bellemare et al. 2016, arXiv 1512.04860): the target less this share
+    # of the EMA network's advantage of the action taken over its best one, which widens the
+    # gap between the actions' values (0: the plain target)
+    advantage_learning: float = 0.0
     # prioritized replay ({priority_exponent, importance_exponent: [start, end], epsilon}:
     # PrioritizedConfig); null: uniform
     prioritized: PrioritizedConfig | None = None
@@ -498,6 +502,10 @@ class LearnerConfig:
         _between("gamma", self.gamma, 0.0, 1.0)
         _between("learning_rate", self.learning_rate, 0.0, 1.0)
         _between("tau", self.tau, 0.0, 1.0)
+        if not 0.0 <= self.advantage_learning < 1.0:
+            raise ValueError(
+                f"advantage_learning must be >= 0 and < 1, got {self.advantage_learning}"
+            )
         if self.average_from is not None and not 0.0 <= self.average_from < 1.0:
             raise ValueError(
                 f"average_from must be a share of the budget, >= 0 and < 1 (or null), got "

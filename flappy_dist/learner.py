@@ -169,7 +169,8 @@ class Learner:
             action = action[:, 0]
         self.model.train()
         with torch.autocast(to.type, torch.bfloat16, enabled=cfg.bf16):
-            q = self.online(obs).gather(1, action[:, None])[:, 0].float()
+            values = self.online(obs).float()
+            q = values.gather(1, action[:, None])[:, 0]
             with torch.no_grad():
                 next_values = self.target(next_obs).float()
                 if cfg.double:  # the online network's choice, the EMA network's value of it
@@ -177,11 +178,18 @@ class Learner:
                     next_q = next_values.gather(1, choice)[:, 0]
                 else:
                     next_q = next_values.amax(dim=1)
+                if cfg.advantage_learning:
+                    ema_values = self.target(obs).float()
+                    shortfall = ema_values.amax(dim=1) - ema_values.gather(1, action[:, None])[:, 0]
         target = n_step_target(reward, terminal, next_q, cfg.gamma)
+        if cfg.advantage_learning:
+            target = target - cfg.advantage_learning * shortfall
         errors = target - q
         # items whose n steps end in a crash: how often the learner sees one, and its values
         crashing = (terminal.amax(dim=1) if terminal.dim() > 1 else terminal) > 0
         metrics = {
+            # |Q(flap) - Q(no flap)|: how firmly the online network tells the actions apart
+            "action_gap": (values[:, 1] - values[:, 0]).detach().abs().mean().item(),
             "target_mean": target.mean().item(),
             "td_error": errors.detach().abs().mean().item(),
             "crash_share": crashing.float().mean().item(),

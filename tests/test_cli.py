@@ -115,6 +115,7 @@ def test_bad_arguments_give_a_message_not_a_traceback(args):
         ("server", "learner.n_step=0", "learner: n_step must be >= 1, got 0"),
         ("actor", "actor.exploration=eps", "exploration must be one of ['decay', 'ladder']"),
         ("learner", "learner.train_minutes=-2", "train_minutes must be > 0 or null, got -2.0"),
+        ("run", "learner.advantage_learning=1", "advantage_learning must be >= 0 and < 1, got 1"),
     ],
 )
 def test_a_bad_config_value_is_named_at_start(command, override, message):

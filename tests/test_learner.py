@@ -97,7 +97,9 @@ def test_the_train_step_learns_a_fixed_target():
 
 def hand_step(learner, batch, n_step: int = 1, double: bool = False, weights=None):
     """One train step written out from the definitions, on copies of the learner's networks:
-    the loss (each row's weighed by ``weights``, if given), the online network's gradient
+    the loss (each row's weighed by ``weights``, if given; with learner.advantage_learning a,
+    each target less a times the EMA network's max Q(obs) - Q(obs, action)), the online
+    network's gradient
     after the global clip, the EMA network after; and each row's |TD error|."""
     cfg = learner.config.learner
     online, ema = copy.deepcopy(learner.model), copy.deepcopy(learner.ema)
@@ -119,6 +121,10 @@ def hand_step(learner, batch, n_step: int = 1, double: bool = False, weights=Non
         else:
             y += discount * next_values[i, choices[i]]
         targets.append(y)
+    with torch.no_grad():
+        values = ema(obs).double().numpy()
+    shortfall = values.max(1) - values[np.arange(len(obs)), actions]
+    targets = np.array(targets) - cfg.advantage_learning * shortfall
     q = online(obs)[torch.arange(len(obs)), torch.as_tensor(actions)]
     x = torch.tensor(targets, dtype=torch.float64) - q.double()
     rows = torch.log(torch.cosh(x))
@@ -131,16 +137,22 @@ def hand_step(learner, batch, n_step: int = 1, double: bool = False, weights=Non
     return loss.item(), [g * scale for g in grads], ema, online
 
 
-@pytest.mark.parametrize("n_step, double", [(1, False), (3, False), (1, True), (3, True)])
-def test_the_train_step_is_the_td_target_the_ema_update_and_the_clip(n_step, double):
+@pytest.mark.parametrize(
+    "n_step, double, advantage_learning",
+    [(1, False, 0.0), (3, False, 0.0), (1, True, 0.0), (3, True, 0.0), (3, False, 0.9)],
+)
+def test_the_train_step_is_the_td_target_the_ema_update_and_the_clip(
+    n_step, double, advantage_learning
+):
     """Against hand_step on a tiny network whose EMA differs from the online one, on rows
     with and without terminal steps: the target's gamma, (1 - terminal), the EMA network's
-    value of the next state (the online network's choice with double DQN), the global clip
-    (in AdamW's first moment), and tau."""
+    value of the next state (the online network's choice with double DQN), advantage
+    learning's correction, the global clip (in AdamW's first moment), and tau."""
     config = load(
         "tests/tiny.yaml",
         [f"learner.n_step={n_step}", f"learner.double={str(double).lower()}"]
-        + ["learner.gamma=0.9", "learner.tau=0.25", "learner.global_clipnorm=0.01"],
+        + ["learner.gamma=0.9", "learner.tau=0.25", "learner.global_clipnorm=0.01"]
+        + [f"learner.advantage_learning={advantage_learning}"],
     )
     learner = Learner(config, torch.device("cpu"))
     with torch.no_grad():  # an EMA network unlike the online one, as during training
