@@ -99,8 +99,8 @@ def hand_step(learner, batch, n_step: int = 1, double: bool = False, weights=Non
     """One train step written out from the definitions, on copies of the learner's networks:
     the loss (each row's weighed by ``weights``, if given; with learner.advantage_learning a,
     each target less a times the EMA network's max Q(obs) - Q(obs, action)), the online
-    network's gradient
-    after the global clip, the EMA network after; and each row's |TD error|."""
+    network's gradient after the global clip, the EMA network after; and each row's |TD
+    error|."""
     cfg = learner.config.learner
     online, ema = copy.deepcopy(learner.model), copy.deepcopy(learner.ema)
     obs, next_obs = torch.as_tensor(batch["obs"]), torch.as_tensor(batch["next_obs"])
