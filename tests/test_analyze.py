@@ -172,10 +172,22 @@ def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
     lines.write_text("".join(open(path).read() for path in reversed(files)))
     (series,) = load_series([str(lines)])
     assert series.records == records and series.shards == ["2/3", "1/3", "0/3"]
-    with pytest.raises(EvalFileError, match="needs each once; missing 2/3"):
+    with pytest.raises(EvalFileError, match="missing episodes 2, 5, 8, 11, 14$"):
         load_series(files[:2])
-    with pytest.raises(EvalFileError, match="given twice 1/3"):
+    with pytest.raises(EvalFileError, match="given twice episodes 1, 4, 7, 10, 13$"):
         load_series([*files, files[1]])
+
+    # shards of two splits: 1/6 and 4/6 hold 1/3's episodes (1, 7, 13 and 4, 10)
+    sixths = [str(tmp_path / f"sixth-{k}.json") for k in (1, 4)]
+    for k, path in zip((1, 4), sixths, strict=True):
+        shard = flappy_dist(*common, "--shard", f"{k}/6", "--out", path)
+        assert shard.returncode == 0, shard.stderr
+    (series,) = load_series([files[0], *sixths, files[2]])
+    assert series.records == records and series.shards == ["0/3", "1/6", "4/6", "2/3"]
+    with pytest.raises(
+        EvalFileError, match="missing episodes 4, 10; given twice episodes 1, 7, 13$"
+    ):
+        load_series([files[0], sixths[0], files[2], sixths[0]])
 
 
 def image_size(path) -> tuple[int, int]:

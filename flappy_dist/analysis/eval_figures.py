@@ -5,7 +5,8 @@
 - ``scores.png``: the score histograms of the series on one figure, log-scaled bins (Fig 13).
 
 A series is one evaluation: the files that share checkpoint, env, seed, score limit, private
-zone and episode count are its shards (``eval --shard K/N``) and must be all there, once each.
+zone and episode count are its shards (``eval --shard K/N``, of one split or several) and
+must hold every episode once.
 """
 
 import dataclasses
@@ -120,27 +121,32 @@ def load_series(paths: list[str]) -> list[Series]:
 
 
 def _merge(files: list[tuple[str, dict]]) -> Series:
+    """One series of shards whose episodes are 0 to total_episodes - 1, each once: of one split
+    (0/3, 1/3, 2/3) or of several (0/2 with 1/4 and 3/4, as episodes K, K + N, ... make them)."""
     first = files[0][1]
     names = ", ".join(dict.fromkeys(path for path, _ in files))
-    counts = {data["shard"].split("/")[1] for _, data in files}
-    if len(counts) > 1:
-        raise EvalFileError(f"{names}: shards of one evaluation split {sorted(counts)} ways")
-    count = int(counts.pop())
-    seen = sorted(int(data["shard"].split("/")[0]) for _, data in files)
-    if seen != list(range(count)):
-        missing = sorted(set(range(count)) - set(seen))
-        twice = sorted({k for k in seen if seen.count(k) > 1})
-        raise EvalFileError(
-            f"{names}: an evaluation in {count} shards needs each once; "
-            + (f"missing {', '.join(f'{k}/{count}' for k in missing)}" if missing else "")
-            + ("; " if missing and twice else "")
-            + (f"given twice {', '.join(f'{k}/{count}' for k in twice)}" if twice else "")
-        )
     records = sorted(
         (r for _, data in files for r in data["per_episode"]), key=lambda r: r["episode"]
     )
-    if [r["episode"] for r in records] != list(range(first["total_episodes"])):
-        raise EvalFileError(f"{names}: the episodes are not 0 to {first['total_episodes'] - 1}")
+    total = first["total_episodes"]
+    played = [r["episode"] for r in records]
+    if played != list(range(total)):
+        missing = sorted(set(range(total)) - set(played))
+        twice = sorted({e for e, f in zip(played, played[1:], strict=False) if e == f})
+        beyond = sorted(e for e in set(played) if e >= total)
+        raise EvalFileError(
+            f"{names}: an evaluation of {total} episodes needs each once, in shards "
+            f"{', '.join(data['shard'] for _, data in files)}: "
+            + "; ".join(
+                f"{what} {_episodes(found)}"
+                for what, found in (
+                    ("missing", missing),
+                    ("given twice", twice),
+                    (f"past {total - 1}", beyond),
+                )
+                if found
+            )
+        )
     limit = first["score_limit"]
     label = (
         f"{first['checkpoint'].rstrip('/').split('/')[-1]}"
@@ -149,6 +155,14 @@ def _merge(files: list[tuple[str, dict]]) -> Series:
     )
     result = {k: first[k] for k in SERIES_KEYS} | summary(records)
     return Series(label, result, [data["shard"] for _, data in files])
+
+
+def _episodes(numbers: list[int]) -> str:
+    """Episode numbers for a message: the first ten, and how many more."""
+    shown = ", ".join(map(str, numbers[:10]))
+    return f"episode{'s' if len(numbers) > 1 else ''} {shown}" + (
+        f" and {len(numbers) - 10} more" if len(numbers) > 10 else ""
+    )
 
 
 def _at_upper_end(record: dict) -> bool:

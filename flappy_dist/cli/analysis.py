@@ -92,7 +92,8 @@ def add_analyze_parser(roles, name: str):
         nargs="+",
         metavar="FILE.json",
         help="files written by `flappy-dist eval --out`, or JSON Lines of `eval --json` "
-        "results (the eval Job's pod logs); the shards of one evaluation are merged, each "
+        "results (the eval Job's pod logs); the shards of one evaluation are merged (of one "
+        "split or several, 0/2 with 1/4 and 3/4, if every episode is there once), each "
         "evaluation gets its colour (default: no crash and score figures)",
     )
     analysis.add_argument(
