@@ -1,7 +1,7 @@
 """``flappy-dist ablate``: named variants of a config (each a list of ``--set``s) x seeds, each
 trained by ``flappy-dist run`` for the same budget (minutes, or learner updates), one run after
 another on this machine, then each run's best.pt (the final selection's winner, selection.py)
-evaluated on the same fixed step budget.
+tested alike: on a fixed budget of env steps, or on the same episodes (``Test``).
 
 Every run lands in OUT/<variant>-s<seed>/ (a whole run directory: curve.csv, logs, ...). The
 result, printed as a table and written to OUT/ablation.json, has per variant its pipes per
@@ -10,9 +10,11 @@ its 95 % interval, the mean and median of the episodes that ended, updates/s and
 over the run, the minutes to the first pipe (the first in-run evaluation whose greedy bird
 passed one), and the final selection's table (``final``: each candidate's update, in-run and
 final pipes per crash, which won; ``last_pipes_per_crash``: the last checkpoint's there);
-OUT/ablation.png draws the runs' curves side by side. The evaluation's seeds (EVAL_SEED on)
+OUT/ablation.png draws the runs' curves side by side. The step budget's seeds (EVAL_SEED on)
 are neither the in-run evaluations', nor the final selection's, nor docs/results.md's tests':
-best.pt won on other games than these.
+best.pt won on other games than these. The episodes test is docs/results.md's (20 episodes
+capped at 3,000 from seed 80,000,000; 100 capped at 10,000 from 90,000,000): ablate's table is
+then the README's figures, each run on the same games.
 """
 
 import csv
@@ -33,6 +35,8 @@ SCORE_LIMIT = 1000
 RUN_MARGIN_S = 900  # past a variant's budget: its safety deadline, its last evaluation
 SLOWEST_UPDATES_PER_S = 5  # a budget of updates must be done at this pace, or the run is killed
 EVAL_TIMEOUT_S = 1800
+STEPS_PER_PIPE = 38  # env steps a pipe takes (376,691 for 10,000 pipes)
+SLOWEST_TEST_STEPS_PER_S = 500  # an episodes test must go at this pace, or it is killed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +65,40 @@ class Budget:
         if self.minutes is not None:
             return f"{self.minutes:g} minutes"
         return f"{self.train_steps:,} updates"
+
+
+@dataclasses.dataclass(frozen=True)
+class Test:
+    """How each run's best.pt is measured: ``steps`` greedy env steps (EVAL_ENVS envs, score
+    limit SCORE_LIMIT, seeds from EVAL_SEED), or, with ``episodes``, those episodes capped at
+    ``score_limit`` from ``seed`` over every core."""
+
+    steps: int = 200_000
+    episodes: int | None = None
+    score_limit: int = 3000
+    seed: int = 80_000_000
+
+    def command(self, checkpoint: pathlib.Path) -> list[str]:
+        if self.episodes is None:
+            return selection.eval_command(checkpoint, self.steps, EVAL_ENVS, EVAL_SEED, SCORE_LIMIT)
+        return [
+            "eval",
+            *("--checkpoint", str(checkpoint), "--episodes", str(self.episodes)),
+            *("--score-limit", str(self.score_limit), "--seed", str(self.seed)),
+            *("--processes", str(selection.eval_processes()), "--json"),
+        ]
+
+    def timeout_s(self) -> float:
+        if self.episodes is None:
+            return EVAL_TIMEOUT_S
+        longest = self.episodes * self.score_limit * STEPS_PER_PIPE / SLOWEST_TEST_STEPS_PER_S
+        return max(EVAL_TIMEOUT_S, longest)
+
+    def record(self) -> dict:
+        """ablation.json's ``eval``."""
+        if self.episodes is None:
+            return {"steps": self.steps, "envs": EVAL_ENVS, "seed": EVAL_SEED, "limit": SCORE_LIMIT}
+        return {"episodes": self.episodes, "seed": self.seed, "limit": self.score_limit}
 
 
 def read_variants(path: pathlib.Path) -> dict[str, list[str]]:
@@ -112,12 +150,6 @@ def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval
             return 1
 
 
-def evaluate(checkpoint: pathlib.Path, steps: int) -> dict:
-    """``flappy-dist eval --steps`` of a checkpoint, as its JSON result."""
-    command = selection.eval_command(checkpoint, steps, EVAL_ENVS, EVAL_SEED, SCORE_LIMIT)
-    return selection.eval_json(command, EVAL_TIMEOUT_S)
-
-
 def final_selection(run_dir: pathlib.Path) -> dict:
     """The run's final.csv: its rows and the last checkpoint's pipes per crash there."""
     path = run_dir / selection.TABLE
@@ -160,7 +192,7 @@ def ablate(
     seeds: list[int],
     budget: Budget,
     out: pathlib.Path,
-    eval_steps: int,
+    test: Test,
     eval_every: float,
     final: tuple[int, int] = (selection.DEFAULT_CANDIDATES, selection.DEFAULT_STEPS),
     log=print,
@@ -181,12 +213,13 @@ def ablate(
                 row["error"] = f"the run exited {code}: see {run_dir}.out and {run_dir}/logs"
                 log(f"ablate: {name}, seed {seed}: {row['error']}")
             else:
-                row.update(measure(run_dir, evaluate(best, eval_steps)))
+                result = selection.eval_json(test.command(best), test.timeout_s())
+                row.update(measure(run_dir, result))
                 row["best_step"] = load_checkpoint(best)["step"]
                 row.update(final_selection(run_dir))
                 log(f"ablate: {name}, seed {seed}: {format_row(row)}")
             rows.append(row)
-            write(out, config, budget, eval_steps, rows)
+            write(out, config, budget, test, rows)
     log(f"ablate: {total} runs in {(time.monotonic() - started) / 60:.0f} minutes")
     return rows
 
@@ -213,7 +246,7 @@ def distributions(rows: list[dict]) -> dict[str, dict]:
     return found
 
 
-def write(out: pathlib.Path, config: str, budget: Budget, eval_steps: int, rows) -> None:
+def write(out: pathlib.Path, config: str, budget: Budget, test: Test, rows) -> None:
     spread = {
         name: {k: "no crash" if v == math.inf else v for k, v in figures.items()}
         for name, figures in distributions(rows).items()
@@ -222,7 +255,7 @@ def write(out: pathlib.Path, config: str, budget: Budget, eval_steps: int, rows)
         "config": config,
         "minutes": budget.minutes,
         "train_steps": budget.train_steps,
-        "eval": {"steps": eval_steps, "envs": EVAL_ENVS, "seed": EVAL_SEED, "limit": SCORE_LIMIT},
+        "eval": test.record(),
         "runs": rows,
         "variants": spread,  # pipes per crash over the seeds (distributions)
     }

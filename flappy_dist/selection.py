@@ -68,6 +68,12 @@ def merit(pipes_per_crash, train_step) -> tuple[float, int]:
     return ratio, int(train_step)
 
 
+def eval_processes() -> int:
+    """Eval processes for a measurement over every core (the result is the same in any
+    number)."""
+    return max(1, min(os.cpu_count() or 1, MAX_PROCESSES))
+
+
 def eval_command(
     checkpoint, steps: int, envs: int, seed: int, score_limit, processes=1, out=None, crashes=None
 ):
@@ -174,7 +180,7 @@ def choose(
         files[average.name] = average
     if len(names) < 2:
         return None
-    processes = max(1, min(os.cpu_count() or 1, MAX_PROCESSES))
+    processes = eval_processes()
     log(
         f"final selection: {len(names)} checkpoints ({', '.join(names)}), {steps:,} greedy steps "
         f"each (or until {FINAL_CRASHES} crashes) on seeds from {FINAL_SEED:,}, "

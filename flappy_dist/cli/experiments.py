@@ -51,13 +51,14 @@ def run_ablate(args) -> int:
         raise CommandError(f"{out} already holds runs {taken}: give a fresh --out", 2)
     if args.train_steps is None and args.minutes is None:
         args.minutes = DEFAULT_ABLATE_MINUTES
+    test = ablate_test(args)
     rows = ablate.ablate(
         args.config,
         variants,
         args.seeds,
         ablate.Budget(args.minutes, args.train_steps),
         out,
-        args.eval_steps,
+        test,
         args.eval_every_minutes,
         (args.final_candidates, args.final_eval_steps),
         log=lambda line: print(line, flush=True),
@@ -71,6 +72,23 @@ def run_ablate(args) -> int:
     return 1 if any("error" in r for r in rows) else 0
 
 
+def ablate_test(args):
+    """The test of each run's best.pt: --eval-steps, or --test-episodes with its limit and seed."""
+    from flappy_dist.ablate import Test
+
+    if args.test_episodes is None:
+        if args.test_score_limit is not None or args.test_seed is not None:
+            raise CommandError("--test-score-limit and --test-seed go with --test-episodes", 2)
+        return Test(steps=args.eval_steps or Test.steps)
+    if args.eval_steps is not None:
+        raise CommandError("give --eval-steps or --test-episodes, not both", 2)
+    return Test(
+        episodes=args.test_episodes,
+        score_limit=Test.score_limit if args.test_score_limit is None else args.test_score_limit,
+        seed=Test.seed if args.test_seed is None else args.test_seed,
+    )
+
+
 def add_ablate_parser(roles, name: str):
     ablation = roles.add_parser(
         name,
@@ -80,7 +98,8 @@ def add_ablate_parser(roles, name: str):
         "seed is a `flappy-dist run` of --minutes (or --train-steps) into OUT/VARIANT-sSEED, "
         "ending with its final selection of best.pt (--final-candidates, --final-eval-steps); "
         "then best.pt "
-        "plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000). "
+        "plays --eval-steps steps (16 envs, score limit 1000, seeds from 2,000,000), or "
+        "--test-episodes episodes (the README's tests: the same games for every run). "
         "Prints a table (pipes per crash with its 95% interval, mean, median, updates/s, env "
         "steps/s, minutes to the first pipe) and writes OUT/ablation.json and OUT/ablation.png.",
     )
@@ -110,8 +129,25 @@ def add_ablate_parser(roles, name: str):
     ablation.add_argument(
         "--eval-steps",
         type=positive_int,
-        default=200_000,
         help="env steps of each run's evaluation of its best.pt (default 200000)",
+    )
+    ablation.add_argument(
+        "--test-episodes",
+        type=positive_int,
+        metavar="N",
+        help="instead of --eval-steps: each best.pt plays episodes 0..N-1, capped at "
+        "--test-score-limit, from --test-seed, over every core; docs/results.md's tests are "
+        "20 capped at 3,000 from 80000000 and 100 capped at 10,000 from 90000000",
+    )
+    ablation.add_argument(
+        "--test-score-limit",
+        type=positive_int,
+        help="with --test-episodes: where an episode ends uncrashed (default 3000)",
+    )
+    ablation.add_argument(
+        "--test-seed",
+        type=nonnegative_int,
+        help="with --test-episodes: the seed of episode 0, as eval's --seed (default 80000000)",
     )
     add_final_selection_arguments(ablation)
     ablation.add_argument(
