@@ -93,7 +93,8 @@ def add_ablate_parser(roles, name: str):
     ablation = roles.add_parser(
         name,
         help="train named variants of a config x seeds for the same budget, one after "
-        "another, and compare their best.pt (each run's final selection) on one step budget",
+        "another, and compare their best.pt (each run's final selection) on one step budget or "
+        "the same episodes",
         description="Each variant is a list of --set overrides of --config. Every variant x "
         "seed is a `flappy-dist run` of --minutes (or --train-steps) into OUT/VARIANT-sSEED, "
         "ending with its final selection of best.pt (--final-candidates, --final-eval-steps); "
