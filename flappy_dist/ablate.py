@@ -13,8 +13,8 @@ final pipes per crash, which won; ``last_pipes_per_crash``: the last checkpoint'
 OUT/ablation.png draws the runs' curves side by side. The step budget's seeds (EVAL_SEED on)
 are neither the in-run evaluations', nor the final selection's, nor docs/results.md's tests':
 best.pt won on other games than these. The episodes test is docs/results.md's (20 episodes
-capped at 3,000 from seed 80,000,000; 100 capped at 10,000 from 90,000,000): ablate's table is
-then the README's figures, each run on the same games.
+capped at 3,000 from seed 80,000,000; 100 capped at 10,000 from 90,000,000): every run is then
+measured as the README's learning figures are, on the same games.
 """
 
 import csv
