@@ -1,5 +1,6 @@
 """flappy-dist analyze and the evaluation it reads: the figures' numbers, crash contacts, shards."""
 
+import copy
 import dataclasses
 import json
 import math
@@ -18,8 +19,9 @@ from torch.nn import functional as F
 
 from flappy_dist.agent import MotionTransformer, load_model
 from flappy_dist.analysis.analyze import embedding_similarity, gap_moments, record_episode
+from flappy_dist.analysis.compare import CRASH_WINDOW, compare
 from flappy_dist.analysis.eval_figures import EvalFileError, load_series
-from flappy_dist.analysis.evaluate import q_values
+from flappy_dist.analysis.evaluate import ALL_EPISODES, CRASHES, play_episodes, q_values
 from flappy_dist.config import load
 from flappy_dist.env.constants import LIDAR_ORIGIN_X, PIPE_WIDTH, PLAYER_X
 from flappy_dist.env.game import FlappyBirdGame
@@ -188,6 +190,51 @@ def test_sharded_and_parallel_evaluations_equal_one_process(tmp_path):
         EvalFileError, match="missing episodes 4, 10; given twice episodes 1, 7, 13$"
     ):
         load_series([files[0], sixths[0], files[2], sixths[0]])
+
+
+def test_compare_rates_the_players_own_steps_and_the_last_ones_before_its_crashes():
+    torch.manual_seed(0)
+    player = MotionTransformer(load("tests/tiny.yaml").model)  # untrained: it crashes soon
+    swapped = copy.deepcopy(player)  # the advantages negated: the other action, every step
+    swapped.advantage.weight.data.neg_()
+    swapped.advantage.bias.data.neg_()
+    result = compare({"player": player, "swapped": swapped}, steps=1600, seed=40)
+
+    records = play_episodes(player, range(ALL_EPISODES), None, 40, envs=16, steps=1600)
+    crashed = [r for r in records if r["cause"] in CRASHES]
+    assert result["steps"] == sum(r["steps"] for r in records)  # each step's stack, rated once
+    assert result["crashes"] == len(crashed) > 16  # eval's games, crashed as eval counts them
+    windows = sum(min(r["steps"], CRASH_WINDOW) for r in crashed)
+    assert result["stacks_before_crashes"] == windows
+    mine, theirs = result["checkpoints"]
+    assert (mine["agreement"], mine["agreement_before_crashes"]) == (1.0, 1.0)
+    assert mine["gap_median_where_apart"] is None
+    assert (theirs["agreement"], theirs["agreement_before_crashes"]) == (0.0, 0.0)
+    assert theirs["flap_share"] == pytest.approx(1 - mine["flap_share"])
+    assert theirs["gap_median"] == pytest.approx(mine["gap_median"], rel=1e-5)
+    assert theirs["gap_median_where_apart"] == pytest.approx(mine["gap_median"], rel=1e-5)
+
+    wider = MotionTransformer(dataclasses.replace(load("tests/tiny.yaml").model, frames=8))
+    with pytest.raises(ValueError, match="wider sees T = 8 frames, player T = 4"):
+        compare({"player": player, "wider": wider}, steps=100, seed=0)
+
+
+def test_analyze_compare_prints_a_row_per_checkpoint_and_writes_compare_json(tmp_path):
+    old = "tests/data/cpu-60min-2026-12-17.pt"
+    done = flappy_dist(
+        "analyze", "--compare", "flappy_dist/assets/cpu-60min.pt", old,
+        "--compare-steps", "320", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "played 320 steps" in done.stdout and f"| {old} |" in done.stdout
+    result = json.loads((tmp_path / "compare.json").read_text())
+    assert [r["checkpoint"] for r in result["checkpoints"]] == [
+        "flappy_dist/assets/cpu-60min.pt",
+        old,
+    ]
+    twice = flappy_dist("analyze", "--compare", old, old, "--out", str(tmp_path))
+    assert twice.returncode == 2 and "give each checkpoint once" in twice.stderr
+    assert "Traceback" not in twice.stderr
 
 
 def image_size(path) -> tuple[int, int]:

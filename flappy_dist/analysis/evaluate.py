@@ -45,6 +45,8 @@ PROCESS_TIMEOUT_S = (
 )
 
 Report = Callable[[int, int, int], None]  # (episodes done, longest running episode's pipes, steps)
+# (episode ids, steps taken in each, frame stacks (B, T, 180), Q-values (B, 2)) of the playing envs
+Observer = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
 
 
 @torch.no_grad()
@@ -93,10 +95,13 @@ def play_episodes(
     report: Report | None = None,
     steps: int | None = None,
     crashes: int | None = None,
+    observe: Observer | None = None,
 ) -> list[dict]:
     """Play the episodes ``ids`` greedily on our game, ``envs`` at a time, until they are done,
     the envs have taken ``steps`` steps or ``crashes`` episodes have crashed (then the running
-    ones end, cause ``budget``); records in id order."""
+    ones end, cause ``budget``); records in id order. ``observe``, if given, sees every step
+    before it is taken: the playing envs' episode ids, their steps so far, frame stacks and
+    Q-values."""
     model.eval()
     n = min(envs, len(ids))
     game = FlappyBirdGame(n, private_zone, score_limit)
@@ -119,7 +124,10 @@ def play_episodes(
     while active.any():
         playing = np.flatnonzero(active)
         actions = np.zeros(n, dtype=np.int64)
-        actions[playing] = greedy(q_values(model, memory.frames[playing]))
+        q = q_values(model, memory.frames[playing])
+        if observe is not None:
+            observe(episode[playing], lengths[playing], memory.frames[playing], q)
+        actions[playing] = greedy(q)
         _, terminated, truncated, crash = game.step(actions, rngs, active)
         memory.push(lidar_observation(game.distances))
         lengths[playing] += 1

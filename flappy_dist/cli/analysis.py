@@ -7,15 +7,18 @@ import pathlib
 from flappy_dist.cli.options import CommandError, nonnegative_int, positive_int, private_zone
 
 MAX_ANALYSED_STEPS = 3000
+MAX_COMPARED_STEPS = 200_000  # every frame stack is kept: ~3 KB each at T = 4, 12 KB at 16
 
 
 def run_analyze(args) -> int:
-    if not args.checkpoint and not args.eval:
+    if not (args.checkpoint or args.eval or args.compare):
         raise CommandError(
             "give --checkpoint SPEC (the model's figures), --eval FILE.json (the crash and score "
-            "figures), or both",
+            "figures), --compare SPEC SPEC... (how checkpoints decide), or several",
             2,
         )
+    if args.compare and len(set(args.compare)) != len(args.compare):
+        raise CommandError("--compare: give each checkpoint once", 2)
     out = pathlib.Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -27,6 +30,8 @@ def run_analyze(args) -> int:
             written += analyze_eval_files(args.eval, out)
         if args.checkpoint:
             written += analyze_checkpoint(args, out)
+        if args.compare:
+            written.append(compare_checkpoints(args, out))
     except OSError as error:  # a figure that cannot be written: a full disk, a folder in its way
         where = error.filename or "a figure"
         raise CommandError(f"cannot write {where}: {error.strerror}", 1) from None
@@ -62,6 +67,33 @@ def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:
     return analyze_model(model, out, title, args.seed, args.steps, args.heads, args.private_zone)
 
 
+def compare_checkpoints(args, out: pathlib.Path) -> pathlib.Path:
+    import torch
+
+    from flappy_dist.agent import load_model
+    from flappy_dist.analysis.compare import compare, table
+
+    torch.set_num_threads(1)
+    models = {spec: load_model(spec) for spec in args.compare}
+    try:
+        result = compare(models, args.compare_steps, args.seed)
+    except ValueError as error:
+        raise CommandError(f"--compare: {error}", 2) from None
+    print(table(result))
+    path = out / "compare.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    return path
+
+
+def compared_steps(text: str) -> int:
+    steps = positive_int(text)
+    if steps > MAX_COMPARED_STEPS:
+        raise argparse.ArgumentTypeError(
+            f"at most {MAX_COMPARED_STEPS:,} steps (every frame stack is kept), got {steps:,}"
+        )
+    return steps
+
+
 def analysed_steps(text: str) -> int:
     steps = positive_int(text)
     if steps > MAX_ANALYSED_STEPS:
@@ -78,8 +110,9 @@ def add_analyze_parser(roles, name: str):
         description="Draw what a checkpoint learned (--checkpoint: embedding-similarity.png, "
         "attention.gif, attention-{entering,in,leaving}.png, qvalues.png, from one greedy "
         "episode) and what evaluations found (--eval: crashes.png, scores.png, "
-        "eval-merged.json, shards of one evaluation merged) into --out. Needs matplotlib "
-        "(the plot extra).",
+        "eval-merged.json, shards of one evaluation merged) into --out; needs matplotlib "
+        "(the plot extra). --compare: how checkpoints rate the same frame stacks (a table and "
+        "compare.json; no matplotlib).",
     )
     analysis.add_argument(
         "--checkpoint",
@@ -97,13 +130,28 @@ def add_analyze_parser(roles, name: str):
         "evaluation gets its colour (default: no crash and score figures)",
     )
     analysis.add_argument(
+        "--compare",
+        nargs="+",
+        metavar="SPEC",
+        help="checkpoints (as --checkpoint) to compare: the first plays greedily for "
+        "--compare-steps from --seed, each rates the frame stacks it saw; prints how firmly "
+        "each decides (its Q gaps) and where it would act otherwise, and writes compare.json",
+    )
+    analysis.add_argument(
+        "--compare-steps",
+        type=compared_steps,
+        default=40_000,
+        help="env steps the first --compare checkpoint plays, over 16 envs, up to "
+        f"{MAX_COMPARED_STEPS:,} (default 40000)",
+    )
+    analysis.add_argument(
         "--out", default="analysis", help="the folder to write into (default analysis/)"
     )
     analysis.add_argument(
         "--seed",
         type=nonnegative_int,
         default=0,
-        help="seed of the analysed episode, as eval's (default 0)",
+        help="seed of the analysed episode (and of --compare's first), as eval's (default 0)",
     )
     analysis.add_argument(
         "--steps",
