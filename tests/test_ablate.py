@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+from replay_helpers import flappy_dist
 
 from flappy_dist.ablate import distribution_table, distributions, read_variants
 
@@ -58,33 +59,20 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
 
     # the README's kind of test: each best.pt on the same episodes, as `eval --episodes` plays them
     tested = tmp_path / "tested"
-    done = subprocess.run(
-        [sys.executable, "-m", "flappy_dist", "ablate", "--config", "tests/tiny.yaml"]
-        + ["--variant", "base", "--seeds", "3", "--train-steps", "60", "--final-candidates", "0"]
-        + ["--test-episodes", "6", "--test-score-limit", "4", "--test-seed", "70"]
-        + ["--eval-every-minutes", "0.05", "--out", str(tested)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    done = flappy_dist(
+        "ablate", "--config", "tests/tiny.yaml", "--variant", "base", "--seeds", "3",
+        "--train-steps", "60", "--final-candidates", "0", "--test-episodes", "6",
+        "--test-score-limit", "4", "--test-seed", "70", "--eval-every-minutes", "0.05",
+        "--out", str(tested), timeout=900,
+    )  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     result = json.loads((tested / "ablation.json").read_text())
     assert result["eval"] == {"episodes": 6, "seed": 70, "limit": 4}
     (run,) = result["runs"]
-    played = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "flappy_dist",
-            "eval",
-            "--checkpoint",
-            str(tested / "base-s3/best.pt"),
-        ]
-        + ["--episodes", "6", "--score-limit", "4", "--seed", "70", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    played = flappy_dist(
+        "eval", "--checkpoint", str(tested / "base-s3/best.pt"), "--episodes", "6",
+        "--score-limit", "4", "--seed", "70", "--json",
+    )  # fmt: skip
     assert played.returncode == 0, played.stderr
     alone = json.loads(played.stdout)
     assert (run["pipes"], run["crashes"], run["mean_score"]) == (
@@ -111,12 +99,8 @@ def test_a_variants_file_is_checked_with_a_message(tmp_path):
         (["--test-seed", "5"], "--test-score-limit and --test-seed go with --test-episodes"),
         (["--test-episodes", "5", "--eval-steps", "100"], "--eval-steps or --test-episodes, not"),
     ]:
-        refused = subprocess.run(
-            [sys.executable, "-m", "flappy_dist", "ablate", "--variant", "x", *extra]
-            + ["--out", str(tmp_path / "unused")],
-            capture_output=True,
-            text=True,
-            timeout=60,
+        refused = flappy_dist(
+            "ablate", "--variant", "x", *extra, "--out", str(tmp_path / "unused"), timeout=60
         )
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
         assert not (tmp_path / "unused").exists()  # refused before any run

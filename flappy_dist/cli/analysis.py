@@ -85,22 +85,20 @@ def compare_checkpoints(args, out: pathlib.Path) -> pathlib.Path:
     return path
 
 
-def compared_steps(text: str) -> int:
-    steps = positive_int(text)
-    if steps > MAX_COMPARED_STEPS:
-        raise argparse.ArgumentTypeError(
-            f"at most {MAX_COMPARED_STEPS:,} steps (every frame stack is kept), got {steps:,}"
-        )
+def _steps_up_to(limit: int, why: str):
+    """An argparse type: a whole number of steps from 1 to ``limit``."""
+
+    def steps(text: str) -> int:
+        value = positive_int(text)
+        if value > limit:
+            raise argparse.ArgumentTypeError(f"at most {limit:,} steps ({why}), got {value:,}")
+        return value
+
     return steps
 
 
-def analysed_steps(text: str) -> int:
-    steps = positive_int(text)
-    if steps > MAX_ANALYSED_STEPS:
-        raise argparse.ArgumentTypeError(
-            f"at most {MAX_ANALYSED_STEPS:,} steps (every frame is kept in memory), got {steps:,}"
-        )
-    return steps
+analysed_steps = _steps_up_to(MAX_ANALYSED_STEPS, "every frame is kept in memory")
+compared_steps = _steps_up_to(MAX_COMPARED_STEPS, "every frame stack is kept")
 
 
 def add_analyze_parser(roles, name: str):
