@@ -31,7 +31,7 @@ def compare(models: dict[str, MotionTransformer], steps: int, seed: int, envs: i
     stacks, places = [], []
 
     def observe(episodes, lengths, frames, q) -> None:
-        stacks.append(frames.copy())
+        stacks.append(frames)  # eval's copy of the playing rows, not its memory
         places.append(np.stack([episodes, lengths], axis=1))
 
     records = play_episodes(

@@ -124,9 +124,10 @@ def play_episodes(
     while active.any():
         playing = np.flatnonzero(active)
         actions = np.zeros(n, dtype=np.int64)
-        q = q_values(model, memory.frames[playing])
+        frames = memory.frames[playing]  # a copy: the playing rows
+        q = q_values(model, frames)
         if observe is not None:
-            observe(episode[playing], lengths[playing], memory.frames[playing], q)
+            observe(episode[playing], lengths[playing], frames, q)
         actions[playing] = greedy(q)
         _, terminated, truncated, crash = game.step(actions, rngs, active)
         memory.push(lidar_observation(game.distances))
