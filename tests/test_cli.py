@@ -707,6 +707,8 @@ def test_eval_on_a_step_budget_counts_every_pipe_and_crash(tmp_path):
     assert out["scores"] == [r["score"] for r in records if r["cause"] != "budget"]
     assert (out["step_budget"], out["total_episodes"]) == (3000, None)
     assert crashes > 20
+    # stderr is a pipe, not a terminal: progress as whole lines for a log, the last at the end
+    assert "3,000 steps" in result.stderr and "steps/s" in result.stderr, result.stderr
     text = flappy_dist(*args)
     assert f"pipes per crash: {out['pipes_per_crash']:,.1f} (95 %:" in text.stdout
 

@@ -279,19 +279,22 @@ def summary(records: list[dict]) -> dict:
 
 
 class Progress:
-    """One self-rewriting line on stderr when it is a terminal: episodes done, the pipes of the
-    longest running episode, steps per second and the time left at the rate so far."""
+    """Episodes done, the pipes of the longest running episode, steps per second and the time
+    left at the rate so far, on stderr: one self-rewriting line on a terminal, else (a log) a
+    line every ``LOG_EVERY_S`` seconds and at the end."""
+
+    LOG_EVERY_S = 60.0
 
     def __init__(self, total: int, label: str, steps: int | None = None):
         """``total`` episodes, or a budget of ``steps``."""
         self.total, self.label, self.start = total, label, time.monotonic()
         self.budget = steps
-        self.enabled = sys.stderr.isatty()
+        self.terminal = sys.stderr.isatty()
+        self.last_line = self.start
 
     def __call__(self, done: int, longest: int, steps: int) -> None:
-        if not self.enabled:
-            return
-        elapsed = time.monotonic() - self.start
+        now = time.monotonic()
+        elapsed = now - self.start
         if self.budget is not None:
             share, count = steps / self.budget, f"{done} episodes"
         else:
@@ -301,7 +304,11 @@ class Progress:
             f"{self.label}: {count}, longest running {longest:,} pipes, "
             f"{steps:,} steps, {steps / max(elapsed, 1e-9):,.0f} steps/s, {eta}"
         )
-        print(f"\r{line:<100}", end="\n" if share >= 1 else "", file=sys.stderr, flush=True)
+        if self.terminal:
+            print(f"\r{line:<100}", end="\n" if share >= 1 else "", file=sys.stderr, flush=True)
+        elif share >= 1 or now - self.last_line >= self.LOG_EVERY_S:
+            self.last_line = now
+            print(line, file=sys.stderr, flush=True)
 
 
 def _minutes(seconds: float) -> str:
