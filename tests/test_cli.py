@@ -729,6 +729,9 @@ def test_eval_on_a_step_budget_stops_early_at_its_crashes(tmp_path):
     assert 6 <= out["crashes_total"] <= 13 and out["crash_budget"] == 6
     assert out["steps"] == sum(r["steps"] for r in records) < 2000  # an untrained bird
     assert sum(r["cause"] == "budget" for r in records) == 8  # the envs then playing
+    # the log's last progress line: the crashes against their budget, which ended it
+    last = result.stderr.strip().splitlines()[-1]
+    assert f"{out['crashes_total']} crashes of 6" in last and "0 s left" in last, result.stderr
     # the same games as the full budget's, cut short: its first episodes end alike
     full = json.loads(flappy_dist(*args).stdout)["per_episode"]
     done = [r for r in records if r["cause"] != "budget"]

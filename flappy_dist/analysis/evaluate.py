@@ -44,7 +44,8 @@ PROCESS_TIMEOUT_S = (
     60.0  # the longest eval processes may all stay silent (each reports every 0.5 s)
 )
 
-Report = Callable[[int, int, int], None]  # (episodes done, longest running episode's pipes, steps)
+# (episodes done, crashes, the longest running episode's pipes, steps)
+Report = Callable[[int, int, int, int], None]
 # (episode ids, steps taken in each, frame stacks (B, T, 180), Q-values (B, 2)) of the playing envs
 Observer = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
 
@@ -146,9 +147,9 @@ def play_episodes(
         now = time.monotonic()
         if report is not None and now - last_report >= 0.5:
             last_report = now
-            report(len(records), int(game.score[active].max(initial=0)), total_steps)
+            report(len(records), crashed, int(game.score[active].max(initial=0)), total_steps)
     if report is not None:
-        report(len(records), 0, total_steps)
+        report(len(records), crashed, 0, total_steps)
     return sorted(records, key=lambda r: r["episode"])
 
 
@@ -189,7 +190,7 @@ def play_reference_episodes(
             now = time.monotonic()
             if report is not None and now - last_report >= 0.5:
                 last_report = now
-                report(len(records), int(info["score"]), total_steps + length)
+                report(len(records), crashed, int(info["score"]), total_steps + length)
         total_steps += length
         game = _reference_game(env)
         crash = int(game.crashes()[0]) if terminated else 0
@@ -199,7 +200,7 @@ def play_reference_episodes(
             break
     env.close()
     if report is not None:
-        report(len(records), 0, total_steps)
+        report(len(records), crashed, 0, total_steps)
     return records
 
 
@@ -281,25 +282,31 @@ def summary(records: list[dict]) -> dict:
 class Progress:
     """Episodes done, the pipes of the longest running episode, steps per second and the time
     left at the rate so far, on stderr: one self-rewriting line on a terminal, else (a log) a
-    line every ``LOG_EVERY_S`` seconds and at the end."""
+    line every ``LOG_EVERY_S`` seconds and at the end. With a budget of ``steps`` (and of
+    ``crashes``, which may end it first) the crashes so far too, and the time left is that of
+    whichever budget is nearer its end."""
 
     LOG_EVERY_S = 60.0
 
-    def __init__(self, total: int, label: str, steps: int | None = None):
+    def __init__(
+        self, total: int, label: str, steps: int | None = None, crashes: int | None = None
+    ):
         """``total`` episodes, or a budget of ``steps``."""
         self.total, self.label, self.start = total, label, time.monotonic()
-        self.budget = steps
+        self.budget, self.crash_budget = steps, crashes
         self.terminal = sys.stderr.isatty()
         self.last_line = self.start
 
-    def __call__(self, done: int, longest: int, steps: int) -> None:
+    def __call__(self, done: int, crashed: int, longest: int, steps: int) -> None:
         now = time.monotonic()
         elapsed = now - self.start
         if self.budget is not None:
-            share, count = steps / self.budget, f"{done} episodes"
+            share = max(steps / self.budget, crashed / (self.crash_budget or math.inf))
+            of = f" of {self.crash_budget}" if self.crash_budget else ""
+            count = f"{done} episodes, {crashed} crashes{of}"
         else:
             share, count = done / self.total, f"{done}/{self.total} episodes"
-        eta = f"{_minutes(elapsed * (1 - share) / share)} left" if share else "ETA ?"
+        eta = f"{_minutes(elapsed * max(0.0, 1 - share) / share)} left" if share else "ETA ?"
         line = (
             f"{self.label}: {count}, longest running {longest:,} pipes, "
             f"{steps:,} steps, {steps / max(elapsed, 1e-9):,.0f} steps/s, {eta}"
@@ -367,7 +374,7 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
     ]
     for worker in workers:
         worker.start()
-    progress = {i: (0, 0, 0) for i in range(len(workers))}
+    progress = {i: (0, 0, 0, 0) for i in range(len(workers))}
     records, finished, heard = [], set(), time.monotonic()
     try:
         while len(finished) < len(workers):
@@ -385,8 +392,8 @@ def _play_in_processes(model, ids, play: dict, processes: int, report) -> list[d
             else:
                 progress[i] = payload
             if report is not None:
-                done, longest, steps = zip(*progress.values(), strict=True)
-                report(sum(done), max(longest), sum(steps))
+                done, crashed, longest, steps = zip(*progress.values(), strict=True)
+                report(sum(done), sum(crashed), max(longest), sum(steps))
     finally:
         for i, worker in enumerate(workers):
             if i not in finished:  # an error or Ctrl-C: the others stop now, not in turn

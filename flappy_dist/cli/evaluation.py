@@ -52,7 +52,7 @@ def run_eval(args) -> int:
         args.envs,
         args.reference,
         args.processes,
-        Progress(len(ids), label, args.steps),
+        Progress(len(ids), label, args.steps, args.crashes),
         args.steps,
         args.crashes,
     )
