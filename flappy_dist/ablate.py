@@ -15,6 +15,10 @@ are neither the in-run evaluations', nor the final selection's, nor docs/results
 best.pt won on other games than these. The episodes test is docs/results.md's (20 episodes
 capped at 3,000 from seed 80,000,000; 100 capped at 10,000 from 90,000,000): every run is then
 measured as the README's learning figures are, on the same games.
+
+An ablation longer than one sitting goes on where it stopped (``ablate --resume``): the runs
+that OUT/ablation.json holds are kept (``finished_runs``), the one that stopped part way goes
+on from its own checkpoints (``run --resume``, its row marked ``resumed``), the rest run.
 """
 
 import csv
@@ -37,6 +41,7 @@ SLOWEST_UPDATES_PER_S = 5  # a budget of updates must be done at this pace, or t
 EVAL_TIMEOUT_S = 1800
 STEPS_PER_PIPE = 38  # env steps a pipe takes (376,691 for 10,000 pipes)
 SLOWEST_TEST_STEPS_PER_S = 500  # an episodes test must go at this pace, or it is killed
+ABLATION = "ablation.json"  # OUT's table of every run, written after each
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,17 +134,22 @@ def run_dir_name(variant: str, seed: int) -> str:
     return f"{variant}-s{seed}"
 
 
-def train(config: str, sets: list[str], seed: int, budget: Budget, run_dir, eval_every, final, log):
+def train(config, sets, seed, budget, run_dir, eval_every, final, log, resume=False) -> int:
     """One ``flappy-dist run`` of the variant (``final``: its final selection's candidates and
-    steps); its exit code."""
-    command = ["run", "--config", config, "--port", "0"]
-    for assignment in [*sets, f"learner.seed={seed}"]:
-        command += ["--set", assignment]
-    command += ["--seed", str(seed), *budget.run_arguments(), "--run-dir", str(run_dir)]
+    steps), or with ``resume`` ``run --resume`` of the one that stopped in ``run_dir``; its
+    exit code."""
+    if resume:  # the run's own config.yaml holds the variant's sets
+        command = ["run", "--resume", str(run_dir), "--port", "0"]
+    else:
+        command = ["run", "--config", config, "--port", "0", "--run-dir", str(run_dir)]
+        for assignment in [*sets, f"learner.seed={seed}"]:
+            command += ["--set", assignment]
+    command += ["--seed", str(seed), *budget.run_arguments()]
     command += ["--eval-every-minutes", f"{eval_every:g}", "--eval-steps", "20000"]
     command += ["--final-candidates", str(final[0]), "--final-eval-steps", str(final[1])]
     log(f"ablate: {' '.join(command)}")
-    with open(run_dir.parent / f"{run_dir.name}.out", "w") as out:
+    # appended: a resumed run's output follows what it printed before it stopped
+    with open(run_dir.parent / f"{run_dir.name}.out", "a") as out:
         process = children.start(command, stdout=out, stderr=subprocess.STDOUT)
         try:  # a run ends itself (its budget, a safety deadline, its last evaluation)
             return process.wait(budget.deadline_s())
@@ -186,6 +196,36 @@ def measure(run_dir: pathlib.Path, result: dict) -> dict:
     }
 
 
+def finished_runs(out: pathlib.Path, config: str, budget: Budget, test: Test, variants) -> list:
+    """The rows of OUT/ablation.json that a resumed ablation keeps: each run that gave a figure
+    (a failed one runs again). ValueError, saying what differs, if that ablation had another
+    config, budget or test, or a kept variant other --sets than ``variants`` gives it."""
+    path = out / ABLATION
+    if not path.is_file():  # stopped in its first run: nothing finished
+        return []
+    try:
+        made = json.loads(path.read_text())
+        rows = [r for r in made["runs"] if "error" not in r]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"cannot read {path} ({error!r}): give a fresh --out") from None
+    asked = {"config": config, "minutes": budget.minutes, "train_steps": budget.train_steps}
+    asked["eval"] = test.record()
+    for key, value in asked.items():
+        if made.get(key) != value:
+            raise ValueError(
+                f"{path} was made with {key} {made.get(key)!r}, not {value!r}: give what it was "
+                "made with to continue it, or a fresh --out"
+            )
+    for row in rows:
+        name = row["variant"]
+        if name in variants and row["sets"] != variants[name]:
+            raise ValueError(
+                f"{path}: variant {name!r} ran with --set {row['sets']}, not "
+                f"{variants[name]}: give it another name, or a fresh --out"
+            )
+    return rows
+
+
 def ablate(
     config: str,
     variants: dict[str, list[str]],
@@ -196,31 +236,42 @@ def ablate(
     eval_every: float,
     final: tuple[int, int] = (selection.DEFAULT_CANDIDATES, selection.DEFAULT_STEPS),
     log=print,
+    done: list[dict] = (),
 ) -> list[dict]:
     """Run every variant with every seed, one after another; the rows of the table.
-    ``final``: the runs' final selection, (candidates, steps each)."""
+    ``final``: the runs' final selection, (candidates, steps each). ``done``: the rows of
+    runs already finished (finished_runs), kept and not run again; a run that stopped in its
+    directory goes on from its checkpoints (``run --resume``)."""
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    total, started = len(variants) * len(seeds), time.monotonic()
-    for name, sets in variants.items():
-        for seed in seeds:
-            run_dir = out / run_dir_name(name, seed)
-            log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {budget}")
-            code = train(config, sets, seed, budget, run_dir, eval_every, final, log)
-            row = {"variant": name, "sets": sets, "seed": seed, "run_dir": str(run_dir)}
-            best = run_dir / "best.pt"
-            if code != 0 or not best.is_file():
-                row["error"] = f"the run exited {code}: see {run_dir}.out and {run_dir}/logs"
-                log(f"ablate: {name}, seed {seed}: {row['error']}")
-            else:
-                result = selection.eval_json(test.command(best), test.timeout_s())
-                row.update(measure(run_dir, result))
-                row["best_step"] = load_checkpoint(best)["step"]
-                row.update(final_selection(run_dir))
-                log(f"ablate: {name}, seed {seed}: {format_row(row)}")
-            rows.append(row)
-            write(out, config, budget, test, rows)
-    log(f"ablate: {total} runs in {(time.monotonic() - started) / 60:.0f} minutes")
+    rows = list(done)
+    kept = {(r["variant"], r["seed"]) for r in rows}
+    todo = [(name, seed) for name in variants for seed in seeds if (name, seed) not in kept]
+    total, started = len(rows) + len(todo), time.monotonic()
+    if rows:
+        log(f"ablate: {len(rows)} finished runs kept from {out / ABLATION}")
+    for name, seed in todo:
+        sets = variants[name]
+        run_dir = out / run_dir_name(name, seed)
+        resumed = (run_dir / "config.yaml").is_file()
+        again = " (it stopped: resumed)" if resumed else ""
+        log(f"ablate: run {len(rows) + 1}/{total}: {name}, seed {seed}, {budget}{again}")
+        code = train(config, sets, seed, budget, run_dir, eval_every, final, log, resumed)
+        row = {"variant": name, "sets": sets, "seed": seed, "run_dir": str(run_dir)}
+        if resumed:
+            row["resumed"] = True
+        best = run_dir / "best.pt"
+        if code != 0 or not best.is_file():
+            row["error"] = f"the run exited {code}: see {run_dir}.out and {run_dir}/logs"
+            log(f"ablate: {name}, seed {seed}: {row['error']}")
+        else:
+            result = selection.eval_json(test.command(best), test.timeout_s())
+            row.update(measure(run_dir, result))
+            row["best_step"] = load_checkpoint(best)["step"]
+            row.update(final_selection(run_dir))
+            log(f"ablate: {name}, seed {seed}: {format_row(row)}")
+        rows.append(row)
+        write(out, config, budget, test, rows)
+    log(f"ablate: {len(todo)} runs in {(time.monotonic() - started) / 60:.0f} minutes")
     return rows
 
 
@@ -259,7 +310,7 @@ def write(out: pathlib.Path, config: str, budget: Budget, test: Test, rows) -> N
         "runs": rows,
         "variants": spread,  # pipes per crash over the seeds (distributions)
     }
-    (out / "ablation.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / ABLATION).write_text(json.dumps(result, indent=1) + "\n")
 
 
 def _number(value, spec: str) -> str:

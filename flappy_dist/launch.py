@@ -43,6 +43,7 @@ from flappy_dist.replay.client import ReplayClient
 from flappy_dist.replay.protocol import ReplayError
 
 STOP_WAIT_S = 60.0  # how long a child may take to exit after SIGTERM before it is killed
+FIRST_PUBLISH_WAIT_S = 120.0  # a resumed run's actors wait this long for the learner's weights
 TICK_S = 0.5  # how often the children are looked at
 POLL_S = 2.0  # how often the server is asked for progress
 RATE_WINDOW_S = 20.0  # rates on the progress line are averages over this long
@@ -147,13 +148,20 @@ def launch(
     stop = threading.Event()
     set_on_signals(stop)
     final = (final_candidates, final_eval_steps)
-    if resume and eval_every_minutes and final_candidates:
-        if not (run_dir / selection.TABLE).exists():  # not chosen yet
-            last = finished_checkpoint(loaded, run_dir)
-            if last is not None:  # stopped after training, before or in its final selection
-                log(f"run {run_dir}: training finished at {last.name}, the final selection did not")
-                curve = Curve(run_dir, 60 * eval_every_minutes, eval_steps, log, final_candidates)
-                return 0 if _finish(curve, run_dir, final, log, stop) else 1
+    last = finished_checkpoint(loaded, run_dir) if resume and eval_every_minutes else None
+    if last is not None:  # trained to its budget: what is left is its final selection, if any
+        if (run_dir / "best.pt").is_file() and (
+            not final_candidates or (run_dir / selection.TABLE).exists()
+        ):
+            log(
+                f"run {run_dir}: finished (trained to {last.name}, best.pt chosen): nothing "
+                "to continue; give a longer --minutes or --train-steps to train on"
+            )
+            return 0
+        if final_candidates:  # stopped before or in its final selection
+            log(f"run {run_dir}: training finished at {last.name}, the final selection did not")
+            curve = Curve(run_dir, 60 * eval_every_minutes, eval_steps, log, final_candidates)
+            return 0 if _finish(curve, run_dir, final, log, stop) else 1
     every_s = loaded.limits.checkpoint_every_s or SERVER_CHECKPOINT_EVERY_S
     server_host = (hosts or {}).get("server", {}).get("address", "127.0.0.1")
     address = f"{server_host}:{port or free_port()}"
@@ -172,6 +180,8 @@ def launch(
             learner = Child("learner", learn_args, log_dir, resume, hosts)
             learner.again = learn + ["--resume"]
             children.append(learner)
+            if resume:  # the table restored may say stop: a finished run given a longer budget
+                _await_first_publish(client, learner, log)
             for i in range(actors):
                 act = ["actor", "--server", address, "--config", config]
                 act += ["--fleet", f"{i}/{actors}", "--seed"]
@@ -213,6 +223,19 @@ def launch(
     )
     stopped = outcome.startswith(("the replay server", "gave up"))
     return 1 if failed or stopped or not chosen else 0
+
+
+def _await_first_publish(client, learner, log) -> None:
+    """Until the weights the server holds no longer say stop (the resumed learner's first
+    publish): an actor that read the stop of the run's end from the restored parameter table
+    would stop at once, and the learner then waits for data that never comes. Gives up after
+    FIRST_PUBLISH_WAIT_S, or when the learner exits (the supervisor restarts it)."""
+    deadline = time.monotonic() + FIRST_PUBLISH_WAIT_S
+    while published.parse(client.server_info().params).stop:
+        if learner.process.poll() is not None or time.monotonic() > deadline:
+            log("the resumed learner has not published yet: actors start anyway")
+            return
+        time.sleep(TICK_S)
 
 
 def _finish(curve, run_dir, final, log, stop) -> bool:

@@ -56,6 +56,43 @@ def test_ablate_runs_every_variant_and_seed_and_writes_the_table(tmp_path):
         timeout=120,
     )
     assert again.returncode == 2 and "already holds runs ['base']" in again.stderr
+    assert "--resume" in again.stderr
+
+    # --resume: what ablation.json holds is kept, a run that stopped part way (30 of its 60
+    # updates) goes on from its checkpoints, and the table grows by it
+    stopped = flappy_dist(
+        "run", "--config", "tests/tiny.yaml", "--set", "learner.seed=4", "--seed", "4",
+        "--train-steps", "30", "--port", "0", "--eval-every-minutes", "0.05",
+        "--eval-steps", "400", "--final-candidates", "0", "--run-dir", str(out / "base-s4"),
+        timeout=300,
+    )  # fmt: skip
+    assert stopped.returncode == 0, stopped.stdout + stopped.stderr
+    same = ["--config", "tests/tiny.yaml", "--variant", "base", "--eval-steps", "2000"]
+    same += ["--final-candidates", "2", "--final-eval-steps", "3000", "--out", str(out)]
+    for extra, message in [
+        (["--seeds", "3", "--train-steps", "61"], "was made with train_steps 60, not 61"),
+        (["--seeds", "3", "--minutes", "1"], "was made with minutes None, not 1.0"),
+        (["--seeds", "3", "--train-steps", "60", "--variant", "three-step", "learner.n_step=2"],
+         "variant 'three-step' ran with --set ['learner.n_step=3'], not ['learner.n_step=2']"),
+    ]:  # fmt: skip
+        refused = flappy_dist("ablate", *same, *extra, "--resume", timeout=60)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    before = (out / "ablation.json").read_text()
+    resumed = flappy_dist(
+        "ablate", *same, "--seeds", "3", "4", "--train-steps", "60", "--resume", timeout=900
+    )
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "2 finished runs kept" in resumed.stdout and "run 3/3: base, seed 4" in resumed.stdout
+    result = json.loads((out / "ablation.json").read_text())
+    assert result["runs"][:2] == json.loads(before)["runs"]  # kept as they were, not run again
+    assert [(r["variant"], r["seed"]) for r in result["runs"]] == [
+        ("base", 3), ("three-step", 3), ("base", 4)
+    ]  # fmt: skip
+    added = result["runs"][2]
+    assert "error" not in added and added["resumed"] and added["train_steps"] == 60
+    learner_log = (out / "base-s4" / "logs" / "learner.log").read_text()
+    assert "at step 30" in learner_log and "finished at step 60" in learner_log
+    assert result["variants"]["base"]["seeds"] == 2
 
     # the README's kind of test: each best.pt on the same episodes, as `eval --episodes` plays them
     tested = tmp_path / "tested"
@@ -104,6 +141,14 @@ def test_a_variants_file_is_checked_with_a_message(tmp_path):
         )
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
         assert not (tmp_path / "unused").exists()  # refused before any run
+    refused = flappy_dist("ablate", "--variant", "x", "--resume", timeout=60)
+    assert refused.returncode == 2 and "give --out OUT" in refused.stderr, refused.stderr
+    torn = tmp_path / "torn"
+    torn.mkdir()
+    (torn / "ablation.json").write_text('{"runs": [')
+    refused = flappy_dist("ablate", "--variant", "x", "--resume", "--out", str(torn), timeout=60)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert f"cannot read {torn / 'ablation.json'}" in refused.stderr, refused.stderr
 
 
 def test_each_variant_is_summed_up_as_a_distribution_over_its_seeds():

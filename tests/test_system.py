@@ -318,6 +318,17 @@ def test_run_trains_to_its_step_budget_evaluates_and_stops_every_child(tmp_path)
     assert (run / "logs" / "learner.log").read_text() == learner_log  # no learner started
     again = list(csv.DictReader(open(run / "final.csv")))
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in final]
+    # finished and chosen: --resume starts nothing and says how to train on
+    finished = subprocess.run(
+        [sys.executable, "-m", "flappy_dist", "run", "--resume", str(run), "--port", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    assert "nothing to continue; give a longer --minutes or --train-steps" in finished.stdout
+    assert (run / "logs" / "learner.log").read_text() == learner_log
+    assert list(csv.DictReader(open(run / "final.csv"))) == again
 
 
 def test_run_trains_for_its_minutes_then_resumes_to_a_longer_budget(tmp_path):

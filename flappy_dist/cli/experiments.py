@@ -45,30 +45,46 @@ def run_ablate(args) -> int:
         except ConfigError as error:  # what is wrong, then (from main) which variant has it
             print(f"flappy-dist ablate: {error}", file=sys.stderr)
             raise bad from None
-    out = pathlib.Path(args.out or time_stamped_run_dir() + "-ablate")
-    taken = [n for n in variants for s in args.seeds if (out / ablate.run_dir_name(n, s)).exists()]
-    if taken:
-        raise CommandError(f"{out} already holds runs {taken}: give a fresh --out", 2)
     if args.train_steps is None and args.minutes is None:
         args.minutes = DEFAULT_ABLATE_MINUTES
-    test = ablate_test(args)
+    budget, test = ablate.Budget(args.minutes, args.train_steps), ablate_test(args)
+    if args.resume and not args.out:
+        raise CommandError("--resume continues the ablation in --out: give --out OUT", 2)
+    out = pathlib.Path(args.out or time_stamped_run_dir() + "-ablate")
+    done = []
+    if args.resume:
+        try:
+            done = ablate.finished_runs(out, args.config, budget, test, variants)
+        except ValueError as error:
+            raise CommandError(str(error), 2) from None
+    else:
+        taken = [
+            n for n in variants for s in args.seeds if (out / ablate.run_dir_name(n, s)).exists()
+        ]
+        if taken:
+            raise CommandError(
+                f"{out} already holds runs {taken}: give a fresh --out, or --resume to keep its "
+                "finished runs and continue the one that stopped",
+                2,
+            )
     rows = ablate.ablate(
         args.config,
         variants,
         args.seeds,
-        ablate.Budget(args.minutes, args.train_steps),
+        budget,
         out,
         test,
         args.eval_every_minutes,
         (args.final_candidates, args.final_eval_steps),
         log=lambda line: print(line, flush=True),
+        done=done,
     )
     print(ablate.table(rows))
     print(ablate.distribution_table(rows))
     try:
-        print(f"wrote {out / 'ablation.json'} and {ablate.plot(out, rows)}")
+        print(f"wrote {out / ablate.ABLATION} and {ablate.plot(out, rows)}")
     except RuntimeError as error:  # no matplotlib: the table and the JSON are there
-        print(f"wrote {out / 'ablation.json'}; no figure: {error}")
+        print(f"wrote {out / ablate.ABLATION}; no figure: {error}")
     return 1 if any("error" in r for r in rows) else 0
 
 
@@ -159,6 +175,14 @@ def add_ablate_parser(roles, name: str):
         "minutes to the first pipe (default 2)",
     )
     ablation.add_argument("--out", help="where the runs go (default runs/YYYYMMDD-HHMMSS-ablate)")
+    ablation.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the ablation in --out (one that stopped, or one to add variants or "
+        "seeds to): the runs OUT/ablation.json holds are kept, a run that stopped goes on from "
+        "its checkpoints (`run --resume`), the rest run; give the config, budget and test it "
+        "was made with",
+    )
     return ablation
 
 
