@@ -8,9 +8,16 @@ import pytest
 import torch
 
 from flappy_dist.agent import FrameMemory, MotionTransformer, load_keras_weights, load_model
+from flappy_dist.agent.ensemble import Ensemble
 from flappy_dist.agent.keras import read_h5
 from flappy_dist.agent.policy import boltzmann, fleet_rungs, greedy, ladder, temperature
-from flappy_dist.agent.weights import WeightsError, from_bytes, to_bytes
+from flappy_dist.agent.weights import (
+    WeightsError,
+    from_bytes,
+    model_from_record,
+    model_record,
+    to_bytes,
+)
 from flappy_dist.config import ActorConfig, ModelConfig, load
 
 MODELS = pathlib.Path(__import__("flappy_bird_gymnasium").__file__).parent / "assets" / "model"
@@ -122,6 +129,31 @@ def test_model_bytes_round_trip_exactly():
         assert torch.equal(a, b)
     with pytest.raises(WeightsError, match="not a flappy-dist model or learner checkpoint"):
         from_bytes(b"not a model")
+
+
+def test_an_ensemble_plays_the_mean_of_its_members_q_values_and_round_trips():
+    config = ModelConfig(frames=4, embed_dim=16, num_heads=2, head_dim=8)
+    torch.manual_seed(0)
+    members = [MotionTransformer(config).eval() for _ in range(3)]
+    ensemble = Ensemble(members)
+    frames = torch.rand(5, 4, 180)
+    with torch.no_grad():
+        q = ensemble(frames)
+        torch.testing.assert_close(q, sum(m(frames) for m in members) / 3)
+        assert not torch.allclose(q, members[0](frames))  # not one member's
+        again = from_bytes(to_bytes(ensemble))
+        assert isinstance(again, Ensemble) and len(again.members) == 3
+        assert torch.equal(again(frames), q)
+    with pytest.raises(ValueError, match=r"these see T = \[4, 8\]: give models of one T"):
+        Ensemble([members[0], MotionTransformer(ModelConfig(frames=8, embed_dim=16))])
+    with pytest.raises(ValueError, match="two members or more, not 1"):
+        Ensemble(members[:1])
+    with pytest.raises(ValueError, match="no one attention map"):
+        ensemble(frames, [])
+    with pytest.raises(WeightsError, match="x.pt: an ensemble's members are not a list"):
+        model_from_record({"members": 3}, "x.pt")
+    with pytest.raises(WeightsError, match="x.pt, member 1: not a flappy-dist model"):
+        model_from_record({"members": [model_record(members[0]), {}]}, "x.pt")
 
 
 def test_frame_memory_pads_with_the_first_frame_and_keeps_the_newest_last():

@@ -322,6 +322,46 @@ def test_export_model_writes_keras_weights_that_play_like_the_original(tmp_path)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
 
 
+def test_export_model_of_several_sources_writes_an_ensemble_that_eval_plays(tmp_path):
+    import torch
+
+    from flappy_dist.agent import MotionTransformer
+    from flappy_dist.agent.weights import model_record
+    from flappy_dist.config import load
+
+    paths = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        model = MotionTransformer(load("tests/tiny.yaml").model)
+        with torch.no_grad():  # gaps that the frames decide: it flaps on some steps, not all
+            model.advantage.weight.normal_(0.0, 1.0)
+        paths.append(tmp_path / f"m{seed}.pt")
+        torch.save(model_record(model), paths[-1])
+    pair, twice = tmp_path / "pair.pt", tmp_path / "twice.pt"
+    made = flappy_dist("export-model", *map(str, paths), str(pair))
+    assert made.returncode == 0, made.stderr
+    assert "an ensemble of 2 (the mean of their Q-values)" in made.stdout
+    assert flappy_dist("export-model", str(paths[0]), str(paths[0]), str(twice)).returncode == 0
+
+    def episodes(path, processes="1"):
+        played = flappy_dist(
+            "eval", "--checkpoint", str(path), "--episodes", "12", "--processes", processes,
+            "--json",
+        )  # fmt: skip
+        assert played.returncode == 0, played.stderr
+        return json.loads(played.stdout)["per_episode"]
+
+    alone = episodes(paths[0])
+    assert alone != episodes(paths[1])  # the two play apart
+    assert episodes(twice) == alone  # the mean of one model twice is that model
+    assert episodes(pair, "2") == episodes(pair)  # its members travel to each process
+    drawn = flappy_dist("analyze", "--checkpoint", str(pair), "--out", str(tmp_path / "drawn"))
+    assert drawn.returncode == 2 and "is an ensemble of 2 networks" in drawn.stderr
+    mixed = flappy_dist("export-model", str(paths[0]), "paper:LIDAR_MAX_12steps", str(pair))
+    assert mixed.returncode == 2 and "Traceback" not in mixed.stderr
+    assert "these see T = [4, 12]: give models of one T" in mixed.stderr
+
+
 def test_bench_learner_json_gives_bare_served_and_their_ratio():
     result = flappy_dist(
         "bench", "learner", "--configs", "tests/tiny.yaml", "--seconds", "1", "--json"

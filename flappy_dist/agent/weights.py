@@ -3,6 +3,7 @@
 A model file is a torch pickle of plain data, ``{"model_config": {...}, "policy": state_dict}``;
 a learner checkpoint holds the same two keys (``policy`` is its EMA network, what the actors
 run) besides its training state. The same bytes are what the learner publishes to the actors.
+An ensemble's file (``export-model`` of several sources) is ``{"members": [record, ...]}``.
 """
 
 import dataclasses
@@ -11,6 +12,7 @@ import pathlib
 
 import torch
 
+from flappy_dist.agent.ensemble import Ensemble
 from flappy_dist.agent.keras import KerasWeightsError, load_keras_weights, paper_weights_path
 from flappy_dist.agent.model import MotionTransformer
 from flappy_dist.config import ConfigError, ModelConfig
@@ -20,11 +22,23 @@ class WeightsError(ValueError):
     """A checkpoint that cannot be read as a model."""
 
 
-def model_record(model: MotionTransformer) -> dict:
+def model_record(model: MotionTransformer | Ensemble) -> dict:
+    if isinstance(model, Ensemble):
+        return {"members": [model_record(member) for member in model.members]}
     return {"model_config": dataclasses.asdict(model.config), "policy": model.state_dict()}
 
 
-def model_from_record(record: dict, where: str) -> MotionTransformer:
+def model_from_record(record: dict, where: str) -> MotionTransformer | Ensemble:
+    if isinstance(record, dict) and "members" in record:  # an ensemble's file
+        if not isinstance(record["members"], list):
+            raise WeightsError(f"{where}: an ensemble's members are not a list")
+        members = [
+            model_from_record(r, f"{where}, member {i}") for i, r in enumerate(record["members"])
+        ]
+        try:
+            return Ensemble(members).eval()
+        except ValueError as error:
+            raise WeightsError(f"{where}: {error}") from None
     try:
         model = MotionTransformer(ModelConfig(**record["model_config"]))
         model.load_state_dict(record["policy"])
@@ -33,7 +47,7 @@ def model_from_record(record: dict, where: str) -> MotionTransformer:
     return model.eval()
 
 
-def to_bytes(model: MotionTransformer) -> bytes:
+def to_bytes(model: MotionTransformer | Ensemble) -> bytes:
     buffer = io.BytesIO()
     torch.save(model_record(model), buffer)
     return buffer.getvalue()

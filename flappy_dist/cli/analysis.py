@@ -59,10 +59,17 @@ def analyze_checkpoint(args, out: pathlib.Path) -> list[pathlib.Path]:
     import torch
 
     from flappy_dist.agent import load_model
+    from flappy_dist.agent.ensemble import Ensemble
     from flappy_dist.analysis.analyze import analyze_model
 
     torch.set_num_threads(1)
     model = load_model(args.checkpoint)
+    if isinstance(model, Ensemble):
+        raise CommandError(
+            f"{args.checkpoint} is an ensemble of {len(model.members)} networks: --checkpoint "
+            "draws one network's attention; give one of its members (--compare takes ensembles)",
+            2,
+        )
     title = args.checkpoint.rstrip("/").split("/")[-1]
     return analyze_model(model, out, title, args.seed, args.steps, args.heads, args.private_zone)
 

@@ -261,15 +261,26 @@ def export_model(args) -> int:
     import torch
 
     from flappy_dist.agent import load_model
+    from flappy_dist.agent.ensemble import Ensemble
     from flappy_dist.agent.weights import model_record
 
     check_output(args.output)
-    model = load_model(args.source)
+    members = []
+    for source in args.source:  # an ensemble's members join as members, not as one
+        model = load_model(source)
+        members += model.members if isinstance(model, Ensemble) else [model]
+    try:
+        model = Ensemble(members) if len(members) > 1 else members[0]
+    except ValueError as error:
+        raise CommandError(str(error), 2) from None
     torch.save(model_record(model), args.output)
     c = model.config
     size = pathlib.Path(args.output).stat().st_size
+    kind = (
+        f"an ensemble of {len(members)} (the mean of their Q-values), " if len(members) > 1 else ""
+    )
     print(
-        f"wrote {args.output}: T={c.frames}, reduction {c.reduction}, "
+        f"wrote {args.output}: {kind}T={c.frames}, reduction {c.reduction}, "
         f"{sum(p.numel() for p in model.parameters()):,} parameters, {size:,} bytes"
     )
     return 0
@@ -282,10 +293,16 @@ def add_export_model_parser(roles, name: str):
         description="Read SOURCE (a learner checkpoint, a model file, a Keras .h5 file as "
         "shipped in flappy-bird-gymnasium 0.4.0 (needs h5py), or paper:NAME) and write its "
         "policy network alone (the EMA network of a learner checkpoint, without the optimizer) "
-        "as a flappy-dist model file that eval, play and actors read.",
+        "as a flappy-dist model file that eval, play and actors read. Several SOURCEs make an "
+        "ensemble that plays the mean of their Q-values (eval and play read it; every member "
+        "sees the same T).",
     )
     export.add_argument(
-        "source", metavar="SOURCE", help="checkpoint .pt, model .pt, .h5 or paper:NAME"
+        "source",
+        metavar="SOURCE",
+        nargs="+",
+        help="checkpoint .pt, model .pt, .h5, paper:NAME or a run directory (several: an "
+        "ensemble of them)",
     )
     export.add_argument("output", metavar="OUT.pt", help="the model file to write")
     return export
