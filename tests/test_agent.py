@@ -156,6 +156,15 @@ def test_an_ensemble_plays_the_mean_of_its_members_q_values_and_round_trips():
         model_from_record({"members": [model_record(members[0]), {}]}, "x.pt")
 
 
+def test_the_committed_pair_is_the_shipped_model_and_one_more_run():
+    pair = load_model("flappy_dist/assets/cpu-2x60min.pt")
+    shipped = load_model("flappy_dist/assets/cpu-60min.pt")
+    assert isinstance(pair, Ensemble) and len(pair.members) == 2
+    first, second = (m.state_dict() for m in pair.members)
+    assert all(torch.equal(first[k], v) for k, v in shipped.state_dict().items())
+    assert not all(torch.equal(second[k], v) for k, v in shipped.state_dict().items())
+
+
 def test_frame_memory_pads_with_the_first_frame_and_keeps_the_newest_last():
     memory = FrameMemory(2, 3, size=1)
     memory.reset(slice(None), np.array([[1.0], [10.0]]))
