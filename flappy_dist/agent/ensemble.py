@@ -3,9 +3,11 @@
 A greedy bird flaps where Q(flap) - Q(no flap) > 0, and that gap is a fiftieth of the values,
 under each network's own error on its targets: checkpoints of one run, or runs of one recipe,
 disagree on a few steps in a thousand, and a flip at a pipe's exit is a crash (docs/results.md,
-"What a fall is"). The mean over members that err apart moves the gap to where they agree.
+"What a fall is"). The mean over members that err apart moves the gap to where they agree:
+runs of other seeds do (two 60-minute runs' mean passed 3x the pipes per crash of the better
+one), one run's last checkpoints err together (their mean gained nothing).
 Every member sees the same frame stack (one ``frames``), so the ensemble plays wherever one
-model does: eval, play, the final selection's files.
+model does: eval, play, analyze --compare.
 """
 
 import torch
